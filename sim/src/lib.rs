@@ -1,0 +1,1 @@
+//! The simulated focusd rig: a physically based focus-stack renderer, servo firmware and camera.

@@ -1,0 +1,74 @@
+//! Command-line parsing and dispatch; each subcommand's arguments live in their own file.
+
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand};
+
+mod detect;
+mod reconstruct;
+mod servo;
+mod stack;
+
+/// focusd: focus stack → depth, all-in-focus image, targets and 3D point clouds.
+#[derive(Debug, Parser)]
+#[command(name = "focusd", version, about)]
+struct Cli {
+    /// Log filter (tracing `EnvFilter` syntax), e.g. `info` or `focusd=debug`.
+    #[arg(long, global = true, env = "FOCUSD_LOG", default_value = "info")]
+    log: String,
+    /// Log as JSON lines instead of plain text.
+    #[arg(long, global = true)]
+    log_json: bool,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Inspect and validate focus stacks on disk.
+    Stack(stack::StackArgs),
+    /// Reconstruct depth, all-in-focus image and point cloud from a stack directory.
+    Reconstruct(reconstruct::ReconstructArgs),
+    /// Evaluate a reconstruction against ground truth.
+    Eval(reconstruct::EvalArgs),
+    /// Talk to the lens-servo controller (bench tool; prints JSON).
+    Servo(servo::ServoArgs),
+    /// Run the object detector on an image or a whole stack.
+    Detect(detect::DetectArgs),
+}
+
+/// Exit status for input the user must fix (bad stack, bad config, bad arguments).
+pub const EXIT_INVALID_INPUT: u8 = 2;
+
+pub fn run() -> ExitCode {
+    let cli = Cli::parse();
+    init_logging(&cli.log, cli.log_json);
+    let result = match cli.command {
+        Command::Stack(args) => stack::run(args),
+        Command::Reconstruct(args) => reconstruct::run(args),
+        Command::Eval(args) => reconstruct::run_eval(args),
+        Command::Servo(args) => servo::run(args),
+        Command::Detect(args) => detect::run(args),
+    };
+    match result {
+        Ok(code) => code,
+        Err(err) => {
+            eprintln!("error: {err:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+fn init_logging(filter: &str, json: bool) {
+    use tracing_subscriber::EnvFilter;
+    let filter = EnvFilter::try_new(filter).unwrap_or_else(|_| EnvFilter::new("info"));
+    let builder = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr);
+    // A second initialisation (never expected in the binary) is harmless: keep the first.
+    let _ = if json {
+        builder.json().try_init()
+    } else {
+        builder.try_init()
+    };
+}

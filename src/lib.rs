@@ -1,0 +1,13 @@
+//! focusd: focus stack → depth, all-in-focus image, targets and 3D point clouds.
+//!
+//! The data flows one way, one module per stage:
+//! acquire (`servo`, `camera`) → (`detect` ∥ `reconstruct`) → `fuse` → `store` → `service`.
+//! `stack`, `imageio`, `optics`, `ply`, `reconstruct` and `detect` are pure: plain buffers in,
+//! plain buffers out, no tokio, HTTP or hardware.
+
+pub mod detect;
+pub mod imageio;
+pub mod optics;
+pub mod reconstruct;
+pub mod servo;
+pub mod stack;

@@ -1,0 +1,1 @@
+//! Downlink: depth, all-in-focus image and light field from a registered focus stack.

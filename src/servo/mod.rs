@@ -1,0 +1,1 @@
+//! Host driver for the lens-servo controller (wire protocol in `firmware-protocol`).
