@@ -1,5 +1,7 @@
-//! `focusd-sim`: render focus stacks, run a simulated servo or a whole simulated rig.
+//! `focusd-sim`: render focus stacks, run a simulated servo controller or a whole simulated rig.
+
+mod cli;
 
 fn main() -> std::process::ExitCode {
-    std::process::ExitCode::SUCCESS
+    cli::run()
 }

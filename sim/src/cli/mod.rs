@@ -1,0 +1,35 @@
+//! Command-line parsing and dispatch of `focusd-sim`.
+
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand};
+
+mod servo;
+
+/// The simulated focusd rig.
+#[derive(Debug, Parser)]
+#[command(name = "focusd-sim", version, about)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Run the simulated lens-servo controller on a pseudo-terminal.
+    Servo(servo::ServoArgs),
+}
+
+pub fn run() -> ExitCode {
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::Servo(args) => servo::run(args),
+    };
+    match result {
+        Ok(code) => code,
+        Err(err) => {
+            eprintln!("error: {err:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
