@@ -1,1 +1,6 @@
 //! The simulated focusd rig: a physically based focus-stack renderer, servo firmware and camera.
+
+pub mod geometry;
+pub mod render;
+pub mod scene;
+pub mod texture;

@@ -4,6 +4,7 @@ use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
 
+mod render;
 mod servo;
 
 /// The simulated focusd rig.
@@ -16,6 +17,8 @@ struct Cli {
 
 #[derive(Debug, Subcommand)]
 enum Command {
+    /// Render a focus stack with ground truth from a scene file.
+    Render(render::RenderArgs),
     /// Run the simulated lens-servo controller on a pseudo-terminal.
     Servo(servo::ServoArgs),
 }
@@ -23,6 +26,7 @@ enum Command {
 pub fn run() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
+        Command::Render(args) => render::run(args),
         Command::Servo(args) => servo::run(args),
     };
     match result {
