@@ -9,7 +9,8 @@
 /// Returns `None` when the object is not beyond the focal length (no real image).
 pub fn sensor_distance_mm(focal_length_mm: f64, focus_distance_m: f64) -> Option<f64> {
     let z_mm = focus_distance_m * 1000.0;
-    if !(focal_length_mm > 0.0) || !(z_mm > focal_length_mm) || !z_mm.is_finite() {
+    let real_image = focal_length_mm > 0.0 && z_mm > focal_length_mm && z_mm.is_finite();
+    if !real_image {
         return None;
     }
     Some(focal_length_mm * z_mm / (z_mm - focal_length_mm))
@@ -17,7 +18,8 @@ pub fn sensor_distance_mm(focal_length_mm: f64, focus_distance_m: f64) -> Option
 
 /// Object distance (m) in focus when the sensor sits at `sensor_distance_mm`.
 pub fn focus_distance_m(focal_length_mm: f64, sensor_distance_mm: f64) -> Option<f64> {
-    if !(focal_length_mm > 0.0) || !(sensor_distance_mm > focal_length_mm) {
+    let real_object = focal_length_mm > 0.0 && sensor_distance_mm > focal_length_mm;
+    if !real_object {
         return None;
     }
     Some(focal_length_mm * sensor_distance_mm / (sensor_distance_mm - focal_length_mm) / 1000.0)

@@ -171,6 +171,21 @@ impl Shape {
         }
     }
 
+    /// A sphere enclosing the shape (`None`: unbounded), for a cheap rejection test.
+    pub fn bounding_sphere(&self) -> Option<(Vec3, f64)> {
+        match *self {
+            Shape::Quad { center, u, v, .. } => Some((center, (u.dot(u) + v.dot(v)).sqrt())),
+            Shape::Plane { .. } => None,
+            Shape::Box { center, half, .. } => Some((center, half.length())),
+            Shape::Sphere { center, radius } => Some((center, radius)),
+            Shape::Cylinder {
+                center,
+                radius,
+                half_height,
+            } => Some((center, (radius * radius + half_height * half_height).sqrt())),
+        }
+    }
+
     /// Nearest intersection with `t > t_min`.
     pub fn hit(&self, ray: &Ray, t_min: f64) -> Option<Hit> {
         match *self {

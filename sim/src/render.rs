@@ -159,6 +159,9 @@ fn concentric_disc(u: f64, v: f64) -> (f64, f64) {
     (r * phi.cos(), r * phi.sin())
 }
 
+/// Number of precomputed jittered aperture patterns (one is picked per pixel, then rotated).
+const PATTERNS: usize = 64;
+
 /// Ray tracer over a compiled scene.
 pub struct Renderer<'a> {
     scene: &'a Scene,
@@ -166,16 +169,31 @@ pub struct Renderer<'a> {
     light: Vec3,
     /// Aperture strata per side: `side²` rays per pixel.
     side: usize,
+    /// `PATTERNS` jittered-stratified point sets on the unit disc, `side²` points each.
+    disc: Vec<(f64, f64)>,
 }
 
 impl<'a> Renderer<'a> {
     pub fn new(scene: &'a Scene, camera: LensCamera, samples: u32) -> Self {
         let side = (samples as f64).sqrt().ceil().max(1.0) as usize;
+        let mut rng = PixelRng::new(&[0xd15c]);
+        let mut disc = Vec::with_capacity(PATTERNS * side * side);
+        for _ in 0..PATTERNS {
+            for i in 0..side {
+                for j in 0..side {
+                    disc.push(concentric_disc(
+                        (i as f64 + rng.uniform()) / side as f64,
+                        (j as f64 + rng.uniform()) / side as f64,
+                    ));
+                }
+            }
+        }
         Self {
             scene,
             camera,
             light: Vec3::from_array(scene.file.light.towards).normalized(),
             side,
+            disc,
         }
     }
 
@@ -189,6 +207,15 @@ impl<'a> Renderer<'a> {
         let mut best: Option<(crate::geometry::Hit, usize)> = None;
         for (i, o) in self.scene.objects.iter().enumerate() {
             let t_max = best.as_ref().map_or(f64::INFINITY, |(h, _)| h.t);
+            if let Some((c, r2)) = o.bound {
+                // Reject rays missing the bounding sphere, or meeting it only beyond t_max.
+                let oc = c - ray.origin;
+                let b = oc.dot(ray.dir);
+                let d2 = oc.dot(oc) - b * b;
+                if d2 > r2 || b + r2.sqrt() < 0.0 || (b - r2.sqrt()) > t_max {
+                    continue;
+                }
+            }
             if let Some(h) = o.shape.hit(ray, 1e-6) {
                 if h.t < t_max {
                     best = Some((h, i));
@@ -253,25 +280,24 @@ impl<'a> Renderer<'a> {
                 for px in 0..c.width_px {
                     let mut rng = PixelRng::new(&[seed, frame_key, px as u64, py as u64]);
                     let mut acc = [0f32; 3];
-                    for i in 0..side {
-                        for j in 0..side {
-                            let (dx, dy) = concentric_disc(
-                                (i as f64 + rng.uniform()) / side as f64,
-                                (j as f64 + rng.uniform()) / side as f64,
-                            );
-                            let lens =
-                                Vec3::new(dx * c.aperture_radius_m, dy * c.aperture_radius_m, 0.0);
-                            let (xi, yi) = self.image_xy(px, py, rng.uniform(), rng.uniform());
-                            let focus = Vec3::new(xi * zf_over_s, yi * zf_over_s, focus_m);
-                            let ray = Ray {
-                                origin: lens,
-                                dir: (focus - lens).normalized(),
-                            };
-                            let (l, _) = self.trace(&ray);
-                            acc[0] += l[0];
-                            acc[1] += l[1];
-                            acc[2] += l[2];
-                        }
+                    // A jittered-stratified aperture pattern, picked and rotated at random per
+                    // pixel: the strata stay intact and neighbouring pixels decorrelate.
+                    let n = side * side;
+                    let pattern = (rng.next_u64() % PATTERNS as u64) as usize;
+                    let (sin, cos) = (std::f64::consts::TAU * rng.uniform()).sin_cos();
+                    let (rs, rc) = (sin * c.aperture_radius_m, cos * c.aperture_radius_m);
+                    for &(dx, dy) in &self.disc[pattern * n..(pattern + 1) * n] {
+                        let lens = Vec3::new(dx * rc - dy * rs, dx * rs + dy * rc, 0.0);
+                        let (xi, yi) = self.image_xy(px, py, rng.uniform(), rng.uniform());
+                        let focus = Vec3::new(xi * zf_over_s, yi * zf_over_s, focus_m);
+                        let ray = Ray {
+                            origin: lens,
+                            dir: (focus - lens).normalized(),
+                        };
+                        let (l, _) = self.trace(&ray);
+                        acc[0] += l[0];
+                        acc[1] += l[1];
+                        acc[2] += l[2];
                     }
                     let mut k = inv;
                     if vignetting {
@@ -374,7 +400,7 @@ pub fn expose(
     dn.par_chunks_mut(w * channels)
         .enumerate()
         .for_each(|(y, row)| {
-            let mut rng = PixelRng::new(&[seed, frame_key, 0x5e75_0e, y as u64]);
+            let mut rng = PixelRng::new(&[seed, frame_key, 0x005e_750e, y as u64]);
             for x in 0..w {
                 let p = y * w + x;
                 let rgb = &radiance.rgb[p * 3..p * 3 + 3];

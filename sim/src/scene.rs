@@ -295,6 +295,8 @@ fn one() -> f32 {
 pub struct Object {
     pub shape: Shape,
     pub texture: Texture,
+    /// Centre and squared radius of a sphere enclosing the shape (`None`: unbounded).
+    pub bound: Option<(Vec3, f64)>,
 }
 
 /// A validated, compiled scene.
@@ -448,7 +450,12 @@ impl Scene {
                 }
             };
             let texture = compile_texture(tex, base_dir, &mut fallbacks_used)?;
-            objects.push(Object { shape, texture });
+            let bound = shape.bounding_sphere().map(|(c, r)| (c, r * r));
+            objects.push(Object {
+                shape,
+                texture,
+                bound,
+            });
         }
         Ok(Scene {
             file,
