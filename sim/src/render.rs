@@ -161,6 +161,11 @@ fn concentric_disc(u: f64, v: f64) -> (f64, f64) {
 
 /// Number of precomputed jittered aperture patterns (one is picked per pixel, then rotated).
 const PATTERNS: usize = 64;
+/// Adaptive sampling: a pixel's rays are cast in this many stratified passes.
+const PASSES: usize = 4;
+/// Stop casting further passes once the standard error of the pixel's mean luma is below this
+/// (radiance units; ≈ 0.5 DN at 8 bits, well under the shot noise of a mid-grey pixel).
+const TARGET_STANDARD_ERROR: f32 = 0.002;
 
 /// Ray tracer over a compiled scene.
 pub struct Renderer<'a> {
@@ -177,16 +182,28 @@ impl<'a> Renderer<'a> {
     pub fn new(scene: &'a Scene, camera: LensCamera, samples: u32) -> Self {
         let side = (samples as f64).sqrt().ceil().max(1.0) as usize;
         let mut rng = PixelRng::new(&[0xd15c]);
+        // With an even side the pattern is stored as `PASSES` interleaved sub-grids, each itself
+        // stratified on a (side/2)² grid, so adaptive sampling can stop after any pass.
+        let passes = if side % 2 == 0 { PASSES } else { 1 };
         let mut disc = Vec::with_capacity(PATTERNS * side * side);
         for _ in 0..PATTERNS {
+            let mut points = Vec::with_capacity(side * side);
             for i in 0..side {
                 for j in 0..side {
-                    disc.push(concentric_disc(
+                    let pass = if passes == 1 {
+                        0
+                    } else {
+                        (i % 2) * 2 + (j % 2)
+                    };
+                    let p = concentric_disc(
                         (i as f64 + rng.uniform()) / side as f64,
                         (j as f64 + rng.uniform()) / side as f64,
-                    ));
+                    );
+                    points.push((pass, p));
                 }
             }
+            points.sort_by_key(|&(pass, _)| pass);
+            disc.extend(points.into_iter().map(|(_, p)| p));
         }
         Self {
             scene,
@@ -272,7 +289,6 @@ impl<'a> Renderer<'a> {
         let s = c.sensor_distance_m(focus_m);
         let zf_over_s = focus_m / s;
         let side = self.side;
-        let inv = 1.0 / (side * side) as f32;
         let mut rgb = vec![0f32; c.width_px * c.height_px * 3];
         rgb.par_chunks_mut(c.width_px * 3)
             .enumerate()
@@ -286,19 +302,37 @@ impl<'a> Renderer<'a> {
                     let pattern = (rng.next_u64() % PATTERNS as u64) as usize;
                     let (sin, cos) = (std::f64::consts::TAU * rng.uniform()).sin_cos();
                     let (rs, rc) = (sin * c.aperture_radius_m, cos * c.aperture_radius_m);
-                    for &(dx, dy) in &self.disc[pattern * n..(pattern + 1) * n] {
-                        let lens = Vec3::new(dx * rc - dy * rs, dx * rs + dy * rc, 0.0);
-                        let (xi, yi) = self.image_xy(px, py, rng.uniform(), rng.uniform());
-                        let focus = Vec3::new(xi * zf_over_s, yi * zf_over_s, focus_m);
-                        let ray = Ray {
-                            origin: lens,
-                            dir: (focus - lens).normalized(),
-                        };
-                        let (l, _) = self.trace(&ray);
-                        acc[0] += l[0];
-                        acc[1] += l[1];
-                        acc[2] += l[2];
+                    let points = &self.disc[pattern * n..(pattern + 1) * n];
+                    let passes = if side % 2 == 0 { PASSES } else { 1 };
+                    let per_pass = n / passes;
+                    // Luma moments for the adaptive stop.
+                    let (mut sum, mut sum2) = (0f32, 0f32);
+                    let mut cast = 0usize;
+                    for pass in points.chunks(per_pass) {
+                        for &(dx, dy) in pass {
+                            let lens = Vec3::new(dx * rc - dy * rs, dx * rs + dy * rc, 0.0);
+                            let (xi, yi) = self.image_xy(px, py, rng.uniform(), rng.uniform());
+                            let focus = Vec3::new(xi * zf_over_s, yi * zf_over_s, focus_m);
+                            let ray = Ray {
+                                origin: lens,
+                                dir: (focus - lens).normalized(),
+                            };
+                            let (l, _) = self.trace(&ray);
+                            acc[0] += l[0];
+                            acc[1] += l[1];
+                            acc[2] += l[2];
+                            let y = 0.2126 * l[0] + 0.7152 * l[1] + 0.0722 * l[2];
+                            sum += y;
+                            sum2 += y * y;
+                        }
+                        cast += pass.len();
+                        let m = cast as f32;
+                        let var = ((sum2 - sum * sum / m) / (m - 1.0).max(1.0)).max(0.0);
+                        if (var / m).sqrt() < TARGET_STANDARD_ERROR {
+                            break;
+                        }
                     }
+                    let inv = 1.0 / cast as f32;
                     let mut k = inv;
                     if vignetting {
                         let (xi, yi) = self.image_xy(px, py, 0.5, 0.5);
