@@ -492,6 +492,28 @@ mod tests {
     }
 
     #[test]
+    fn tiff_16_bit_and_jpeg_frames_decode() {
+        let dir = tempfile::tempdir().unwrap();
+        let data: Vec<u16> = (0..6 * 4).map(|i| (i * 2731) as u16).collect();
+        let tiff = dir.path().join("f.tiff");
+        image::ImageBuffer::<image::Luma<u16>, _>::from_raw(6, 4, data.clone())
+            .unwrap()
+            .save(&tiff)
+            .unwrap();
+        assert_eq!(
+            read_image(&tiff).unwrap(),
+            Image::from_u16(6, 4, 1, data).unwrap()
+        );
+        let jpeg = dir.path().join("f.jpg");
+        image::RgbImage::from_pixel(16, 8, image::Rgb([200, 100, 50]))
+            .save(&jpeg)
+            .unwrap();
+        let img = read_image(&jpeg).unwrap();
+        assert_eq!((img.width, img.height, img.channels, img.bit_depth()), (16, 8, 3, 8));
+        assert!((img.sample(0) - 200.0 / 255.0).abs() < 0.02);
+    }
+
+    #[test]
     fn depth_png_in_millimetres() {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("d.png");
