@@ -10,3 +10,5 @@ echo "== cargo clippy" >&2
 cargo clippy --workspace --all-targets --locked -- -D warnings
 echo "== cargo test" >&2
 cargo test --workspace --locked
+echo "== systemd unit" >&2
+scripts/check-systemd.sh
