@@ -95,7 +95,9 @@ impl Calibration {
                 return Ok((s0 + t * (s1 - s0)).round() as i64);
             }
         }
-        Err(AcquireError::Plan(format!("no calibration segment holds {focus_distance_m} m")))
+        Err(AcquireError::Plan(format!(
+            "no calibration segment holds {focus_distance_m} m"
+        )))
     }
 
     /// Focus distance at a lens position (inside the calibrated positions).
@@ -115,7 +117,9 @@ impl Calibration {
                 return Ok(1.0 / (d0 + t * (d1 - d0)));
             }
         }
-        Err(AcquireError::Plan(format!("no calibration segment holds {lens_position_steps} steps")))
+        Err(AcquireError::Plan(format!(
+            "no calibration segment holds {lens_position_steps} steps"
+        )))
     }
 }
 
@@ -181,7 +185,9 @@ pub fn plan(request: &FocusRequest, cal: &Calibration) -> Result<Vec<PlannedFram
                 )));
             }
             if !(3..=MAX_FRAMES).contains(&n) {
-                return Err(AcquireError::Plan(format!("frames = {n}: use 3 … {MAX_FRAMES}")));
+                return Err(AcquireError::Plan(format!(
+                    "frames = {n}: use 3 … {MAX_FRAMES}"
+                )));
             }
             (0..n)
                 .map(|i| {
@@ -247,7 +253,10 @@ mod tests {
             let z = c.focus_for(steps).unwrap();
             assert_eq!(c.steps_for(z).unwrap(), steps);
             // Dioptre interpolation follows the physical lens closely.
-            assert!((z - physical(steps)).abs() / physical(steps) < 0.01, "{steps}: {z}");
+            assert!(
+                (z - physical(steps)).abs() / physical(steps) < 0.01,
+                "{steps}: {z}"
+            );
         }
         assert!(c.steps_for(100.0).is_err());
         assert!(c.focus_for(5000).is_err());
@@ -296,7 +305,10 @@ mod tests {
             frames: 10,
             spacing: Spacing::Dioptres,
         };
-        assert!(plan(&bad, &c).unwrap_err().to_string().contains("calibrated range"));
+        assert!(plan(&bad, &c)
+            .unwrap_err()
+            .to_string()
+            .contains("calibrated range"));
         let dup = FocusRequest::Positions {
             lens_positions_steps: vec![300, 300, 600],
         };

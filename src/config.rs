@@ -150,7 +150,9 @@ impl Config {
         let mut builder =
             config::Config::builder().add_source(File::from_str(DEFAULTS_TOML, FileFormat::Toml));
         builder = match file {
-            Some(path) => builder.add_source(File::from(path).format(FileFormat::Toml).required(true)),
+            Some(path) => {
+                builder.add_source(File::from(path).format(FileFormat::Toml).required(true))
+            }
             None => builder.add_source(
                 File::from(Path::new(SYSTEM_CONFIG))
                     .format(FileFormat::Toml)
@@ -217,11 +219,17 @@ impl Config {
         if !matches!(self.reconstruct.method.as_str(), "direct" | "lightfield") {
             return bad(
                 "reconstruct.method",
-                format!("{:?}: use \"direct\" or \"lightfield\"", self.reconstruct.method),
+                format!(
+                    "{:?}: use \"direct\" or \"lightfield\"",
+                    self.reconstruct.method
+                ),
             );
         }
         if !matches!(self.log.format.as_str(), "plain" | "json") {
-            return bad("log.format", format!("{:?}: use \"plain\" or \"json\"", self.log.format));
+            return bad(
+                "log.format",
+                format!("{:?}: use \"plain\" or \"json\"", self.log.format),
+            );
         }
         self.calibration()?;
         Ok(())
@@ -270,19 +278,27 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("f.toml");
         std::fs::write(&path, "[servo]\nbuad = 57600\n").unwrap();
-        let err = Config::load_with_env(Some(&path), no_env()).unwrap_err().to_string();
+        let err = Config::load_with_env(Some(&path), no_env())
+            .unwrap_err()
+            .to_string();
         assert!(err.contains("buad"), "{err}");
 
         std::fs::write(&path, "[server]\nlisten = \"0.0.0.0:8740\"\n").unwrap();
-        let err = Config::load_with_env(Some(&path), no_env()).unwrap_err().to_string();
+        let err = Config::load_with_env(Some(&path), no_env())
+            .unwrap_err()
+            .to_string();
         assert!(err.contains("server.bearer_token"), "{err}");
 
         std::fs::write(&path, "[camera]\nexposure_us = -5\n").unwrap();
-        let err = Config::load_with_env(Some(&path), no_env()).unwrap_err().to_string();
+        let err = Config::load_with_env(Some(&path), no_env())
+            .unwrap_err()
+            .to_string();
         assert!(err.contains("camera.exposure_us"), "{err}");
 
         let env = vec![("FOCUSD__SERVO__BAUD".to_string(), "fast".to_string())];
-        let err = Config::load_with_env(Some(&path), env).unwrap_err().to_string();
+        let err = Config::load_with_env(Some(&path), env)
+            .unwrap_err()
+            .to_string();
         assert!(err.contains("baud"), "{err}");
 
         let missing = dir.path().join("absent.toml");

@@ -509,7 +509,10 @@ mod tests {
             .save(&jpeg)
             .unwrap();
         let img = read_image(&jpeg).unwrap();
-        assert_eq!((img.width, img.height, img.channels, img.bit_depth()), (16, 8, 3, 8));
+        assert_eq!(
+            (img.width, img.height, img.channels, img.bit_depth()),
+            (16, 8, 3, 8)
+        );
         assert!((img.sample(0) - 200.0 / 255.0).abs() < 0.02);
     }
 

@@ -13,3 +13,4 @@ pub mod optics;
 pub mod reconstruct;
 pub mod servo;
 pub mod stack;
+pub mod store;

@@ -1,0 +1,681 @@
+//! Capture storage: one directory per capture under the data directory (raw frames plus a
+//! `stack.toml`, so any capture re-runs offline with `focusd reconstruct`; results beside
+//! them) and an SQLite index of captures and their state. Writes are atomic (temporary file,
+//! fsync, rename), so a crash leaves whole files or none.
+
+use std::path::{Path, PathBuf};
+use std::sync::Mutex;
+use std::time::{SystemTime, UNIX_EPOCH};
+
+use rusqlite::{params, Connection, OptionalExtension};
+use serde::{Deserialize, Serialize};
+use thiserror::Error;
+use uuid::Uuid;
+
+use crate::imageio;
+
+/// Name of the SQLite index inside the data directory.
+pub const INDEX_FILE: &str = "index.sqlite3";
+/// Sub-directory holding one directory per capture.
+pub const CAPTURES_DIR: &str = "captures";
+
+#[derive(Debug, Error)]
+pub enum StoreError {
+    #[error("index {path}: {source}")]
+    Db {
+        path: PathBuf,
+        #[source]
+        source: rusqlite::Error,
+    },
+    #[error("{path}: {source}")]
+    Io {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error(transparent)]
+    Write(#[from] imageio::ImageIoError),
+    #[error("capture id {0:?} is not a valid id")]
+    BadId(String),
+    #[error("capture {0} not found")]
+    NotFound(String),
+    #[error("file name {0:?} is not allowed in a capture directory")]
+    BadName(String),
+    #[error("store lock poisoned")]
+    Poisoned,
+}
+
+/// A capture's life: queued → acquiring → processing → done, or failed / cancelled.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum CaptureState {
+    Queued,
+    Acquiring,
+    Processing,
+    Done,
+    Failed,
+    Cancelled,
+}
+
+impl CaptureState {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            CaptureState::Queued => "queued",
+            CaptureState::Acquiring => "acquiring",
+            CaptureState::Processing => "processing",
+            CaptureState::Done => "done",
+            CaptureState::Failed => "failed",
+            CaptureState::Cancelled => "cancelled",
+        }
+    }
+
+    fn parse(s: &str) -> Option<Self> {
+        Some(match s {
+            "queued" => CaptureState::Queued,
+            "acquiring" => CaptureState::Acquiring,
+            "processing" => CaptureState::Processing,
+            "done" => CaptureState::Done,
+            "failed" => CaptureState::Failed,
+            "cancelled" => CaptureState::Cancelled,
+            _ => return None,
+        })
+    }
+
+    /// No further transitions.
+    pub fn is_final(self) -> bool {
+        matches!(
+            self,
+            CaptureState::Done | CaptureState::Failed | CaptureState::Cancelled
+        )
+    }
+}
+
+/// A validated capture id (UUID v7: time-ordered, so ids sort by creation).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
+#[serde(try_from = "String", into = "String")]
+pub struct CaptureId(Uuid);
+
+impl CaptureId {
+    pub fn new() -> Self {
+        Self(Uuid::now_v7())
+    }
+    /// Accepts only the canonical hyphenated form, so an id can never spell a path.
+    pub fn parse(s: &str) -> Result<Self, StoreError> {
+        let u = Uuid::try_parse(s).map_err(|_| StoreError::BadId(s.to_string()))?;
+        if u.hyphenated().to_string() != s {
+            return Err(StoreError::BadId(s.to_string()));
+        }
+        Ok(Self(u))
+    }
+}
+
+impl Default for CaptureId {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+impl std::fmt::Display for CaptureId {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        self.0.hyphenated().fmt(f)
+    }
+}
+
+impl TryFrom<String> for CaptureId {
+    type Error = StoreError;
+    fn try_from(s: String) -> Result<Self, StoreError> {
+        Self::parse(&s)
+    }
+}
+
+impl From<CaptureId> for String {
+    fn from(id: CaptureId) -> String {
+        id.to_string()
+    }
+}
+
+/// One row of the index.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct CaptureRecord {
+    pub id: CaptureId,
+    pub state: CaptureState,
+    pub created_unix_ms: i64,
+    pub updated_unix_ms: i64,
+    /// The trigger request, as JSON text.
+    pub request: String,
+    pub idempotency_key: Option<String>,
+    pub error: Option<String>,
+    pub frames_done: u32,
+    pub frames_total: u32,
+    pub stage: String,
+    pub bytes: u64,
+}
+
+/// The store: a data directory and its index.
+pub struct Store {
+    root: PathBuf,
+    db: Mutex<Connection>,
+}
+
+fn now_ms() -> i64 {
+    SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map(|d| d.as_millis() as i64)
+        .unwrap_or(0)
+}
+
+const SCHEMA: &str = "
+CREATE TABLE IF NOT EXISTS captures (
+    id TEXT PRIMARY KEY,
+    state TEXT NOT NULL,
+    created_unix_ms INTEGER NOT NULL,
+    updated_unix_ms INTEGER NOT NULL,
+    request TEXT NOT NULL,
+    idempotency_key TEXT UNIQUE,
+    error TEXT,
+    frames_done INTEGER NOT NULL DEFAULT 0,
+    frames_total INTEGER NOT NULL DEFAULT 0,
+    stage TEXT NOT NULL DEFAULT '',
+    bytes INTEGER NOT NULL DEFAULT 0
+);
+CREATE INDEX IF NOT EXISTS captures_created ON captures (created_unix_ms DESC, id DESC);
+";
+
+impl Store {
+    /// Open (creating if needed) the data directory and its index.
+    pub fn open(root: &Path) -> Result<Self, StoreError> {
+        let captures = root.join(CAPTURES_DIR);
+        std::fs::create_dir_all(&captures).map_err(|source| StoreError::Io {
+            path: captures.clone(),
+            source,
+        })?;
+        let path = root.join(INDEX_FILE);
+        let db_err = |source| StoreError::Db {
+            path: path.clone(),
+            source,
+        };
+        let conn = Connection::open(&path).map_err(db_err)?;
+        conn.pragma_update(None, "journal_mode", "WAL")
+            .map_err(db_err)?;
+        conn.pragma_update(None, "synchronous", "FULL")
+            .map_err(db_err)?;
+        conn.busy_timeout(std::time::Duration::from_secs(5))
+            .map_err(db_err)?;
+        conn.execute_batch(SCHEMA).map_err(db_err)?;
+        Ok(Self {
+            root: root.to_path_buf(),
+            db: Mutex::new(conn),
+        })
+    }
+
+    pub fn root(&self) -> &Path {
+        &self.root
+    }
+
+    fn with_db<T>(
+        &self,
+        f: impl FnOnce(&Connection) -> rusqlite::Result<T>,
+    ) -> Result<T, StoreError> {
+        let conn = self.db.lock().map_err(|_| StoreError::Poisoned)?;
+        f(&conn).map_err(|source| StoreError::Db {
+            path: self.root.join(INDEX_FILE),
+            source,
+        })
+    }
+
+    /// The directory of a capture (it exists once the capture is created).
+    pub fn capture_dir(&self, id: CaptureId) -> PathBuf {
+        self.root.join(CAPTURES_DIR).join(id.to_string())
+    }
+
+    /// Create a queued capture. With an idempotency key already used, returns the existing
+    /// capture instead (and `false`).
+    pub fn create(
+        &self,
+        request_json: &str,
+        idempotency_key: Option<&str>,
+        frames_total: u32,
+    ) -> Result<(CaptureRecord, bool), StoreError> {
+        if let Some(key) = idempotency_key {
+            if let Some(existing) = self.find_by_key(key)? {
+                return Ok((existing, false));
+            }
+        }
+        let id = CaptureId::new();
+        let dir = self.capture_dir(id);
+        std::fs::create_dir_all(&dir).map_err(|source| StoreError::Io {
+            path: dir.clone(),
+            source,
+        })?;
+        let now = now_ms();
+        self.with_db(|db| {
+            db.execute(
+                "INSERT INTO captures (id, state, created_unix_ms, updated_unix_ms, request,
+                 idempotency_key, frames_total) VALUES (?1, 'queued', ?2, ?2, ?3, ?4, ?5)",
+                params![
+                    id.to_string(),
+                    now,
+                    request_json,
+                    idempotency_key,
+                    frames_total
+                ],
+            )
+        })?;
+        Ok((self.get(id)?, true))
+    }
+
+    fn find_by_key(&self, key: &str) -> Result<Option<CaptureRecord>, StoreError> {
+        let id: Option<String> = self.with_db(|db| {
+            db.query_row(
+                "SELECT id FROM captures WHERE idempotency_key = ?1",
+                [key],
+                |r| r.get(0),
+            )
+            .optional()
+        })?;
+        match id {
+            Some(id) => Ok(Some(self.get(CaptureId::parse(&id)?)?)),
+            None => Ok(None),
+        }
+    }
+
+    pub fn get(&self, id: CaptureId) -> Result<CaptureRecord, StoreError> {
+        self.with_db(|db| {
+            db.query_row(
+                "SELECT id, state, created_unix_ms, updated_unix_ms, request, idempotency_key,
+                 error, frames_done, frames_total, stage, bytes FROM captures WHERE id = ?1",
+                [id.to_string()],
+                row_to_record,
+            )
+            .optional()
+        })?
+        .ok_or_else(|| StoreError::NotFound(id.to_string()))
+    }
+
+    /// Captures newest first; `before`: continue after this id (paging cursor).
+    pub fn list(
+        &self,
+        limit: usize,
+        before: Option<CaptureId>,
+    ) -> Result<Vec<CaptureRecord>, StoreError> {
+        let limit = limit.clamp(1, 1000) as i64;
+        self.with_db(|db| {
+            let mut stmt = db.prepare(
+                "SELECT id, state, created_unix_ms, updated_unix_ms, request, idempotency_key,
+                 error, frames_done, frames_total, stage, bytes FROM captures
+                 WHERE (?1 IS NULL OR id < ?1) ORDER BY id DESC LIMIT ?2",
+            )?;
+            let rows =
+                stmt.query_map(params![before.map(|b| b.to_string()), limit], row_to_record)?;
+            rows.collect()
+        })
+    }
+
+    /// Move a capture to `state` (with an error message for `failed`).
+    pub fn set_state(
+        &self,
+        id: CaptureId,
+        state: CaptureState,
+        error: Option<&str>,
+    ) -> Result<(), StoreError> {
+        let n = self.with_db(|db| {
+            db.execute(
+                "UPDATE captures SET state = ?2, error = ?3, updated_unix_ms = ?4 WHERE id = ?1",
+                params![id.to_string(), state.as_str(), error, now_ms()],
+            )
+        })?;
+        if n == 0 {
+            return Err(StoreError::NotFound(id.to_string()));
+        }
+        Ok(())
+    }
+
+    pub fn set_progress(
+        &self,
+        id: CaptureId,
+        frames_done: u32,
+        stage: &str,
+    ) -> Result<(), StoreError> {
+        self.with_db(|db| {
+            db.execute(
+                "UPDATE captures SET frames_done = ?2, stage = ?3, updated_unix_ms = ?4 WHERE id = ?1",
+                params![id.to_string(), frames_done, stage, now_ms()],
+            )
+        })?;
+        Ok(())
+    }
+
+    /// Atomically write `name` (a plain file name, or `sub/name` one level down) into a
+    /// capture's directory.
+    pub fn write_file(
+        &self,
+        id: CaptureId,
+        name: &str,
+        bytes: &[u8],
+    ) -> Result<PathBuf, StoreError> {
+        let path = self.file_path(id, name)?;
+        if let Some(parent) = path.parent() {
+            std::fs::create_dir_all(parent).map_err(|source| StoreError::Io {
+                path: parent.to_path_buf(),
+                source,
+            })?;
+        }
+        imageio::write_file_atomic(&path, bytes)?;
+        Ok(path)
+    }
+
+    /// The path of a file inside a capture directory; names that could leave it are refused.
+    pub fn file_path(&self, id: CaptureId, name: &str) -> Result<PathBuf, StoreError> {
+        let parts: Vec<&str> = name.split('/').collect();
+        let ok = !name.is_empty()
+            && parts.len() <= 3
+            && parts.iter().all(|p| {
+                !p.is_empty()
+                    && *p != "."
+                    && *p != ".."
+                    && !p.starts_with('.')
+                    && p.chars()
+                        .all(|c| c.is_ascii_alphanumeric() || matches!(c, '_' | '-' | '.'))
+            });
+        if !ok {
+            return Err(StoreError::BadName(name.to_string()));
+        }
+        Ok(self.capture_dir(id).join(name))
+    }
+
+    /// Delete a capture's files and its index row.
+    pub fn delete(&self, id: CaptureId) -> Result<(), StoreError> {
+        let dir = self.capture_dir(id);
+        if dir.exists() {
+            std::fs::remove_dir_all(&dir).map_err(|source| StoreError::Io { path: dir, source })?;
+        }
+        let n =
+            self.with_db(|db| db.execute("DELETE FROM captures WHERE id = ?1", [id.to_string()]))?;
+        if n == 0 {
+            return Err(StoreError::NotFound(id.to_string()));
+        }
+        Ok(())
+    }
+
+    /// Record the bytes a capture occupies on disk (for retention).
+    pub fn update_size(&self, id: CaptureId) -> Result<u64, StoreError> {
+        let bytes = dir_size(&self.capture_dir(id));
+        self.with_db(|db| {
+            db.execute(
+                "UPDATE captures SET bytes = ?2 WHERE id = ?1",
+                params![id.to_string(), bytes as i64],
+            )
+        })?;
+        Ok(bytes)
+    }
+
+    /// After a restart: captures left `acquiring` are failed (their stack is incomplete);
+    /// those left `processing` are re-queued for processing when their stack is complete
+    /// (returned), else failed. Nothing is left unmarked.
+    pub fn recover(&self) -> Result<Vec<CaptureId>, StoreError> {
+        let open: Vec<(String, String)> = self.with_db(|db| {
+            let mut stmt = db.prepare(
+                "SELECT id, state FROM captures WHERE state IN ('acquiring', 'processing')",
+            )?;
+            let rows = stmt.query_map([], |r| Ok((r.get(0)?, r.get(1)?)))?;
+            rows.collect()
+        })?;
+        let mut requeue = Vec::new();
+        for (id, state) in open {
+            let id = CaptureId::parse(&id)?;
+            if state == "processing" && crate::stack::Stack::open(&self.capture_dir(id)).is_ok() {
+                self.set_progress(id, 0, "requeued after restart")?;
+                requeue.push(id);
+            } else {
+                self.set_state(
+                    id,
+                    CaptureState::Failed,
+                    Some(&format!(
+                        "focusd stopped while the capture was {state}; the stack is incomplete"
+                    )),
+                )?;
+            }
+        }
+        Ok(requeue)
+    }
+
+    /// Delete the oldest finished captures until at most `max_captures` (0: any number) and
+    /// `max_bytes` (0: any size) remain. Returns the deleted ids.
+    pub fn enforce_retention(
+        &self,
+        max_captures: usize,
+        max_bytes: u64,
+    ) -> Result<Vec<CaptureId>, StoreError> {
+        let rows: Vec<(String, String, i64)> = self.with_db(|db| {
+            let mut stmt = db.prepare("SELECT id, state, bytes FROM captures ORDER BY id ASC")?;
+            let rows = stmt.query_map([], |r| Ok((r.get(0)?, r.get(1)?, r.get(2)?)))?;
+            rows.collect()
+        })?;
+        let mut count = rows.len();
+        let mut bytes: u64 = rows.iter().map(|r| r.2.max(0) as u64).sum();
+        let mut deleted = Vec::new();
+        for (id, state, size) in rows {
+            let over =
+                (max_captures > 0 && count > max_captures) || (max_bytes > 0 && bytes > max_bytes);
+            if !over {
+                break;
+            }
+            let finished = CaptureState::parse(&state).is_some_and(CaptureState::is_final);
+            if !finished {
+                continue;
+            }
+            let id = CaptureId::parse(&id)?;
+            self.delete(id)?;
+            count -= 1;
+            bytes = bytes.saturating_sub(size.max(0) as u64);
+            deleted.push(id);
+        }
+        Ok(deleted)
+    }
+}
+
+fn row_to_record(r: &rusqlite::Row<'_>) -> rusqlite::Result<CaptureRecord> {
+    let id: String = r.get(0)?;
+    let state: String = r.get(1)?;
+    let bad = |what: String| {
+        rusqlite::Error::FromSqlConversionFailure(0, rusqlite::types::Type::Text, what.into())
+    };
+    Ok(CaptureRecord {
+        id: CaptureId::parse(&id).map_err(|e| bad(e.to_string()))?,
+        state: CaptureState::parse(&state)
+            .ok_or_else(|| bad(format!("unknown state {state:?}")))?,
+        created_unix_ms: r.get(2)?,
+        updated_unix_ms: r.get(3)?,
+        request: r.get(4)?,
+        idempotency_key: r.get(5)?,
+        error: r.get(6)?,
+        frames_done: r.get(7)?,
+        frames_total: r.get(8)?,
+        stage: r.get(9)?,
+        bytes: r.get::<_, i64>(10)?.max(0) as u64,
+    })
+}
+
+fn dir_size(dir: &Path) -> u64 {
+    let Ok(entries) = std::fs::read_dir(dir) else {
+        return 0;
+    };
+    entries
+        .filter_map(Result::ok)
+        .map(|e| match e.metadata() {
+            Ok(m) if m.is_dir() => dir_size(&e.path()),
+            Ok(m) => m.len(),
+            Err(_) => 0,
+        })
+        .sum()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn ids_are_validated_and_cannot_spell_paths() {
+        let id = CaptureId::new();
+        assert_eq!(CaptureId::parse(&id.to_string()).unwrap(), id);
+        for bad in [
+            "",
+            "../etc",
+            "0190d1b2-0000-7000-8000-00000000000",
+            "0190D1B2-0000-7000-8000-000000000000",
+            "0190d1b200007000800000000000000a",
+        ] {
+            assert!(CaptureId::parse(bad).is_err(), "{bad}");
+        }
+    }
+
+    #[test]
+    fn create_get_list_state_and_idempotency() {
+        let dir = tempfile::tempdir().unwrap();
+        let store = Store::open(dir.path()).unwrap();
+        let (a, new_a) = store.create("{\"frames\":3}", Some("key-1"), 3).unwrap();
+        assert!(new_a && a.state == CaptureState::Queued);
+        let (again, new_again) = store.create("{\"frames\":3}", Some("key-1"), 3).unwrap();
+        assert!(!new_again);
+        assert_eq!(again.id, a.id);
+        let (b, _) = store.create("{}", None, 5).unwrap();
+        let list = store.list(10, None).unwrap();
+        assert_eq!(
+            list.iter().map(|r| r.id).collect::<Vec<_>>(),
+            vec![b.id, a.id]
+        );
+        assert_eq!(store.list(10, Some(b.id)).unwrap()[0].id, a.id);
+        store.set_progress(b.id, 2, "acquiring").unwrap();
+        store
+            .set_state(b.id, CaptureState::Failed, Some("servo stalled"))
+            .unwrap();
+        let got = store.get(b.id).unwrap();
+        assert_eq!(
+            (got.state, got.frames_done, got.error.as_deref()),
+            (CaptureState::Failed, 2, Some("servo stalled"))
+        );
+        // The index persists across reopening.
+        drop(store);
+        let store = Store::open(dir.path()).unwrap();
+        assert_eq!(
+            store.get(a.id).unwrap().idempotency_key.as_deref(),
+            Some("key-1")
+        );
+        assert!(matches!(
+            store.get(CaptureId::new()),
+            Err(StoreError::NotFound(_))
+        ));
+    }
+
+    #[test]
+    fn files_stay_inside_the_capture_directory() {
+        let dir = tempfile::tempdir().unwrap();
+        let store = Store::open(dir.path()).unwrap();
+        let (c, _) = store.create("{}", None, 3).unwrap();
+        let p = store
+            .write_file(c.id, "targets/0/cloud.ply", b"ply")
+            .unwrap();
+        assert!(p.starts_with(store.capture_dir(c.id)));
+        assert_eq!(std::fs::read(&p).unwrap(), b"ply");
+        for bad in [
+            "../x",
+            "/etc/passwd",
+            "a/../../b",
+            ".hidden",
+            "",
+            "a//b",
+            "a\\b",
+        ] {
+            assert!(store.write_file(c.id, bad, b"x").is_err(), "{bad}");
+        }
+    }
+
+    #[test]
+    fn recovery_fails_partial_captures_and_requeues_complete_stacks() {
+        let dir = tempfile::tempdir().unwrap();
+        let store = Store::open(dir.path()).unwrap();
+        let (acq, _) = store.create("{}", None, 3).unwrap();
+        store
+            .set_state(acq.id, CaptureState::Acquiring, None)
+            .unwrap();
+        let (proc_ok, _) = store.create("{}", None, 3).unwrap();
+        store
+            .set_state(proc_ok.id, CaptureState::Processing, None)
+            .unwrap();
+        // A complete stack for proc_ok.
+        let sdir = store.capture_dir(proc_ok.id);
+        let mut frames = Vec::new();
+        for i in 0..3 {
+            let name = format!("frame_{i:02}.png");
+            let img = imageio::Image::from_u8(4, 3, 1, vec![i as u8; 12]).unwrap();
+            imageio::write_png(&sdir.join(&name), &img).unwrap();
+            frames.push(crate::stack::FrameManifest {
+                file: name.into(),
+                focus_distance_m: 1.0 + i as f64,
+                scale: None,
+                lens_position_steps: None,
+                exposure_us: None,
+                gain_db: None,
+            });
+        }
+        crate::stack::Manifest {
+            schema: 1,
+            camera: crate::stack::CameraManifest {
+                width_px: 4,
+                height_px: 3,
+                pixel_pitch_um: 4.54,
+                focal_length_mm: 25.0,
+                f_number: 1.6,
+                principal_point_px: None,
+            },
+            truth: None,
+            frames,
+        }
+        .write(&sdir)
+        .unwrap();
+        let (proc_bad, _) = store.create("{}", None, 3).unwrap();
+        store
+            .set_state(proc_bad.id, CaptureState::Processing, None)
+            .unwrap();
+        let (done, _) = store.create("{}", None, 3).unwrap();
+        store.set_state(done.id, CaptureState::Done, None).unwrap();
+
+        let requeued = store.recover().unwrap();
+        assert_eq!(requeued, vec![proc_ok.id]);
+        assert_eq!(store.get(acq.id).unwrap().state, CaptureState::Failed);
+        assert!(store
+            .get(acq.id)
+            .unwrap()
+            .error
+            .unwrap()
+            .contains("acquiring"));
+        assert_eq!(store.get(proc_bad.id).unwrap().state, CaptureState::Failed);
+        assert_eq!(store.get(done.id).unwrap().state, CaptureState::Done);
+    }
+
+    #[test]
+    fn retention_deletes_oldest_finished_first() {
+        let dir = tempfile::tempdir().unwrap();
+        let store = Store::open(dir.path()).unwrap();
+        let mut ids = Vec::new();
+        for i in 0..4 {
+            let (c, _) = store.create("{}", None, 3).unwrap();
+            store
+                .write_file(c.id, "blob.bin", &vec![0u8; 1000])
+                .unwrap();
+            store.update_size(c.id).unwrap();
+            let state = if i == 0 {
+                CaptureState::Acquiring
+            } else {
+                CaptureState::Done
+            };
+            store.set_state(c.id, state, None).unwrap();
+            ids.push(c.id);
+        }
+        // The oldest is still acquiring: it is skipped; the next oldest goes.
+        assert_eq!(store.enforce_retention(3, 0).unwrap(), vec![ids[1]]);
+        assert!(!store.capture_dir(ids[1]).exists());
+        assert_eq!(store.enforce_retention(0, 2500).unwrap(), vec![ids[2]]);
+        assert_eq!(store.list(10, None).unwrap().len(), 2);
+    }
+}
