@@ -11,6 +11,7 @@ pub mod detect;
 pub mod imageio;
 pub mod optics;
 pub mod reconstruct;
+pub mod service;
 pub mod servo;
 pub mod stack;
 pub mod store;

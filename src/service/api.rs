@@ -1,0 +1,566 @@
+//! The REST API (axum) under `/v1`, plus `/healthz`, `/readyz`, `/metrics`. The route table
+//! [`ROUTES`] is the single source of both the router and the OpenAPI document.
+
+use std::convert::Infallible;
+use std::sync::Arc;
+
+use axum::body::{Body, Bytes};
+use axum::extract::rejection::{BytesRejection, QueryRejection};
+use axum::extract::{DefaultBodyLimit, Path, Query, Request, State};
+use axum::http::{header, HeaderMap, HeaderValue, StatusCode};
+use axum::middleware::{self, Next};
+use axum::response::sse::{Event as SseEvent, KeepAlive, Sse};
+use axum::response::{IntoResponse, Response};
+use axum::routing::{delete, get, post, MethodRouter};
+use axum::{Json, Router};
+use serde::{Deserialize, Serialize};
+use serde_json::json;
+use tokio::sync::{mpsc, watch};
+use tokio_stream::{Stream, StreamExt};
+
+use super::events::{Bus, Event};
+use super::metrics::Metrics;
+use super::request;
+use crate::config::Config;
+use crate::store::{CaptureId, CaptureRecord, CaptureState, Store, StoreError};
+
+/// What the device tasks report for `/v1/device` and `/readyz`.
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct DeviceState {
+    /// Servo connected, identified and homed; camera open.
+    pub ready: bool,
+    pub servo: serde_json::Value,
+    pub camera: serde_json::Value,
+    /// Device counters exported as Prometheus counters: (name, help, value).
+    #[serde(skip)]
+    pub counters: Vec<(String, String, u64)>,
+}
+
+/// A capture waiting for the orchestrator.
+#[derive(Debug, Clone)]
+pub struct Job {
+    pub id: CaptureId,
+    pub plan: request::CapturePlan,
+}
+
+/// Shared state of the HTTP handlers.
+#[derive(Clone)]
+pub struct AppState(Arc<Inner>);
+
+pub struct Inner {
+    pub config: Config,
+    pub store: Arc<Store>,
+    pub events: Bus,
+    pub metrics: Arc<Metrics>,
+    pub queue: mpsc::Sender<Job>,
+    pub device: watch::Receiver<DeviceState>,
+}
+
+impl AppState {
+    pub fn new(inner: Inner) -> Self {
+        Self(Arc::new(inner))
+    }
+}
+
+/// One route: method, path (axum syntax), summary.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Route {
+    pub method: &'static str,
+    pub path: &'static str,
+    pub summary: &'static str,
+}
+
+const fn r(method: &'static str, path: &'static str, summary: &'static str) -> Route {
+    Route {
+        method,
+        path,
+        summary,
+    }
+}
+
+/// Every route the server answers.
+pub const ROUTES: &[Route] = &[
+    r("get", "/healthz", "Liveness: the process answers"),
+    r(
+        "get",
+        "/readyz",
+        "Readiness: servo connected and homed, camera open (503 otherwise)",
+    ),
+    r("get", "/metrics", "Prometheus metrics"),
+    r("get", "/v1/openapi.json", "This document"),
+    r("get", "/v1/device", "Servo and camera state"),
+    r(
+        "get",
+        "/v1/events",
+        "Server-sent events: progress of every capture",
+    ),
+    r(
+        "post",
+        "/v1/captures",
+        "Trigger a capture (202 with Location); honours Idempotency-Key",
+    ),
+    r(
+        "get",
+        "/v1/captures",
+        "List captures, newest first (limit, before)",
+    ),
+    r(
+        "get",
+        "/v1/captures/{id}",
+        "A capture's state, progress, timings and error",
+    ),
+    r(
+        "delete",
+        "/v1/captures/{id}",
+        "Cancel a running capture, or delete a finished one",
+    ),
+    r(
+        "get",
+        "/v1/captures/{id}/{file}",
+        "A result: depth.pfm, depth.png, allfocus.png, cloud.ply, targets.json, stack.toml",
+    ),
+    r(
+        "get",
+        "/v1/captures/{id}/frames/{frame}",
+        "Raw frame k as frames/{k}.png",
+    ),
+    r(
+        "get",
+        "/v1/captures/{id}/targets/{n}/cloud.ply",
+        "Point cloud of target n",
+    ),
+];
+
+fn method_router(route: &Route) -> MethodRouter<AppState> {
+    match (route.method, route.path) {
+        ("get", "/healthz") => get(healthz),
+        ("get", "/readyz") => get(readyz),
+        ("get", "/metrics") => get(metrics),
+        ("get", "/v1/openapi.json") => get(openapi),
+        ("get", "/v1/device") => get(device),
+        ("get", "/v1/events") => get(events),
+        ("post", "/v1/captures") => post(create_capture),
+        ("get", "/v1/captures") => get(list_captures),
+        ("get", "/v1/captures/{id}") => get(get_capture),
+        ("delete", "/v1/captures/{id}") => delete(delete_capture),
+        ("get", "/v1/captures/{id}/{file}") => get(get_result),
+        ("get", "/v1/captures/{id}/frames/{frame}") => get(get_frame),
+        ("get", "/v1/captures/{id}/targets/{n}/cloud.ply") => get(get_target_cloud),
+        _ => get(|| async { ApiError::new(StatusCode::NOT_FOUND, "no such route") }),
+    }
+}
+
+/// The router over [`ROUTES`], with auth, body limit and JSON 404s.
+pub fn router(state: AppState) -> Router {
+    let mut by_path: Vec<(&str, MethodRouter<AppState>)> = Vec::new();
+    for route in ROUTES {
+        let mr = method_router(route);
+        match by_path.iter_mut().find(|(p, _)| *p == route.path) {
+            Some((_, existing)) => *existing = std::mem::take(existing).merge(mr),
+            None => by_path.push((route.path, mr)),
+        }
+    }
+    let mut app = Router::new();
+    for (path, mr) in by_path {
+        app = app.route(path, mr);
+    }
+    let limit = state.0.config.server.max_body_bytes;
+    app.fallback(|| async { ApiError::new(StatusCode::NOT_FOUND, "no such route") })
+        .layer(DefaultBodyLimit::max(limit))
+        .layer(middleware::from_fn_with_state(state.clone(), auth))
+        .with_state(state)
+}
+
+/// A JSON error: `{"error": {"status": 400, "message": "...", "field": "frames"}}`.
+#[derive(Debug)]
+pub struct ApiError {
+    status: StatusCode,
+    message: String,
+    field: Option<String>,
+}
+
+impl ApiError {
+    pub fn new(status: StatusCode, message: impl Into<String>) -> Self {
+        Self {
+            status,
+            message: message.into(),
+            field: None,
+        }
+    }
+    fn field(status: StatusCode, field: &str, message: impl Into<String>) -> Self {
+        Self {
+            status,
+            message: message.into(),
+            field: Some(field.into()),
+        }
+    }
+}
+
+impl IntoResponse for ApiError {
+    fn into_response(self) -> Response {
+        let mut body = json!({"status": self.status.as_u16(), "message": self.message});
+        if let Some(f) = self.field {
+            body["field"] = json!(f);
+        }
+        (self.status, Json(json!({ "error": body }))).into_response()
+    }
+}
+
+impl From<StoreError> for ApiError {
+    fn from(e: StoreError) -> Self {
+        match e {
+            StoreError::NotFound(_) => ApiError::new(StatusCode::NOT_FOUND, e.to_string()),
+            StoreError::BadId(_) => ApiError::field(StatusCode::BAD_REQUEST, "id", e.to_string()),
+            StoreError::BadName(_) => ApiError::new(StatusCode::NOT_FOUND, e.to_string()),
+            other => {
+                tracing::error!(error = %other, "store error");
+                ApiError::new(StatusCode::SERVICE_UNAVAILABLE, format!("storage: {other}"))
+            }
+        }
+    }
+}
+
+async fn auth(State(st): State<AppState>, req: Request, next: Next) -> Response {
+    let token = st.0.config.server.bearer_token.trim();
+    if token.is_empty() || req.uri().path() == "/healthz" {
+        return next.run(req).await;
+    }
+    let ok = req
+        .headers()
+        .get(header::AUTHORIZATION)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.strip_prefix("Bearer "))
+        .is_some_and(|t| constant_time_eq(t.as_bytes(), token.as_bytes()));
+    if ok {
+        next.run(req).await
+    } else {
+        let mut resp = ApiError::new(StatusCode::UNAUTHORIZED, "missing or wrong bearer token")
+            .into_response();
+        resp.headers_mut()
+            .insert(header::WWW_AUTHENTICATE, HeaderValue::from_static("Bearer"));
+        resp
+    }
+}
+
+fn constant_time_eq(a: &[u8], b: &[u8]) -> bool {
+    a.len() == b.len() && a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
+}
+
+async fn healthz() -> Json<serde_json::Value> {
+    Json(json!({"status": "ok"}))
+}
+
+async fn readyz(State(st): State<AppState>) -> Response {
+    let d = st.0.device.borrow().clone();
+    let status = if d.ready {
+        StatusCode::OK
+    } else {
+        StatusCode::SERVICE_UNAVAILABLE
+    };
+    (
+        status,
+        Json(json!({"ready": d.ready, "servo": d.servo, "camera": d.camera})),
+    )
+        .into_response()
+}
+
+async fn metrics(State(st): State<AppState>) -> Response {
+    let d = st.0.device.borrow().clone();
+    let extra: Vec<(&str, &str, u64)> = d
+        .counters
+        .iter()
+        .map(|(n, h, v)| (n.as_str(), h.as_str(), *v))
+        .collect();
+    (
+        [(header::CONTENT_TYPE, "text/plain; version=0.0.4")],
+        st.0.metrics.render(&extra),
+    )
+        .into_response()
+}
+
+async fn openapi() -> Json<serde_json::Value> {
+    Json(super::openapi::document(ROUTES))
+}
+
+async fn device(State(st): State<AppState>) -> Json<DeviceState> {
+    Json(st.0.device.borrow().clone())
+}
+
+async fn events(
+    State(st): State<AppState>,
+) -> Sse<impl Stream<Item = Result<SseEvent, Infallible>>> {
+    let stream = tokio_stream::wrappers::BroadcastStream::new(st.0.events.subscribe())
+        .filter_map(|e: Result<Event, _>| e.ok())
+        .map(|e| {
+            Ok(SseEvent::default()
+                .event("progress")
+                .json_data(&e)
+                .unwrap_or_else(|_| SseEvent::default().comment("unserialisable event")))
+        });
+    Sse::new(stream).keep_alive(KeepAlive::default())
+}
+
+/// A capture as the API shows it.
+#[derive(Debug, Serialize)]
+struct CaptureView {
+    id: CaptureId,
+    state: CaptureState,
+    created_unix_ms: i64,
+    updated_unix_ms: i64,
+    progress: serde_json::Value,
+    error: Option<String>,
+    request: serde_json::Value,
+    timings: serde_json::Value,
+    links: serde_json::Value,
+}
+
+fn view(st: &AppState, rec: CaptureRecord) -> CaptureView {
+    let base = format!("/v1/captures/{}", rec.id);
+    let timings = std::fs::read(st.0.store.capture_dir(rec.id).join("timings.json"))
+        .ok()
+        .and_then(|b| serde_json::from_slice(&b).ok())
+        .unwrap_or(serde_json::Value::Null);
+    CaptureView {
+        id: rec.id,
+        state: rec.state,
+        created_unix_ms: rec.created_unix_ms,
+        updated_unix_ms: rec.updated_unix_ms,
+        progress: json!({"frame": rec.frames_done, "of": rec.frames_total, "stage": rec.stage}),
+        error: rec.error,
+        request: serde_json::from_str(&rec.request).unwrap_or(serde_json::Value::Null),
+        timings,
+        links: json!({
+            "self": base,
+            "depth_pfm": format!("{base}/depth.pfm"),
+            "depth_png": format!("{base}/depth.png"),
+            "allfocus": format!("{base}/allfocus.png"),
+            "cloud": format!("{base}/cloud.ply"),
+            "targets": format!("{base}/targets.json"),
+            "stack": format!("{base}/stack.toml"),
+        }),
+    }
+}
+
+async fn create_capture(
+    State(st): State<AppState>,
+    headers: HeaderMap,
+    body: Result<Bytes, BytesRejection>,
+) -> Result<Response, ApiError> {
+    let body = body.map_err(|e| ApiError::new(e.status(), e.body_text()))?;
+    let req = request::parse(&body)
+        .map_err(|e| ApiError::field(StatusCode::BAD_REQUEST, &e.field, e.message))?;
+    let plan = req
+        .plan(&st.0.config)
+        .map_err(|e| ApiError::field(StatusCode::UNPROCESSABLE_ENTITY, &e.field, e.message))?;
+    let key = match headers.get("idempotency-key") {
+        Some(v) => {
+            let k = v.to_str().map_err(|_| {
+                ApiError::field(
+                    StatusCode::BAD_REQUEST,
+                    "Idempotency-Key",
+                    "must be visible ASCII",
+                )
+            })?;
+            if k.is_empty() || k.len() > 200 {
+                return Err(ApiError::field(
+                    StatusCode::BAD_REQUEST,
+                    "Idempotency-Key",
+                    "1 … 200 characters",
+                ));
+            }
+            Some(k.to_string())
+        }
+        None => None,
+    };
+    // Refuse before creating anything when the queue is full.
+    let permit = st.0.queue.try_reserve().map_err(|_| {
+        Metrics::inc(&st.0.metrics.captures_rejected);
+        ApiError::new(
+            StatusCode::TOO_MANY_REQUESTS,
+            "capture queue is full; retry later",
+        )
+    });
+    let request_json = serde_json::to_string(&req).unwrap_or_default();
+    let frames_total = match &plan.focus {
+        crate::acquire::FocusRequest::Positions {
+            lens_positions_steps,
+        } => lens_positions_steps.len(),
+        crate::acquire::FocusRequest::Range { frames, .. } => *frames,
+    } as u32;
+    if let Some(k) = &key {
+        // A repeated key answers with the original capture even when the queue is full.
+        if let Ok((rec, false)) = st.0.store.create(&request_json, Some(k), frames_total) {
+            return Ok(accepted(&st, rec, StatusCode::OK));
+        }
+    }
+    let permit = permit?;
+    let (rec, _) =
+        st.0.store
+            .create(&request_json, key.as_deref(), frames_total)?;
+    Metrics::inc(&st.0.metrics.captures_started);
+    permit.send(Job { id: rec.id, plan });
+    st.0.events.publish(Event {
+        capture: rec.id,
+        state: CaptureState::Queued,
+        stage: "queued".into(),
+        frames_done: 0,
+        frames_total,
+        error: None,
+    });
+    Ok(accepted(&st, rec, StatusCode::ACCEPTED))
+}
+
+fn accepted(st: &AppState, rec: CaptureRecord, status: StatusCode) -> Response {
+    let location = format!("/v1/captures/{}", rec.id);
+    let mut resp = (status, Json(view(st, rec))).into_response();
+    if let Ok(v) = HeaderValue::from_str(&location) {
+        resp.headers_mut().insert(header::LOCATION, v);
+    }
+    resp
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct ListQuery {
+    limit: Option<usize>,
+    before: Option<String>,
+}
+
+async fn list_captures(
+    State(st): State<AppState>,
+    q: Result<Query<ListQuery>, QueryRejection>,
+) -> Result<Json<serde_json::Value>, ApiError> {
+    let Query(q) = q.map_err(|e| ApiError::new(StatusCode::BAD_REQUEST, e.body_text()))?;
+    let limit = q.limit.unwrap_or(50);
+    if !(1..=1000).contains(&limit) {
+        return Err(ApiError::field(
+            StatusCode::BAD_REQUEST,
+            "limit",
+            "use 1 … 1000",
+        ));
+    }
+    let before = q.before.as_deref().map(CaptureId::parse).transpose()?;
+    let records = st.0.store.list(limit, before)?;
+    let next = (records.len() == limit)
+        .then(|| records.last().map(|r| r.id.to_string()))
+        .flatten();
+    let items: Vec<CaptureView> = records.into_iter().map(|r| view(&st, r)).collect();
+    Ok(Json(json!({"captures": items, "next_before": next})))
+}
+
+async fn get_capture(
+    State(st): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<Json<CaptureView>, ApiError> {
+    let id = CaptureId::parse(&id)?;
+    Ok(Json(view(&st, st.0.store.get(id)?)))
+}
+
+async fn delete_capture(
+    State(st): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<Response, ApiError> {
+    let id = CaptureId::parse(&id)?;
+    let rec = st.0.store.get(id)?;
+    if rec.state.is_final() {
+        st.0.store.delete(id)?;
+        Ok(StatusCode::NO_CONTENT.into_response())
+    } else {
+        // The orchestrator sees the state at its next step and stops there.
+        st.0.store
+            .set_state(id, CaptureState::Cancelled, Some("cancelled by request"))?;
+        st.0.events.publish(Event {
+            capture: id,
+            state: CaptureState::Cancelled,
+            stage: rec.stage,
+            frames_done: rec.frames_done,
+            frames_total: rec.frames_total,
+            error: Some("cancelled by request".into()),
+        });
+        Ok((
+            StatusCode::ACCEPTED,
+            Json(json!({"id": id, "state": "cancelled"})),
+        )
+            .into_response())
+    }
+}
+
+/// Public result names → files in the capture directory, with content types.
+fn result_file(name: &str) -> Option<(&'static str, &'static str)> {
+    Some(match name {
+        "depth.pfm" => ("depth_m.pfm", "image/x-portable-floatmap"),
+        "depth.png" => ("depth_mm.png", "image/png"),
+        "allfocus.png" => ("allfocus.png", "image/png"),
+        "cloud.ply" => ("cloud.ply", "application/octet-stream"),
+        "targets.json" => ("targets.json", "application/json"),
+        "stack.toml" => ("stack.toml", "application/toml"),
+        _ => return None,
+    })
+}
+
+async fn send_file(
+    st: &AppState,
+    id: CaptureId,
+    name: &str,
+    content_type: &'static str,
+) -> Result<Response, ApiError> {
+    st.0.store.get(id)?;
+    let path = st.0.store.file_path(id, name)?;
+    match tokio::fs::read(&path).await {
+        Ok(bytes) => {
+            Ok(([(header::CONTENT_TYPE, content_type)], Body::from(bytes)).into_response())
+        }
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Err(ApiError::new(
+            StatusCode::NOT_FOUND,
+            format!("{name} is not (yet) available for capture {id}"),
+        )),
+        Err(e) => Err(ApiError::new(
+            StatusCode::SERVICE_UNAVAILABLE,
+            format!("reading {name}: {e}"),
+        )),
+    }
+}
+
+async fn get_result(
+    State(st): State<AppState>,
+    Path((id, file)): Path<(String, String)>,
+) -> Result<Response, ApiError> {
+    let id = CaptureId::parse(&id)?;
+    let (name, ty) = result_file(&file).ok_or_else(|| {
+        ApiError::field(
+            StatusCode::NOT_FOUND,
+            "file",
+            format!("no result named {file:?}"),
+        )
+    })?;
+    send_file(&st, id, name, ty).await
+}
+
+async fn get_frame(
+    State(st): State<AppState>,
+    Path((id, frame)): Path<(String, String)>,
+) -> Result<Response, ApiError> {
+    let id = CaptureId::parse(&id)?;
+    let k: usize = frame
+        .strip_suffix(".png")
+        .and_then(|k| k.parse().ok())
+        .ok_or_else(|| ApiError::field(StatusCode::NOT_FOUND, "frame", "use frames/{k}.png"))?;
+    send_file(&st, id, &format!("frame_{k:02}.png"), "image/png").await
+}
+
+async fn get_target_cloud(
+    State(st): State<AppState>,
+    Path((id, n)): Path<(String, String)>,
+) -> Result<Response, ApiError> {
+    let id = CaptureId::parse(&id)?;
+    let n: usize = n.parse().map_err(|_| {
+        ApiError::field(StatusCode::NOT_FOUND, "n", "target index must be a number")
+    })?;
+    send_file(
+        &st,
+        id,
+        &format!("targets/{n}/cloud.ply"),
+        "application/octet-stream",
+    )
+    .await
+}

@@ -1,0 +1,7 @@
+//! The daemon's async, networked layer: REST API, events, metrics, capture orchestration.
+
+pub mod api;
+pub mod events;
+pub mod metrics;
+pub mod openapi;
+pub mod request;

@@ -1,0 +1,305 @@
+//! The REST API over real HTTP on loopback: routes = OpenAPI, bad requests, queue, auth.
+
+use std::io::{Read, Write};
+use std::net::{SocketAddr, TcpStream};
+use std::sync::Arc;
+
+use focusd::config::Config;
+use focusd::service::api::{self, AppState, DeviceState, Inner, Job, ROUTES};
+use focusd::service::events::Bus;
+use focusd::service::metrics::Metrics;
+use focusd::store::Store;
+use tokio::sync::{mpsc, watch};
+
+struct Server {
+    addr: SocketAddr,
+    _dir: tempfile::TempDir,
+    /// Held so queued jobs stay queued (no orchestrator in these tests).
+    _queue: mpsc::Receiver<Job>,
+}
+
+fn start(token: &str, queue_capacity: usize) -> Server {
+    let dir = tempfile::tempdir().unwrap();
+    let env = vec![
+        (
+            "FOCUSD__SERVER__BEARER_TOKEN".to_string(),
+            token.to_string(),
+        ),
+        (
+            "FOCUSD__SERVER__MAX_BODY_BYTES".to_string(),
+            "4096".to_string(),
+        ),
+    ];
+    let config =
+        Config::load_with_env(Some(std::path::Path::new("config/focusd.toml")), env).unwrap();
+    let store = Arc::new(Store::open(dir.path()).unwrap());
+    let (tx, rx) = mpsc::channel(queue_capacity);
+    let (_dev_tx, dev_rx) = watch::channel(DeviceState::default());
+    let state = AppState::new(Inner {
+        config,
+        store,
+        events: Bus::new(64),
+        metrics: Arc::new(Metrics::new()),
+        queue: tx,
+        device: dev_rx,
+    });
+    let listener = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    let addr = listener.local_addr().unwrap();
+    listener.set_nonblocking(true).unwrap();
+    std::thread::spawn(move || {
+        let rt = tokio::runtime::Builder::new_current_thread()
+            .enable_all()
+            .build()
+            .unwrap();
+        rt.block_on(async move {
+            let _keep = _dev_tx;
+            let listener = tokio::net::TcpListener::from_std(listener).unwrap();
+            axum::serve(listener, api::router(state)).await.unwrap();
+        });
+    });
+    Server {
+        addr,
+        _dir: dir,
+        _queue: rx,
+    }
+}
+
+struct Reply {
+    status: u16,
+    headers: String,
+    body: String,
+}
+
+impl Reply {
+    fn json(&self) -> serde_json::Value {
+        serde_json::from_str(&self.body).unwrap_or_else(|e| panic!("{e}: {}", self.body))
+    }
+}
+
+fn http(s: &Server, method: &str, path: &str, headers: &[(&str, &str)], body: &[u8]) -> Reply {
+    let mut stream = TcpStream::connect(s.addr).unwrap();
+    let mut req = format!("{method} {path} HTTP/1.1\r\nHost: localhost\r\nConnection: close\r\nContent-Length: {}\r\n", body.len());
+    for (k, v) in headers {
+        req.push_str(&format!("{k}: {v}\r\n"));
+    }
+    req.push_str("\r\n");
+    stream.write_all(req.as_bytes()).unwrap();
+    stream.write_all(body).unwrap();
+    let mut raw = Vec::new();
+    stream.read_to_end(&mut raw).unwrap();
+    let text = String::from_utf8_lossy(&raw).into_owned();
+    let (head, body) = text.split_once("\r\n\r\n").unwrap_or((&text, ""));
+    let status = head.split(' ').nth(1).unwrap().parse().unwrap();
+    // Undo chunked encoding where used (small bodies: one chunk).
+    let body = if head
+        .to_ascii_lowercase()
+        .contains("transfer-encoding: chunked")
+    {
+        let mut out = String::new();
+        let mut rest = body;
+        while let Some((size, after)) = rest.split_once("\r\n") {
+            let n = usize::from_str_radix(size.trim(), 16).unwrap_or(0);
+            if n == 0 {
+                break;
+            }
+            out.push_str(&after[..n]);
+            rest = &after[n + 2..];
+        }
+        out
+    } else {
+        body.to_string()
+    };
+    Reply {
+        status,
+        headers: head.to_string(),
+        body,
+    }
+}
+
+fn get(s: &Server, path: &str) -> Reply {
+    http(s, "GET", path, &[], b"")
+}
+
+fn post(s: &Server, body: &str) -> Reply {
+    http(
+        s,
+        "POST",
+        "/v1/captures",
+        &[("Content-Type", "application/json")],
+        body.as_bytes(),
+    )
+}
+
+#[test]
+fn openapi_lists_exactly_the_routes_and_every_route_answers() {
+    let s = start("", 4);
+    let doc = get(&s, "/v1/openapi.json").json();
+    let mut documented: Vec<(String, String)> = Vec::new();
+    for (path, ops) in doc["paths"].as_object().unwrap() {
+        for method in ops.as_object().unwrap().keys() {
+            documented.push((method.clone(), path.clone()));
+        }
+    }
+    let mut routes: Vec<(String, String)> = ROUTES
+        .iter()
+        .map(|r| (r.method.to_string(), r.path.to_string()))
+        .collect();
+    documented.sort();
+    routes.sort();
+    assert_eq!(documented, routes);
+    let id = "0190d1b2-0000-7000-8000-000000000000";
+    for r in ROUTES {
+        if r.path == "/v1/events" {
+            continue; // a stream that never ends
+        }
+        let path = r
+            .path
+            .replace("{id}", id)
+            .replace("{file}", "depth.pfm")
+            .replace("{frame}", "0.png")
+            .replace("{n}", "0");
+        let reply = http(&s, &r.method.to_ascii_uppercase(), &path, &[], b"");
+        assert!(
+            !reply.body.contains("no such route"),
+            "{} {path}: {}",
+            r.method,
+            reply.body
+        );
+    }
+    let reply = get(&s, "/v1/nothing");
+    assert_eq!(reply.status, 404);
+    assert!(reply.json()["error"]["message"]
+        .as_str()
+        .unwrap()
+        .contains("no such route"));
+}
+
+#[test]
+fn health_readiness_and_metrics() {
+    let s = start("", 4);
+    assert_eq!(get(&s, "/healthz").status, 200);
+    let ready = get(&s, "/readyz");
+    assert_eq!(ready.status, 503, "no devices connected");
+    assert_eq!(ready.json()["ready"], false);
+    let m = get(&s, "/metrics");
+    assert_eq!(m.status, 200);
+    assert!(
+        m.body.contains("focusd_captures_started_total 0"),
+        "{}",
+        m.body
+    );
+}
+
+#[test]
+fn bad_requests_get_4xx_json_naming_the_field() {
+    let s = start("", 4);
+    let cases: &[(&str, u16, &str)] = &[
+        ("{not json", 400, ""),
+        (r#"{"frames": "many"}"#, 400, "frames"),
+        (r#"{"framez": 3}"#, 400, "framez"),
+        (r#"{"frames": 1}"#, 422, "frames"),
+        (r#"{"exposure_us": -1}"#, 422, "exposure_us"),
+        (r#"{"gain_db": 99}"#, 422, "gain_db"),
+        (r#"{"method": "guess"}"#, 422, "method"),
+        (
+            r#"{"focus_near_m": 3, "focus_far_m": 1}"#,
+            422,
+            "focus_far_m",
+        ),
+        (
+            r#"{"lens_positions_steps": [1, 2]}"#,
+            422,
+            "lens_positions_steps",
+        ),
+        (r#"{"outputs": ["everything"]}"#, 400, "outputs[0]"),
+    ];
+    for (body, status, field) in cases {
+        let reply = post(&s, body);
+        assert_eq!(reply.status, *status, "{body}: {}", reply.body);
+        let err = &reply.json()["error"];
+        assert!(err["message"].is_string(), "{body}");
+        if !field.is_empty() {
+            assert_eq!(err["field"], *field, "{body}: {}", reply.body);
+        }
+    }
+    let big = format!("{{\"targets\": [\"{}\"]}}", "x".repeat(8000));
+    let reply = post(&s, &big);
+    assert_eq!(reply.status, 413, "{}", reply.body);
+    assert!(reply.json()["error"]["message"].is_string());
+    let bad_id = get(&s, "/v1/captures/..%2F..%2Fetc");
+    assert_eq!(bad_id.status, 400);
+    assert_eq!(bad_id.json()["error"]["field"], "id");
+    assert_eq!(
+        get(&s, "/v1/captures/0190d1b2-0000-7000-8000-000000000000").status,
+        404
+    );
+    assert_eq!(get(&s, "/v1/captures?limit=0").status, 400);
+    assert_eq!(get(&s, "/v1/captures?bogus=1").status, 400);
+}
+
+#[test]
+fn triggers_queue_and_idempotency() {
+    let s = start("", 1);
+    let a = post(&s, r#"{"frames": 5}"#);
+    assert_eq!(a.status, 202, "{}", a.body);
+    let id = a.json()["id"].as_str().unwrap().to_string();
+    assert!(
+        a.headers.contains(&format!("/v1/captures/{id}")),
+        "Location: {}",
+        a.headers
+    );
+    // Queue of one, nobody consuming: the next trigger is refused.
+    let b = post(&s, "{}");
+    assert_eq!(b.status, 429, "{}", b.body);
+    // A repeated Idempotency-Key answers with its capture, not a new one.
+    let s2 = start("", 4);
+    let k = [
+        ("Idempotency-Key", "abc-123"),
+        ("Content-Type", "application/json"),
+    ];
+    let first = http(&s2, "POST", "/v1/captures", &k, b"{}");
+    let again = http(&s2, "POST", "/v1/captures", &k, b"{}");
+    assert_eq!(first.status, 202);
+    assert_eq!(again.status, 200);
+    assert_eq!(first.json()["id"], again.json()["id"]);
+    let list = get(&s2, "/v1/captures").json();
+    assert_eq!(list["captures"].as_array().unwrap().len(), 1);
+    let got = get(&s, &format!("/v1/captures/{id}")).json();
+    assert_eq!(got["state"], "queued");
+    assert_eq!(got["progress"]["of"], 5);
+    // Cancel while queued, then delete.
+    let del = http(&s, "DELETE", &format!("/v1/captures/{id}"), &[], b"");
+    assert_eq!(del.status, 202);
+    assert_eq!(
+        get(&s, &format!("/v1/captures/{id}")).json()["state"],
+        "cancelled"
+    );
+    assert_eq!(
+        http(&s, "DELETE", &format!("/v1/captures/{id}"), &[], b"").status,
+        204
+    );
+    assert_eq!(get(&s, &format!("/v1/captures/{id}")).status, 404);
+}
+
+#[test]
+fn bearer_token_is_enforced() {
+    let s = start("s3cret", 4);
+    assert_eq!(get(&s, "/healthz").status, 200);
+    assert_eq!(get(&s, "/v1/captures").status, 401);
+    let wrong = http(
+        &s,
+        "GET",
+        "/v1/captures",
+        &[("Authorization", "Bearer nope")],
+        b"",
+    );
+    assert_eq!(wrong.status, 401);
+    let right = http(
+        &s,
+        "GET",
+        "/v1/captures",
+        &[("Authorization", "Bearer s3cret")],
+        b"",
+    );
+    assert_eq!(right.status, 200);
+}
