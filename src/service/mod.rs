@@ -5,3 +5,4 @@ pub mod events;
 pub mod metrics;
 pub mod openapi;
 pub mod request;
+pub mod systemd;
