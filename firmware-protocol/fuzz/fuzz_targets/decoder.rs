@@ -1,5 +1,5 @@
 //! Feeds arbitrary bytes to the frame decoder: it must never panic, every decoded packet must
-//! re-encode to a frame that decodes to the same packet, and a good frame after a delimiter must
+//! re-encode to a frame that decodes back to the same bytes, and a good frame after a delimiter must
 //! always come out intact (resynchronisation).
 #![no_main]
 
@@ -14,7 +14,9 @@ fuzz_target!(|data: &[u8]| {
             let mut again = FrameDecoder::new();
             let mut n = 0;
             again.feed(frame.as_bytes(), |r2| {
-                assert_eq!(r2, Ok(packet));
+                // Compare re-encoded bytes, not values: a NaN `steps_per_mm` is not equal to itself.
+                let p2 = r2.expect("a re-encoded packet decodes");
+                assert_eq!(Frame::new(p2.seq, &p2.message), frame);
                 n += 1;
             });
             assert_eq!(n, 1);
