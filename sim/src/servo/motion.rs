@@ -5,8 +5,9 @@
 /// One integration step of a velocity-and-acceleration-limited approach to `target`.
 ///
 /// Returns the new `(position, velocity)`; arrival is `position == target && velocity == 0`.
-/// Decelerates so that it stops at the target (braking distance v²/2a), never exceeds
-/// `max_speed`, and snaps onto the target instead of overshooting it.
+/// The speed follows min(accelerate, `max_speed`, braking curve √(2·a·distance)), so the axis
+/// decelerates onto the target without creeping, and it snaps onto the target within half a
+/// step (sub-step quantisation) instead of overshooting.
 pub fn profile_step(
     position: f64,
     velocity: f64,
@@ -16,32 +17,30 @@ pub fn profile_step(
     dt_s: f64,
 ) -> (f64, f64) {
     let dist = target - position;
-    if dist == 0.0 && velocity.abs() <= accel * dt_s {
+    let dv = accel * dt_s;
+    if dist == 0.0 && velocity == 0.0 {
         return (target, 0.0);
     }
-    let dir = dist.signum();
-    let dv = accel * dt_s;
-    let braking = velocity * velocity / (2.0 * accel);
-    let new_velocity = if velocity * dir < 0.0 {
-        // Moving away from the target: brake first.
-        velocity - velocity.signum() * dv.min(velocity.abs())
-    } else if braking >= dist.abs() {
-        // Close enough that we must brake now to stop on the target.
-        dir * (velocity.abs() - dv).max(0.0)
-    } else {
-        dir * (velocity.abs() + dv).min(max_speed)
-    };
-    // Trapezoidal integration; guarantee progress even if braking rounded the speed to zero.
-    let mut step = 0.5 * (velocity + new_velocity) * dt_s;
-    if step * dir <= 0.0 && velocity * dir >= 0.0 {
-        step = dir * (0.5 * dv * dt_s).max(1e-3).min(dist.abs());
+    let dir = if dist > 0.0 { 1.0 } else { -1.0 };
+    if velocity * dir < 0.0 {
+        // Moving away from the target: brake at full deceleration first.
+        let new_velocity = velocity - velocity.signum() * dv.min(velocity.abs());
+        let new_position = position + 0.5 * (velocity + new_velocity) * dt_s;
+        return (new_position, new_velocity);
     }
-    let new_position = position + step;
-    let passed = (target - new_position) * dir <= 0.0;
-    if passed || ((target - new_position).abs() < 1e-6 && new_velocity.abs() <= dv) {
+    let speed = velocity.abs();
+    let braking_curve = (2.0 * accel * dist.abs()).sqrt();
+    let new_speed = (speed + dv)
+        .min(max_speed)
+        .min(braking_curve)
+        .max(speed - dv)
+        .max(0.0);
+    let new_position = position + dir * 0.5 * (speed + new_speed) * dt_s;
+    let remaining = (target - new_position) * dir;
+    if remaining <= 0.5 {
         (target, 0.0)
     } else {
-        (new_position, new_velocity)
+        (new_position, dir * new_speed)
     }
 }
 
