@@ -198,30 +198,37 @@ async fn stall_is_a_clear_error_within_the_move_timeout() {
 #[tokio::test]
 async fn garbage_and_heavy_noise_never_panic_and_the_link_recovers() {
     let r = rig(brisk_axis(), Faults::default(), FirmwareInfo::default(), 15);
-    let servo = ServoHandle::connect(driver_config(&r.link)).await.unwrap();
+    let mut cfg = driver_config(&r.link);
+    cfg.ready_timeout = Duration::from_secs(1);
+    let servo = ServoHandle::connect(cfg).await.unwrap();
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
     for _ in 0..20 {
         let n = rng.gen_range(1..2000);
         let bytes: Vec<u8> = (0..n).map(|_| rng.gen()).collect();
         r.sim.inject_bytes(bytes).unwrap();
-        let _ = servo.status().await;
+        servo.status().await.expect("garbage bursts cost retransmissions, not the link");
     }
+    assert_eq!(servo.counters().link_losses, 0);
+    assert!(servo.counters().crc_errors > 0);
     // A nearly unusable line: commands may fail, but they fail with errors, never hang.
     r.sim.update_faults(|f| f.bit_error_rate = 0.05).unwrap();
-    for _ in 0..5 {
-        let t0 = Instant::now();
-        let _ = tokio::time::timeout(Duration::from_secs(15), servo.status())
+    let mut failures = 0;
+    for _ in 0..3 {
+        // Bounded: retries (6 × 25 ms), then reconnect attempts until ready_timeout (1 s).
+        let result = tokio::time::timeout(Duration::from_secs(5), servo.status())
             .await
             .expect("a command on a noisy line must return, not hang");
-        assert!(t0.elapsed() < Duration::from_secs(15));
+        if let Err(e) = result {
+            println!("on a 5% BER line: {e}");
+            failures += 1;
+        }
     }
+    assert!(failures > 0, "a 5% bit-error rate should defeat some commands");
     r.sim.update_faults(|f| f.bit_error_rate = 0.0).unwrap();
     servo.wait_ready(Duration::from_secs(10)).await.unwrap();
     let report = servo.move_to(777).await.unwrap();
     assert_eq!(report.lens_position_steps, 777);
-    let c = servo.counters();
-    println!("garbage run: host {c:?}");
-    assert!(c.crc_errors > 0);
+    println!("garbage run: host {:?}", servo.counters());
 }
 
 #[tokio::test]
@@ -278,13 +285,14 @@ async fn move_latency_follows_the_motion_model() {
     let r = rig(AxisConfig::default(), Faults::default(), FirmwareInfo::default(), 18);
     let servo = ServoHandle::connect(driver_config(&r.link)).await.unwrap();
     let mut latencies = Vec::new();
+    // Trapezoid over 2000 steps plus the 12 steps of backlash take-up, plus 20 ms settle.
+    let model_s = focusd_sim::servo::motion::move_time_s(2012.0, 8000.0, 40_000.0) + 0.020;
     for target in [2000, 4000, 2000] {
         let report = servo.move_to(target).await.unwrap();
-        // 2000 steps: 0.2 s ramps + 0.05 s cruise + 0.02 s settle = 0.45 s.
-        let model_s = 0.45;
         let t = report.elapsed.as_secs_f64();
-        assert!(t >= model_s * 0.95, "MoveDone after {t} s, before the physics allows");
+        // The sim integrates at 1 kHz and snaps within half a step: allow 10 ms of that.
+        assert!(t >= model_s - 0.010, "MoveDone after {t} s, before the physics allows");
         latencies.push(t);
     }
-    println!("2000-step move latencies (model 0.45 s): {latencies:?}");
+    println!("2000-step move latencies (model {model_s:.3} s): {latencies:?}");
 }

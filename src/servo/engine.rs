@@ -121,8 +121,10 @@ impl<T: Transport> Engine<T> {
         }
     }
 
-    /// Sends a command and waits for its reply, retransmitting on timeout, on a BadCrc Nak and
-    /// on a corrupted incoming frame, at most `max_attempts` transmissions in all. Events seen
+    /// Sends a command and waits for its reply. Each of at most `max_attempts` attempts
+    /// transmits and waits `reply_timeout`; a BadCrc Nak ends the attempt at once. A corrupted
+    /// incoming frame (possibly our reply) triggers one immediate extra transmission per attempt,
+    /// so a burst of garbage cannot use up the whole budget in microseconds. Events seen
     /// meanwhile are queued.
     fn transact(&mut self, message: Message) -> Result<Message, ServoError> {
         let seq = self.next_seq;
@@ -133,14 +135,15 @@ impl<T: Transport> Engine<T> {
                 bump(&self.counters.retransmissions);
             }
             self.send(seq, &message)?;
-            let deadline = Instant::now() + self.cfg.reply_timeout;
+            let mut deadline = Instant::now() + self.cfg.reply_timeout;
+            let mut early_retransmit_used = false;
             'wait: loop {
                 let frames = self.read_frames(deadline)?;
                 if frames.is_empty() {
                     bump(&self.counters.reply_timeouts);
                     break 'wait;
                 }
-                let mut retransmit = false;
+                let mut corrupted = false;
                 for r in frames {
                     match r {
                         Ok(p) => {
@@ -152,8 +155,9 @@ impl<T: Transport> Engine<T> {
                                 ..
                             } = p.message
                             {
+                                // The controller saw our frame damaged: next attempt now.
                                 bump(&self.counters.bad_crc_naks);
-                                retransmit = true;
+                                break 'wait;
                             } else if p.seq == seq {
                                 return Ok(p.message);
                             } else {
@@ -166,20 +170,22 @@ impl<T: Transport> Engine<T> {
                                 firmware: version,
                             });
                         }
-                        Err(e) if e.is_corruption() => {
-                            bump(&self.counters.crc_errors);
-                            // It may have been our reply: ask again now (duplicates are
-                            // answered from the controller's cache, so this is harmless).
-                            retransmit = true;
-                        }
                         Err(e) => {
-                            tracing::debug!(error = %e, "ignoring malformed frame");
+                            if !e.is_corruption() {
+                                tracing::debug!(error = %e, "ignoring malformed frame");
+                            }
                             bump(&self.counters.crc_errors);
+                            corrupted = true;
                         }
                     }
                 }
-                if retransmit {
-                    break 'wait;
+                if corrupted && !early_retransmit_used {
+                    // It may have been our reply: ask again now (the controller answers a
+                    // duplicate from its cache, so this is harmless).
+                    early_retransmit_used = true;
+                    bump(&self.counters.retransmissions);
+                    self.send(seq, &message)?;
+                    deadline = Instant::now() + self.cfg.reply_timeout;
                 }
             }
         }

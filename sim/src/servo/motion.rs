@@ -5,7 +5,7 @@
 /// One integration step of a velocity-and-acceleration-limited approach to `target`.
 ///
 /// Returns the new `(position, velocity)`; arrival is `position == target && velocity == 0`.
-/// The speed follows min(accelerate, `max_speed`, braking curve √(2·a·distance)), so the axis
+/// The speed follows min(accelerate, `max_speed`, braking curve ≈ √(2·a·distance)), so the axis
 /// decelerates onto the target without creeping, and it snaps onto the target within half a
 /// step (sub-step quantisation) instead of overshooting.
 pub fn profile_step(
@@ -29,7 +29,11 @@ pub fn profile_step(
         return (new_position, new_velocity);
     }
     let speed = velocity.abs();
-    let braking_curve = (2.0 * accel * dist.abs()).sqrt();
+    // Largest end-of-step speed s' from which we can still stop on the target after this step:
+    // s'² ≤ 2a·(d − ½(s + s')·dt), solved for s'.
+    let ad = accel * dt_s;
+    let reserve = (dist.abs() - 0.5 * speed * dt_s).max(0.0);
+    let braking_curve = 0.5 * (-ad + (ad * ad + 8.0 * accel * reserve).sqrt());
     let new_speed = (speed + dv)
         .min(max_speed)
         .min(braking_curve)
@@ -101,7 +105,7 @@ mod tests {
             assert_eq!(p, target);
             let t = ticks as f64 * dt;
             let want = move_time_s(target - start, 8000.0, 40_000.0);
-            assert!((t - want).abs() <= 0.02 + 0.05 * want, "t {t} vs {want}");
+            assert!((t - want).abs() <= 0.008 + 0.01 * want, "t {t} vs {want}");
             assert!(peak <= 8000.0);
         }
     }
