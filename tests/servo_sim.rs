@@ -98,7 +98,10 @@ async fn thousand_moves_through_line_noise_all_arrive() {
     assert!(host.retransmissions > 0 && host.crc_errors > 0 && host.bad_crc_naks > 0);
     assert!(sim.rx_frames_corrupted > 0 && sim.tx_frames_corrupted > 0);
     assert!(sim.rx_frames_dropped > 0 && sim.tx_frames_dropped > 0);
-    assert!(sim.duplicates > 0, "retransmitted moves must be answered from the cache");
+    assert!(
+        sim.duplicates > 0,
+        "retransmitted moves must be answered from the cache"
+    );
     assert_eq!(sim.resets, 0);
 }
 
@@ -106,13 +109,20 @@ async fn thousand_moves_through_line_noise_all_arrive() {
 async fn disconnect_mid_move_is_reported_then_reconnected_and_rehomed() {
     let r = rig(brisk_axis(), Faults::default(), FirmwareInfo::default(), 11);
     let servo = ServoHandle::connect(driver_config(&r.link)).await.unwrap();
-    assert_eq!(servo.counters().homes, 1, "Auto policy homes an unhomed controller at connect");
+    assert_eq!(
+        servo.counters().homes,
+        1,
+        "Auto policy homes an unhomed controller at connect"
+    );
     servo.move_to(1000).await.unwrap();
     let s2 = servo.clone();
     let mv = tokio::spawn(async move { s2.move_to(12_000).await });
     tokio::time::sleep(Duration::from_millis(60)).await;
     r.sim.disconnect(Duration::from_millis(300)).unwrap();
-    let err = mv.await.unwrap().expect_err("the move cannot complete across an unplug");
+    let err = mv
+        .await
+        .unwrap()
+        .expect_err("the move cannot complete across an unplug");
     println!("move during disconnect: {err}");
     assert!(err.is_link_loss(), "unexpected error {err:?}");
     assert!(servo.state().last_error.is_some());
@@ -179,7 +189,10 @@ async fn stall_is_a_clear_error_within_the_move_timeout() {
     servo.home().await.unwrap();
     servo.move_to(5000).await.unwrap();
     let t0 = Instant::now();
-    let err = servo.move_to(9000).await.expect_err("the lens jams at 6000");
+    let err = servo
+        .move_to(9000)
+        .await
+        .expect_err("the lens jams at 6000");
     let took = t0.elapsed();
     println!("stall: {err} after {took:?}");
     // Move timeout for 4000 steps: 0.72 s × 1.5 + 0.5 s; the stall is reported far sooner.
@@ -206,7 +219,10 @@ async fn garbage_and_heavy_noise_never_panic_and_the_link_recovers() {
         let n = rng.gen_range(1..2000);
         let bytes: Vec<u8> = (0..n).map(|_| rng.gen()).collect();
         r.sim.inject_bytes(bytes).unwrap();
-        servo.status().await.expect("garbage bursts cost retransmissions, not the link");
+        servo
+            .status()
+            .await
+            .expect("garbage bursts cost retransmissions, not the link");
     }
     assert_eq!(servo.counters().link_losses, 0);
     assert!(servo.counters().crc_errors > 0);
@@ -223,7 +239,10 @@ async fn garbage_and_heavy_noise_never_panic_and_the_link_recovers() {
             failures += 1;
         }
     }
-    assert!(failures > 0, "a 5% bit-error rate should defeat some commands");
+    assert!(
+        failures > 0,
+        "a 5% bit-error rate should defeat some commands"
+    );
     r.sim.update_faults(|f| f.bit_error_rate = 0.0).unwrap();
     servo.wait_ready(Duration::from_secs(10)).await.unwrap();
     let report = servo.move_to(777).await.unwrap();
@@ -266,7 +285,12 @@ async fn missing_port_is_a_typed_open_error() {
 
 #[tokio::test]
 async fn stop_interrupts_a_running_move() {
-    let r = rig(AxisConfig::default(), Faults::default(), FirmwareInfo::default(), 17);
+    let r = rig(
+        AxisConfig::default(),
+        Faults::default(),
+        FirmwareInfo::default(),
+        17,
+    );
     let servo = ServoHandle::connect(driver_config(&r.link)).await.unwrap();
     let s2 = servo.clone();
     let mv = tokio::spawn(async move { s2.move_to(12_000).await });
@@ -282,7 +306,12 @@ async fn stop_interrupts_a_running_move() {
 #[tokio::test]
 async fn move_latency_follows_the_motion_model() {
     // Realistic axis: 8000 steps/s, 40,000 steps/s², 20 ms settle.
-    let r = rig(AxisConfig::default(), Faults::default(), FirmwareInfo::default(), 18);
+    let r = rig(
+        AxisConfig::default(),
+        Faults::default(),
+        FirmwareInfo::default(),
+        18,
+    );
     let servo = ServoHandle::connect(driver_config(&r.link)).await.unwrap();
     let mut latencies = Vec::new();
     // Trapezoid over 2000 steps plus the 12 steps of backlash take-up, plus 20 ms settle.
@@ -291,7 +320,10 @@ async fn move_latency_follows_the_motion_model() {
         let report = servo.move_to(target).await.unwrap();
         let t = report.elapsed.as_secs_f64();
         // The sim integrates at 1 kHz and snaps within half a step: allow 10 ms of that.
-        assert!(t >= model_s - 0.010, "MoveDone after {t} s, before the physics allows");
+        assert!(
+            t >= model_s - 0.010,
+            "MoveDone after {t} s, before the physics allows"
+        );
         latencies.push(t);
     }
     println!("2000-step move latencies (model {model_s:.3} s): {latencies:?}");

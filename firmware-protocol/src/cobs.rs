@@ -127,13 +127,19 @@ mod tests {
     fn rejects_bad_frames() {
         let mut dst = [0u8; 16];
         assert_eq!(decode(&[0x05, 0x11], &mut dst), Err(CobsError::Truncated));
-        assert_eq!(decode(&[0x03, 0x00, 0x11], &mut dst), Err(CobsError::ZeroInInput));
+        assert_eq!(
+            decode(&[0x03, 0x00, 0x11], &mut dst),
+            Err(CobsError::ZeroInInput)
+        );
         assert_eq!(decode(&[0x00], &mut dst), Err(CobsError::ZeroInInput));
         let mut tiny = [0u8; 1];
         assert_eq!(
             decode(&[0x03, 0x11, 0x22], &mut tiny),
             Err(CobsError::BufferTooSmall)
         );
-        assert_eq!(encode(&[1, 2, 3], &mut tiny), Err(CobsError::BufferTooSmall));
+        assert_eq!(
+            encode(&[1, 2, 3], &mut tiny),
+            Err(CobsError::BufferTooSmall)
+        );
     }
 }

@@ -67,7 +67,11 @@ mod tests {
         for (n, entry) in table.iter_mut().enumerate() {
             let mut c = (n as u16) << 8;
             for _ in 0..8 {
-                c = if c & 0x8000 != 0 { (c << 1) ^ 0x1021 } else { c << 1 };
+                c = if c & 0x8000 != 0 {
+                    (c << 1) ^ 0x1021
+                } else {
+                    c << 1
+                };
             }
             *entry = c;
         }

@@ -28,7 +28,11 @@ pub enum DecodeError {
     /// Another protocol version (CRC was valid).
     BadVersion { seq: u8, msg_id: u8, version: u8 },
     /// A CRC-valid packet whose message is unknown or malformed.
-    Message { seq: u8, msg_id: u8, error: MessageError },
+    Message {
+        seq: u8,
+        msg_id: u8,
+        error: MessageError,
+    },
 }
 
 impl DecodeError {
@@ -49,10 +53,16 @@ impl core::fmt::Display for DecodeError {
             Self::Cobs => write!(f, "invalid COBS encoding"),
             Self::TooShort { len } => write!(f, "packet of {len} bytes is too short"),
             Self::BadCrc { expected, got } => {
-                write!(f, "CRC mismatch: computed {expected:#06x}, frame says {got:#06x}")
+                write!(
+                    f,
+                    "CRC mismatch: computed {expected:#06x}, frame says {got:#06x}"
+                )
             }
             Self::LengthMismatch { msg_id, .. } => {
-                write!(f, "length byte disagrees with frame length (message {msg_id:#04x})")
+                write!(
+                    f,
+                    "length byte disagrees with frame length (message {msg_id:#04x})"
+                )
             }
             Self::BadVersion { version, .. } => write!(
                 f,

@@ -11,7 +11,9 @@ pub mod frame;
 pub mod message;
 pub mod schema;
 
-pub use frame::{decode_packet, encode_frame, encode_packet, DecodeError, Frame, FrameDecoder, Packet};
+pub use frame::{
+    decode_packet, encode_frame, encode_packet, DecodeError, Frame, FrameDecoder, Packet,
+};
 pub use message::{
     faults, flags, Identity, Message, MessageError, MoveDone, MoveResult, MoveTo, NakReason, Status,
 };
@@ -28,24 +30,12 @@ pub const MAX_PACKET: usize = HEADER_LEN + MAX_PAYLOAD + 2;
 /// Largest wire frame: COBS-encoded packet plus the 0x00 delimiter.
 pub const MAX_FRAME: usize = cobs::max_encoded_len(MAX_PACKET) + 1;
 
-/// Host conveniences.
-#[cfg(feature = "std")]
-impl Packet {
-    /// The complete wire frame of this packet.
-    pub fn to_frame_vec(&self) -> Vec<u8> {
-        Frame::new(self.seq, &self.message).as_bytes().to_vec()
-    }
-}
-
-/// Formats bytes as lowercase hex pairs separated by spaces (for logs and PROTOCOL.md).
+/// Formats bytes as lowercase hex pairs separated by spaces (for logs).
 #[cfg(feature = "std")]
 pub fn to_hex(bytes: &[u8]) -> String {
-    let mut s = String::with_capacity(bytes.len() * 3);
-    for (i, b) in bytes.iter().enumerate() {
-        if i > 0 {
-            s.push(' ');
-        }
-        s.push_str(&format!("{b:02x}"));
-    }
-    s
+    bytes
+        .iter()
+        .map(|b| format!("{b:02x}"))
+        .collect::<Vec<_>>()
+        .join(" ")
 }

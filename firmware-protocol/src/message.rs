@@ -199,19 +199,29 @@ pub enum Message {
     IdentifyReply(Identity),
     Status(Status),
     /// The command with this id was accepted.
-    Ack { command_id: u8 },
+    Ack {
+        command_id: u8,
+    },
     /// The command with this id was refused.
-    Nak { command_id: u8, reason: NakReason },
+    Nak {
+        command_id: u8,
+        reason: NakReason,
+    },
     MoveDone(MoveDone),
     /// Sent once after every boot (seq 0); the host re-identifies and re-homes.
-    Booted { boot_id: u32 },
+    Booted {
+        boot_id: u32,
+    },
 }
 
 /// Why a CRC-valid packet does not hold a valid message.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum MessageError {
     UnknownMessage,
-    BadLength { expected: u8, got: u8 },
+    BadLength {
+        expected: u8,
+        got: u8,
+    },
     /// A field holds a value outside its enumeration (e.g. an unknown Nak reason).
     BadValue,
 }
@@ -318,8 +328,7 @@ impl Message {
 
     /// Decodes the payload of message `msg_id`.
     pub fn decode(msg_id: u8, p: &[u8]) -> Result<Self, MessageError> {
-        let expected =
-            crate::schema::payload_len(msg_id).ok_or(MessageError::UnknownMessage)?;
+        let expected = crate::schema::payload_len(msg_id).ok_or(MessageError::UnknownMessage)?;
         if p.len() != usize::from(expected) {
             return Err(MessageError::BadLength {
                 expected,

@@ -28,8 +28,20 @@ pub struct MessageSpec {
 
 /// The message table. Any edit here changes [`SCHEMA_HASH`].
 pub const MESSAGE_TABLE: &[MessageSpec] = &[
-    MessageSpec { id: id::IDENTIFY, name: "Identify", direction: Direction::Command, fields: "", payload_len: 0 },
-    MessageSpec { id: id::HOME, name: "Home", direction: Direction::Command, fields: "", payload_len: 0 },
+    MessageSpec {
+        id: id::IDENTIFY,
+        name: "Identify",
+        direction: Direction::Command,
+        fields: "",
+        payload_len: 0,
+    },
+    MessageSpec {
+        id: id::HOME,
+        name: "Home",
+        direction: Direction::Command,
+        fields: "",
+        payload_len: 0,
+    },
     MessageSpec {
         id: id::MOVE_TO,
         name: "MoveTo",
@@ -37,8 +49,20 @@ pub const MESSAGE_TABLE: &[MessageSpec] = &[
         fields: "position_steps:i32 max_speed_steps_per_s:u32",
         payload_len: 8,
     },
-    MessageSpec { id: id::STOP, name: "Stop", direction: Direction::Command, fields: "", payload_len: 0 },
-    MessageSpec { id: id::GET_STATUS, name: "GetStatus", direction: Direction::Command, fields: "", payload_len: 0 },
+    MessageSpec {
+        id: id::STOP,
+        name: "Stop",
+        direction: Direction::Command,
+        fields: "",
+        payload_len: 0,
+    },
+    MessageSpec {
+        id: id::GET_STATUS,
+        name: "GetStatus",
+        direction: Direction::Command,
+        fields: "",
+        payload_len: 0,
+    },
     MessageSpec {
         id: id::IDENTIFY_REPLY,
         name: "IdentifyReply",
@@ -57,7 +81,13 @@ pub const MESSAGE_TABLE: &[MessageSpec] = &[
                  last_result:u8 boot_id:u32",
         payload_len: 16,
     },
-    MessageSpec { id: id::ACK, name: "Ack", direction: Direction::Reply, fields: "command_id:u8", payload_len: 1 },
+    MessageSpec {
+        id: id::ACK,
+        name: "Ack",
+        direction: Direction::Reply,
+        fields: "command_id:u8",
+        payload_len: 1,
+    },
     MessageSpec {
         id: id::NAK,
         name: "Nak",
@@ -72,7 +102,13 @@ pub const MESSAGE_TABLE: &[MessageSpec] = &[
         fields: "move_seq:u8 result:u8 position_steps:i32",
         payload_len: 6,
     },
-    MessageSpec { id: id::BOOTED, name: "Booted", direction: Direction::Event, fields: "boot_id:u32", payload_len: 4 },
+    MessageSpec {
+        id: id::BOOTED,
+        name: "Booted",
+        direction: Direction::Event,
+        fields: "boot_id:u32",
+        payload_len: 4,
+    },
 ];
 
 /// The table row of message `msg_id`.
@@ -156,7 +192,11 @@ mod tests {
                 .map(|f| field_size(f.split_once(':').expect("name:type").1))
                 .sum();
             assert_eq!(sum, usize::from(s.payload_len), "{}", s.name);
-            assert!(usize::from(s.payload_len) <= crate::MAX_PAYLOAD, "{}", s.name);
+            assert!(
+                usize::from(s.payload_len) <= crate::MAX_PAYLOAD,
+                "{}",
+                s.name
+            );
         }
     }
 

@@ -36,21 +36,23 @@ fn arb_message() -> impl Strategy<Value = Message> {
             any::<u32>(),
             any::<u16>()
         )
-            .prop_map(|(fw, pv, sh, boot, min, max, spm, vmax, acc, home, settle)| {
-                Message::IdentifyReply(Identity {
-                    firmware_version: fw,
-                    protocol_version: pv,
-                    schema_hash: sh,
-                    boot_id: boot,
-                    min_position_steps: min,
-                    max_position_steps: max,
-                    steps_per_mm: spm,
-                    max_speed_steps_per_s: vmax,
-                    acceleration_steps_per_s2: acc,
-                    homing_speed_steps_per_s: home,
-                    settle_time_ms: settle,
-                })
-            }),
+            .prop_map(
+                |(fw, pv, sh, boot, min, max, spm, vmax, acc, home, settle)| {
+                    Message::IdentifyReply(Identity {
+                        firmware_version: fw,
+                        protocol_version: pv,
+                        schema_hash: sh,
+                        boot_id: boot,
+                        min_position_steps: min,
+                        max_position_steps: max,
+                        steps_per_mm: spm,
+                        max_speed_steps_per_s: vmax,
+                        acceleration_steps_per_s2: acc,
+                        homing_speed_steps_per_s: home,
+                        settle_time_ms: settle,
+                    })
+                }
+            ),
         (
             any::<i32>(),
             any::<i32>(),

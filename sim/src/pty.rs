@@ -56,7 +56,8 @@ impl Pty {
             return Err(PtyError::Open(last_os_error()));
         }
         // SAFETY: openpty succeeded, so both are fresh descriptors that we now own.
-        let (master, slave) = unsafe { (OwnedFd::from_raw_fd(master), OwnedFd::from_raw_fd(slave)) };
+        let (master, slave) =
+            unsafe { (OwnedFd::from_raw_fd(master), OwnedFd::from_raw_fd(slave)) };
         set_cloexec(&master).map_err(PtyError::Configure)?;
         set_cloexec(&slave).map_err(PtyError::Configure)?;
         make_raw(&slave).map_err(PtyError::Configure)?;

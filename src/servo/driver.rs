@@ -149,7 +149,8 @@ impl ServoHandle {
     pub async fn wait_ready(&self, timeout: Duration) -> Result<(), ServoError> {
         let mut rx = self.subscribe();
         let started = Instant::now();
-        let result = tokio::time::timeout(timeout, rx.wait_for(|s| s.link == LinkState::Ready)).await;
+        let result =
+            tokio::time::timeout(timeout, rx.wait_for(|s| s.link == LinkState::Ready)).await;
         match result {
             Ok(Ok(_)) => Ok(()),
             Ok(Err(_)) => Err(ServoError::DriverGone),
@@ -318,7 +319,9 @@ impl Driver {
             Arc::clone(&self.shared.counters),
             seq,
         );
-        let hs = engine.handshake().and_then(|info| Ok((info, engine.status()?)));
+        let hs = engine
+            .handshake()
+            .and_then(|info| Ok((info, engine.status()?)));
         let (info, status) = match hs {
             Ok(v) => v,
             Err(e) => {
@@ -393,7 +396,10 @@ impl Driver {
             if now >= until || self.shutdown {
                 return;
             }
-            match self.rx.recv_timeout((until - now).min(Duration::from_millis(50))) {
+            match self
+                .rx
+                .recv_timeout((until - now).min(Duration::from_millis(50)))
+            {
                 Ok(Request::Shutdown) => self.shutdown = true,
                 Ok(req) => self
                     .backlog

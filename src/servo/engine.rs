@@ -72,7 +72,12 @@ fn io_lost(e: std::io::Error) -> ServoError {
 
 impl<T: Transport> Engine<T> {
     /// Wraps an opened transport; `first_seq` should differ between sessions.
-    pub(crate) fn new(io: T, cfg: Arc<ServoConfig>, counters: Arc<Counters>, first_seq: u8) -> Self {
+    pub(crate) fn new(
+        io: T,
+        cfg: Arc<ServoConfig>,
+        counters: Arc<Counters>,
+        first_seq: u8,
+    ) -> Self {
         Self {
             io,
             decoder: FrameDecoder::new(),
@@ -269,7 +274,10 @@ impl<T: Transport> Engine<T> {
     pub(crate) fn home(&mut self, intr: &mut dyn Interrupts) -> Result<MoveReport, ServoError> {
         let id = self.identity_or_err()?;
         let start = Instant::now();
-        let retx0 = self.counters.retransmissions.load(std::sync::atomic::Ordering::Relaxed);
+        let retx0 = self
+            .counters
+            .retransmissions
+            .load(std::sync::atomic::Ordering::Relaxed);
         let seq = self.next_seq;
         match self.transact(Message::Home)? {
             Message::Ack { .. } => {}
@@ -279,7 +287,8 @@ impl<T: Transport> Engine<T> {
         // Worst case: release the switch and cross the whole range at homing speed.
         let range = f64::from(id.max_position_steps) - f64::from(id.min_position_steps);
         let predicted_s = 2.0 * range / f64::from(id.homing_speed_steps_per_s)
-            + 2.0 * f64::from(id.homing_speed_steps_per_s) / f64::from(id.acceleration_steps_per_s2)
+            + 2.0 * f64::from(id.homing_speed_steps_per_s)
+                / f64::from(id.acceleration_steps_per_s2)
             + f64::from(id.settle_time_ms) / 1000.0;
         let done = self.wait_motion(seq, MotionKind::Home, predicted_s, intr)?;
         bump(&self.counters.homes);
@@ -287,7 +296,10 @@ impl<T: Transport> Engine<T> {
     }
 
     fn report(&self, position: i32, target: i32, start: Instant, retx0: u64) -> MoveReport {
-        let retx = self.counters.retransmissions.load(std::sync::atomic::Ordering::Relaxed);
+        let retx = self
+            .counters
+            .retransmissions
+            .load(std::sync::atomic::Ordering::Relaxed);
         MoveReport {
             target_steps: target,
             lens_position_steps: position,
@@ -313,7 +325,10 @@ impl<T: Transport> Engine<T> {
             });
         }
         let start = Instant::now();
-        let retx0 = self.counters.retransmissions.load(std::sync::atomic::Ordering::Relaxed);
+        let retx0 = self
+            .counters
+            .retransmissions
+            .load(std::sync::atomic::Ordering::Relaxed);
         let seq = self.next_seq;
         let cmd = Message::MoveTo(MoveTo {
             position_steps: target_steps,
@@ -335,8 +350,11 @@ impl<T: Transport> Engine<T> {
             Some(p) => (f64::from(target_steps) - f64::from(p)).abs(),
             None => f64::from(id.max_position_steps) - f64::from(id.min_position_steps),
         };
-        let predicted_s = move_time_s(distance, f64::from(speed), f64::from(id.acceleration_steps_per_s2))
-            + f64::from(id.settle_time_ms) / 1000.0;
+        let predicted_s = move_time_s(
+            distance,
+            f64::from(speed),
+            f64::from(id.acceleration_steps_per_s2),
+        ) + f64::from(id.settle_time_ms) / 1000.0;
         let done = self.wait_motion(seq, MotionKind::Move { target_steps }, predicted_s, intr)?;
         Ok(self.report(done.position_steps, target_steps, start, retx0))
     }

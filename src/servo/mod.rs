@@ -151,7 +151,9 @@ pub enum ServoError {
         timeout_ms: u64,
         last_position_steps: Option<i32>,
     },
-    #[error("the controller reset (boot id {old_boot_id:#010x} → {new_boot_id:#010x}); homing was lost")]
+    #[error(
+        "the controller reset (boot id {old_boot_id:#010x} → {new_boot_id:#010x}); homing was lost"
+    )]
     ControllerReset { old_boot_id: u32, new_boot_id: u32 },
     #[error("the controller refused {command}: {}", reason.describe())]
     Refused {
@@ -432,7 +434,10 @@ mod tests {
             command: "MoveTo",
             reason: NakReason::Busy,
         };
-        assert_eq!(e.to_string(), "the controller refused MoveTo: controller busy homing");
+        assert_eq!(
+            e.to_string(),
+            "the controller refused MoveTo: controller busy homing"
+        );
     }
 
     #[test]

@@ -8,7 +8,9 @@ use std::sync::mpsc;
 use std::time::Duration;
 
 use anyhow::Context;
-use focusd_sim::servo::{AxisConfig, Faults, FirmwareInfo, SimServo, SimServoConfig, SimServoHandle};
+use focusd_sim::servo::{
+    AxisConfig, Faults, FirmwareInfo, SimServo, SimServoConfig, SimServoHandle,
+};
 
 const CONTROL_HELP: &str = "\
 Run-time control: one command per line on stdin, one JSON line back on stdout:
@@ -166,7 +168,10 @@ pub fn run(args: ServoArgs) -> anyhow::Result<ExitCode> {
     }
     let counters = sim.counters();
     sim.stop();
-    println!("{}", serde_json::json!({ "event": "stopped", "counters": counters }));
+    println!(
+        "{}",
+        serde_json::json!({ "event": "stopped", "counters": counters })
+    );
     Ok(ExitCode::SUCCESS)
 }
 
@@ -241,5 +246,83 @@ fn control(sim: &SimServoHandle, line: &str) -> (serde_json::Value, bool) {
         Ok(v) => ok(v),
         Err(e) if e == "quit" => (serde_json::json!({ "ok": true, "result": "quit" }), true),
         Err(e) => err(e),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn control_lines_change_faults_and_report_state() {
+        let dir = tempfile::tempdir().unwrap();
+        let sim = SimServo::start(SimServoConfig::new(dir.path().join("tty"))).unwrap();
+        let h = sim.handle();
+        let (r, quit) = control(&h, "ber 1e-3");
+        assert_eq!((r["ok"].as_bool(), quit), (Some(true), false));
+        assert_eq!(h.faults().bit_error_rate, 1e-3);
+        control(&h, "drop 0.25");
+        control(&h, "delay 40");
+        control(&h, "stall 500");
+        let f = h.faults();
+        assert_eq!(f.drop_rate, 0.25);
+        assert_eq!(f.reply_delay, Duration::from_millis(40));
+        assert_eq!(f.stall_at_steps, Some(500));
+        control(&h, "stall off");
+        assert_eq!(h.faults().stall_at_steps, None);
+        let (r, _) = control(&h, "status");
+        assert_eq!(r["result"]["homed"], false);
+        assert_eq!(r["result"]["lens_position_steps"], 3000.0);
+        let boot = h.snapshot().boot_id;
+        control(&h, "reset");
+        let deadline = std::time::Instant::now() + Duration::from_secs(2);
+        while h.snapshot().boot_id == boot {
+            assert!(std::time::Instant::now() < deadline, "reset not applied");
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        control(&h, "disconnect 50");
+        let deadline = std::time::Instant::now() + Duration::from_secs(2);
+        while h.counters().disconnects == 0 || h.slave_path().is_none() {
+            assert!(
+                std::time::Instant::now() < deadline,
+                "no disconnect/reconnect"
+            );
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        let (r, _) = control(&h, "counters");
+        assert_eq!(r["result"]["resets"], 1);
+        let (r, _) = control(&h, "quit");
+        assert_eq!(r["result"], "quit");
+        assert!(control(&h, "quit").1);
+    }
+
+    #[test]
+    fn bad_control_lines_are_errors_not_panics() {
+        let dir = tempfile::tempdir().unwrap();
+        let sim = SimServo::start(SimServoConfig::new(dir.path().join("tty"))).unwrap();
+        let h = sim.handle();
+        for line in [
+            "ber",
+            "ber x",
+            "ber 2",
+            "drop -1",
+            "delay -5",
+            "stall",
+            "stall x",
+            "frobnicate",
+        ] {
+            let (r, quit) = control(&h, line);
+            assert_eq!(r["ok"], false, "{line} should fail: {r}");
+            assert!(!quit);
+        }
+        assert_eq!(h.faults(), Faults::default());
+        assert_eq!(control(&h, "").0["ok"], true);
+    }
+
+    #[test]
+    fn hex_schema_hash_parses() {
+        assert_eq!(parse_hex_u32("0xDEADBEEF"), Ok(0xDEAD_BEEF));
+        assert_eq!(parse_hex_u32("10"), Ok(16));
+        assert!(parse_hex_u32("zz").is_err());
     }
 }

@@ -70,11 +70,21 @@ impl Default for FirmwareInfo {
 enum Phase {
     Idle,
     /// Moving towards `motor_target` on behalf of command `seq`; `stopping` after a Stop.
-    Moving { seq: u8, stopping: bool },
+    Moving {
+        seq: u8,
+        stopping: bool,
+    },
     /// Homing: `release` = first moving off an already active switch.
-    Homing { seq: u8, release: bool },
+    Homing {
+        seq: u8,
+        release: bool,
+    },
     /// At rest, waiting out the settle time before reporting `result`.
-    Settling { seq: u8, until_s: f64, result: MoveResult },
+    Settling {
+        seq: u8,
+        until_s: f64,
+        result: MoveResult,
+    },
 }
 
 /// Counters the firmware keeps (the link adds its own).
@@ -277,8 +287,12 @@ impl Firmware {
             | DecodeError::Cobs
             | DecodeError::TooShort { .. }
             | DecodeError::BadCrc { .. } => self.nak(0, 0, NakReason::BadCrc),
-            DecodeError::LengthMismatch { seq, msg_id } => self.nak(seq, msg_id, NakReason::BadLength),
-            DecodeError::BadVersion { seq, msg_id, .. } => self.nak(seq, msg_id, NakReason::BadVersion),
+            DecodeError::LengthMismatch { seq, msg_id } => {
+                self.nak(seq, msg_id, NakReason::BadLength)
+            }
+            DecodeError::BadVersion { seq, msg_id, .. } => {
+                self.nak(seq, msg_id, NakReason::BadVersion)
+            }
             DecodeError::Message { seq, msg_id, error } => {
                 let reason = match error {
                     MessageError::UnknownMessage => NakReason::UnknownMessage,
@@ -295,7 +309,10 @@ impl Firmware {
     pub fn handle_packet(&mut self, packet: Packet) -> (Option<Packet>, Option<Packet>) {
         let Packet { seq, message } = packet;
         if !message.is_command() {
-            return (Some(self.nak(seq, message.id(), NakReason::UnknownMessage)), None);
+            return (
+                Some(self.nak(seq, message.id(), NakReason::UnknownMessage)),
+                None,
+            );
         }
         self.counters.commands += 1;
         if message.is_mutating() {
@@ -572,7 +589,8 @@ impl Firmware {
         let new_lens = backlash_follow(self.lens_phys, new_motor, b);
         if let Some(x) = self.stall_at_steps {
             let at = (self.lens_phys - x).abs() < 1e-9;
-            let crosses = (self.lens_phys - x) * (new_lens - x) < 0.0 || (new_lens - x).abs() < 1e-9;
+            let crosses =
+                (self.lens_phys - x) * (new_lens - x) < 0.0 || (new_lens - x).abs() < 1e-9;
             if (at && new_lens != self.lens_phys) || (!at && crosses) {
                 self.lens_phys = x;
                 let clamped = new_motor.clamp(x - b, x);
@@ -646,7 +664,10 @@ mod tests {
 
     fn homed_fw(t: &mut f64) -> Firmware {
         let mut f = fw();
-        assert_eq!(cmd(&mut f, 1, Message::Home), Message::Ack { command_id: 2 });
+        assert_eq!(
+            cmd(&mut f, 1, Message::Home),
+            Message::Ack { command_id: 2 }
+        );
         let done = run_until_event(&mut f, t, 5.0).expect("homing ends");
         assert_eq!(done.result, MoveResult::Homed);
         assert_eq!(done.move_seq, 1);
@@ -684,7 +705,10 @@ mod tests {
         let mut f = homed_fw(&mut t);
         for (i, target) in [5000, 1000, 1001, 12_000, 0, 7777].into_iter().enumerate() {
             let seq = 10 + i as u8;
-            assert_eq!(cmd(&mut f, seq, move_to(target)), Message::Ack { command_id: 3 });
+            assert_eq!(
+                cmd(&mut f, seq, move_to(target)),
+                Message::Ack { command_id: 3 }
+            );
             let d = run_until_event(&mut f, &mut t, 5.0).expect("move ends");
             assert_eq!(d.move_seq, seq);
             assert_eq!(d.result, MoveResult::Reached);
@@ -711,7 +735,10 @@ mod tests {
         cmd(&mut f, 2, move_to(5000));
         let d = run_until_event(&mut f, &mut t, 5.0).unwrap();
         assert_eq!(d.position_steps, 5000, "the firmware believes it is there");
-        assert!((f.lens_position_steps() - 4988.0).abs() < 1e-6, "but the lens lags");
+        assert!(
+            (f.lens_position_steps() - 4988.0).abs() < 1e-6,
+            "but the lens lags"
+        );
         cmd(&mut f, 3, move_to(4000));
         run_until_event(&mut f, &mut t, 5.0).unwrap();
         assert!((f.lens_position_steps() - 4000.0).abs() < 1e-6);
@@ -727,11 +754,17 @@ mod tests {
         let again = cmd(&mut f, 42, move_to(2000));
         assert_eq!(first, again);
         assert_eq!(f.counters().duplicates, 1);
-        assert!(!f.status().moving(), "a duplicate must not start a new motion");
+        assert!(
+            !f.status().moving(),
+            "a duplicate must not start a new motion"
+        );
         assert!(run_until_event(&mut f, &mut t, 0.2).is_none());
         // Same seq, other payload: a new command, executed.
         cmd(&mut f, 42, move_to(2500));
-        assert_eq!(run_until_event(&mut f, &mut t, 5.0).unwrap().position_steps, 2500);
+        assert_eq!(
+            run_until_event(&mut f, &mut t, 5.0).unwrap().position_steps,
+            2500
+        );
         // Identify starts a new session and clears the cache.
         cmd(&mut f, 43, move_to(100));
         run_until_event(&mut f, &mut t, 5.0).unwrap();
@@ -782,7 +815,10 @@ mod tests {
         );
         f.set_stall_at(None);
         cmd(&mut f, 4, Message::Home);
-        assert_eq!(run_until_event(&mut f, &mut t, 5.0).unwrap().result, MoveResult::Homed);
+        assert_eq!(
+            run_until_event(&mut f, &mut t, 5.0).unwrap().result,
+            MoveResult::Homed
+        );
         assert!(!f.status().stalled());
     }
 
@@ -798,7 +834,11 @@ mod tests {
         cmd(&mut f, 3, Message::Stop);
         let d = run_until_event(&mut f, &mut t, 5.0).unwrap();
         assert_eq!((d.move_seq, d.result), (2, MoveResult::Stopped));
-        assert!(d.position_steps > 500 && d.position_steps < 4000, "{}", d.position_steps);
+        assert!(
+            d.position_steps > 500 && d.position_steps < 4000,
+            "{}",
+            d.position_steps
+        );
     }
 
     #[test]
@@ -814,7 +854,10 @@ mod tests {
         assert!(!s.homed());
         assert_eq!((s.position_steps, s.boot_id), (0, 0xABCD));
         cmd(&mut f, 3, Message::Home);
-        assert_eq!(run_until_event(&mut f, &mut t, 5.0).unwrap().result, MoveResult::Homed);
+        assert_eq!(
+            run_until_event(&mut f, &mut t, 5.0).unwrap().result,
+            MoveResult::Homed
+        );
         assert_eq!(f.lens_position_steps(), 0.0);
     }
 

@@ -507,7 +507,8 @@ impl LinkLoop {
             self.counters.tx_frames_corrupted += 1;
         }
         self.counters.frames_sent += 1;
-        self.outq.push_back((Instant::now() + faults.reply_delay, bytes));
+        self.outq
+            .push_back((Instant::now() + faults.reply_delay, bytes));
     }
 
     fn flush(&mut self) {
