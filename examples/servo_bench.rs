@@ -101,9 +101,21 @@ async fn main() -> anyhow::Result<()> {
         stall_at_steps: None,
     };
     println!("axis: {:?}", AxisConfig::default());
-    report("clean line, random moves", run("clean", Faults::default(), &long).await?);
-    report("clean line, 200-step focus sweep", run("sweep", Faults::default(), &sweep).await?);
-    report("BER 1e-3 + 1% drops, random moves", run("noisy", noisy, &long).await?);
-    report("BER 1e-3 + 1% drops, 200-step sweep", run("noisy sweep", noisy, &sweep).await?);
+    report(
+        "clean line, random moves",
+        run("clean", Faults::default(), &long).await?,
+    );
+    report(
+        "clean line, 200-step focus sweep",
+        run("sweep", Faults::default(), &sweep).await?,
+    );
+    report(
+        "BER 1e-3 + 1% drops, random moves",
+        run("noisy", noisy, &long).await?,
+    );
+    report(
+        "BER 1e-3 + 1% drops, 200-step sweep",
+        run("noisy sweep", noisy, &sweep).await?,
+    );
     Ok(())
 }

@@ -328,3 +328,33 @@ async fn move_latency_follows_the_motion_model() {
     }
     println!("2000-step move latencies (model {model_s:.3} s): {latencies:?}");
 }
+
+#[tokio::test]
+async fn delayed_replies_cost_retransmissions_not_moves() {
+    // Every reply arrives 40 ms late, after the 25 ms reply timeout: each command is sent twice,
+    // the controller answers the duplicate from its cache, and the late first reply is accepted.
+    let faults = Faults {
+        reply_delay: Duration::from_millis(40),
+        ..Faults::default()
+    };
+    let r = rig(brisk_axis(), faults, FirmwareInfo::default(), 19);
+    let servo = ServoHandle::connect(driver_config(&r.link)).await.unwrap();
+    for target in [100, 9000, 4500, 4501, 0, 12_000] {
+        let report = servo.move_to(target).await.unwrap();
+        assert_eq!(report.lens_position_steps, target);
+        assert!((r.sim.lens_position_steps() - f64::from(target)).abs() < 1e-6);
+    }
+    let (host, sim) = (servo.counters(), r.sim.counters());
+    println!("delayed replies: host {host:?}\n                 sim  {sim:?}");
+    assert!(host.retransmissions > 0 && host.reply_timeouts > 0);
+    assert!(
+        sim.duplicates > 0,
+        "duplicates must be answered from the cache"
+    );
+    assert_eq!(
+        sim.moves_completed,
+        1 + 6,
+        "retransmitted commands never re-executed"
+    );
+    assert_eq!(host.link_losses, 0);
+}

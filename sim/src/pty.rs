@@ -94,7 +94,13 @@ impl Pty {
                 Err(err)
             };
         }
-        Ok(rc > 0 && pfd.revents & libc::POLLIN != 0)
+        if rc > 0 && pfd.revents & libc::POLLIN == 0 {
+            // Hang-up or error without data (not expected while we hold the slave open): do not
+            // spin on it.
+            std::thread::sleep(timeout);
+            return Ok(false);
+        }
+        Ok(rc > 0)
     }
 
     /// Reads what is available (non-blocking); `Ok(0)` when nothing is.

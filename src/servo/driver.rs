@@ -27,7 +27,8 @@ pub struct ServoHandle {
 impl ServoHandle {
     /// Starts the driver and waits for the first connection: open, Identify (versions and schema
     /// hash checked) and, under [`HomePolicy::Auto`], homing if the controller is not homed.
-    /// Fails fast with the first error (missing port, wrong firmware, ...).
+    /// Fails fast with the first error (missing port, wrong firmware, ...); a failed homing
+    /// leaves the driver connected in [`LinkState::NotHomed`] (see [`ServoHandle::state`]).
     pub async fn connect(config: ServoConfig) -> Result<Self, ServoError> {
         let (done_tx, done_rx) = oneshot::channel();
         let handle = Self::spawn(config, Some(done_tx))?;

@@ -22,9 +22,14 @@ fuzz_target!(|data: &[u8]| {
             assert_eq!(n, 1);
         }
     });
-    let probe = Packet { seq: 0x5A, message: Message::GetStatus };
+    let probe = Packet {
+        seq: 0x5A,
+        message: Message::GetStatus,
+    };
     let mut got = None;
     dec.feed(&[0], |_| {});
-    dec.feed(Frame::new(probe.seq, &probe.message).as_bytes(), |r| got = Some(r));
+    dec.feed(Frame::new(probe.seq, &probe.message).as_bytes(), |r| {
+        got = Some(r)
+    });
     assert_eq!(got, Some(Ok(probe)));
 });

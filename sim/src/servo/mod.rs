@@ -165,12 +165,18 @@ pub struct SimServoHandle {
     shared: Arc<Shared>,
     control: mpsc::Sender<Control>,
     link_path: PathBuf,
+    steps_per_mm: f32,
 }
 
 impl SimServoHandle {
     /// The true lens position (homed coordinates, steps), lock-free.
     pub fn lens_position_steps(&self) -> f64 {
         f64::from_bits(self.shared.lens_position_bits.load(Ordering::Acquire))
+    }
+
+    /// The true lens position in millimetres of lens travel from the home switch.
+    pub fn lens_position_mm(&self) -> f64 {
+        self.lens_position_steps() / f64::from(self.steps_per_mm)
     }
 
     pub fn snapshot(&self) -> SimSnapshot {
@@ -277,6 +283,7 @@ impl SimServo {
             shared: Arc::clone(&shared),
             control: tx,
             link_path: config.link_path.clone(),
+            steps_per_mm: config.axis.steps_per_mm,
         };
         let mut link = LinkLoop {
             link_path: config.link_path,
