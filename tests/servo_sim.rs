@@ -195,8 +195,9 @@ async fn stall_is_a_clear_error_within_the_move_timeout() {
         .expect_err("the lens jams at 6000");
     let took = t0.elapsed();
     println!("stall: {err} after {took:?}");
-    // Move timeout for 4000 steps: 0.72 s × 1.5 + 0.5 s; the stall is reported far sooner.
-    assert!(took < Duration::from_millis(1000), "took {took:?}");
+    // The move timeout for 4000 steps is 0.72 s × 1.5 + 0.5 s = 1.58 s; the stall must be
+    // reported before it (in practice ~0.25 s: reaching 6000 plus 20 ms stall detection).
+    assert!(took < Duration::from_millis(1580), "took {took:?}");
     assert!(matches!(err, ServoError::Stalled { .. }), "{err:?}");
     assert!(err.to_string().contains("stalled"));
     assert_eq!(r.sim.lens_position_steps(), 6000.0);

@@ -97,11 +97,13 @@ pub fn encode_packet(seq: u8, message: &Message, out: &mut [u8; MAX_PACKET]) -> 
     HEADER_LEN + n + 2
 }
 
+const _: () = assert!(MAX_FRAME == cobs::max_encoded_len(MAX_PACKET) + 1);
+
 /// Encodes a complete wire frame (COBS packet plus the 0x00 delimiter); returns its length.
 pub fn encode_frame(seq: u8, message: &Message, out: &mut [u8; MAX_FRAME]) -> usize {
     let mut packet = [0u8; MAX_PACKET];
     let n = encode_packet(seq, message, &mut packet);
-    // MAX_FRAME = max_encoded_len(MAX_PACKET) + 1, so neither step can fail.
+    // MAX_FRAME = max_encoded_len(MAX_PACKET) + 1 (asserted at compile time): cannot fail.
     let m = match cobs::encode(&packet[..n], &mut out[..MAX_FRAME - 1]) {
         Ok(m) => m,
         Err(_) => unreachable!("MAX_FRAME holds every encoded packet"),

@@ -213,6 +213,11 @@ impl Interrupts for ChannelInterrupts<'_> {
     }
 }
 
+/// Exponential backoff: double, capped.
+fn next_backoff(current: Duration, max: Duration) -> Duration {
+    current.saturating_mul(2).min(max)
+}
+
 fn fail(req: Request, err: ServoError) {
     match req {
         Request::Identify(r) => drop(r.send(Err(err))),
@@ -247,7 +252,7 @@ impl Driver {
                         };
                         self.set_link(link, Some(&e));
                         self.wait_backoff();
-                        self.backoff = (self.backoff * 2).min(self.cfg.backoff_max);
+                        self.backoff = next_backoff(self.backoff, self.cfg.backoff_max);
                     }
                 }
                 continue;
@@ -625,5 +630,42 @@ impl Driver {
             }
         }
         result
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn backoff_doubles_up_to_the_cap() {
+        let max = Duration::from_secs(5);
+        let mut d = Duration::from_millis(100);
+        let mut seen = vec![d];
+        for _ in 0..8 {
+            d = next_backoff(d, max);
+            seen.push(d);
+        }
+        let ms: Vec<u128> = seen.iter().map(|d| d.as_millis()).collect();
+        assert_eq!(ms, [100, 200, 400, 800, 1600, 3200, 5000, 5000, 5000]);
+        assert_eq!(next_backoff(Duration::MAX, max), max);
+    }
+
+    #[tokio::test]
+    async fn requests_fail_with_not_ready_while_the_port_is_absent() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut cfg = ServoConfig::new(dir.path().join("absent").to_string_lossy());
+        cfg.backoff_initial = Duration::from_millis(10);
+        cfg.backoff_max = Duration::from_millis(40);
+        cfg.ready_timeout = Duration::from_millis(150);
+        let servo = ServoHandle::start(cfg).unwrap();
+        let t0 = Instant::now();
+        let err = servo.move_to(10).await.unwrap_err();
+        assert!(matches!(err, ServoError::NotReady { .. }), "{err:?}");
+        assert!(err.to_string().contains("cannot open serial port"), "{err}");
+        assert!(t0.elapsed() >= Duration::from_millis(150));
+        assert!(servo.counters().connect_failures >= 2, "it keeps retrying");
+        assert!(servo.wait_ready(Duration::from_millis(20)).await.is_err());
+        servo.shutdown();
     }
 }
