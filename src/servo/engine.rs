@@ -377,7 +377,7 @@ impl<T: Transport> Engine<T> {
             while let Some(p) = self.events.pop_front() {
                 match p.message {
                     Message::MoveDone(d) if d.move_seq == seq => return self.finish(d, kind),
-                    Message::Booted { boot_id } => {
+                    Message::Booted { boot_id } if boot_id != self.boot_id() => {
                         return Err(ServoError::ControllerReset {
                             old_boot_id: self.boot_id(),
                             new_boot_id: boot_id,

@@ -304,14 +304,14 @@ impl Firmware {
         })
     }
 
-    /// Handles a decoded packet; returns the reply plus, possibly, an event (a superseded or
-    /// instantly finished motion).
-    pub fn handle_packet(&mut self, packet: Packet) -> (Option<Packet>, Option<Packet>) {
+    /// Handles a decoded packet; returns the reply and the events it caused (the MoveDone of a
+    /// superseded motion, the MoveDone of a move that had nothing to do), in wire order.
+    pub fn handle_packet(&mut self, packet: Packet) -> (Option<Packet>, Vec<Packet>) {
         let Packet { seq, message } = packet;
         if !message.is_command() {
             return (
                 Some(self.nak(seq, message.id(), NakReason::UnknownMessage)),
-                None,
+                Vec::new(),
             );
         }
         self.counters.commands += 1;
@@ -319,7 +319,7 @@ impl Firmware {
             if let Some((s, m, reply)) = &self.dup_cache {
                 if *s == seq && *m == message {
                     self.counters.duplicates += 1;
-                    return (Some(*reply), None);
+                    return (Some(*reply), Vec::new());
                 }
             }
         }
@@ -328,57 +328,58 @@ impl Firmware {
             seq,
             message: Message::Ack { command_id: id },
         };
-        let (reply, event) = match message {
+        let mut events = Vec::new();
+        let reply = match message {
             Message::Identify => {
                 // A new host session: forget the duplicate cache.
                 self.dup_cache = None;
-                (
-                    Packet {
-                        seq,
-                        message: Message::IdentifyReply(self.identity()),
-                    },
-                    None,
-                )
-            }
-            Message::GetStatus => (
                 Packet {
                     seq,
-                    message: Message::Status(self.status()),
-                },
-                None,
-            ),
-            Message::Home => {
-                if matches!(self.phase, Phase::Homing { .. }) {
-                    (ack, None)
-                } else {
-                    let event = self.supersede();
-                    self.start_homing(seq);
-                    (ack, event)
+                    message: Message::IdentifyReply(self.identity()),
                 }
             }
+            Message::GetStatus => Packet {
+                seq,
+                message: Message::Status(self.status()),
+            },
+            Message::Home => {
+                if !matches!(self.phase, Phase::Homing { .. }) {
+                    events.extend(self.supersede());
+                    self.start_homing(seq);
+                }
+                ack
+            }
             Message::MoveTo(m) => match self.check_move(&m) {
-                Err(reason) => (self.nak(seq, id, reason), None),
+                Err(reason) => self.nak(seq, id, reason),
                 Ok(()) => {
-                    let event = self.supersede();
-                    let done = self.start_move(seq, m);
-                    (ack, event.or(done))
+                    events.extend(self.supersede());
+                    events.extend(self.start_move(seq, m));
+                    ack
                 }
             },
             Message::Stop => {
                 self.stop();
-                (ack, None)
+                ack
             }
             // Replies and events were rejected above.
-            _ => (self.nak(seq, id, NakReason::UnknownMessage), None),
+            _ => self.nak(seq, id, NakReason::UnknownMessage),
         };
         if message.is_mutating() {
             self.dup_cache = Some((seq, message, reply));
         }
-        (Some(reply), event)
+        (Some(reply), events)
     }
 
     fn check_move(&self, m: &MoveTo) -> Result<(), NakReason> {
-        if matches!(self.phase, Phase::Homing { .. }) {
+        let homing = matches!(
+            self.phase,
+            Phase::Homing { .. }
+                | Phase::Settling {
+                    result: MoveResult::Homed,
+                    ..
+                }
+        );
+        if homing {
             return Err(NakReason::Busy);
         }
         if self.faults & faults::STALLED != 0 {
@@ -399,12 +400,29 @@ impl Firmware {
     fn supersede(&mut self) -> Option<Packet> {
         match self.phase {
             Phase::Idle => None,
-            Phase::Moving { seq, .. } | Phase::Homing { seq, .. } | Phase::Settling { seq, .. } => {
+            // At rest already: the motion is over, only its settle time is cut short.
+            Phase::Settling { seq, result, .. } => Some(self.complete(seq, result)),
+            Phase::Moving { seq, .. } | Phase::Homing { seq, .. } => {
                 self.last_result = Some(MoveResult::Stopped);
                 self.phase = Phase::Idle;
                 Some(self.move_done(seq, MoveResult::Stopped))
             }
         }
+    }
+
+    /// Ends a motion with `result` (after settling) and applies what the result implies.
+    fn complete(&mut self, seq: u8, result: MoveResult) -> Packet {
+        self.phase = Phase::Idle;
+        self.last_result = Some(result);
+        match result {
+            MoveResult::Homed => {
+                self.homed = true;
+                self.faults = 0;
+            }
+            MoveResult::HomingFailed => self.faults |= faults::HOMING_FAILED,
+            _ => {}
+        }
+        self.move_done(seq, result)
     }
 
     fn move_done(&mut self, move_seq: u8, result: MoveResult) -> Packet {
@@ -500,17 +518,7 @@ impl Firmware {
                 if now_s < until_s {
                     return None;
                 }
-                self.phase = Phase::Idle;
-                self.last_result = Some(result);
-                match result {
-                    MoveResult::Homed => {
-                        self.homed = true;
-                        self.faults = 0;
-                    }
-                    MoveResult::HomingFailed => self.faults |= faults::HOMING_FAILED,
-                    _ => {}
-                }
-                Some(self.move_done(seq, result))
+                Some(self.complete(seq, result))
             }
             Phase::Moving { seq, stopping } => {
                 let blocked = self.integrate(dt);
@@ -820,6 +828,33 @@ mod tests {
             MoveResult::Homed
         );
         assert!(!f.status().stalled());
+    }
+
+    #[test]
+    fn a_move_during_the_settle_time_completes_the_previous_one_as_reached() {
+        let mut t = 0.0;
+        let mut f = homed_fw(&mut t);
+        cmd(&mut f, 2, move_to(300));
+        // Run until at rest (settling), without letting the settle time pass.
+        while f.status().position_steps != 300 || f.velocity != 0.0 {
+            t += 0.001;
+            assert!(f.tick(t).is_none());
+        }
+        let (reply, events) = f.handle_packet(Packet {
+            seq: 3,
+            message: move_to(300),
+        });
+        assert_eq!(reply.unwrap().message, Message::Ack { command_id: 3 });
+        let done: Vec<MoveDone> = events
+            .iter()
+            .map(|p| match p.message {
+                Message::MoveDone(d) => d,
+                ref other => panic!("unexpected {other:?}"),
+            })
+            .collect();
+        assert_eq!(done.len(), 2, "both motions report");
+        assert_eq!((done[0].move_seq, done[0].result), (2, MoveResult::Reached));
+        assert_eq!((done[1].move_seq, done[1].result), (3, MoveResult::Reached));
     }
 
     #[test]

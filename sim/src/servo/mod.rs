@@ -487,8 +487,8 @@ impl LinkLoop {
         self.counters.frames_received += 1;
         match result {
             Ok(packet) => {
-                let (reply, event) = self.fw.handle_packet(packet);
-                for p in [reply, event].into_iter().flatten() {
+                let (reply, events) = self.fw.handle_packet(packet);
+                for p in reply.into_iter().chain(events) {
                     self.send(p, faults);
                 }
             }
