@@ -1,6 +1,8 @@
 //! The simulated focusd rig: a physically based focus-stack renderer, servo firmware and camera.
 
 pub mod geometry;
+pub mod pty;
 pub mod render;
 pub mod scene;
+pub mod servo;
 pub mod texture;
