@@ -1,0 +1,273 @@
+//! Class-agnostic targets from a depth map, for when no detector is configured: connected
+//! regions that stand out towards the camera from their surroundings.
+//!
+//! The surroundings are a local plane fitted (least squares over a square window, iterated with
+//! the standing-out pixels left out) so that a slanted table top is background everywhere, even
+//! at the image border; pixels nearer than that plane by a margin form the regions.
+
+use serde::Serialize;
+
+use super::{BoxXyxy, DetectError};
+
+/// Tuning of [`depth_targets`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct DepthTargetParams {
+    /// Half-size of the background window (0: a sixth of the larger image side).
+    pub window_radius_px: usize,
+    /// A pixel stands out when nearer than the background by max(this, rel · background).
+    pub min_prominence_m: f32,
+    pub min_prominence_rel: f32,
+    /// Smallest region kept (0: 0.1 % of the image).
+    pub min_area_px: usize,
+    /// Regions covering more of the image than this are background, not targets.
+    pub max_area_fraction: f32,
+    /// Background re-fits without the standing-out pixels.
+    pub iterations: usize,
+}
+
+impl Default for DepthTargetParams {
+    fn default() -> Self {
+        Self {
+            window_radius_px: 0,
+            min_prominence_m: 0.01,
+            min_prominence_rel: 0.03,
+            min_area_px: 0,
+            max_area_fraction: 0.5,
+            iterations: 3,
+        }
+    }
+}
+
+/// A class-agnostic target found in the depth map (reference-frame pixels).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct DepthTarget {
+    #[serde(rename = "box")]
+    pub bbox: BoxXyxy,
+    pub area_px: usize,
+    /// Mean depth of the region.
+    pub depth_m: f32,
+    /// Mean background depth under it.
+    pub background_depth_m: f32,
+}
+
+/// Summed-area tables of the moments needed for a local plane fit.
+struct Moments {
+    w1: usize,
+    tables: [Vec<f64>; 9], // n, x, y, xx, xy, yy, d, xd, yd
+}
+
+impl Moments {
+    fn new(depth: &[f32], use_px: &[bool], width: usize, height: usize) -> Self {
+        let w1 = width + 1;
+        let mut tables: [Vec<f64>; 9] = std::array::from_fn(|_| vec![0f64; w1 * (height + 1)]);
+        for y in 0..height {
+            let mut row = [0f64; 9];
+            for x in 0..width {
+                let i = y * width + x;
+                if use_px[i] {
+                    let (xf, yf, d) = (x as f64, y as f64, f64::from(depth[i]));
+                    let v = [1.0, xf, yf, xf * xf, xf * yf, yf * yf, d, xf * d, yf * d];
+                    for k in 0..9 {
+                        row[k] += v[k];
+                    }
+                }
+                let o = (y + 1) * w1 + x + 1;
+                for k in 0..9 {
+                    tables[k][o] = tables[k][o - w1] + row[k];
+                }
+            }
+        }
+        Self { w1, tables }
+    }
+
+    /// Sums over the inclusive pixel rectangle [x0, x1] × [y0, y1].
+    fn sums(&self, x0: usize, y0: usize, x1: usize, y1: usize) -> [f64; 9] {
+        let (a, b, c, d) = (
+            y0 * self.w1 + x0,
+            y0 * self.w1 + x1 + 1,
+            (y1 + 1) * self.w1 + x0,
+            (y1 + 1) * self.w1 + x1 + 1,
+        );
+        std::array::from_fn(|k| {
+            let t = &self.tables[k];
+            t[d] - t[b] - t[c] + t[a]
+        })
+    }
+}
+
+/// Background depth at (px, py): value at that pixel of the plane fitted to the window sums;
+/// the window mean where the plane is ill-determined; NaN without samples.
+fn plane_at(s: [f64; 9], px: f64, py: f64) -> f64 {
+    let n = s[0];
+    if n < 1.0 {
+        return f64::NAN;
+    }
+    // Centre the coordinates on the pixel: u = x − px, v = y − py.
+    let su = s[1] - n * px;
+    let sv = s[2] - n * py;
+    let suu = s[3] - 2.0 * px * s[1] + n * px * px;
+    let suv = s[4] - px * s[2] - py * s[1] + n * px * py;
+    let svv = s[5] - 2.0 * py * s[2] + n * py * py;
+    let sd = s[6];
+    let sud = s[7] - px * s[6];
+    let svd = s[8] - py * s[6];
+    // Solve [[n su sv] [su suu suv] [sv suv svv]] · [a b c] = [sd sud svd] for a (Cramer).
+    let det3 = |m: [[f64; 3]; 3]| {
+        m[0][0] * (m[1][1] * m[2][2] - m[1][2] * m[2][1])
+            - m[0][1] * (m[1][0] * m[2][2] - m[1][2] * m[2][0])
+            + m[0][2] * (m[1][0] * m[2][1] - m[1][1] * m[2][0])
+    };
+    let a = [[n, su, sv], [su, suu, suv], [sv, suv, svv]];
+    let det = det3(a);
+    // Relative conditioning: compare with the product of the diagonal.
+    if n < 6.0 || det.abs() <= 1e-9 * (n * suu * svv).abs().max(1e-300) {
+        return sd / n;
+    }
+    let a0 = [[sd, su, sv], [sud, suu, suv], [svd, suv, svv]];
+    det3(a0) / det
+}
+
+/// Find regions of `depth_m` (row-major `width`×`height`, metres; NaN, ≤ 0 or inf = no depth)
+/// that stand out towards the camera. Sorted by area, largest first.
+pub fn depth_targets(
+    depth_m: &[f32],
+    width: usize,
+    height: usize,
+    p: &DepthTargetParams,
+) -> Result<Vec<DepthTarget>, DetectError> {
+    if width == 0 || height == 0 || depth_m.len() != width * height {
+        return Err(DetectError::Preprocess(format!(
+            "depth map of {} values is not {width}x{height}",
+            depth_m.len()
+        )));
+    }
+    let n = width * height;
+    let valid: Vec<bool> = depth_m.iter().map(|d| d.is_finite() && *d > 0.0).collect();
+    let radius = if p.window_radius_px > 0 {
+        p.window_radius_px
+    } else {
+        (width.max(height) / 6).max(2)
+    };
+    let min_area = if p.min_area_px > 0 {
+        p.min_area_px
+    } else {
+        (n / 1000).max(4)
+    };
+
+    let mut foreground = vec![false; n];
+    let mut background = vec![f32::NAN; n];
+    for _ in 0..p.iterations.max(1) {
+        let use_px: Vec<bool> = (0..n).map(|i| valid[i] && !foreground[i]).collect();
+        let m = Moments::new(depth_m, &use_px, width, height);
+        for y in 0..height {
+            let (y0, y1) = (y.saturating_sub(radius), (y + radius).min(height - 1));
+            for x in 0..width {
+                let (x0, x1) = (x.saturating_sub(radius), (x + radius).min(width - 1));
+                let i = y * width + x;
+                let b = plane_at(m.sums(x0, y0, x1, y1), x as f64, y as f64) as f32;
+                background[i] = b;
+                foreground[i] = valid[i]
+                    && b.is_finite()
+                    && b - depth_m[i] > p.min_prominence_m.max(p.min_prominence_rel * b);
+            }
+        }
+    }
+
+    // 4-connected components of the foreground.
+    let mut seen = vec![false; n];
+    let mut targets = Vec::new();
+    let mut stack = Vec::new();
+    for start in 0..n {
+        if !foreground[start] || seen[start] {
+            continue;
+        }
+        seen[start] = true;
+        stack.push(start);
+        let (mut x0, mut y0, mut x1, mut y1) = (usize::MAX, usize::MAX, 0, 0);
+        let (mut area, mut sum_d, mut sum_b) = (0usize, 0f64, 0f64);
+        while let Some(i) = stack.pop() {
+            let (x, y) = (i % width, i / width);
+            x0 = x0.min(x);
+            x1 = x1.max(x);
+            y0 = y0.min(y);
+            y1 = y1.max(y);
+            area += 1;
+            sum_d += f64::from(depth_m[i]);
+            sum_b += f64::from(background[i]);
+            let mut visit = |j: usize| {
+                if foreground[j] && !seen[j] {
+                    seen[j] = true;
+                    stack.push(j);
+                }
+            };
+            if x > 0 {
+                visit(i - 1);
+            }
+            if x + 1 < width {
+                visit(i + 1);
+            }
+            if y > 0 {
+                visit(i - width);
+            }
+            if y + 1 < height {
+                visit(i + width);
+            }
+        }
+        if area >= min_area && (area as f32) <= p.max_area_fraction * n as f32 {
+            targets.push(DepthTarget {
+                bbox: [x0 as f32, y0 as f32, (x1 + 1) as f32, (y1 + 1) as f32],
+                area_px: area,
+                depth_m: (sum_d / area as f64) as f32,
+                background_depth_m: (sum_b / area as f64) as f32,
+            });
+        }
+    }
+    targets.sort_by(|a, b| b.area_px.cmp(&a.area_px));
+    Ok(targets)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A slanted table (depth grows towards the top of the image) with two boxes on it.
+    fn scene(width: usize, height: usize) -> Vec<f32> {
+        let mut d: Vec<f32> = (0..width * height)
+            .map(|i| 0.8 + 0.4 * (1.0 - (i / width) as f32 / height as f32))
+            .collect();
+        for (x0, y0, x1, y1, dz) in [(10, 30, 30, 60, 0.15), (60, 20, 70, 35, 0.1)] {
+            for y in y0..y1 {
+                for x in x0..x1 {
+                    d[y * width + x] -= dz;
+                }
+            }
+        }
+        d
+    }
+
+    #[test]
+    fn finds_objects_on_a_slanted_plane_and_nothing_else() {
+        let (w, h) = (96, 72);
+        let d = scene(w, h);
+        let t = depth_targets(&d, w, h, &DepthTargetParams::default()).unwrap();
+        assert_eq!(t.len(), 2, "{t:#?}");
+        assert_eq!(t[0].bbox, [10.0, 30.0, 30.0, 60.0]);
+        assert_eq!(t[0].area_px, 600);
+        assert_eq!(t[1].bbox, [60.0, 20.0, 70.0, 35.0]);
+        assert!(t[0].depth_m < t[0].background_depth_m - 0.1);
+    }
+
+    #[test]
+    fn a_plain_plane_and_invalid_pixels_give_nothing() {
+        let (w, h) = (40, 30);
+        let mut d: Vec<f32> = (0..w * h).map(|i| 1.0 + 0.01 * (i % w) as f32).collect();
+        d[5] = f32::NAN;
+        d[6] = 0.0;
+        d[7] = f32::INFINITY;
+        assert!(depth_targets(&d, w, h, &DepthTargetParams::default())
+            .unwrap()
+            .is_empty());
+        assert!(depth_targets(&d, w + 1, h, &DepthTargetParams::default()).is_err());
+        assert!(depth_targets(&[], 0, 0, &DepthTargetParams::default()).is_err());
+    }
+}
