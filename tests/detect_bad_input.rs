@@ -14,7 +14,11 @@ fn no_panic(o: &std::process::Output) {
 
 fn good_image(dir: &std::path::Path) -> std::path::PathBuf {
     let p = dir.join("ok.png");
-    write_png(&p, &Image::from_u8(16, 16, 3, vec![90; 16 * 16 * 3]).unwrap()).unwrap();
+    write_png(
+        &p,
+        &Image::from_u8(16, 16, 3, vec![90; 16 * 16 * 3]).unwrap(),
+    )
+    .unwrap();
     p
 }
 
@@ -58,7 +62,10 @@ fn undecodable_image_is_a_clear_error() {
     ]);
     assert_eq!(o.status.code(), Some(2));
     let err = stderr(&o);
-    assert!(err.contains("garbage.jpg") && err.contains("decode"), "{err}");
+    assert!(
+        err.contains("garbage.jpg") && err.contains("decode"),
+        "{err}"
+    );
     no_panic(&o);
 }
 
@@ -77,7 +84,10 @@ fn missing_model_file_is_a_clear_error() {
     ]);
     assert_eq!(o.status.code(), Some(2));
     let err = stderr(&o);
-    assert!(err.contains("/nonexistent/model.onnx") && err.contains("no such file"), "{err}");
+    assert!(
+        err.contains("/nonexistent/model.onnx") && err.contains("no such file"),
+        "{err}"
+    );
 }
 
 #[test]
@@ -95,7 +105,10 @@ fn missing_or_bogus_ort_library_is_a_clear_error() {
         "--image",
         image.to_str().unwrap(),
     ];
-    let o = focusd_env(args, &[("ORT_DYLIB_PATH", "/nonexistent/libonnxruntime.so.1.32.0")]);
+    let o = focusd_env(
+        args,
+        &[("ORT_DYLIB_PATH", "/nonexistent/libonnxruntime.so.1.32.0")],
+    );
     assert_eq!(o.status.code(), Some(1));
     let err = stderr(&o);
     assert!(
@@ -109,7 +122,10 @@ fn missing_or_bogus_ort_library_is_a_clear_error() {
     let o = focusd_env(args, &[("ORT_DYLIB_PATH", fake.to_str().unwrap())]);
     assert_eq!(o.status.code(), Some(1));
     let err = stderr(&o);
-    assert!(err.contains("ONNX Runtime library") && err.contains("libonnxruntime.so"), "{err}");
+    assert!(
+        err.contains("ONNX Runtime library") && err.contains("libonnxruntime.so"),
+        "{err}"
+    );
     no_panic(&o);
 }
 
@@ -123,9 +139,19 @@ fn no_model_configured_is_said_so() {
         .output()
         .unwrap();
     assert_eq!(o.status.code(), Some(2));
-    assert!(stderr(&o).contains("no detector model configured"), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("no detector model configured"),
+        "{}",
+        stderr(&o)
+    );
     // --model without --family: a usage error (clap's status 2).
-    let o = focusd(["detect", "--model", "m.onnx", "--image", image.to_str().unwrap()]);
+    let o = focusd([
+        "detect",
+        "--model",
+        "m.onnx",
+        "--image",
+        image.to_str().unwrap(),
+    ]);
     assert_eq!(o.status.code(), Some(2));
     assert!(stderr(&o).contains("--family"), "{}", stderr(&o));
 }
@@ -136,10 +162,19 @@ fn bad_model_config_names_the_problem() {
     let image = good_image(dir.path());
     let cfg = dir.path().join("m.toml");
     for (text, needle) in [
-        ("path = \"m.onnx\"\nfamily = \"yolox\"\nthreshhold = 0.3\n", "threshhold"),
+        (
+            "path = \"m.onnx\"\nfamily = \"yolox\"\nthreshhold = 0.3\n",
+            "threshhold",
+        ),
         ("path = \"m.onnx\"\nfamily = \"yolo9\"\n", "yolo9"),
-        ("path = \"m.onnx\"\nfamily = \"yolox\"\nconfidence_threshold = 3\n", "confidence_threshold"),
-        ("path = \"${FOCUSD_NO_SUCH_VAR}/m.onnx\"\nfamily = \"yolox\"\n", "FOCUSD_NO_SUCH_VAR"),
+        (
+            "path = \"m.onnx\"\nfamily = \"yolox\"\nconfidence_threshold = 3\n",
+            "confidence_threshold",
+        ),
+        (
+            "path = \"${FOCUSD_NO_SUCH_VAR}/m.onnx\"\nfamily = \"yolox\"\n",
+            "FOCUSD_NO_SUCH_VAR",
+        ),
     ] {
         std::fs::write(&cfg, text).unwrap();
         let o = focusd([
@@ -151,6 +186,9 @@ fn bad_model_config_names_the_problem() {
         ]);
         assert_eq!(o.status.code(), Some(2), "{text}");
         let err = stderr(&o);
-        assert!(err.contains("m.toml") && err.contains(needle), "{text}: {err}");
+        assert!(
+            err.contains("m.toml") && err.contains(needle),
+            "{text}: {err}"
+        );
     }
 }

@@ -12,9 +12,8 @@ use serde_json::Value;
 
 /// Reference detections per (photo, model): (class, box) from REFERENCE_DETECTIONS_scout_run.txt.
 fn reference(data: &Path) -> HashMap<(String, String), Vec<(String, [f64; 4])>> {
-    let text =
-        std::fs::read_to_string(data.join("detectors/REFERENCE_DETECTIONS_scout_run.txt"))
-            .unwrap_or_default();
+    let text = std::fs::read_to_string(data.join("detectors/REFERENCE_DETECTIONS_scout_run.txt"))
+        .unwrap_or_default();
     let mut out: HashMap<(String, String), Vec<(String, [f64; 4])>> = HashMap::new();
     let (mut photo, mut model) = (String::new(), String::new());
     for line in text.lines().map(str::trim) {
@@ -23,7 +22,11 @@ fn reference(data: &Path) -> HashMap<(String, String), Vec<(String, [f64; 4])>> 
         } else if line.starts_with('[') && line.ends_with(']') {
             model = line.trim_matches(['[', ']']).to_string();
         } else if let Some((head, b)) = line.split_once('[') {
-            let class = head.split_whitespace().next().unwrap_or_default().to_string();
+            let class = head
+                .split_whitespace()
+                .next()
+                .unwrap_or_default()
+                .to_string();
             let v: Vec<f64> = b
                 .trim_end_matches(']')
                 .split(',')
@@ -81,14 +84,20 @@ fn check_model(model: &str, config: &str) {
     }
     let dog = run(&data, config, "yolox_assets_dog.jpg");
     assert!(count(&dog, "dog") >= 1, "{model}: no dog in {dog:#?}");
-    assert!(count(&dog, "bicycle") >= 1, "{model}: no bicycle in {dog:#?}");
+    assert!(
+        count(&dog, "bicycle") >= 1,
+        "{model}: no bicycle in {dog:#?}"
+    );
     assert!(
         count(&dog, "truck") + count(&dog, "car") >= 1,
         "{model}: no truck/car in {dog:#?}"
     );
     let bus = run(&data, config, "ultralytics_bus.jpg");
     assert!(count(&bus, "bus") >= 1, "{model}: no bus in {bus:#?}");
-    assert!(count(&bus, "person") >= 3, "{model}: fewer than 3 people in {bus:#?}");
+    assert!(
+        count(&bus, "person") >= 3,
+        "{model}: fewer than 3 people in {bus:#?}"
+    );
 
     // Every detection of the reference decode is found again, same class, IoU ≥ 0.5.
     let reference = reference(&data);
@@ -104,12 +113,18 @@ fn check_model(model: &str, config: &str) {
                 .filter(|d| same_class(d["class"].as_str().unwrap(), class))
                 .map(|d| iou(&boxed(d), b))
                 .fold(0.0, f64::max);
-            assert!(best >= 0.5, "{model} {photo}: {class} {b:?} found at IoU {best:.2} only in {dets:#?}");
+            assert!(
+                best >= 0.5,
+                "{model} {photo}: {class} {b:?} found at IoU {best:.2} only in {dets:#?}"
+            );
             checked += 1;
         }
     }
     eprintln!("{model}: {checked} reference detections matched");
-    assert!(checked >= 6 || reference.is_empty(), "{model}: reference file not parsed");
+    assert!(
+        checked >= 6 || reference.is_empty(),
+        "{model}: reference file not parsed"
+    );
 }
 
 #[test]
@@ -132,7 +147,9 @@ fn bench_prints_latency_figures() {
         [
             "detect",
             "--model-config",
-            repo_path("config/detectors/fastestdet.toml").to_str().unwrap(),
+            repo_path("config/detectors/fastestdet.toml")
+                .to_str()
+                .unwrap(),
             "--image",
             data.join("photos/yolox_assets_dog.jpg").to_str().unwrap(),
             "--bench",

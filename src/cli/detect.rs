@@ -72,6 +72,10 @@ pub struct DetectArgs {
     /// Stack merge: boxes overlapping at least this IoU (in reference pixels) are one target.
     #[arg(long, default_value_t = 0.3)]
     merge_iou: f32,
+    /// Stack merge: targets of different classes overlapping at least this IoU are one object
+    /// (the weaker label is listed under `alternatives`); above 1 disables.
+    #[arg(long, default_value_t = 0.7)]
+    cross_class_iou: f32,
     /// Print JSON.
     #[arg(long)]
     json: bool,
@@ -319,6 +323,16 @@ struct TargetOut {
     sharpest_frame: usize,
     sharpest_file: PathBuf,
     members: Vec<focusd::detect::merge::Member>,
+    /// Weaker labels the detector gave the same object.
+    alternatives: Vec<AlternativeOut>,
+}
+
+#[derive(Serialize)]
+struct AlternativeOut {
+    class: String,
+    class_id: usize,
+    best_score: f32,
+    frames: Vec<usize>,
 }
 
 #[derive(Serialize)]
@@ -362,6 +376,7 @@ fn stack_targets(args: &DetectArgs, stack: &Stack, config: ModelConfig) -> anyho
         min_iou: args.merge_iou,
         min_frames: args.min_frames,
         min_score: args.target_threshold.unwrap_or(threshold),
+        cross_class_iou: args.cross_class_iou,
         ..MergeParams::default()
     };
     let targets: Vec<TargetOut> = merge(&per_frame, &params)
@@ -379,6 +394,16 @@ fn stack_targets(args: &DetectArgs, stack: &Stack, config: ModelConfig) -> anyho
             frames: t.frames,
             sharpest_frame: t.sharpest_frame,
             members: t.members,
+            alternatives: t
+                .alternatives
+                .into_iter()
+                .map(|a| AlternativeOut {
+                    class: detector.class_name(a.class_id),
+                    class_id: a.class_id,
+                    best_score: a.best_score,
+                    frames: a.frames,
+                })
+                .collect(),
         })
         .collect();
     if args.json {

@@ -169,11 +169,23 @@ fn finite(b: &BoxXyxy) -> bool {
 
 /// Index and value of the largest element (first one on ties); NaN never wins.
 fn argmax(values: impl Iterator<Item = f32>) -> Option<(usize, f32)> {
-    values.enumerate().fold(None, |best, (i, v)| match best {
-        Some((_, b)) if !(v > b) => best,
-        _ if v.is_nan() => best,
-        _ => Some((i, v)),
-    })
+    let mut best: Option<(usize, f32)> = None;
+    for (i, v) in values.enumerate() {
+        let better = match best {
+            _ if v.is_nan() => false,
+            None => true,
+            Some((_, b)) => v > b,
+        };
+        if better {
+            best = Some((i, v));
+        }
+    }
+    best
+}
+
+/// True when `v` fails the threshold (NaN always does).
+fn below(v: f32, threshold: f32) -> bool {
+    v.is_nan() || v < threshold
 }
 
 /// Ultralytics YOLOv8/v11: `[1, 4+C, N]`, column n = (cx, cy, w, h, class scores) in input
@@ -186,7 +198,7 @@ fn decode_yolov8(out: &[f32], l: OutputLayout, threshold: f32) -> Vec<Detection>
         else {
             continue;
         };
-        if !(score >= threshold) {
+        if below(score, threshold) {
             continue;
         }
         let bbox = cxcywh(out[a], out[n + a], out[2 * n + a], out[3 * n + a]);
@@ -208,14 +220,14 @@ fn decode_yolov5(out: &[f32], l: OutputLayout, threshold: f32) -> Vec<Detection>
     let mut dets = Vec::new();
     for row in out.chunks_exact(stride) {
         let obj = row[4];
-        if !(obj >= threshold) {
+        if below(obj, threshold) {
             continue;
         }
         let Some((class_id, cls)) = argmax(row[5..].iter().copied()) else {
             continue;
         };
         let score = obj * cls;
-        if !(score >= threshold) {
+        if below(score, threshold) {
             continue;
         }
         let bbox = cxcywh(row[0], row[1], row[2], row[3]);
@@ -252,14 +264,14 @@ fn decode_yolox(
                     return dets;
                 };
                 let obj = row[4];
-                if !(obj >= threshold) {
+                if below(obj, threshold) {
                     continue;
                 }
                 let Some((class_id, cls)) = argmax(row[5..].iter().copied()) else {
                     continue;
                 };
                 let score = obj * cls;
-                if !(score >= threshold) {
+                if below(score, threshold) {
                     continue;
                 }
                 let cx = (row[0] + gx as f32) * sf;
@@ -312,7 +324,7 @@ fn decode_fastestdet(
                 continue;
             }
             let score = obj.powf(0.6) * cls.powf(0.4);
-            if !(score >= threshold) {
+            if below(score, threshold) {
                 continue;
             }
             let cx = (col as f32 + out[plane + i].tanh()) / grid_w as f32;

@@ -222,7 +222,7 @@ pub fn depth_targets(
             });
         }
     }
-    targets.sort_by(|a, b| b.area_px.cmp(&a.area_px));
+    targets.sort_by_key(|t| std::cmp::Reverse(t.area_px));
     Ok(targets)
 }
 

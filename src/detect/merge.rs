@@ -34,6 +34,10 @@ pub struct MergeParams {
     pub min_frames: usize,
     /// Targets whose best score is below this are dropped.
     pub min_score: f32,
+    /// A target whose union box overlaps a better target of another class at least this much
+    /// (IoU) is the same object under a competing label (car/truck): it is folded into the
+    /// better one as an alternative. Above 1: never.
+    pub cross_class_iou: f32,
 }
 
 impl Default for MergeParams {
@@ -44,6 +48,7 @@ impl Default for MergeParams {
             max_centre_distance: 0.25,
             min_frames: 2,
             min_score: 0.0,
+            cross_class_iou: 0.7,
         }
     }
 }
@@ -56,6 +61,14 @@ pub struct Member {
     #[serde(rename = "box")]
     pub bbox: BoxXyxy,
     pub sharpness: f32,
+}
+
+/// A competing label for the same object (see [`MergeParams::cross_class_iou`]).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Alternative {
+    pub class_id: usize,
+    pub best_score: f32,
+    pub frames: Vec<usize>,
 }
 
 /// A target: one object seen across the stack.
@@ -71,6 +84,8 @@ pub struct Target {
     /// The frame where its region is sharpest.
     pub sharpest_frame: usize,
     pub members: Vec<Member>,
+    /// Other classes the detector gave the same object, weaker than `class_id`.
+    pub alternatives: Vec<Alternative>,
 }
 
 /// Map a box from a frame with magnification `scale` into reference-frame pixels.
@@ -194,7 +209,7 @@ pub fn merge(frames: &[FrameDetections], p: &MergeParams) -> Vec<Target> {
             frames_seen.sort_unstable();
             frames_seen.dedup();
             let best_score = b.members.iter().map(|m| m.score).fold(f32::MIN, f32::max);
-            if frames_seen.len() < min_frames || !(best_score >= p.min_score) {
+            if frames_seen.len() < min_frames || best_score.is_nan() || best_score < p.min_score {
                 return None;
             }
             let bbox = b
@@ -216,11 +231,28 @@ pub fn merge(frames: &[FrameDetections], p: &MergeParams) -> Vec<Target> {
                 frames: frames_seen,
                 sharpest_frame,
                 members,
+                alternatives: Vec::new(),
             })
         })
         .collect();
     targets.sort_by(|a, b| b.best_score.total_cmp(&a.best_score));
-    targets
+
+    // One target per object: fold competing labels into the best-scoring one.
+    let mut kept: Vec<Target> = Vec::with_capacity(targets.len());
+    for t in targets {
+        let same_object = kept
+            .iter_mut()
+            .find(|k| k.class_id != t.class_id && iou(&k.bbox, &t.bbox) >= p.cross_class_iou);
+        match same_object {
+            Some(k) => k.alternatives.push(Alternative {
+                class_id: t.class_id,
+                best_score: t.best_score,
+                frames: t.frames,
+            }),
+            None => kept.push(t),
+        }
+    }
+    kept
 }
 
 fn new_building(class_id: usize, m: Member) -> Building {
@@ -380,6 +412,35 @@ mod tests {
         // With a single frame, min_frames is capped.
         let t = merge(&frames[..1], &p);
         assert_eq!(t.len(), 2);
+    }
+
+    #[test]
+    fn competing_labels_of_one_object_fold_into_one_target() {
+        let car = [100.0, 50.0, 300.0, 150.0];
+        let truck = [104.0, 48.0, 296.0, 152.0];
+        let rider = [150.0, 0.0, 250.0, 120.0];
+        let frames: Vec<FrameDetections> = (0..3)
+            .map(|i| FrameDetections {
+                frame: i,
+                scale: 1.0,
+                detections: vec![det(2, 0.8, car), det(7, 0.5, truck), det(0, 0.9, rider)],
+                sharpness: Vec::new(),
+            })
+            .collect();
+        let t = merge(&frames, &MergeParams::default());
+        assert_eq!(t.len(), 2, "{t:#?}");
+        assert_eq!(t[0].class_id, 0);
+        assert!(t[0].alternatives.is_empty());
+        assert_eq!(t[1].class_id, 2);
+        assert_eq!(t[1].alternatives.len(), 1);
+        assert_eq!(t[1].alternatives[0].class_id, 7);
+        assert_eq!(t[1].alternatives[0].frames, vec![0, 1, 2]);
+        // Disabled: three targets.
+        let p = MergeParams {
+            cross_class_iou: 1.1,
+            ..MergeParams::default()
+        };
+        assert_eq!(merge(&frames, &p).len(), 3);
     }
 
     #[test]
