@@ -293,3 +293,188 @@ fn without_a_model_targets_come_from_the_depth_map() {
     assert_eq!(o.status.code(), Some(2));
     assert!(stderr(&o).contains("4x4"), "{}", stderr(&o));
 }
+
+/// The simulator binary next to focusd's (built by `cargo test --workspace`), or None.
+fn focusd_sim() -> Option<std::path::PathBuf> {
+    let bin = Path::new(env!("CARGO_BIN_EXE_focusd"))
+        .with_file_name(format!("focusd-sim{}", std::env::consts::EXE_SUFFIX));
+    if bin.is_file() {
+        Some(bin)
+    } else {
+        eprintln!(
+            "SKIP: {} not built (run `cargo test --workspace` or `cargo build -p focusd-sim`)",
+            bin.display()
+        );
+        None
+    }
+}
+
+/// The rendered tabletop scene (photo cards with a dog, a bicycle, a bus and people): every
+/// clearly visible object becomes exactly one target, and its union box covers the object as
+/// the all-in-focus (pinhole) reference image shows it, although the frames' magnification
+/// differs by several per cent.
+#[test]
+fn rendered_tabletop_stack_gives_one_target_per_object() {
+    let Some(data) = shared_data() else { return };
+    if !ort_available() {
+        return;
+    }
+    let Some(sim) = focusd_sim() else { return };
+    let dir = tempfile::tempdir().unwrap();
+    let stack = dir.path().join("tabletop");
+    let o = Command::new(&sim)
+        .args(["render", "--scene"])
+        .arg(repo_path("sim/scenes/tabletop.toml"))
+        .arg("--out")
+        .arg(&stack)
+        .args([
+            "--width",
+            "640",
+            "--frames",
+            "7",
+            "--samples",
+            "16",
+            "--quiet",
+        ])
+        .env("FOCUSD_SHARED_DATA", &data)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "render failed: {}", stderr(&o));
+    assert!(
+        !stderr(&o).contains("fallback"),
+        "photo textures missing: {}",
+        stderr(&o)
+    );
+
+    let config = repo_path("config/detectors/yolox_nano.toml");
+    let env = [("FOCUSD_SHARED_DATA", data.to_str().unwrap())];
+    let allfocus = stack.join("truth_allfocus.png");
+    let objects: Vec<(String, [f64; 4])> = detections(&focusd_env(
+        [
+            "detect",
+            "--model-config",
+            config.to_str().unwrap(),
+            "--image",
+            allfocus.to_str().unwrap(),
+            "--json",
+        ],
+        &env,
+    ))
+    .iter()
+    .filter(|d| d["score"].as_f64().unwrap() >= 0.45)
+    .map(|d| (d["class"].as_str().unwrap().to_string(), boxed(&d["box"])))
+    .collect();
+    let classes: Vec<&str> = objects.iter().map(|(c, _)| c.as_str()).collect();
+    assert!(
+        classes.contains(&"dog")
+            && classes.contains(&"bicycle")
+            && classes.iter().filter(|c| **c == "person").count() >= 3,
+        "the reference image should show a dog, a bicycle and 3 people: {objects:?}"
+    );
+
+    let o = focusd_env(
+        [
+            "detect",
+            "--model-config",
+            config.to_str().unwrap(),
+            "--stack",
+            stack.to_str().unwrap(),
+            "--json",
+        ],
+        &env,
+    );
+    assert!(o.status.success(), "{}", stderr(&o));
+    let out: Value = serde_json::from_slice(&o.stdout).unwrap();
+    let targets = out["targets"].as_array().unwrap();
+    let opened = focusd::stack::Stack::open(&stack).unwrap();
+    let pp = opened.camera.principal_point_px;
+    assert!(opened.frames[0].scale > 1.05, "the stack should breathe");
+
+    // Each frame on its own (the single-image path), its boxes mapped to the reference frame
+    // here, independently of the merge: p = pp + (q − pp)/scale.
+    let per_frame: Vec<Vec<(String, [f64; 4], [f64; 4])>> = opened
+        .frames
+        .iter()
+        .map(|f| {
+            let s = f.scale;
+            detections(&focusd_env(
+                [
+                    "detect",
+                    "--model-config",
+                    config.to_str().unwrap(),
+                    "--image",
+                    f.path.to_str().unwrap(),
+                    "--json",
+                ],
+                &env,
+            ))
+            .iter()
+            .map(|d| {
+                let raw = boxed(&d["box"]);
+                let mapped = [
+                    pp[0] + (raw[0] - pp[0]) / s,
+                    pp[1] + (raw[1] - pp[1]) / s,
+                    pp[0] + (raw[2] - pp[0]) / s,
+                    pp[1] + (raw[3] - pp[1]) / s,
+                ];
+                (d["class"].as_str().unwrap().to_string(), raw, mapped)
+            })
+            .collect()
+        })
+        .collect();
+
+    let mut largest_breathing_px = 0f64;
+    for (class, object) in &objects {
+        let matching: Vec<&Value> = targets
+            .iter()
+            .filter(|t| t["class"] == class.as_str() && iou(&boxed(&t["box"]), object) >= 0.5)
+            .collect();
+        assert_eq!(matching.len(), 1, "{class} {object:?}: {matching:#?}");
+        let t = matching[0];
+        let union = boxed(&t["box"]);
+        // The union lies on the object as the sharp reference image shows it…
+        assert!(
+            iou(&union, object) > 0.6,
+            "{class}: union {union:?} vs object {object:?}"
+        );
+        // …and covers it as every frame saw it.
+        let mut seen = 0;
+        for (i, dets) in per_frame.iter().enumerate() {
+            for (c, raw, mapped) in dets {
+                if c != class || iou(mapped, &union) < 0.5 {
+                    continue;
+                }
+                seen += 1;
+                for k in 0..2 {
+                    assert!(
+                        union[k] <= mapped[k] + 0.5,
+                        "{class} frame {i}: {mapped:?} not in {union:?}"
+                    );
+                    assert!(
+                        union[k + 2] >= mapped[k + 2] - 0.5,
+                        "{class} frame {i}: {mapped:?} not in {union:?}"
+                    );
+                }
+                for k in 0..4 {
+                    largest_breathing_px = largest_breathing_px.max((raw[k] - mapped[k]).abs());
+                }
+            }
+        }
+        let frames_seen = t["frames"].as_array().unwrap().len();
+        assert!(
+            seen >= frames_seen && frames_seen >= 2,
+            "{class}: {seen} frame boxes, target has {frames_seen}"
+        );
+    }
+    // The magnification change is large enough to matter at the objects' positions.
+    assert!(largest_breathing_px > 5.0, "{largest_breathing_px}");
+    // No object split into two targets of the same class (distinct people may overlap a bit).
+    for (i, a) in targets.iter().enumerate() {
+        for b in &targets[i + 1..] {
+            if a["class"] == b["class"] {
+                let o = iou(&boxed(&a["box"]), &boxed(&b["box"]));
+                assert!(o < 0.5, "duplicate targets {a} {b}");
+            }
+        }
+    }
+}
