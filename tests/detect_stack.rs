@@ -468,6 +468,41 @@ fn rendered_tabletop_stack_gives_one_target_per_object() {
     }
     // The magnification change is large enough to matter at the objects' positions.
     assert!(largest_breathing_px > 5.0, "{largest_breathing_px}");
+    // Without a model: the class-agnostic targets from the scene's depth map include the two
+    // photo cards (each in front of the wall), holding the objects printed on them.
+    let o = Command::new(env!("CARGO_BIN_EXE_focusd"))
+        .args([
+            "detect",
+            "--stack",
+            stack.to_str().unwrap(),
+            "--json",
+            "--depth",
+        ])
+        .arg(stack.join("truth_depth_m.pfm"))
+        .env_remove("FOCUSD_MODEL_CONFIG")
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", stderr(&o));
+    let depth_out: Value = serde_json::from_slice(&o.stdout).unwrap();
+    let regions: Vec<[f64; 4]> = depth_out["targets"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|t| boxed(&t["box"]))
+        .collect();
+    for (class, object) in &objects {
+        let inside = |r: &[f64; 4]| {
+            r[0] <= object[0] + 2.0
+                && r[1] <= object[1] + 2.0
+                && r[2] >= object[2] - 2.0
+                && r[3] >= object[3] - 2.0
+        };
+        assert!(
+            regions.iter().any(inside),
+            "{class} {object:?} in no depth region {regions:?}"
+        );
+    }
+
     // No object split into two targets of the same class (distinct people may overlap a bit).
     for (i, a) in targets.iter().enumerate() {
         for b in &targets[i + 1..] {

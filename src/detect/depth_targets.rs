@@ -3,7 +3,12 @@
 //!
 //! The surroundings are a local plane fitted (least squares over a square window, iterated with
 //! the standing-out pixels left out) so that a slanted table top is background everywhere, even
-//! at the image border; pixels nearer than that plane by a margin form the regions.
+//! at the image border; pixels nearer than that plane by a margin, joined across continuous
+//! depth only, form the regions.
+//!
+//! Known limit: an object in continuous depth contact with a surface that itself stands out and
+//! spans the view (a box standing on a table seen in front of a wall) joins that surface's
+//! region, which the border rule then drops; free-standing or occluding objects are found.
 
 use serde::Serialize;
 
@@ -12,7 +17,8 @@ use super::{BoxXyxy, DetectError};
 /// Tuning of [`depth_targets`].
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct DepthTargetParams {
-    /// Half-size of the background window (0: a sixth of the larger image side).
+    /// Half-size of the background window (0: a third of the larger image side). Regions much
+    /// larger than the window read as background.
     pub window_radius_px: usize,
     /// A pixel stands out when nearer than the background by max(this, rel · background).
     pub min_prominence_m: f32,
@@ -23,6 +29,9 @@ pub struct DepthTargetParams {
     pub max_area_fraction: f32,
     /// Background re-fits without the standing-out pixels.
     pub iterations: usize,
+    /// Regions touching at least this many image sides are support surfaces or foreground
+    /// clutter spanning the view (a table top), not targets.
+    pub max_border_sides: usize,
 }
 
 impl Default for DepthTargetParams {
@@ -33,7 +42,8 @@ impl Default for DepthTargetParams {
             min_prominence_rel: 0.03,
             min_area_px: 0,
             max_area_fraction: 0.5,
-            iterations: 3,
+            iterations: 4,
+            max_border_sides: 3,
         }
     }
 }
@@ -146,7 +156,7 @@ pub fn depth_targets(
     let radius = if p.window_radius_px > 0 {
         p.window_radius_px
     } else {
-        (width.max(height) / 6).max(2)
+        (width.max(height) / 3).max(2)
     };
     let min_area = if p.min_area_px > 0 {
         p.min_area_px
@@ -194,8 +204,15 @@ pub fn depth_targets(
             area += 1;
             sum_d += f64::from(depth_m[i]);
             sum_b += f64::from(background[i]);
+            // Neighbours join only across a continuous surface: a depth jump separates two
+            // objects that touch in the image.
+            let d_here = depth_m[i];
             let mut visit = |j: usize| {
-                if foreground[j] && !seen[j] {
+                let jump = (depth_m[j] - d_here).abs();
+                if foreground[j]
+                    && !seen[j]
+                    && jump <= p.min_prominence_m.max(p.min_prominence_rel * d_here)
+                {
                     seen[j] = true;
                     stack.push(j);
                 }
@@ -213,7 +230,14 @@ pub fn depth_targets(
                 visit(i + width);
             }
         }
-        if area >= min_area && (area as f32) <= p.max_area_fraction * n as f32 {
+        let sides = [x0 == 0, y0 == 0, x1 + 1 == width, y1 + 1 == height]
+            .iter()
+            .filter(|&&t| t)
+            .count();
+        if area >= min_area
+            && (area as f32) <= p.max_area_fraction * n as f32
+            && sides < p.max_border_sides
+        {
             targets.push(DepthTarget {
                 bbox: [x0 as f32, y0 as f32, (x1 + 1) as f32, (y1 + 1) as f32],
                 area_px: area,
@@ -255,6 +279,28 @@ mod tests {
         assert_eq!(t[0].area_px, 600);
         assert_eq!(t[1].bbox, [60.0, 20.0, 70.0, 35.0]);
         assert!(t[0].depth_m < t[0].background_depth_m - 0.1);
+    }
+
+    #[test]
+    fn touching_objects_at_different_depths_stay_apart_and_spanning_bands_are_dropped() {
+        let (w, h) = (90, 60);
+        let mut d = vec![2.0f32; w * h];
+        for y in 10..30 {
+            for x in 10..50 {
+                d[y * w + x] = if x < 30 { 1.0 } else { 1.5 };
+            }
+        }
+        // A near band across the bottom, touching three sides.
+        for y in 50..60 {
+            for x in 0..w {
+                d[y * w + x] = 1.2;
+            }
+        }
+        let t = depth_targets(&d, w, h, &DepthTargetParams::default()).unwrap();
+        let boxes: Vec<BoxXyxy> = t.iter().map(|t| t.bbox).collect();
+        assert_eq!(boxes.len(), 2, "{t:#?}");
+        assert!(boxes.contains(&[10.0, 10.0, 30.0, 30.0]), "{boxes:?}");
+        assert!(boxes.contains(&[30.0, 10.0, 50.0, 30.0]), "{boxes:?}");
     }
 
     #[test]
