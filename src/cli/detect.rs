@@ -259,6 +259,9 @@ struct BenchOut {
     median_preprocess_ms: f64,
     median_inference_ms: f64,
     median_postprocess_ms: f64,
+    /// Step minima: robust to other load on the machine.
+    min_preprocess_ms: f64,
+    min_inference_ms: f64,
     detections: usize,
 }
 
@@ -306,6 +309,14 @@ fn bench(
         median_preprocess_ms: median_ms(times.iter().map(|t| t.preprocess).collect()),
         median_inference_ms: median_ms(times.iter().map(|t| t.inference).collect()),
         median_postprocess_ms: median_ms(times.iter().map(|t| t.postprocess).collect()),
+        min_preprocess_ms: times
+            .iter()
+            .map(|t| ms(&t.preprocess))
+            .fold(f64::INFINITY, f64::min),
+        min_inference_ms: times
+            .iter()
+            .map(|t| ms(&t.inference))
+            .fold(f64::INFINITY, f64::min),
         detections: dets.len(),
     };
     println!("{}", serde_json::to_string_pretty(&out)?);

@@ -162,34 +162,85 @@ pub fn preprocess(
         out[c * plane..(c + 1) * plane].fill(pad);
     }
 
-    let xs = axis_table(src_w, new_w);
-    let ys = axis_table(src_h, new_h);
-    let ch = img.channels;
-    let fetch = |i: usize| -> f32 {
-        match &img.data {
-            PixelData::U8(d) => d[i] as f32,
-            PixelData::U16(d) => d[i] as f32,
-        }
+    let layout = Resample {
+        src_w,
+        channels: img.channels,
+        xs: axis_table(src_w, new_w),
+        ys: axis_table(src_h, new_h),
+        src_channel,
+        gain: gain.map(|g| g * to_255),
+        bias,
+        plane,
+        dst_w,
+        off_x,
+        off_y,
     };
-    for (dy, &(y0, y1, wy)) in ys.iter().enumerate() {
-        let row0 = y0 * src_w;
-        let row1 = y1 * src_w;
-        let out_row = (dy + off_y) * dst_w + off_x;
-        for (dx, &(x0, x1, wx)) in xs.iter().enumerate() {
+    match &img.data {
+        PixelData::U8(d) => layout.run(d, &mut out),
+        PixelData::U16(d) => layout.run(d, &mut out),
+    }
+    Ok((out, transform))
+}
+
+/// The resampling plan of one frame: separable bilinear (horizontal pass per source row, then
+/// a vertical blend), writing normalised NCHW values.
+struct Resample {
+    src_w: usize,
+    channels: usize,
+    xs: Vec<(usize, usize, f32)>,
+    ys: Vec<(usize, usize, f32)>,
+    src_channel: [usize; 3],
+    /// Per model channel, including the 16-bit → 0..255 factor.
+    gain: [f32; 3],
+    bias: [f32; 3],
+    plane: usize,
+    dst_w: usize,
+    off_x: usize,
+    off_y: usize,
+}
+
+impl Resample {
+    /// Horizontally interpolate source row `y` into `row` (3 model channels per output pixel).
+    fn h_row<T: Copy + Into<f32>>(&self, src: &[T], y: usize, row: &mut [f32]) {
+        let base = y * self.src_w * self.channels;
+        let ch = self.channels;
+        for (dx, &(x0, x1, wx)) in self.xs.iter().enumerate() {
+            let (a, b) = (base + x0 * ch, base + x1 * ch);
             for c in 0..3 {
-                let sc = src_channel[c];
-                let p00 = fetch((row0 + x0) * ch + sc);
-                let p01 = fetch((row0 + x1) * ch + sc);
-                let p10 = fetch((row1 + x0) * ch + sc);
-                let p11 = fetch((row1 + x1) * ch + sc);
-                let top = p00 + (p01 - p00) * wx;
-                let bottom = p10 + (p11 - p10) * wx;
-                let v = (top + (bottom - top) * wy) * to_255;
-                out[c * plane + out_row + dx] = gain[c] * v + bias[c];
+                let sc = self.src_channel[c];
+                let p0: f32 = src[a + sc].into();
+                let p1: f32 = src[b + sc].into();
+                row[dx * 3 + c] = p0 + (p1 - p0) * wx;
             }
         }
     }
-    Ok((out, transform))
+
+    fn run<T: Copy + Into<f32>>(&self, src: &[T], out: &mut [f32]) {
+        let n = self.xs.len() * 3;
+        let (mut top, mut bottom) = (vec![0f32; n], vec![0f32; n]);
+        let mut cached: Option<(usize, usize)> = None;
+        for (dy, &(y0, y1, wy)) in self.ys.iter().enumerate() {
+            if cached != Some((y0, y1)) {
+                if cached.map(|c| c.1) == Some(y0) {
+                    std::mem::swap(&mut top, &mut bottom);
+                } else {
+                    self.h_row(src, y0, &mut top);
+                }
+                self.h_row(src, y1, &mut bottom);
+                cached = Some((y0, y1));
+            }
+            let out_row = (dy + self.off_y) * self.dst_w + self.off_x;
+            for c in 0..3 {
+                let dst = &mut out[c * self.plane + out_row..][..self.xs.len()];
+                let (g, b) = (self.gain[c], self.bias[c]);
+                for (dx, o) in dst.iter_mut().enumerate() {
+                    let t = top[dx * 3 + c];
+                    let v = t + (bottom[dx * 3 + c] - t) * wy;
+                    *o = g * v + b;
+                }
+            }
+        }
+    }
 }
 
 #[cfg(test)]
