@@ -209,4 +209,71 @@ fn input_size_disagreeing_with_the_model_is_an_error() {
     ]);
     assert_eq!(o.status.code(), Some(2));
     assert!(stderr(&o).contains("416x416 disagrees"), "{}", stderr(&o));
+    // A model taking uint8 input is refused up front.
+    let o = focusd([
+        "detect",
+        "--model",
+        dir.path().join("uint8_input.onnx").to_str().unwrap(),
+        "--family",
+        "yolov8",
+        "--image",
+        image.to_str().unwrap(),
+    ]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(stderr(&o).contains("only float32 models"), "{}", stderr(&o));
+}
+
+/// A model config file (relative paths from the file's folder) with a GPU provider the CPU-only
+/// library lacks: it falls back to CPU with a warning and gives the same detections.
+#[test]
+fn model_config_file_and_execution_provider_fallback() {
+    let Some((dir, all)) = setup() else { return };
+    let case = all["cases"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|c| c["name"] == "yolox_same_size")
+        .unwrap()
+        .clone();
+    let image = dir.path().join("cfg_case.png");
+    write_case_image(&case, &image);
+    let cfg = dir.path().join("tiny_yolox.toml");
+    std::fs::write(
+        &cfg,
+        "path = \"tiny_yolox.onnx\"\nfamily = \"yolox\"\nclasses = \"yolox.names\"\n\
+         confidence_threshold = 0.3\n[runtime]\nintra_op_threads = 1\n\
+         execution_providers = [\"tensorrt\", \"cuda\", \"cpu\"]\n",
+    )
+    .unwrap();
+    let o = focusd([
+        "detect",
+        "--model-config",
+        cfg.to_str().unwrap(),
+        "--image",
+        image.to_str().unwrap(),
+        "--json",
+    ]);
+    let got = detections(&o);
+    let want = case["expected"].as_array().unwrap();
+    assert_eq!(got.len(), want.len());
+    for (g, w) in got.iter().zip(want) {
+        assert_eq!(g["class_id"], w["class_id"]);
+        assert!((f(&g["score"]) - f(&w["score"])).abs() < 1e-4);
+    }
+    let providers = std::process::Command::new(python_with_onnx().unwrap())
+        .args([
+            "-c",
+            "import onnxruntime as o; print(o.get_available_providers())",
+        ])
+        .output()
+        .map(|o| String::from_utf8_lossy(&o.stdout).to_string())
+        .unwrap_or_default();
+    if providers.contains("CPUExecutionProvider") && !providers.contains("CUDAExecutionProvider") {
+        let err = stderr(&o);
+        assert!(
+            err.contains("TensorRT execution provider requested"),
+            "{err}"
+        );
+        assert!(err.contains("CUDA execution provider requested"), "{err}");
+    }
 }

@@ -210,3 +210,12 @@ fn fmt_shape(shape: &[Option<usize>]) -> String {
         .collect();
     format!("[{}]", dims.join(", "))
 }
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn detector_can_move_to_a_worker_thread() {
+        fn send<T: Send>() {}
+        send::<super::Detector>();
+    }
+}

@@ -184,6 +184,9 @@ pub fn environment(configured: Option<&Path>) -> Result<(PathBuf, Environment), 
 pub struct TensorInfo {
     pub name: String,
     pub shape: Vec<Option<usize>>,
+    /// Element type (`f32`, `u8`, …); None for non-tensors.
+    pub element_type: Option<String>,
+    pub is_float32: bool,
 }
 
 /// One loaded model; `run` reuses it for every frame.
@@ -226,6 +229,8 @@ fn tensor_info(outlet: &ort::value::Outlet) -> TensorInfo {
     TensorInfo {
         name: outlet.name().to_string(),
         shape,
+        element_type: outlet.dtype().tensor_type().map(|t| t.to_string()),
+        is_float32: outlet.dtype().tensor_type() == Some(ort::value::TensorElementType::Float32),
     }
 }
 
@@ -285,6 +290,18 @@ impl InferenceSession {
                     path: model_path.to_path_buf(),
                     message: "the model has no output".into(),
                 })?;
+        for (what, t) in [("input", &input), ("output", &output)] {
+            if !t.is_float32 {
+                return Err(DetectError::Model {
+                    path: model_path.to_path_buf(),
+                    message: format!(
+                        "{what} {:?} is {}, only float32 models are supported",
+                        t.name,
+                        t.element_type.as_deref().unwrap_or("not a tensor")
+                    ),
+                });
+            }
+        }
         Ok(Self {
             session,
             input,

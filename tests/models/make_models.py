@@ -310,6 +310,18 @@ def main(out_dir):
     bad_path = os.path.join(out_dir, "bad_shape.onnx")
     linear_head(bad_path, 64, 64, [3, 4], np.zeros((3, 12)), np.zeros(12))
 
+    # A model taking uint8 input (focusd feeds float32 only).
+    graph = helper.make_graph(
+        [helper.make_node("Cast", ["images"], ["f"], to=TensorProto.FLOAT),
+         helper.make_node("GlobalAveragePool", ["f"], ["output"])],
+        "uint8_input",
+        [helper.make_tensor_value_info("images", TensorProto.UINT8, [1, 3, 64, 64])],
+        [helper.make_tensor_value_info("output", TensorProto.FLOAT, [1, 3, 1, 1])],
+    )
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 13)])
+    model.ir_version = 8
+    onnx.save(model, os.path.join(out_dir, "uint8_input.onnx"))
+
     def rgb_image(wd, ht, rgb, bits=8):
         return {"width": wd, "height": ht, "channels": 3, "bit_depth": bits, "rgb": rgb}
 
