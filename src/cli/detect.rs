@@ -10,12 +10,11 @@ use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 use std::time::Duration;
 
-use anyhow::Context;
 use serde::Serialize;
 
 use focusd::detect::config::{InputSize, ModelConfig};
 use focusd::detect::depth_targets::{depth_targets, DepthTargetParams};
-use focusd::detect::merge::{box_sharpness, merge, FrameDetections, MergeParams};
+use focusd::detect::merge::MergeParams;
 use focusd::detect::{BoxXyxy, DetectError, Detector, Family};
 use focusd::imageio::{self, read_image};
 use focusd::stack::Stack;
@@ -362,26 +361,6 @@ struct StackOut<T> {
 fn stack_targets(args: &DetectArgs, stack: &Stack, config: ModelConfig) -> anyhow::Result<()> {
     let threshold = config.confidence_threshold();
     let mut detector = Detector::new(config).map_err(detect_err)?;
-    let mut per_frame = Vec::with_capacity(stack.frames.len());
-    for (i, frame) in stack.frames.iter().enumerate() {
-        let img = stack.load_frame(i).map_err(bad)?;
-        let detections = detector
-            .detect(&img)
-            .map_err(detect_err)
-            .with_context(|| format!("frame {}", frame.path.display()))?;
-        let luma = img.to_luma_f32();
-        let sharpness = detections
-            .iter()
-            .map(|d| box_sharpness(&luma, img.width, img.height, d.bbox))
-            .collect();
-        tracing::debug!(frame = %frame.path.display(), detections = detections.len(), "frame done");
-        per_frame.push(FrameDetections {
-            frame: i,
-            scale: frame.scale,
-            detections,
-            sharpness,
-        });
-    }
     let params = MergeParams {
         principal_point_px: stack.camera.principal_point_px,
         min_iou: args.merge_iou,
@@ -390,7 +369,9 @@ fn stack_targets(args: &DetectArgs, stack: &Stack, config: ModelConfig) -> anyho
         cross_class_iou: args.cross_class_iou,
         ..MergeParams::default()
     };
-    let targets: Vec<TargetOut> = merge(&per_frame, &params)
+    let targets: Vec<TargetOut> = detector
+        .detect_stack(stack, &params)
+        .map_err(detect_err)?
         .into_iter()
         .map(|t| TargetOut {
             class: detector.class_name(t.class_id),

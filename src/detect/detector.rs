@@ -3,9 +3,11 @@
 use std::time::{Duration, Instant};
 
 use crate::imageio::Image;
+use crate::stack::Stack;
 
 use super::config::{read_class_names, ModelConfig};
 use super::decode::{check_shape, DecodeParams};
+use super::merge::{box_sharpness, merge, FrameDetections, MergeParams, Target};
 use super::preprocess::{preprocess, PreprocessSpec};
 use super::session::InferenceSession;
 use super::{postprocess, DetectError, Detection, PostprocessParams};
@@ -166,6 +168,38 @@ impl Detector {
     /// Detect objects in a frame; boxes in the frame's pixels, best first.
     pub fn detect(&mut self, img: &Image) -> Result<Vec<Detection>, DetectError> {
         self.detect_timed(img).map(|(d, _)| d)
+    }
+
+    /// Detect on every frame of a stack and merge into targets (reference-frame pixels); the
+    /// sharpest frame of a target is the one with the largest focus measure in its box.
+    pub fn detect_stack(
+        &mut self,
+        stack: &Stack,
+        params: &MergeParams,
+    ) -> Result<Vec<Target>, DetectError> {
+        let mut per_frame = Vec::with_capacity(stack.frames.len());
+        for (i, frame) in stack.frames.iter().enumerate() {
+            let img = stack.load_frame(i)?;
+            let detections = self.detect(&img).map_err(|e| match e {
+                DetectError::Preprocess(m) => {
+                    DetectError::Preprocess(format!("{}: {m}", frame.path.display()))
+                }
+                other => other,
+            })?;
+            let luma = img.to_luma_f32();
+            let sharpness = detections
+                .iter()
+                .map(|d| box_sharpness(&luma, img.width, img.height, d.bbox))
+                .collect();
+            tracing::debug!(frame = %frame.path.display(), detections = detections.len(), "frame done");
+            per_frame.push(FrameDetections {
+                frame: i,
+                scale: frame.scale,
+                detections,
+                sharpness,
+            });
+        }
+        Ok(merge(&per_frame, params))
     }
 
     /// [`Detector::detect`] with the time of each step.

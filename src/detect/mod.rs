@@ -57,6 +57,8 @@ pub enum DetectError {
     },
     #[error("cannot prepare the model input: {0}")]
     Preprocess(String),
+    #[error(transparent)]
+    Stack(#[from] crate::stack::StackError),
 }
 
 impl DetectError {
@@ -69,6 +71,7 @@ impl DetectError {
                 | DetectError::Model { .. }
                 | DetectError::OutputShape { .. }
                 | DetectError::Preprocess(_)
+                | DetectError::Stack(_)
         )
     }
 }
