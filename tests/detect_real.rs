@@ -10,11 +10,14 @@ use std::path::Path;
 use common::*;
 use serde_json::Value;
 
-/// Reference detections per (photo, model): (class, box) from REFERENCE_DETECTIONS_scout_run.txt.
-fn reference(data: &Path) -> HashMap<(String, String), Vec<(String, [f64; 4])>> {
+/// (photo, model) → [(class, box)].
+type Reference = HashMap<(String, String), Vec<(String, [f64; 4])>>;
+
+/// Reference detections per (photo, model) from REFERENCE_DETECTIONS_scout_run.txt.
+fn reference(data: &Path) -> Reference {
     let text = std::fs::read_to_string(data.join("detectors/REFERENCE_DETECTIONS_scout_run.txt"))
         .unwrap_or_default();
-    let mut out: HashMap<(String, String), Vec<(String, [f64; 4])>> = HashMap::new();
+    let mut out = Reference::new();
     let (mut photo, mut model) = (String::new(), String::new());
     for line in text.lines().map(str::trim) {
         if let Some(p) = line.strip_prefix("===") {

@@ -67,6 +67,9 @@ fn boxed(v: &Value) -> [f64; 4] {
     std::array::from_fn(|k| v[k].as_f64().unwrap())
 }
 
+/// (class, box in its frame's pixels, box mapped to the reference frame).
+type FrameBox = (String, [f64; 4], [f64; 4]);
+
 fn write_manifest(dir: &Path, w: usize, h: usize, frames: &[(String, f64, Option<f64>)]) {
     let mut text = format!(
         "schema = 1\n\n[camera]\nwidth_px = {w}\nheight_px = {h}\npixel_pitch_um = 3.45\n\
@@ -392,7 +395,7 @@ fn rendered_tabletop_stack_gives_one_target_per_object() {
 
     // Each frame on its own (the single-image path), its boxes mapped to the reference frame
     // here, independently of the merge: p = pp + (q − pp)/scale.
-    let per_frame: Vec<Vec<(String, [f64; 4], [f64; 4])>> = opened
+    let per_frame: Vec<Vec<FrameBox>> = opened
         .frames
         .iter()
         .map(|f| {

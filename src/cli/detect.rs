@@ -21,10 +21,16 @@ use focusd::stack::Stack;
 
 use super::EXIT_INVALID_INPUT;
 
-/// Arguments of `focusd detect`.
+/// Arguments of `focusd detect` (boxed: they are many, the other subcommands' are few).
+#[derive(Debug, clap::Args)]
+pub struct DetectArgs {
+    #[command(flatten)]
+    options: Box<DetectOptions>,
+}
+
 #[derive(Debug, clap::Args)]
 #[command(group(clap::ArgGroup::new("what").required(true).args(["image", "stack"])))]
-pub struct DetectArgs {
+struct DetectOptions {
     /// Model description (TOML: path, family, input size, classes, thresholds, runtime).
     #[arg(long, env = "FOCUSD_MODEL_CONFIG", conflicts_with = "model")]
     model_config: Option<PathBuf>,
@@ -122,7 +128,7 @@ fn detect_err(e: DetectError) -> anyhow::Error {
 }
 
 pub fn run(args: DetectArgs) -> anyhow::Result<ExitCode> {
-    match run_inner(args) {
+    match run_inner(*args.options) {
         Ok(()) => Ok(ExitCode::SUCCESS),
         Err(e) if e.chain().any(|c| c.is::<BadInput>()) => {
             eprintln!("error: {e:#}");
@@ -132,7 +138,7 @@ pub fn run(args: DetectArgs) -> anyhow::Result<ExitCode> {
     }
 }
 
-fn run_inner(args: DetectArgs) -> anyhow::Result<()> {
+fn run_inner(args: DetectOptions) -> anyhow::Result<()> {
     let config = model_config(&args)?;
     if let Some(image) = &args.image {
         let Some(config) = config else {
@@ -184,7 +190,7 @@ fn run_inner(args: DetectArgs) -> anyhow::Result<()> {
 }
 
 /// The model config from --model-config and/or the flags (flags win); None when neither.
-fn model_config(args: &DetectArgs) -> anyhow::Result<Option<ModelConfig>> {
+fn model_config(args: &DetectOptions) -> anyhow::Result<Option<ModelConfig>> {
     let mut cfg = match (&args.model_config, &args.model) {
         (Some(path), _) => ModelConfig::load(path).map_err(detect_err)?,
         (None, Some(model)) => {
@@ -358,7 +364,7 @@ struct StackOut<T> {
     targets: Vec<T>,
 }
 
-fn stack_targets(args: &DetectArgs, stack: &Stack, config: ModelConfig) -> anyhow::Result<()> {
+fn stack_targets(args: &DetectOptions, stack: &Stack, config: ModelConfig) -> anyhow::Result<()> {
     let threshold = config.confidence_threshold();
     let mut detector = Detector::new(config).map_err(detect_err)?;
     let params = MergeParams {
@@ -441,7 +447,7 @@ struct DepthTargetOut {
     background_depth_m: f32,
 }
 
-fn depth_fallback(args: &DetectArgs, stack: &Stack) -> anyhow::Result<()> {
+fn depth_fallback(args: &DetectOptions, stack: &Stack) -> anyhow::Result<()> {
     const NOTE: &str = "no detector model configured: class-agnostic targets from the depth map";
     let Some(depth_path) = &args.depth else {
         return Err(bad(format!(

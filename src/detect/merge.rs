@@ -369,8 +369,8 @@ mod tests {
         assert!((dog_t.best_score - 0.9).abs() < 1e-6);
         // The union covers every frame's (reference-mapped) box and no more.
         let expect = [dog[0], dog[1], dog[2] + 2.8, dog[3] + 2.8];
-        for k in 0..4 {
-            assert!((dog_t.bbox[k] - expect[k]).abs() < 1e-3, "{:?}", dog_t.bbox);
+        for (got, want) in dog_t.bbox.iter().zip(expect) {
+            assert!((got - want).abs() < 1e-3, "{:?}", dog_t.bbox);
         }
         for m in &dog_t.members {
             let u = union_box(&dog_t.bbox, &m.bbox);

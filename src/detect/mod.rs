@@ -103,7 +103,7 @@ pub fn postprocess(
         .filter(|d| {
             p.allowed_classes
                 .as_ref()
-                .map_or(true, |a| a.get(d.class_id).copied().unwrap_or(false))
+                .is_none_or(|a| a.get(d.class_id).copied().unwrap_or(false))
         })
         .map(|d| Detection {
             bbox: p

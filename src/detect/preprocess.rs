@@ -358,12 +358,8 @@ mod tests {
         let img = Image::from_u8(8, 2, 1, data).unwrap();
         let s = spec(4, 1, ResizeMode::Stretch, LetterboxAnchor::TopLeft);
         let (out, _) = preprocess(&img, &s).unwrap();
-        for x in 0..4 {
-            assert!(
-                (out[x] - 10.0 * (2.0 * x as f32 + 0.5)).abs() < 1e-4,
-                "{x}: {}",
-                out[x]
-            );
+        for (x, v) in out.iter().take(4).enumerate() {
+            assert!((v - 10.0 * (2.0 * x as f32 + 0.5)).abs() < 1e-4, "{x}: {v}");
         }
     }
 }
