@@ -409,9 +409,12 @@ mod tests {
         assert_eq!(t[0].class_id, 1);
         assert_eq!(t[0].frames.len(), 4);
         assert_eq!(t[0].sharpest_frame, 0);
-        // With a single frame, min_frames is capped.
+        // With a single frame, min_frames is capped: class 2 survives, as a competing label of
+        // the same box.
         let t = merge(&frames[..1], &p);
-        assert_eq!(t.len(), 2);
+        assert_eq!(t.len(), 1);
+        assert_eq!(t[0].alternatives.len(), 1);
+        assert_eq!(t[0].alternatives[0].class_id, 2);
     }
 
     #[test]
