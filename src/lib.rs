@@ -6,8 +6,11 @@
 //! plain buffers out, no tokio, HTTP or hardware.
 
 pub mod detect;
+pub mod eval;
+pub mod fuse;
 pub mod imageio;
 pub mod optics;
+pub mod ply;
 pub mod reconstruct;
 pub mod servo;
 pub mod stack;

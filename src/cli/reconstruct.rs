@@ -1,10 +1,15 @@
 //! `focusd reconstruct DIR --out OUT` and `focusd eval OUT --truth DIR`.
 
-use std::path::PathBuf;
+use std::io::Write;
+use std::path::{Path, PathBuf};
 use std::process::ExitCode;
+use std::time::Instant;
 
 use anyhow::Context;
+use focusd::imageio::{self, FloatMap, Image};
+use focusd::reconstruct::{self, FocusMeasure, Method, Params, PeakFit, StackSource};
 use focusd::stack::Stack;
+use focusd::{fuse, ply};
 
 use super::EXIT_INVALID_INPUT;
 
@@ -16,6 +21,50 @@ pub struct ReconstructArgs {
     /// Output directory (created if absent).
     #[arg(long)]
     pub out: PathBuf,
+    /// Reconstruction method.
+    #[arg(long, value_enum, default_value_t = Method::Direct)]
+    pub method: Method,
+    /// Light-field views per side (A×A views; 3, 5, 7 or 9).
+    #[arg(long, default_value_t = 5)]
+    pub views: usize,
+    /// Landweber iterations (light-field path).
+    #[arg(long, default_value_t = 8)]
+    pub iterations: usize,
+    /// Region of interest x0,y0,x1,y1 (reference pixels, end exclusive); computed with a margin.
+    #[arg(long, value_parser = parse_roi)]
+    pub roi: Option<[usize; 4]>,
+    /// View spacing as a fraction of the aperture (default 1/A: the views tile the aperture).
+    #[arg(long)]
+    pub view_spacing: Option<f64>,
+    /// Focus measure of the direct path.
+    #[arg(long, value_enum, default_value_t = FocusMeasure::Sml)]
+    pub focus_measure: FocusMeasure,
+    /// Focus-measure window radius (px) of the direct path.
+    #[arg(long, default_value_t = 3)]
+    pub window_radius: usize,
+    /// Sub-frame peak interpolation of the direct path.
+    #[arg(long, value_enum, default_value_t = PeakFit::Gaussian)]
+    pub peak_fit: PeakFit,
+    /// Skip the edge-aware regularisation (direct path; for comparisons).
+    #[arg(long)]
+    pub no_regularise: bool,
+    /// Points below this confidence are left out of cloud.ply.
+    #[arg(long, default_value_t = 0.2)]
+    pub min_confidence: f32,
+    /// Also write the reconstructed light-field views (light-field path) to OUT/views/.
+    #[arg(long)]
+    pub write_views: bool,
+}
+
+fn parse_roi(s: &str) -> Result<[usize; 4], String> {
+    let v: Vec<usize> = s
+        .split(',')
+        .map(|p| p.trim().parse::<usize>().map_err(|e| format!("{p:?}: {e}")))
+        .collect::<Result<_, _>>()?;
+    match v.as_slice() {
+        [x0, y0, x1, y1] if x1 > x0 && y1 > y0 => Ok([*x0, *y0, *x1, *y1]),
+        _ => Err("expected x0,y0,x1,y1 with x1 > x0 and y1 > y0".into()),
+    }
 }
 
 /// Arguments of `focusd eval`.
@@ -28,7 +77,16 @@ pub struct EvalArgs {
     pub truth: PathBuf,
 }
 
+/// Peak resident set size (VmHWM) in bytes, where /proc is available.
+fn peak_rss_bytes() -> Option<u64> {
+    let s = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = s.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let kb: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kb * 1024)
+}
+
 pub fn run(args: ReconstructArgs) -> anyhow::Result<ExitCode> {
+    let t0 = Instant::now();
     let stack = match Stack::open(&args.dir) {
         Ok(s) => s,
         Err(err) => {
@@ -36,15 +94,223 @@ pub fn run(args: ReconstructArgs) -> anyhow::Result<ExitCode> {
             return Ok(ExitCode::from(EXIT_INVALID_INPUT));
         }
     };
+    let src = match StackSource::new(&stack) {
+        Ok(s) => s,
+        Err(err) => {
+            eprintln!("error: {err}");
+            return Ok(ExitCode::from(EXIT_INVALID_INPUT));
+        }
+    };
+    if !matches!(args.views, 1..=15) || args.iterations > 1000 {
+        eprintln!("error: --views must be 1..=15 and --iterations ≤ 1000");
+        return Ok(ExitCode::from(EXIT_INVALID_INPUT));
+    }
+    let mut params = Params {
+        method: args.method,
+        roi: args.roi,
+        ..Params::default()
+    };
+    params.direct.measure = args.focus_measure;
+    params.direct.window_radius = args.window_radius;
+    params.direct.peak_fit = args.peak_fit;
+    params.direct.regularise = !args.no_regularise;
+    params.lightfield.views_per_side = args.views;
+    params.lightfield.iterations = args.iterations;
+    params.lightfield.view_spacing = args.view_spacing;
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("creating {}", args.out.display()))?;
-    let report = serde_json::json!({ "stack": stack });
+
+    let mut last_stage = String::new();
+    let mut progress = |stage: &str, done: usize, total: usize| {
+        if stage != last_stage {
+            if !last_stage.is_empty() {
+                eprintln!();
+            }
+            last_stage = stage.to_string();
+        }
+        let width = 24;
+        let filled = if total == 0 { width } else { done * width / total };
+        eprint!(
+            "\r[{:>6.2}s] {stage:<16} [{}{}] {done}/{total}",
+            t0.elapsed().as_secs_f64(),
+            "#".repeat(filled),
+            "-".repeat(width - filled)
+        );
+        let _ = std::io::stderr().flush();
+    };
+    let out = match reconstruct::reconstruct(&src, &params, &mut progress) {
+        Ok(o) => o,
+        Err(
+            e @ (reconstruct::ReconstructError::Roi { .. }
+            | reconstruct::ReconstructError::Param(_)
+            | reconstruct::ReconstructError::LightfieldManifest { .. }),
+        ) => {
+            eprintln!("\nerror: {e}");
+            return Ok(ExitCode::from(EXIT_INVALID_INPUT));
+        }
+        Err(e) => return Err(e).context("reconstruction failed"),
+    };
+    eprintln!();
+    let t_write = Instant::now();
+    let cam = fuse::Pinhole {
+        focal_length_px: src.geometry.focal_length_px(),
+        principal_point_px: src.geometry.principal_point_px,
+    };
+    let roi_box = params.roi;
+    let points = fuse::point_cloud(
+        &out.depth_m,
+        &out.confidence,
+        &out.allfocus,
+        out.channels,
+        out.width,
+        out.height,
+        &cam,
+        args.min_confidence,
+        roi_box,
+    );
+    let t_cloud = t_write.elapsed().as_secs_f64();
+    write_outputs(&args.out, &out, &points, args.write_views)?;
+    let wall_write = t_write.elapsed().as_secs_f64() - t_cloud;
+    let mut timings = serde_json::to_value(&out.timings)?;
+    if let Some(a) = timings.as_array_mut() {
+        a.push(serde_json::json!({"stage": "point_cloud", "wall_s": t_cloud}));
+        a.push(serde_json::json!({"stage": "write_outputs", "wall_s": wall_write}));
+    }
+    let valid = out.depth_m.iter().filter(|d| d.is_finite()).count();
+    let report = serde_json::json!({
+        "stack": stack,
+        "geometry": src.geometry,
+        "parameters": params,
+        "min_confidence": args.min_confidence,
+        "window": out.window,
+        "timings": timings,
+        "total_wall_s": t0.elapsed().as_secs_f64(),
+        "peak_rss_bytes": peak_rss_bytes(),
+        "average_gradient": {
+            "frames": out.average_gradient_frames,
+            "allfocus": out.average_gradient_allfocus,
+        },
+        "residual_registration": "not used: frames are registered from the manifest/thin-lens scale",
+        "points": points.len(),
+        "valid_depth_pixels": valid,
+        "log": out.log,
+    });
     let path = args.out.join("report.json");
-    focusd::imageio::write_file_atomic(&path, serde_json::to_string_pretty(&report)?.as_bytes())?;
-    eprintln!("wrote {}", path.display());
+    imageio::write_file_atomic(&path, serde_json::to_string_pretty(&report)?.as_bytes())?;
+    eprintln!(
+        "wrote {} ({} points, {:.3} s)",
+        args.out.display(),
+        points.len(),
+        t0.elapsed().as_secs_f64()
+    );
     Ok(ExitCode::SUCCESS)
 }
 
-pub fn run_eval(_args: EvalArgs) -> anyhow::Result<ExitCode> {
-    anyhow::bail!("`focusd eval` arrives with the reconstruction (issue 3)")
+fn write_outputs(
+    dir: &Path,
+    out: &reconstruct::Output,
+    points: &[ply::Point],
+    write_views: bool,
+) -> anyhow::Result<()> {
+    let (w, h) = (out.width, out.height);
+    imageio::write_pfm(
+        &dir.join("depth_m.pfm"),
+        &FloatMap {
+            width: w,
+            height: h,
+            channels: 1,
+            data: out.depth_m.clone(),
+        },
+    )?;
+    let mm: Vec<u16> = out
+        .depth_m
+        .iter()
+        .map(|&d| {
+            if d.is_finite() && d > 0.0 {
+                (d * 1000.0).round().clamp(1.0, 65535.0) as u16
+            } else {
+                0
+            }
+        })
+        .collect();
+    let img = |r: Option<Image>| r.context("image buffer size");
+    imageio::write_png(&dir.join("depth_mm.png"), &img(Image::from_u16(w, h, 1, mm))?)?;
+    let conf: Vec<u8> = out
+        .confidence
+        .iter()
+        .map(|&c| (c.clamp(0.0, 1.0) * 255.0).round() as u8)
+        .collect();
+    imageio::write_png(&dir.join("confidence.png"), &img(Image::from_u8(w, h, 1, conf))?)?;
+    imageio::write_png(&dir.join("depth_preview.png"), &img(preview(&out.depth_m, w, h))?)?;
+    let bits = if out.bit_depth == 16 { 16 } else { 8 };
+    imageio::write_png(
+        &dir.join("allfocus.png"),
+        &img(Image::from_f32(w, h, out.channels, &out.allfocus, bits))?,
+    )?;
+    ply::write(&dir.join("cloud.ply"), points)?;
+    if write_views {
+        if let Some(lf) = &out.lightfield {
+            std::fs::create_dir_all(dir.join("views"))?;
+            for (k, v) in lf.views.iter().enumerate() {
+                let (r, c) = lf.grid_position(k);
+                let im = img(Image::from_f32(lf.width, lf.height, 1, v, 16))?;
+                imageio::write_png(&dir.join(format!("views/view_{r}_{c}.png")), &im)?;
+            }
+        }
+    }
+    Ok(())
+}
+
+/// Colour-mapped depth (near = warm, far = cool; invalid = black), range from the 2nd–98th
+/// percentile of the valid depths.
+fn preview(depth: &[f32], w: usize, h: usize) -> Option<Image> {
+    let mut v: Vec<f32> = depth.iter().copied().filter(|d| d.is_finite()).collect();
+    let (lo, hi) = if v.is_empty() {
+        (0.0, 1.0)
+    } else {
+        v.sort_by(f32::total_cmp);
+        let q = |p: f64| v[((v.len() - 1) as f64 * p) as usize];
+        (q(0.02), q(0.98).max(q(0.02) + 1e-6))
+    };
+    let mut rgb = Vec::with_capacity(w * h * 3);
+    for &d in depth {
+        if !d.is_finite() {
+            rgb.extend_from_slice(&[0, 0, 0]);
+            continue;
+        }
+        let t = ((d - lo) / (hi - lo)).clamp(0.0, 1.0);
+        // A compact turbo-like ramp: red → yellow → green → cyan → blue.
+        let (r, g, b) = (
+            (1.5 - (4.0 * t - 0.5).abs()).clamp(0.0, 1.0).max(if t < 0.25 { 1.0 } else { 0.0 }),
+            (1.5 - (4.0 * t - 2.0).abs()).clamp(0.0, 1.0),
+            (1.5 - (4.0 * t - 3.5).abs()).clamp(0.0, 1.0),
+        );
+        rgb.extend_from_slice(&[(r * 255.0) as u8, (g * 255.0) as u8, (b * 255.0) as u8]);
+    }
+    Image::from_u8(w, h, 3, rgb)
+}
+
+pub fn run_eval(args: EvalArgs) -> anyhow::Result<ExitCode> {
+    let stack = match Stack::open(&args.truth) {
+        Ok(s) => s,
+        Err(err) => {
+            super::stack::report_invalid(&err);
+            return Ok(ExitCode::from(EXIT_INVALID_INPUT));
+        }
+    };
+    if stack.truth.is_none() {
+        eprintln!("error: {} has no [truth] table", args.truth.display());
+        return Ok(ExitCode::from(EXIT_INVALID_INPUT));
+    }
+    match focusd::eval::evaluate(&args.out, &stack) {
+        Ok(v) => {
+            println!("{}", serde_json::to_string_pretty(&v)?);
+            Ok(ExitCode::SUCCESS)
+        }
+        Err(e @ (focusd::eval::EvalError::Mismatch(_) | focusd::eval::EvalError::Image(_))) => {
+            eprintln!("error: {e}");
+            Ok(ExitCode::from(EXIT_INVALID_INPUT))
+        }
+        Err(e) => Err(e.into()),
+    }
 }

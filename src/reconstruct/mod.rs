@@ -1,1 +1,498 @@
 //! Downlink: depth, all-in-focus image and light field from a registered focus stack.
+//!
+//! Two paths share registration ([`register`]) and the all-in-focus rule ([`allfocus`], eq. 13):
+//! - [`Method::Direct`] (default, fast): focus measure per registered frame, streaming argmax
+//!   with sub-frame refinement in dioptres, confidence, edge-aware regularisation ([`direct`]).
+//! - [`Method::Lightfield`] (the paper, Sec. III-B): 4D light field from the stack by FBP and
+//!   Landweber ([`lightfield`], eqs. 2–8), block-matching disparity with label and TV terms
+//!   ([`disparity`], eqs. 9–11), depth from disparity (eq. 12), NL-means ([`nlmeans`]).
+//!
+//! Everything here is pure: frames come from a [`FrameSource`] one at a time, results are plain
+//! buffers.
+
+pub mod allfocus;
+pub mod direct;
+pub mod fft;
+pub mod disparity;
+pub mod hci;
+pub mod lightfield;
+pub mod nlmeans;
+pub mod register;
+
+use std::time::Instant;
+
+use serde::Serialize;
+use thiserror::Error;
+
+use crate::imageio::{Image, ImageIoError};
+use crate::stack::{Stack, StackError};
+
+pub use direct::{FocusMeasure, PeakFit, Window};
+use register::Warp;
+
+/// Errors of the reconstruction.
+#[derive(Debug, Error)]
+pub enum ReconstructError {
+    #[error(transparent)]
+    Stack(#[from] StackError),
+    #[error(transparent)]
+    Image(#[from] ImageIoError),
+    #[error("frame {index}: {what}")]
+    Frame { index: usize, what: String },
+    #[error("region of interest {roi:?} does not overlap the {width}x{height} image")]
+    Roi {
+        roi: [usize; 4],
+        width: usize,
+        height: usize,
+    },
+    #[error("{0}")]
+    Param(String),
+    #[error("{path}: {reason}")]
+    LightfieldManifest {
+        path: std::path::PathBuf,
+        reason: String,
+    },
+}
+
+/// Geometry of one frame, as the algorithms need it.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct FrameGeometry {
+    pub focus_distance_m: f64,
+    pub sensor_distance_mm: f64,
+    /// Magnification relative to the reference frame.
+    pub scale: f64,
+    /// Refocus disparity of a shift-and-add (light-field) stack, px per view step, when known.
+    pub disparity_px: Option<f64>,
+}
+
+/// Camera and frame geometry of a stack, detached from the files.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct StackGeometry {
+    pub width: usize,
+    pub height: usize,
+    pub channels: usize,
+    pub bit_depth: u8,
+    pub principal_point_px: [f64; 2],
+    pub pixel_pitch_um: f64,
+    pub aperture_mm: f64,
+    pub reference: usize,
+    /// Frames near → far.
+    pub frames: Vec<FrameGeometry>,
+    /// Views per side of the grid a shift-and-add stack was made from (e.g. 9 for HCI).
+    pub lightfield_views_per_side: Option<usize>,
+}
+
+impl StackGeometry {
+    pub fn from_stack(stack: &Stack) -> Result<Self, ReconstructError> {
+        let lf = hci::LightfieldManifest::load_for(stack)?;
+        let frames = stack
+            .frames
+            .iter()
+            .map(|f| FrameGeometry {
+                focus_distance_m: f.focus_distance_m,
+                sensor_distance_mm: f.sensor_distance_mm,
+                scale: f.scale,
+                disparity_px: lf.as_ref().and_then(|m| m.disparity_of(&f.path, &stack.dir)),
+            })
+            .collect::<Vec<_>>();
+        if let Some(m) = &lf {
+            if frames.iter().any(|f| f.disparity_px.is_none()) {
+                return Err(ReconstructError::LightfieldManifest {
+                    path: stack.dir.join(hci::LIGHTFIELD_FILE),
+                    reason: "every frame needs a disparity_px entry".into(),
+                });
+            }
+            let _ = m;
+        }
+        Ok(StackGeometry {
+            width: stack.camera.width_px,
+            height: stack.camera.height_px,
+            channels: stack.channels,
+            bit_depth: stack.bit_depth,
+            principal_point_px: stack.camera.principal_point_px,
+            pixel_pitch_um: stack.camera.pixel_pitch_um,
+            aperture_mm: stack.camera.aperture_mm(),
+            reference: stack.reference,
+            frames,
+            lightfield_views_per_side: lf.map(|m| m.views_per_side),
+        })
+    }
+
+    /// Frame focus in dioptres (decreasing, frames near → far).
+    pub fn dioptres(&self) -> Vec<f64> {
+        self.frames.iter().map(|f| 1.0 / f.focus_distance_m).collect()
+    }
+
+    pub fn warps(&self) -> Vec<Warp> {
+        self.frames
+            .iter()
+            .map(|f| Warp {
+                scale: f.scale,
+                principal_point_px: self.principal_point_px,
+            })
+            .collect()
+    }
+
+    /// Pinhole focal length of the reference frame in pixels (eq. 14): s₀ / pitch.
+    pub fn focal_length_px(&self) -> f64 {
+        self.frames[self.reference].sensor_distance_mm * 1000.0 / self.pixel_pitch_um
+    }
+}
+
+/// Where frames come from: a stack on disk, or memory (benchmarks, tests).
+pub trait FrameSource: Sync {
+    fn geometry(&self) -> &StackGeometry;
+    /// Decode frame `i` (near → far order).
+    fn load(&self, i: usize) -> Result<Image, ReconstructError>;
+}
+
+/// A stack directory as a frame source.
+pub struct StackSource<'a> {
+    pub stack: &'a Stack,
+    pub geometry: StackGeometry,
+}
+
+impl<'a> StackSource<'a> {
+    pub fn new(stack: &'a Stack) -> Result<Self, ReconstructError> {
+        Ok(StackSource {
+            geometry: StackGeometry::from_stack(stack)?,
+            stack,
+        })
+    }
+}
+
+impl FrameSource for StackSource<'_> {
+    fn geometry(&self) -> &StackGeometry {
+        &self.geometry
+    }
+    fn load(&self, i: usize) -> Result<Image, ReconstructError> {
+        Ok(self.stack.load_frame(i)?)
+    }
+}
+
+/// Frames already in memory.
+pub struct MemorySource {
+    pub geometry: StackGeometry,
+    pub frames: Vec<Image>,
+}
+
+impl FrameSource for MemorySource {
+    fn geometry(&self) -> &StackGeometry {
+        &self.geometry
+    }
+    fn load(&self, i: usize) -> Result<Image, ReconstructError> {
+        self.frames
+            .get(i)
+            .cloned()
+            .ok_or_else(|| ReconstructError::Frame {
+                index: i,
+                what: "no such frame".into(),
+            })
+    }
+}
+
+/// Which reconstruction to run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, clap::ValueEnum)]
+#[serde(rename_all = "snake_case")]
+pub enum Method {
+    Direct,
+    Lightfield,
+}
+
+/// Parameters of the direct path.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct DirectParams {
+    pub measure: FocusMeasure,
+    /// Focus-measure window radius (window = 2r+1 square).
+    pub window_radius: usize,
+    pub peak_fit: PeakFit,
+    pub regularise: bool,
+    /// Spatial scale of the edge-aware smoothing (px).
+    pub sigma_spatial_px: f32,
+    /// Range scale on the guide luma (0–1) of the edge-aware smoothing.
+    pub sigma_range: f32,
+}
+
+impl Default for DirectParams {
+    fn default() -> Self {
+        DirectParams {
+            measure: FocusMeasure::Sml,
+            window_radius: 3,
+            peak_fit: PeakFit::Gaussian,
+            regularise: true,
+            sigma_spatial_px: 4.0,
+            sigma_range: 0.08,
+        }
+    }
+}
+
+/// All parameters.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Params {
+    pub method: Method,
+    pub direct: DirectParams,
+    pub lightfield: lightfield::LightfieldParams,
+    pub disparity: disparity::DisparityParams,
+    pub nlmeans: nlmeans::NlMeansParams,
+    /// Region of interest [x0, y0, x1, y1) in reference pixels; None = whole frame.
+    pub roi: Option<[usize; 4]>,
+    /// Margin added around the ROI (px), so that windows near its edge see real data.
+    pub roi_margin_px: usize,
+}
+
+impl Default for Params {
+    fn default() -> Self {
+        Params {
+            method: Method::Direct,
+            direct: DirectParams::default(),
+            lightfield: lightfield::LightfieldParams::default(),
+            disparity: disparity::DisparityParams::default(),
+            nlmeans: nlmeans::NlMeansParams::default(),
+            roi: None,
+            roi_margin_px: 16,
+        }
+    }
+}
+
+/// One timed stage.
+#[derive(Debug, Clone, Serialize)]
+pub struct StageTime {
+    pub stage: String,
+    pub wall_s: f64,
+}
+
+/// Results, full reference-frame size (NaN depth / zero confidence outside the window).
+#[derive(Debug, Clone)]
+pub struct Output {
+    pub width: usize,
+    pub height: usize,
+    pub channels: usize,
+    pub bit_depth: u8,
+    /// The computed window (ROI plus margin, or the whole frame).
+    pub window: Window,
+    /// Depth along the optical axis (m), NaN where invalid.
+    pub depth_m: Vec<f32>,
+    /// Per-pixel confidence in [0, 1].
+    pub confidence: Vec<f32>,
+    /// All-in-focus image, interleaved, normalised to [0, 1].
+    pub allfocus: Vec<f32>,
+    pub timings: Vec<StageTime>,
+    pub average_gradient_frames: Vec<f64>,
+    pub average_gradient_allfocus: f64,
+    /// Stage logs (e.g. Landweber residual per iteration).
+    pub log: serde_json::Value,
+    /// The reconstructed light field (light-field path only).
+    pub lightfield: Option<lightfield::LightField>,
+}
+
+/// Progress callback: (stage, done, total).
+pub type Progress<'a> = &'a mut dyn FnMut(&str, usize, usize);
+
+struct Timer {
+    t: Instant,
+    out: Vec<StageTime>,
+}
+
+impl Timer {
+    fn new() -> Self {
+        Timer {
+            t: Instant::now(),
+            out: Vec::new(),
+        }
+    }
+    fn lap(&mut self, stage: &str) {
+        let now = Instant::now();
+        self.out.push(StageTime {
+            stage: stage.into(),
+            wall_s: (now - self.t).as_secs_f64(),
+        });
+        self.t = now;
+    }
+}
+
+/// The window to compute on: ROI plus margin clipped to the image, or the whole image.
+pub fn compute_window(
+    roi: Option<[usize; 4]>,
+    margin: usize,
+    width: usize,
+    height: usize,
+) -> Result<Window, ReconstructError> {
+    let Some(r) = roi else {
+        return Ok(Window::full(width, height));
+    };
+    let [x0, y0, x1, y1] = r;
+    if x1 <= x0 || y1 <= y0 || x0 >= width || y0 >= height {
+        return Err(ReconstructError::Roi { roi: r, width, height });
+    }
+    let (x0, y0) = (x0.saturating_sub(margin), y0.saturating_sub(margin));
+    let (x1, y1) = ((x1 + margin).min(width), (y1 + margin).min(height));
+    Ok(Window {
+        x0,
+        y0,
+        width: x1 - x0,
+        height: y1 - y0,
+    })
+}
+
+/// Run the chosen method on a stack.
+pub fn reconstruct(
+    src: &dyn FrameSource,
+    params: &Params,
+    progress: Progress,
+) -> Result<Output, ReconstructError> {
+    let g = src.geometry();
+    if g.frames.len() < 2 {
+        return Err(ReconstructError::Param("a stack needs at least 2 frames".into()));
+    }
+    let win = compute_window(params.roi, params.roi_margin_px, g.width, g.height)?;
+    if win.width < 4 || win.height < 4 {
+        return Err(ReconstructError::Param(format!(
+            "window {}x{} is too small",
+            win.width, win.height
+        )));
+    }
+    match params.method {
+        Method::Direct => run_direct(src, params, win, progress),
+        Method::Lightfield => lightfield::run_pipeline(src, params, win, progress),
+    }
+}
+
+/// Load all frames (kept as decoded integers for the all-in-focus composition), checking
+/// their format against the geometry.
+fn check_frame(g: &StackGeometry, i: usize, img: &Image) -> Result<(), ReconstructError> {
+    if img.width != g.width || img.height != g.height || img.channels != g.channels {
+        return Err(ReconstructError::Frame {
+            index: i,
+            what: format!(
+                "{}x{}x{} but the stack is {}x{}x{}",
+                img.width, img.height, img.channels, g.width, g.height, g.channels
+            ),
+        });
+    }
+    Ok(())
+}
+
+fn run_direct(
+    src: &dyn FrameSource,
+    params: &Params,
+    win: Window,
+    progress: Progress,
+) -> Result<Output, ReconstructError> {
+    let g = src.geometry();
+    let p = &params.direct;
+    let n = g.frames.len();
+    let warps = g.warps();
+    let dioptres = g.dioptres();
+    let mut timer = Timer::new();
+    let mut state = direct::FocusState::new(win);
+    let mut frames = Vec::with_capacity(n);
+    let mut grads = Vec::with_capacity(n);
+    let mut load_s = 0.0;
+    for k in 0..n {
+        progress("focus measure", k, n);
+        let t = Instant::now();
+        let img = src.load(k)?;
+        check_frame(g, k, &img)?;
+        load_s += t.elapsed().as_secs_f64();
+        grads.push(state.update(k, &img, &warps[k], p.measure, p.window_radius));
+        frames.push(img);
+    }
+    timer.lap("focus_measure");
+    progress("peak", 0, 1);
+    let (raw, conf) = state.finish(&dioptres, p.peak_fit);
+    timer.lap("peak_refinement");
+    progress("regularise", 0, 1);
+    let dio = if p.regularise {
+        direct::regularise(
+            &raw,
+            &conf,
+            state.guide(),
+            win.width,
+            win.height,
+            p.sigma_spatial_px,
+            p.sigma_range,
+        )
+        .0
+    } else {
+        raw
+    };
+    drop(state);
+    timer.lap("regularise");
+    finish_output(g, params, win, &frames, &dio, conf, grads, timer, load_s, serde_json::json!({}), None, progress)
+}
+
+/// Shared tail of both paths: all-in-focus (eq. 13), full-size maps, gradients, timings.
+#[allow(clippy::too_many_arguments)]
+fn finish_output(
+    g: &StackGeometry,
+    _params: &Params,
+    win: Window,
+    frames: &[Image],
+    dio: &[f32],
+    conf: Vec<f32>,
+    grads: Vec<f64>,
+    mut timer: Timer,
+    load_s: f64,
+    log: serde_json::Value,
+    lightfield: Option<lightfield::LightField>,
+    progress: Progress,
+) -> Result<Output, ReconstructError> {
+    progress("all-in-focus", 0, 1);
+    let warps = g.warps();
+    let dioptres = g.dioptres();
+    let af_win = allfocus::compose(frames, &warps, &dioptres, dio, win, g.reference);
+    timer.lap("allfocus");
+    let c = g.channels;
+    let full = win == Window::full(g.width, g.height);
+    let (depth_m, confidence, allfocus) = if full {
+        let depth: Vec<f32> = dio.iter().map(|&d| if d > 0.0 { 1.0 / d } else { f32::NAN }).collect();
+        (depth, conf, af_win)
+    } else {
+        let mut depth = vec![f32::NAN; g.width * g.height];
+        let mut cf = vec![0f32; g.width * g.height];
+        // Outside the window: the reference frame as it is.
+        let mut af = frames[g.reference].to_f32();
+        for y in 0..win.height {
+            for x in 0..win.width {
+                let (i, o) = (y * win.width + x, (win.y0 + y) * g.width + win.x0 + x);
+                depth[o] = if dio[i] > 0.0 { 1.0 / dio[i] } else { f32::NAN };
+                cf[o] = conf[i];
+                af[o * c..(o + 1) * c].copy_from_slice(&af_win[i * c..(i + 1) * c]);
+            }
+        }
+        (depth, cf, af)
+    };
+    let luma: Vec<f32> = if c == 1 {
+        allfocus.clone()
+    } else {
+        allfocus
+            .chunks_exact(3)
+            .map(|p| 0.2126 * p[0] + 0.7152 * p[1] + 0.0722 * p[2])
+            .collect()
+    };
+    let average_gradient_allfocus = allfocus::average_gradient(&luma, g.width, g.height);
+    timer.lap("outputs");
+    let mut timings = timer.out;
+    timings.insert(
+        0,
+        StageTime {
+            stage: "load_frames (inside focus_measure / projection)".into(),
+            wall_s: load_s,
+        },
+    );
+    Ok(Output {
+        width: g.width,
+        height: g.height,
+        channels: c,
+        bit_depth: g.bit_depth,
+        window: win,
+        depth_m,
+        confidence,
+        allfocus,
+        timings,
+        average_gradient_frames: grads,
+        average_gradient_allfocus,
+        log,
+        lightfield,
+    })
+}

@@ -1,0 +1,472 @@
+//! Metrics of a reconstruction against ground truth: depth (RMSE, AbsRel, MAE, δ<1.25,
+//! bumpiness), HCI disparity (MSE×100, BadPix) on the interior, all-in-focus PSNR / SSIM with
+//! the per-pixel oracle for comparison, and light-field PSNR per view.
+
+use std::path::Path;
+
+use serde::Serialize;
+use thiserror::Error;
+
+use crate::imageio::{self, Image, ImageIoError};
+use crate::reconstruct::hci::LightfieldManifest;
+use crate::reconstruct::{ReconstructError, StackGeometry};
+use crate::stack::Stack;
+
+#[derive(Debug, Error)]
+pub enum EvalError {
+    #[error(transparent)]
+    Image(#[from] ImageIoError),
+    #[error(transparent)]
+    Reconstruct(#[from] ReconstructError),
+    #[error("{0}")]
+    Mismatch(String),
+}
+
+/// Depth metrics over pixels where both maps are valid.
+#[derive(Debug, Clone, Serialize, PartialEq)]
+pub struct DepthMetrics {
+    pub rmse_m: f64,
+    pub abs_rel: f64,
+    pub abs_rel_median: f64,
+    pub mae_m: f64,
+    pub delta_1_25: f64,
+    /// Mean Frobenius norm of the Hessian of (pred − truth), clipped at 0.05, ×100 (metres).
+    pub bumpiness: f64,
+    /// Fraction of truth-valid pixels with a valid prediction.
+    pub coverage: f64,
+    pub pixels: usize,
+}
+
+/// HCI-benchmark disparity metrics on the interior (border excluded).
+#[derive(Debug, Clone, Serialize, PartialEq)]
+pub struct DisparityMetrics {
+    pub mse_x100: f64,
+    pub badpix_0_07: f64,
+    pub badpix_0_03: f64,
+    pub badpix_0_01: f64,
+    pub bumpiness: f64,
+    pub border_px: usize,
+}
+
+/// Mean Frobenius norm of the Hessian of `e` (central differences), clipped at `clip`, ×100,
+/// over `mask` pixels away from the image edge.
+fn bumpiness(e: &[f64], mask: &[bool], w: usize, h: usize, clip: f64) -> f64 {
+    let (mut s, mut n) = (0.0, 0usize);
+    for y in 1..h.saturating_sub(1) {
+        for x in 1..w.saturating_sub(1) {
+            let i = y * w + x;
+            let nb = [i - 1, i + 1, i - w, i + w, i - w - 1, i - w + 1, i + w - 1, i + w + 1];
+            if !mask[i] || nb.iter().any(|&j| !mask[j]) {
+                continue;
+            }
+            let dxx = e[i - 1] - 2.0 * e[i] + e[i + 1];
+            let dyy = e[i - w] - 2.0 * e[i] + e[i + w];
+            let dxy = (e[i + w + 1] - e[i + w - 1] - e[i - w + 1] + e[i - w - 1]) / 4.0;
+            s += (dxx * dxx + dyy * dyy + 2.0 * dxy * dxy).sqrt().min(clip);
+            n += 1;
+        }
+    }
+    if n == 0 {
+        0.0
+    } else {
+        100.0 * s / n as f64
+    }
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    if v.is_empty() {
+        return f64::NAN;
+    }
+    let m = v.len() / 2;
+    v.select_nth_unstable_by(m, f64::total_cmp);
+    v[m]
+}
+
+/// Depth metrics; `mask` (optional) restricts the pixels (e.g. textured ones).
+pub fn depth_metrics(pred: &[f32], truth: &[f32], w: usize, h: usize, mask: Option<&[bool]>) -> DepthMetrics {
+    let sel = |i: usize| match mask {
+        None => true,
+        Some(m) => m[i],
+    };
+    let truth_ok = |i: usize| truth[i].is_finite() && truth[i] > 0.0 && sel(i);
+    let both: Vec<bool> = (0..w * h)
+        .map(|i| truth_ok(i) && pred[i].is_finite() && pred[i] > 0.0)
+        .collect();
+    let nt = (0..w * h).filter(|&i| truth_ok(i)).count();
+    let idx: Vec<usize> = (0..w * h).filter(|&i| both[i]).collect();
+    let n = idx.len().max(1) as f64;
+    let (mut se, mut ae, mut rel, mut d125) = (0.0, 0.0, 0.0, 0usize);
+    let mut rels = Vec::with_capacity(idx.len());
+    for &i in &idx {
+        let (p, t) = (pred[i] as f64, truth[i] as f64);
+        se += (p - t) * (p - t);
+        ae += (p - t).abs();
+        rel += (p - t).abs() / t;
+        rels.push((p - t).abs() / t);
+        if (p / t).max(t / p) < 1.25 {
+            d125 += 1;
+        }
+    }
+    let e: Vec<f64> = (0..w * h)
+        .map(|i| if both[i] { (pred[i] - truth[i]) as f64 } else { 0.0 })
+        .collect();
+    DepthMetrics {
+        rmse_m: (se / n).sqrt(),
+        abs_rel: rel / n,
+        abs_rel_median: median(rels),
+        mae_m: ae / n,
+        delta_1_25: d125 as f64 / n,
+        bumpiness: bumpiness(&e, &both, w, h, 0.05),
+        coverage: idx.len() as f64 / nt.max(1) as f64,
+        pixels: idx.len(),
+    }
+}
+
+/// HCI disparity metrics ignoring `border` pixels on each side. Invalid predictions count as
+/// bad pixels with error 0 in the MSE (they are reported through coverage elsewhere).
+pub fn disparity_metrics(pred: &[f32], gt: &[f32], w: usize, h: usize, border: usize) -> DisparityMetrics {
+    let (mut se, mut n) = (0.0, 0usize);
+    let mut bad = [0usize; 3];
+    let mut e = vec![0f64; w * h];
+    let mut mask = vec![false; w * h];
+    for y in border..h.saturating_sub(border) {
+        for x in border..w.saturating_sub(border) {
+            let i = y * w + x;
+            if !gt[i].is_finite() {
+                continue;
+            }
+            n += 1;
+            if !pred[i].is_finite() {
+                bad.iter_mut().for_each(|b| *b += 1);
+                continue;
+            }
+            let d = (pred[i] - gt[i]) as f64;
+            se += d * d;
+            e[i] = d;
+            mask[i] = true;
+            for (b, t) in bad.iter_mut().zip([0.07, 0.03, 0.01]) {
+                if d.abs() > t {
+                    *b += 1;
+                }
+            }
+        }
+    }
+    let n = n.max(1) as f64;
+    DisparityMetrics {
+        mse_x100: 100.0 * se / n,
+        badpix_0_07: 100.0 * bad[0] as f64 / n,
+        badpix_0_03: 100.0 * bad[1] as f64 / n,
+        badpix_0_01: 100.0 * bad[2] as f64 / n,
+        bumpiness: bumpiness(&e, &mask, w, h, 0.05),
+        border_px: border,
+    }
+}
+
+/// PSNR (dB) of samples normalised to [0, 1].
+pub fn psnr(a: &[f32], b: &[f32]) -> f64 {
+    let mse: f64 = a
+        .iter()
+        .zip(b)
+        .map(|(x, y)| ((x - y) as f64).powi(2))
+        .sum::<f64>()
+        / a.len().max(1) as f64;
+    if mse <= 0.0 {
+        f64::INFINITY
+    } else {
+        10.0 * (1.0 / mse).log10()
+    }
+}
+
+fn gauss_blur(v: &[f64], w: usize, h: usize) -> Vec<f64> {
+    // 11-tap Gaussian, σ = 1.5 (Wang et al. 2004), clamped borders.
+    let k: Vec<f64> = (-5i32..=5).map(|i| (-(i * i) as f64 / (2.0 * 2.25)).exp()).collect();
+    let s: f64 = k.iter().sum();
+    let k: Vec<f64> = k.iter().map(|x| x / s).collect();
+    let mut t = vec![0f64; w * h];
+    for y in 0..h {
+        for x in 0..w {
+            t[y * w + x] = (0..11)
+                .map(|j| k[j] * v[y * w + (x as i64 + j as i64 - 5).clamp(0, w as i64 - 1) as usize])
+                .sum();
+        }
+    }
+    let mut o = vec![0f64; w * h];
+    for y in 0..h {
+        for x in 0..w {
+            o[y * w + x] = (0..11)
+                .map(|j| k[j] * t[(y as i64 + j as i64 - 5).clamp(0, h as i64 - 1) as usize * w + x])
+                .sum();
+        }
+    }
+    o
+}
+
+/// Mean SSIM (Gaussian window σ = 1.5, K1 = 0.01, K2 = 0.03, L = 1), averaged over channels.
+pub fn ssim(a: &[f32], b: &[f32], w: usize, h: usize, channels: usize) -> f64 {
+    let (c1, c2) = (0.01f64.powi(2), 0.03f64.powi(2));
+    let mut total = 0.0;
+    for c in 0..channels {
+        let x: Vec<f64> = (0..w * h).map(|i| a[i * channels + c] as f64).collect();
+        let y: Vec<f64> = (0..w * h).map(|i| b[i * channels + c] as f64).collect();
+        let mx = gauss_blur(&x, w, h);
+        let my = gauss_blur(&y, w, h);
+        let xx = gauss_blur(&x.iter().map(|v| v * v).collect::<Vec<_>>(), w, h);
+        let yy = gauss_blur(&y.iter().map(|v| v * v).collect::<Vec<_>>(), w, h);
+        let xy = gauss_blur(&x.iter().zip(&y).map(|(p, q)| p * q).collect::<Vec<_>>(), w, h);
+        let s: f64 = (0..w * h)
+            .map(|i| {
+                let (sx, sy, sxy) = (xx[i] - mx[i] * mx[i], yy[i] - my[i] * my[i], xy[i] - mx[i] * my[i]);
+                ((2.0 * mx[i] * my[i] + c1) * (2.0 * sxy + c2))
+                    / ((mx[i] * mx[i] + my[i] * my[i] + c1) * (sx + sy + c2))
+            })
+            .sum();
+        total += s / (w * h) as f64;
+    }
+    total / channels.max(1) as f64
+}
+
+/// Least-squares fit 1/Z = a + b·d over pixels where both are finite (the thin-lens and
+/// camera-array relation between depth and disparity is affine in dioptres).
+pub fn fit_dioptres_vs_disparity(depth_m: &[f32], disp: &[f32]) -> Option<(f64, f64)> {
+    let (mut n, mut sx, mut sy, mut sxx, mut sxy) = (0.0, 0.0, 0.0, 0.0, 0.0);
+    for (&z, &d) in depth_m.iter().zip(disp) {
+        if z.is_finite() && z > 0.0 && d.is_finite() {
+            let (x, y) = (d as f64, 1.0 / z as f64);
+            n += 1.0;
+            sx += x;
+            sy += y;
+            sxx += x * x;
+            sxy += x * y;
+        }
+    }
+    let den = n * sxx - sx * sx;
+    if n < 2.0 || den.abs() < 1e-300 {
+        return None;
+    }
+    let b = (n * sxy - sx * sy) / den;
+    Some(((sy - b * sx) / n, b))
+}
+
+/// Textured pixels: local standard deviation (5×5) of the luma above `threshold`.
+pub fn texture_mask(luma: &[f32], w: usize, h: usize, threshold: f32) -> Vec<bool> {
+    let mut out = vec![false; w * h];
+    for y in 0..h {
+        for x in 0..w {
+            let (mut s, mut s2, mut n) = (0f32, 0f32, 0f32);
+            for yy in y.saturating_sub(2)..(y + 3).min(h) {
+                for xx in x.saturating_sub(2)..(x + 3).min(w) {
+                    let v = luma[yy * w + xx];
+                    s += v;
+                    s2 += v * v;
+                    n += 1.0;
+                }
+            }
+            let m = s / n;
+            out[y * w + x] = (s2 / n - m * m).max(0.0).sqrt() > threshold;
+        }
+    }
+    out
+}
+
+fn luma_of(samples: &[f32], channels: usize) -> Vec<f32> {
+    if channels == 1 {
+        return samples.to_vec();
+    }
+    samples
+        .chunks_exact(3)
+        .map(|p| 0.2126 * p[0] + 0.7152 * p[1] + 0.0722 * p[2])
+        .collect()
+}
+
+/// Evaluate the reconstruction in `out_dir` against the truth of `stack`. JSON-ready.
+pub fn evaluate(out_dir: &Path, stack: &Stack) -> Result<serde_json::Value, EvalError> {
+    use serde_json::json;
+    let (w, h) = (stack.camera.width_px, stack.camera.height_px);
+    let truth = stack.truth.clone().unwrap_or_default();
+    let mut report = serde_json::Map::new();
+    let pred_depth = imageio::read_depth_m(&out_dir.join("depth_m.pfm"))?;
+    if (pred_depth.width, pred_depth.height) != (w, h) {
+        return Err(EvalError::Mismatch(format!(
+            "depth_m.pfm is {}x{}, the stack is {w}x{h}",
+            pred_depth.width, pred_depth.height
+        )));
+    }
+    let truth_af = match &truth.allfocus {
+        Some(p) => Some(imageio::read_image(p)?),
+        None => None,
+    };
+    let truth_depth = match &truth.depth_m {
+        Some(p) => Some(imageio::read_depth_m(p)?),
+        None => None,
+    };
+    if let Some(td) = &truth_depth {
+        if (td.width, td.height) != (w, h) {
+            return Err(EvalError::Mismatch("truth depth size differs from the stack".into()));
+        }
+        report.insert("depth".into(), json!(depth_metrics(&pred_depth.data, &td.data, w, h, None)));
+        if let Some(af) = &truth_af {
+            let mask = texture_mask(&af.to_luma_f32(), w, h, 0.02);
+            report.insert(
+                "depth_textured".into(),
+                json!(depth_metrics(&pred_depth.data, &td.data, w, h, Some(&mask))),
+            );
+            report.insert(
+                "textured_fraction".into(),
+                json!(mask.iter().filter(|&&m| m).count() as f64 / (w * h) as f64),
+            );
+        }
+    }
+    if let Some(p) = &truth.disparity_px {
+        let gt = imageio::read_pfm(p)?;
+        // Convert the predicted depth to disparity with the truth's own depth↔disparity relation.
+        let fit = truth_depth
+            .as_ref()
+            .and_then(|td| fit_dioptres_vs_disparity(&td.data, &gt.data));
+        match fit {
+            Some((a, b)) if (gt.width, gt.height) == (w, h) => {
+                let pred_disp: Vec<f32> = pred_depth
+                    .data
+                    .iter()
+                    .map(|&z| ((1.0 / z as f64 - a) / b) as f32)
+                    .collect();
+                report.insert(
+                    "disparity".into(),
+                    json!(disparity_metrics(&pred_disp, &gt.data, w, h, 15)),
+                );
+            }
+            _ => {
+                report.insert(
+                    "disparity".into(),
+                    json!({"error": "needs truth depth_m and disparity_px of the stack's size"}),
+                );
+            }
+        }
+    }
+    if let Some(af) = &truth_af {
+        let pred = imageio::read_image(&out_dir.join("allfocus.png"))?;
+        if (pred.width, pred.height, pred.channels) != (af.width, af.height, af.channels) {
+            return Err(EvalError::Mismatch("allfocus.png and the truth differ in size".into()));
+        }
+        let (p, t) = (pred.to_f32(), af.to_f32());
+        let mut afj = json!({
+            "psnr_db": psnr(&p, &t),
+            "ssim": ssim(&p, &t, w, h, af.channels),
+        });
+        if let Some(td) = &truth_depth {
+            let oracle = oracle_allfocus(stack, &td.data)?;
+            afj["oracle_psnr_db"] = json!(psnr(&oracle, &t));
+            afj["oracle_ssim"] = json!(ssim(&oracle, &t, w, h, af.channels));
+            afj["reference_frame_psnr_db"] = json!(psnr(&stack.load_frame(stack.reference).map_err(ReconstructError::from)?.to_f32(), &t));
+        }
+        report.insert("allfocus".into(), afj);
+        let _ = luma_of(&p, pred.channels);
+    }
+    if let Some(lf) = LightfieldManifest::load(&stack.dir)? {
+        if let Some(a) = lf.truth_views_per_side {
+            let mut per_view = Vec::new();
+            for (k, file) in lf.truth_views.iter().enumerate() {
+                let (r, c) = (k / a, k % a);
+                let ours = out_dir.join(format!("views/view_{r}_{c}.png"));
+                if !ours.exists() {
+                    continue;
+                }
+                let t = imageio::read_image(&stack.dir.join(file))?;
+                let o = imageio::read_image(&ours)?;
+                let (tl, ol) = (t.to_luma_f32(), o.to_luma_f32());
+                if tl.len() == ol.len() {
+                    per_view.push(json!({"row": r, "col": c, "psnr_db": psnr(&ol, &tl)}));
+                }
+            }
+            if !per_view.is_empty() {
+                let mean = per_view.iter().filter_map(|v| v["psnr_db"].as_f64()).sum::<f64>()
+                    / per_view.len() as f64;
+                report.insert(
+                    "lightfield".into(),
+                    json!({"mean_view_psnr_db": mean, "views": per_view, "note": "luma PSNR against the true inner views"}),
+                );
+            }
+        }
+    }
+    Ok(serde_json::Value::Object(report))
+}
+
+/// The per-pixel oracle all-in-focus image: each pixel from the registered frame whose focus
+/// (in dioptres) is nearest to the true depth.
+pub fn oracle_allfocus(stack: &Stack, truth_depth_m: &[f32]) -> Result<Vec<f32>, EvalError> {
+    let g = StackGeometry::from_stack(stack)?;
+    let warps = g.warps();
+    let d = g.dioptres();
+    let frames: Vec<Image> = (0..g.frames.len())
+        .map(|i| stack.load_frame(i))
+        .collect::<Result<_, _>>()
+        .map_err(ReconstructError::from)?;
+    let c = g.channels;
+    let mut out = vec![0f32; g.width * g.height * c];
+    for y in 0..g.height {
+        for x in 0..g.width {
+            let i = y * g.width + x;
+            let z = truth_depth_m[i];
+            let k = if z.is_finite() && z > 0.0 {
+                let dz = 1.0 / z as f64;
+                (0..d.len())
+                    .min_by(|&a, &b| (d[a] - dz).abs().total_cmp(&(d[b] - dz).abs()))
+                    .unwrap_or(g.reference)
+            } else {
+                g.reference
+            };
+            warps[k].sample_into(&frames[k], x, y, &mut out[i * c..(i + 1) * c]);
+        }
+    }
+    Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn depth_metrics_on_known_errors() {
+        let truth = [1.0f32, 2.0, 4.0, f32::NAN];
+        let pred = [1.1f32, 2.0, 4.0, 3.0];
+        let m = depth_metrics(&pred, &truth, 4, 1, None);
+        assert_eq!(m.pixels, 3);
+        assert!((m.mae_m - 0.1 / 3.0).abs() < 1e-6);
+        assert!((m.abs_rel - 0.1 / 3.0).abs() < 1e-6);
+        assert!((m.rmse_m - (0.01f64 / 3.0).sqrt()).abs() < 1e-6);
+        assert_eq!(m.delta_1_25, 1.0);
+    }
+
+    #[test]
+    fn disparity_metrics_exclude_the_border() {
+        let (w, h) = (40, 40);
+        let gt = vec![0.5f32; w * h];
+        let mut pred = gt.clone();
+        pred[0] = 9.0; // in the border: ignored
+        pred[20 * w + 20] = 0.55; // 0.05 error: bad at 0.03, good at 0.07
+        let m = disparity_metrics(&pred, &gt, w, h, 15);
+        let n = 100.0;
+        assert!((m.badpix_0_03 - 100.0 / n).abs() < 1e-9);
+        assert_eq!(m.badpix_0_07, 0.0);
+        assert!((m.mse_x100 - 100.0 * 0.0025 / n).abs() < 1e-6);
+    }
+
+    #[test]
+    fn psnr_ssim_behave() {
+        let (w, h) = (16, 16);
+        let a: Vec<f32> = (0..w * h).map(|i| ((i * 37) % 17) as f32 / 17.0).collect();
+        assert!(psnr(&a, &a).is_infinite());
+        assert!((ssim(&a, &a, w, h, 1) - 1.0).abs() < 1e-9);
+        let b: Vec<f32> = a.iter().map(|v| v + 0.1).collect();
+        assert!((psnr(&a, &b) - 20.0).abs() < 1e-3);
+        let noisy: Vec<f32> = a.iter().enumerate().map(|(i, v)| v + if i % 2 == 0 { 0.2 } else { -0.2 }).collect();
+        assert!(ssim(&a, &noisy, w, h, 1) < 0.9);
+    }
+
+    #[test]
+    fn affine_dioptre_fit_is_exact_on_exact_data() {
+        let d: Vec<f32> = (0..10).map(|i| i as f32 * 0.5 - 2.0).collect();
+        let z: Vec<f32> = d.iter().map(|&d| 1.0 / (0.14 + 0.0068 * d)).collect();
+        let (a, b) = fit_dioptres_vs_disparity(&z, &d).unwrap();
+        assert!((a - 0.14).abs() < 1e-5 && (b - 0.0068).abs() < 1e-5);
+    }
+}

@@ -1,0 +1,144 @@
+//! All-in-focus image (eq. 13): I(x, y) = E(dep(x, y), x, y), read from the registered focus
+//! stack at each pixel's depth, interpolating linearly in dioptres between the two frames that
+//! bracket it so that neighbouring depths never produce seams or blocks.
+
+use rayon::prelude::*;
+
+use crate::imageio::Image;
+
+use super::direct::Window;
+use super::register::Warp;
+
+/// Bracketing frame `k` and weight `t` of frame `k + 1` for a depth of `d` dioptres, with frame
+/// dioptres `dioptres` decreasing (frames near → far). Outside the stack's range: the end frame.
+pub fn bracket(dioptres: &[f64], d: f32) -> (usize, f32) {
+    let n = dioptres.len();
+    if n < 2 || !d.is_finite() {
+        return (n.saturating_sub(1), 0.0);
+    }
+    let d = d as f64;
+    if d >= dioptres[0] {
+        return (0, 0.0);
+    }
+    if d <= dioptres[n - 1] {
+        return (n - 2, 1.0);
+    }
+    // First k with dioptres[k + 1] < d ≤ dioptres[k].
+    let k = dioptres.partition_point(|&x| x >= d).saturating_sub(1).min(n - 2);
+    let span = dioptres[k] - dioptres[k + 1];
+    let t = if span > 0.0 {
+        ((dioptres[k] - d) / span).clamp(0.0, 1.0)
+    } else {
+        0.0
+    };
+    (k, t as f32)
+}
+
+/// Compose the all-in-focus image of `win` (interleaved, normalised to [0, 1]) from the frames
+/// held in memory, given a dioptre value per window pixel. Pixels with a non-finite dioptre
+/// value take the reference frame (`reference`).
+pub fn compose(
+    frames: &[Image],
+    warps: &[Warp],
+    dioptres: &[f64],
+    dioptre_map: &[f32],
+    win: Window,
+    reference: usize,
+) -> Vec<f32> {
+    let c = frames.first().map(|f| f.channels).unwrap_or(1);
+    let mut out = vec![0f32; win.len() * c];
+    out.par_chunks_mut(win.width * c)
+        .enumerate()
+        .for_each(|(y, row)| {
+            let mut a = [0f32; 3];
+            let mut b = [0f32; 3];
+            for x in 0..win.width {
+                let d = dioptre_map[y * win.width + x];
+                let (gx, gy) = (win.x0 + x, win.y0 + y);
+                let o = &mut row[x * c..(x + 1) * c];
+                if !d.is_finite() {
+                    warps[reference].sample_into(&frames[reference], gx, gy, o);
+                    continue;
+                }
+                let (k, t) = bracket(dioptres, d);
+                warps[k].sample_into(&frames[k], gx, gy, &mut a[..c]);
+                if t > 0.0 {
+                    warps[k + 1].sample_into(&frames[k + 1], gx, gy, &mut b[..c]);
+                    for j in 0..c {
+                        o[j] = a[j] + t * (b[j] - a[j]);
+                    }
+                } else {
+                    o.copy_from_slice(&a[..c]);
+                }
+            }
+        });
+    out
+}
+
+/// Average gradient of an image (the paper's sharpness metric, Table 1 and Fig. 18):
+/// mean over pixels of sqrt((Gx² + Gy²)/2) with forward differences, on 0–255 luma.
+pub fn average_gradient(luma: &[f32], w: usize, h: usize) -> f64 {
+    if w < 2 || h < 2 {
+        return 0.0;
+    }
+    let total: f64 = (0..h - 1)
+        .into_par_iter()
+        .map(|y| {
+            let mut s = 0f64;
+            for x in 0..w - 1 {
+                let i = y * w + x;
+                let gx = (luma[i + 1] - luma[i]) * 255.0;
+                let gy = (luma[i + w] - luma[i]) * 255.0;
+                s += (((gx * gx + gy * gy) / 2.0) as f64).sqrt();
+            }
+            s
+        })
+        .sum();
+    total / ((w - 1) * (h - 1)) as f64
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn bracket_interpolates_in_dioptres_and_clamps_outside() {
+        let d = [2.0, 1.0, 0.5];
+        assert_eq!(bracket(&d, 2.5), (0, 0.0));
+        assert_eq!(bracket(&d, 0.1), (1, 1.0));
+        let (k, t) = bracket(&d, 1.5);
+        assert_eq!(k, 0);
+        assert!((t - 0.5).abs() < 1e-6);
+        let (k, t) = bracket(&d, 0.75);
+        assert_eq!(k, 1);
+        assert!((t - 0.5).abs() < 1e-6);
+        assert_eq!(bracket(&d, 1.0), (1, 0.0));
+    }
+
+    #[test]
+    fn compose_blends_the_bracketing_frames() {
+        let a = Image::from_u8(2, 1, 1, vec![0, 0]).unwrap();
+        let b = Image::from_u8(2, 1, 1, vec![200, 200]).unwrap();
+        let c = Image::from_u8(2, 1, 1, vec![100, 100]).unwrap();
+        let frames = vec![a, b, c];
+        let warps = vec![Warp::IDENTITY; 3];
+        let out = compose(
+            &frames,
+            &warps,
+            &[3.0, 2.0, 1.0],
+            &[2.5, f32::NAN],
+            Window::full(2, 1),
+            2,
+        );
+        assert!((out[0] - 100.0 / 255.0).abs() < 1e-6);
+        assert!((out[1] - 100.0 / 255.0).abs() < 1e-6);
+    }
+
+    #[test]
+    fn average_gradient_of_a_ramp() {
+        let (w, h) = (5, 4);
+        let img: Vec<f32> = (0..w * h).map(|i| (i % w) as f32 / 255.0).collect();
+        let g = average_gradient(&img, w, h);
+        assert!((g - (0.5f64).sqrt()).abs() < 1e-5, "{g}");
+    }
+}

@@ -1,0 +1,599 @@
+//! The direct depth-from-focus path: a per-frame focus measure on the registered frames,
+//! streaming argmax with sub-frame refinement in dioptres, a per-pixel confidence, and an
+//! edge-aware, confidence-weighted regularisation of the dioptre map.
+//!
+//! Frames are consumed one at a time ([`FocusState::update`]): memory is a handful of per-pixel
+//! accumulators, independent of the number of frames.
+
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use crate::imageio::Image;
+
+use super::register::Warp;
+
+/// Local sharpness operators compared in the issue (choose by measurement, see the report).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "snake_case")]
+pub enum FocusMeasure {
+    /// Sum-modified-Laplacian (Nayar): Σ_window |2I − I₋ₓ − I₊ₓ| + |2I − I₋ᵧ − I₊ᵧ|.
+    Sml,
+    /// Tenengrad: Σ_window of the squared Sobel gradient magnitude.
+    Tenengrad,
+    /// Local grey-level variance over the window.
+    Variance,
+}
+
+/// A window (sub-rectangle of the reference frame) to compute on.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+pub struct Window {
+    pub x0: usize,
+    pub y0: usize,
+    pub width: usize,
+    pub height: usize,
+}
+
+impl Window {
+    pub fn full(width: usize, height: usize) -> Self {
+        Window {
+            x0: 0,
+            y0: 0,
+            width,
+            height,
+        }
+    }
+    pub fn len(&self) -> usize {
+        self.width * self.height
+    }
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+}
+
+/// Rows per parallel work item.
+const BAND_ROWS: usize = 32;
+
+/// Per-pixel running accumulators of the focus measure over the frames seen so far.
+pub struct FocusState {
+    pub window: Window,
+    frames_seen: usize,
+    best_v: Vec<f32>,
+    best_i: Vec<u16>,
+    prev_v: Vec<f32>,
+    next_v: Vec<f32>,
+    last_v: Vec<f32>,
+    sum_v: Vec<f32>,
+    min_v: Vec<f32>,
+    /// Registered luma of the sharpest frame so far: a cheap all-in-focus guide image.
+    guide: Vec<f32>,
+}
+
+/// Mutable view of the accumulators of a band of rows.
+struct Band<'a> {
+    best_v: &'a mut [f32],
+    best_i: &'a mut [u16],
+    prev_v: &'a mut [f32],
+    next_v: &'a mut [f32],
+    last_v: &'a mut [f32],
+    sum_v: &'a mut [f32],
+    min_v: &'a mut [f32],
+    guide: &'a mut [f32],
+}
+
+impl Band<'_> {
+    /// Argmax with both neighbours kept: the value after the best is filled in by the next frame.
+    fn fold(&mut self, k: usize, fm: &[f32], luma: &[f32]) {
+        let k16 = k as u16;
+        for (i, &f) in fm.iter().enumerate() {
+            if k > 0 && self.best_i[i] as usize == k - 1 {
+                self.next_v[i] = f;
+            }
+            if f > self.best_v[i] {
+                self.best_v[i] = f;
+                self.best_i[i] = k16;
+                self.prev_v[i] = self.last_v[i];
+                self.next_v[i] = f32::NAN;
+                self.guide[i] = luma[i];
+            }
+            self.last_v[i] = f;
+            self.sum_v[i] += f;
+            self.min_v[i] = self.min_v[i].min(f);
+        }
+    }
+}
+
+/// Focus measure of a band of `rows` (reference rows, inside `win`) of one registered frame.
+/// `luma` holds registered luma for rows `ly0 .. ly0 + luma.len() / w` (window columns).
+fn band_measure(
+    measure: FocusMeasure,
+    radius: usize,
+    luma: &[f32],
+    ly0: usize,
+    win_h: usize,
+    w: usize,
+    rows: std::ops::Range<usize>,
+    out: &mut [f32],
+) {
+    let lrows = luma.len() / w;
+    let ly1 = ly0 + lrows;
+    let l = |x: usize, y: usize| -> f32 { luma[(y.clamp(ly0, ly1 - 1) - ly0) * w + x] };
+    let r = radius;
+    // Rows of the per-pixel measure needed by the box filter.
+    let my0 = rows.start.saturating_sub(r);
+    let my1 = (rows.end + r).min(win_h);
+    let mrows = my1 - my0;
+    let planes = if measure == FocusMeasure::Variance { 2 } else { 1 };
+    let mut m = vec![0f32; planes * mrows * w];
+    for y in my0..my1 {
+        let (ym, yp) = (y.saturating_sub(1), (y + 1).min(win_h - 1));
+        let row = (y - my0) * w;
+        for x in 0..w {
+            let (xm, xp) = (x.saturating_sub(1), (x + 1).min(w - 1));
+            let c = l(x, y);
+            m[row + x] = match measure {
+                FocusMeasure::Sml => {
+                    (2.0 * c - l(xm, y) - l(xp, y)).abs() + (2.0 * c - l(x, ym) - l(x, yp)).abs()
+                }
+                FocusMeasure::Tenengrad => {
+                    let gx = l(xp, ym) + 2.0 * l(xp, y) + l(xp, yp)
+                        - l(xm, ym)
+                        - 2.0 * l(xm, y)
+                        - l(xm, yp);
+                    let gy = l(xm, yp) + 2.0 * l(x, yp) + l(xp, yp)
+                        - l(xm, ym)
+                        - 2.0 * l(x, ym)
+                        - l(xp, ym);
+                    gx * gx + gy * gy
+                }
+                FocusMeasure::Variance => {
+                    m[mrows * w + row + x] = c * c;
+                    c
+                }
+            };
+        }
+    }
+    // Separable box sum over (2r+1)² with clamped borders.
+    let mut hs = vec![0f32; planes * mrows * w];
+    for p in 0..planes {
+        for yy in 0..mrows {
+            let src = &m[(p * mrows + yy) * w..(p * mrows + yy + 1) * w];
+            let dst = &mut hs[(p * mrows + yy) * w..(p * mrows + yy + 1) * w];
+            box_row(src, r, dst);
+        }
+    }
+    let n = ((2 * r + 1) * (2 * r + 1)) as f32;
+    for (oy, y) in rows.clone().enumerate() {
+        let o = &mut out[oy * w..(oy + 1) * w];
+        o.iter_mut().for_each(|v| *v = 0.0);
+        let mut sq = if planes == 2 { vec![0f32; w] } else { Vec::new() };
+        for dy in 0..=2 * r {
+            let yy = (y + dy).saturating_sub(r).clamp(my0, my1 - 1) - my0;
+            let src = &hs[yy * w..(yy + 1) * w];
+            o.iter_mut().zip(src).for_each(|(a, b)| *a += b);
+            if planes == 2 {
+                let src2 = &hs[(mrows + yy) * w..(mrows + yy + 1) * w];
+                sq.iter_mut().zip(src2).for_each(|(a, b)| *a += b);
+            }
+        }
+        if planes == 2 {
+            for (a, s2) in o.iter_mut().zip(&sq) {
+                let mean = *a / n;
+                *a = (s2 / n - mean * mean).max(0.0);
+            }
+        }
+    }
+}
+
+/// Running box sum of radius `r` along a row, replicating the border samples.
+fn box_row(src: &[f32], r: usize, dst: &mut [f32]) {
+    let w = src.len();
+    let at = |i: isize| src[i.clamp(0, w as isize - 1) as usize];
+    let mut acc: f32 = (-(r as isize)..=r as isize).map(at).sum();
+    for (x, d) in dst.iter_mut().enumerate() {
+        *d = acc;
+        let x = x as isize;
+        acc += at(x + r as isize + 1) - at(x - r as isize);
+    }
+}
+
+impl FocusState {
+    pub fn new(window: Window) -> Self {
+        let n = window.len();
+        FocusState {
+            window,
+            frames_seen: 0,
+            best_v: vec![f32::NEG_INFINITY; n],
+            best_i: vec![0; n],
+            prev_v: vec![f32::NAN; n],
+            next_v: vec![f32::NAN; n],
+            last_v: vec![f32::NAN; n],
+            sum_v: vec![0.0; n],
+            min_v: vec![f32::INFINITY; n],
+            guide: vec![0.0; n],
+        }
+    }
+
+    /// Fold frame `k` (frames must come in order k = 0, 1, …) into the accumulators.
+    /// Returns the average gradient (paper's sharpness metric) of the registered frame's luma
+    /// over the window.
+    pub fn update(
+        &mut self,
+        k: usize,
+        img: &Image,
+        warp: &Warp,
+        measure: FocusMeasure,
+        radius: usize,
+    ) -> f64 {
+        debug_assert_eq!(k, self.frames_seen);
+        self.frames_seen += 1;
+        let win = self.window;
+        let w = win.width;
+        let halo = radius + 1;
+        let chunk = BAND_ROWS * w;
+        let bands = self
+            .best_v
+            .par_chunks_mut(chunk)
+            .zip(self.best_i.par_chunks_mut(chunk))
+            .zip(self.prev_v.par_chunks_mut(chunk))
+            .zip(self.next_v.par_chunks_mut(chunk))
+            .zip(self.last_v.par_chunks_mut(chunk))
+            .zip(self.sum_v.par_chunks_mut(chunk))
+            .zip(self.min_v.par_chunks_mut(chunk))
+            .zip(self.guide.par_chunks_mut(chunk))
+            .enumerate();
+        let total: f64 = bands
+            .map(|(b, (((((((best_v, best_i), prev_v), next_v), last_v), sum_v), min_v), guide))| {
+                let y0 = b * BAND_ROWS;
+                let y1 = y0 + best_v.len() / w;
+                let ly0 = y0.saturating_sub(halo);
+                let ly1 = (y1 + halo).min(win.height);
+                let mut luma = vec![0f32; (ly1 - ly0) * w];
+                warp.luma_into(
+                    img,
+                    win.y0 + ly0..win.y0 + ly1,
+                    win.x0..win.x0 + w,
+                    &mut luma,
+                );
+                let mut fm = vec![0f32; (y1 - y0) * w];
+                band_measure(measure, radius, &luma, ly0, win.height, w, y0..y1, &mut fm);
+                let mut band = Band {
+                    best_v,
+                    best_i,
+                    prev_v,
+                    next_v,
+                    last_v,
+                    sum_v,
+                    min_v,
+                    guide,
+                };
+                band.fold(k, &fm, &luma[(y0 - ly0) * w..]);
+                // Average-gradient contribution of rows y0..y1 (forward differences).
+                let mut g = 0f64;
+                for y in y0..y1.min(win.height - 1) {
+                    let r = (y - ly0) * w;
+                    let mut acc = 0f32;
+                    for x in 0..w - 1 {
+                        let gx = (luma[r + x + 1] - luma[r + x]) * 255.0;
+                        let gy = (luma[r + x + w] - luma[r + x]) * 255.0;
+                        acc += ((gx * gx + gy * gy) * 0.5).sqrt();
+                    }
+                    g += acc as f64;
+                }
+                g
+            })
+            .sum();
+        let n = (win.width.saturating_sub(1) * win.height.saturating_sub(1)).max(1);
+        total / n as f64
+    }
+
+    /// Fold already computed focus-measure values of frame `k` for the whole window.
+    pub fn fold_values(&mut self, k: usize, fm: &[f32], luma: &[f32]) {
+        debug_assert_eq!(k, self.frames_seen);
+        self.frames_seen += 1;
+        Band {
+            best_v: &mut self.best_v,
+            best_i: &mut self.best_i,
+            prev_v: &mut self.prev_v,
+            next_v: &mut self.next_v,
+            last_v: &mut self.last_v,
+            sum_v: &mut self.sum_v,
+            min_v: &mut self.min_v,
+            guide: &mut self.guide,
+        }
+        .fold(k, fm, luma);
+    }
+
+    pub fn frames_seen(&self) -> usize {
+        self.frames_seen
+    }
+
+    /// The sharpest-frame luma (guide for the edge-aware regularisation).
+    pub fn guide(&self) -> &[f32] {
+        &self.guide
+    }
+
+    /// Sub-frame peak in dioptres (eq.: vertex of a Gaussian fit, i.e. a parabola in log focus
+    /// measure, over the best frame and its two neighbours at their dioptre positions) and a
+    /// confidence in [0, 1): (peak − mean)/(peak + floor), floor = median of the per-pixel
+    /// minimum (what a featureless pixel scores), so low-texture pixels get low confidence.
+    pub fn finish(&self, dioptres: &[f64], fit: PeakFit) -> (Vec<f32>, Vec<f32>) {
+        let n = self.frames_seen.max(1) as f32;
+        let floor = median(&self.min_v).max(1e-12);
+        let d: Vec<f32> = dioptres.iter().map(|&v| v as f32).collect();
+        let last = d.len().saturating_sub(1);
+        let mut dio = vec![0f32; self.best_v.len()];
+        let mut conf = vec![0f32; self.best_v.len()];
+        dio.par_iter_mut()
+            .zip(conf.par_iter_mut())
+            .enumerate()
+            .for_each(|(i, (o, c))| {
+                let k = self.best_i[i] as usize;
+                let (f1, f0, f2) = (self.best_v[i], self.prev_v[i], self.next_v[i]);
+                *c = ((f1 - self.sum_v[i] / n) / (f1 + floor)).clamp(0.0, 1.0);
+                *o = d[k.min(last)];
+                if k == 0 || k >= last || !f0.is_finite() || !f2.is_finite() {
+                    return;
+                }
+                let (x0, x1, x2) = (d[k - 1], d[k], d[k + 1]);
+                let (y0, y1, y2) = match fit {
+                    PeakFit::Gaussian => {
+                        let e = 1e-3 * floor;
+                        ((f0 + e).ln(), (f1 + e).ln(), (f2 + e).ln())
+                    }
+                    PeakFit::Parabola => (f0, f1, f2),
+                    PeakFit::None => return,
+                };
+                let num = (x1 - x0).powi(2) * (y1 - y2) - (x1 - x2).powi(2) * (y1 - y0);
+                let den = (x1 - x0) * (y1 - y2) - (x1 - x2) * (y1 - y0);
+                if den.abs() > 0.0 {
+                    let v = x1 - 0.5 * num / den;
+                    // Stay between the neighbouring frames (dioptres decrease with k).
+                    *o = v.clamp(x2, x0);
+                }
+            });
+        (dio, conf)
+    }
+}
+
+/// Sub-frame interpolation of the focus peak.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "snake_case")]
+pub enum PeakFit {
+    /// Parabola through log focus measure (a Gaussian peak model).
+    Gaussian,
+    /// Parabola through the focus measure itself.
+    Parabola,
+    /// No refinement: the best frame's dioptres.
+    None,
+}
+
+/// Median of the finite values (0 when there are none).
+pub fn median(v: &[f32]) -> f32 {
+    let mut s: Vec<f32> = v.iter().copied().filter(|x| x.is_finite()).collect();
+    if s.is_empty() {
+        return 0.0;
+    }
+    let mid = s.len() / 2;
+    let (_, m, _) = s.select_nth_unstable_by(mid, f32::total_cmp);
+    *m
+}
+
+/// Edge-aware, confidence-weighted smoothing: normalised convolution Σ c·d / Σ c with the
+/// recursive domain-transform filter (Gastal & Oliveira 2011) guided by `guide`, blended with
+/// the same at 8× coarser scale so that wide low-texture regions are filled from confident
+/// surroundings instead of keeping their noise. Returns the smoothed map and the fine-scale
+/// support Σ c (a confidence of the result).
+pub fn regularise(
+    values: &[f32],
+    conf: &[f32],
+    guide: &[f32],
+    w: usize,
+    h: usize,
+    sigma_spatial_px: f32,
+    sigma_range: f32,
+) -> (Vec<f32>, Vec<f32>) {
+    let mut num: Vec<f32> = values.iter().zip(conf).map(|(v, c)| v * c).collect();
+    let mut den: Vec<f32> = conf.to_vec();
+    domain_transform(&mut num, &mut den, guide, w, h, sigma_spatial_px, sigma_range, 3);
+    // Coarse level.
+    let f = 8usize;
+    let (cw, ch) = (w.div_ceil(f), h.div_ceil(f));
+    let mut cnum = vec![0f32; cw * ch];
+    let mut cden = vec![0f32; cw * ch];
+    let mut cg = vec![0f32; cw * ch];
+    let mut cnt = vec![0f32; cw * ch];
+    for y in 0..h {
+        for x in 0..w {
+            let (i, j) = (y * w + x, (y / f) * cw + x / f);
+            cnum[j] += values[i] * conf[i];
+            cden[j] += conf[i];
+            cg[j] += guide[i];
+            cnt[j] += 1.0;
+        }
+    }
+    for j in 0..cw * ch {
+        cg[j] /= cnt[j];
+        cnum[j] /= cnt[j];
+        cden[j] /= cnt[j];
+    }
+    domain_transform(&mut cnum, &mut cden, &cg, cw, ch, sigma_spatial_px, sigma_range, 3);
+    let lambda = 0.05f32;
+    let mut out = vec![0f32; w * h];
+    out.par_chunks_mut(w).enumerate().for_each(|(y, row)| {
+        let fy = ((y as f32 + 0.5) / f as f32 - 0.5).clamp(0.0, (ch - 1) as f32);
+        let (y0, ty) = (fy.floor() as usize, fy.fract());
+        let y1 = (y0 + 1).min(ch - 1);
+        for (x, o) in row.iter_mut().enumerate() {
+            let fx = ((x as f32 + 0.5) / f as f32 - 0.5).clamp(0.0, (cw - 1) as f32);
+            let (x0, tx) = (fx.floor() as usize, fx.fract());
+            let x1 = (x0 + 1).min(cw - 1);
+            let bil = |a: &[f32]| {
+                let t = a[y0 * cw + x0] + tx * (a[y0 * cw + x1] - a[y0 * cw + x0]);
+                let b = a[y1 * cw + x0] + tx * (a[y1 * cw + x1] - a[y1 * cw + x0]);
+                t + ty * (b - t)
+            };
+            let i = y * w + x;
+            let (n, d) = (num[i] + lambda * bil(&cnum), den[i] + lambda * bil(&cden));
+            *o = if d > 1e-12 { n / d } else { values[i] };
+        }
+    });
+    (out, den)
+}
+
+/// In-place recursive domain-transform filtering of two planes with shared edge weights.
+#[allow(clippy::too_many_arguments)]
+pub fn domain_transform(
+    a: &mut [f32],
+    b: &mut [f32],
+    guide: &[f32],
+    w: usize,
+    h: usize,
+    sigma_s: f32,
+    sigma_r: f32,
+    iterations: usize,
+) {
+    if w == 0 || h == 0 {
+        return;
+    }
+    let k = sigma_s / sigma_r.max(1e-6);
+    // |ΔI| horizontally (at x, to x−1) and vertically (at y, to y−1).
+    let dh: Vec<f32> = (0..w * h)
+        .map(|i| {
+            if i % w == 0 {
+                0.0
+            } else {
+                (guide[i] - guide[i - 1]).abs()
+            }
+        })
+        .collect();
+    let dv: Vec<f32> = (0..w * h)
+        .map(|i| {
+            if i < w {
+                0.0
+            } else {
+                (guide[i] - guide[i - w]).abs()
+            }
+        })
+        .collect();
+    let n = iterations.max(1) as i32;
+    for it in 0..n {
+        let sigma_i = sigma_s * 3f32.sqrt() * 2f32.powi(n - it - 1) / (4f32.powi(n) - 1.0).sqrt();
+        let ln_a = -(2f32.sqrt()) / sigma_i;
+        // Horizontal pass, rows in parallel.
+        a.par_chunks_mut(w)
+            .zip(b.par_chunks_mut(w))
+            .zip(dh.par_chunks(w))
+            .for_each(|((ra, rb), d)| {
+                let wt: Vec<f32> = d.iter().map(|&g| (ln_a * (1.0 + k * g)).exp()).collect();
+                for x in 1..w {
+                    ra[x] += wt[x] * (ra[x - 1] - ra[x]);
+                    rb[x] += wt[x] * (rb[x - 1] - rb[x]);
+                }
+                for x in (0..w - 1).rev() {
+                    ra[x] += wt[x + 1] * (ra[x + 1] - ra[x]);
+                    rb[x] += wt[x + 1] * (rb[x + 1] - rb[x]);
+                }
+            });
+        // Vertical pass: rows in sequence, vectorised across columns.
+        let wt: Vec<f32> = dv.par_iter().map(|&g| (ln_a * (1.0 + k * g)).exp()).collect();
+        for y in 1..h {
+            let (top, cur) = a.split_at_mut(y * w);
+            let (tb, cb) = b.split_at_mut(y * w);
+            let prev = &top[(y - 1) * w..];
+            let prevb = &tb[(y - 1) * w..];
+            let wr = &wt[y * w..(y + 1) * w];
+            for x in 0..w {
+                cur[x] += wr[x] * (prev[x] - cur[x]);
+                cb[x] += wr[x] * (prevb[x] - cb[x]);
+            }
+        }
+        for y in (0..h - 1).rev() {
+            let (cur, bot) = a.split_at_mut((y + 1) * w);
+            let (cb, bb) = b.split_at_mut((y + 1) * w);
+            let cur = &mut cur[y * w..];
+            let cb = &mut cb[y * w..];
+            let wr = &wt[(y + 1) * w..(y + 2) * w];
+            for x in 0..w {
+                cur[x] += wr[x] * (bot[x] - cur[x]);
+                cb[x] += wr[x] * (bb[x] - cb[x]);
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn box_row_sums_with_replicated_border() {
+        let src = [1.0, 2.0, 3.0, 4.0];
+        let mut dst = [0.0; 4];
+        box_row(&src, 1, &mut dst);
+        assert_eq!(dst, [4.0, 6.0, 9.0, 11.0]);
+    }
+
+    #[test]
+    fn measures_prefer_the_sharper_image_and_vanish_on_flat() {
+        let (w, h) = (24, 20);
+        let sharp: Vec<f32> = (0..w * h)
+            .map(|i| if (i % w / 2 + i / w / 2) % 2 == 0 { 0.8 } else { 0.2 })
+            .collect();
+        // Box-blurred copy.
+        let mut blur = sharp.clone();
+        for y in 1..h - 1 {
+            for x in 1..w - 1 {
+                let mut s = 0.0;
+                for dy in 0..3 {
+                    for dx in 0..3 {
+                        s += sharp[(y + dy - 1) * w + x + dx - 1];
+                    }
+                }
+                blur[y * w + x] = s / 9.0;
+            }
+        }
+        for m in [FocusMeasure::Sml, FocusMeasure::Tenengrad, FocusMeasure::Variance] {
+            let run = |img: &[f32]| {
+                let mut out = vec![0.0; w * h];
+                band_measure(m, 2, img, 0, h, w, 0..h, &mut out);
+                out[10 * w + 12]
+            };
+            assert!(run(&sharp) > 1.5 * run(&blur), "{m:?}");
+            assert!(run(&vec![0.5; w * h]).abs() < 1e-6, "{m:?}");
+        }
+    }
+
+    #[test]
+    fn streaming_argmax_finds_peak_and_refines_between_frames() {
+        // One pixel, focus measure a Gaussian in dioptres peaking at D = 1.3 (frames at 2.0,
+        // 1.6, 1.2, 0.8, 0.4 dioptres).
+        let d = [2.0, 1.6, 1.2, 0.8, 0.4];
+        let mut st = FocusState::new(Window::full(1, 1));
+        for (k, &dk) in d.iter().enumerate() {
+            let f = (-((dk - 1.3f64).powi(2)) / 0.18).exp() as f32;
+            st.fold_values(k, &[f], &[0.5]);
+        }
+        let (g, conf) = st.finish(&d, PeakFit::Gaussian);
+        assert!((g[0] - 1.3).abs() < 1e-3, "{}", g[0]);
+        let (p, _) = st.finish(&d, PeakFit::Parabola);
+        assert!((p[0] - 1.3).abs() < 0.1 && (p[0] - 1.3).abs() > 1e-3, "{}", p[0]);
+        assert!(conf[0] > 0.0);
+    }
+
+    #[test]
+    fn regularise_fills_low_confidence_and_keeps_edges() {
+        let (w, h) = (40, 30);
+        let guide: Vec<f32> = (0..w * h).map(|i| if i % w < 20 { 0.1 } else { 0.9 }).collect();
+        let truth: Vec<f32> = (0..w * h).map(|i| if i % w < 20 { 1.0 } else { 3.0 }).collect();
+        // Noisy values, confident only on every 7th pixel.
+        let vals: Vec<f32> = (0..w * h)
+            .map(|i| truth[i] + if i % 7 == 0 { 0.0 } else { ((i * 37) % 11) as f32 - 5.0 })
+            .collect();
+        let conf: Vec<f32> = (0..w * h).map(|i| if i % 7 == 0 { 1.0 } else { 1e-4 }).collect();
+        let (out, _) = regularise(&vals, &conf, &guide, w, h, 6.0, 0.05);
+        let err: f32 = out.iter().zip(&truth).map(|(a, b)| (a - b).abs()).sum::<f32>() / (w * h) as f32;
+        assert!(err < 0.1, "mean error {err}");
+        // Right next to the edge the values stay on their side.
+        assert!((out[15 * w + 19] - 1.0).abs() < 0.2 && (out[15 * w + 20] - 3.0).abs() < 0.2);
+    }
+}

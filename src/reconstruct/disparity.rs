@@ -1,0 +1,4 @@
+//! Disparity (placeholder).
+use serde::Serialize;
+#[derive(Debug, Clone, PartialEq, Serialize, Default)]
+pub struct DisparityParams {}

@@ -1,0 +1,4 @@
+//! NL-means (placeholder).
+use serde::Serialize;
+#[derive(Debug, Clone, PartialEq, Serialize, Default)]
+pub struct NlMeansParams {}
