@@ -18,6 +18,7 @@ pub mod hci;
 pub mod lightfield;
 pub mod nlmeans;
 pub mod register;
+pub mod synth;
 
 use std::time::Instant;
 
@@ -495,4 +496,59 @@ fn finish_output(
         log,
         lightfield,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn spec(w: usize, h: usize, n: usize) -> synth::SynthSpec {
+        synth::SynthSpec {
+            width: w,
+            height: h,
+            channels: 3,
+            focal_length_mm: 25.0,
+            f_number: 4.0,
+            pixel_pitch_um: 10.0,
+            focus_distances_m: synth::focus_sweep(0.7, 1.8, n),
+            seed: 7,
+            uniform_blur: false,
+            noise: 0.0,
+        }
+    }
+
+    #[test]
+    fn direct_path_recovers_a_slanted_plane_and_sharpens() {
+        let (w, h) = (64, 48);
+        let s = synth::render(&spec(w, h, 9), synth::slanted_plane(w, h, 0.8, 1.6));
+        let out = reconstruct(&s.source, &Params::default(), &mut |_, _, _| {}).unwrap();
+        let m = crate::eval::depth_metrics(&out.depth_m, &s.depth_m, w, h, None);
+        assert!(m.abs_rel_median < 0.03, "{m:?}");
+        let af = crate::eval::psnr(&out.allfocus, &s.allfocus);
+        let reference = crate::eval::psnr(&s.source.frames[s.source.geometry.reference].to_f32(), &s.allfocus);
+        assert!(af > reference + 3.0, "all-in-focus {af} dB vs reference frame {reference} dB");
+        assert!(out.average_gradient_allfocus > out.average_gradient_frames[8]);
+    }
+
+    #[test]
+    fn roi_restricts_the_computation() {
+        let (w, h) = (48, 40);
+        let s = synth::render(&spec(w, h, 5), synth::slanted_plane(w, h, 0.8, 1.6));
+        let params = Params {
+            roi: Some([20, 10, 30, 20]),
+            roi_margin_px: 4,
+            ..Params::default()
+        };
+        let out = reconstruct(&s.source, &params, &mut |_, _, _| {}).unwrap();
+        assert_eq!(out.window, Window { x0: 16, y0: 6, width: 18, height: 18 });
+        assert!(out.depth_m[0].is_nan() && out.depth_m[15 * w + 25].is_finite());
+        let bad = Params {
+            roi: Some([60, 0, 70, 10]),
+            ..Params::default()
+        };
+        assert!(matches!(
+            reconstruct(&s.source, &bad, &mut |_, _, _| {}),
+            Err(ReconstructError::Roi { .. })
+        ));
+    }
 }
