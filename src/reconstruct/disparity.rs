@@ -1,4 +1,306 @@
-//! Disparity (placeholder).
+//! Disparity from the reconstructed light field (eqs. 9–11).
+//!
+//! 1. Matching term E(dis): for each candidate slope κ (px per aperture, fine steps), the
+//!    angular variance of the views re-aligned by κ (view o sampled at x − o·κ), summed over a
+//!    block (3×3 or 5×5). The argmin, refined by a parabola, is the initial disparity.
+//! 2. Confidence and label (eq. 10): a pixel *matches* when its cost minimum stands out
+//!    (1 − min/mean > `match_ratio`); conf = fraction of matching pixels in its neighbourhood.
+//!    Label = 0 (accurate) where conf ≥ τ1; otherwise 1 (smooth mismatch: low cost, i.e. weak
+//!    texture) when E < τ2, −1 (occlusion: high cost) when E ≥ τ2.
+//! 3. Minimise E + α·Label + β·TV (eqs. 9, 11) as a weighted TV-L2 problem by a primal–dual
+//!    (Chambolle–Pock) solver: the data weight is the peak sharpness, scaled by α for labelled
+//!    (mismatched) pixels, and the TV weight β is lowered across centre-view edges.
+
+use rayon::prelude::*;
 use serde::Serialize;
-#[derive(Debug, Clone, PartialEq, Serialize, Default)]
-pub struct DisparityParams {}
+
+use super::lightfield::LightField;
+
+/// Parameters of the disparity stage.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct DisparityParams {
+    /// Block radius of the matching term (1 → 3×3, 2 → 5×5).
+    pub block_radius: usize,
+    /// Candidate step: largest view shift change between candidates (px).
+    pub step_px: f32,
+    pub match_ratio: f32,
+    /// τ1 on the neighbourhood confidence.
+    pub tau1: f32,
+    /// τ2 as a multiple of the median matching cost.
+    pub tau2_factor: f32,
+    /// α: data weight kept on labelled (mismatched) pixels.
+    pub alpha: f32,
+    /// β: TV weight (in units of the candidate range).
+    pub beta: f32,
+    pub tv_iterations: usize,
+}
+
+impl Default for DisparityParams {
+    fn default() -> Self {
+        DisparityParams {
+            block_radius: 2,
+            step_px: 0.25,
+            match_ratio: 0.5,
+            tau1: 0.5,
+            tau2_factor: 2.0,
+            alpha: 0.1,
+            beta: 0.01,
+            tv_iterations: 150,
+        }
+    }
+}
+
+/// Result: slope per pixel (px per aperture), confidence in [0, 1], and a log.
+pub struct Disparity {
+    pub slope: Vec<f32>,
+    pub initial_slope: Vec<f32>,
+    pub confidence: Vec<f32>,
+    pub label: Vec<i8>,
+    pub log: serde_json::Value,
+}
+
+fn box_filter(src: &[f32], w: usize, h: usize, r: usize) -> Vec<f32> {
+    let mut t = vec![0f32; w * h];
+    t.par_chunks_mut(w).zip(src.par_chunks(w)).for_each(|(o, s)| {
+        let at = |i: isize| s[i.clamp(0, w as isize - 1) as usize];
+        let mut acc: f32 = (-(r as isize)..=r as isize).map(at).sum();
+        for (x, d) in o.iter_mut().enumerate() {
+            *d = acc;
+            acc += at(x as isize + r as isize + 1) - at(x as isize - r as isize);
+        }
+    });
+    let mut out = vec![0f32; w * h];
+    out.par_chunks_mut(w).enumerate().for_each(|(y, o)| {
+        for dy in -(r as isize)..=r as isize {
+            let yy = (y as isize + dy).clamp(0, h as isize - 1) as usize;
+            o.iter_mut().zip(&t[yy * w..(yy + 1) * w]).for_each(|(a, b)| *a += b);
+        }
+    });
+    out
+}
+
+/// Estimate the slope map of `lf` between `kmin` and `kmax`.
+pub fn estimate(lf: &LightField, kmin: f32, kmax: f32, p: &DisparityParams) -> Disparity {
+    let (w, h) = (lf.width, lf.height);
+    let a = lf.views_per_side;
+    let omax = lf.offsets.iter().fold(0f32, |m, o| m.max(o.abs())).max(1e-6);
+    let span = (kmax - kmin).max(1e-3);
+    let (k0, k1) = (kmin - 0.05 * span, kmax + 0.05 * span);
+    let nc = (((k1 - k0) * omax / p.step_px).ceil() as usize + 1).clamp(8, 512);
+    let cand: Vec<f32> = (0..nc).map(|j| k0 + (k1 - k0) * j as f32 / (nc - 1) as f32).collect();
+    let n = w * h;
+    let mut best = vec![f32::INFINITY; n];
+    let mut best_j = vec![0u16; n];
+    let mut prev = vec![f32::NAN; n];
+    let mut next = vec![f32::NAN; n];
+    let mut last = vec![f32::NAN; n];
+    let mut sum = vec![0f32; n];
+    let nv = (a * a) as f32;
+    for (j, &k) in cand.iter().enumerate() {
+        // Integer and fractional shift of each view (constant over the image).
+        let shifts: Vec<(isize, isize, f32, f32)> = (0..a * a)
+            .map(|v| {
+                let (oy, ox) = (lf.offsets[v / a], lf.offsets[v % a]);
+                let (sx, sy) = (-ox * k, -oy * k);
+                (sx.floor() as isize, sy.floor() as isize, sx - sx.floor(), sy - sy.floor())
+            })
+            .collect();
+        let mut cost = vec![0f32; n];
+        cost.par_chunks_mut(w).enumerate().for_each(|(y, row)| {
+            let mut s1 = vec![0f32; w];
+            let mut s2 = vec![0f32; w];
+            for (v, &(ix, iy, fx, fy)) in shifts.iter().enumerate() {
+                let img = &lf.views[v];
+                let y0 = (y as isize + iy).clamp(0, h as isize - 1) as usize;
+                let y1 = (y as isize + iy + 1).clamp(0, h as isize - 1) as usize;
+                let (r0, r1) = (&img[y0 * w..(y0 + 1) * w], &img[y1 * w..(y1 + 1) * w]);
+                for x in 0..w {
+                    let x0 = (x as isize + ix).clamp(0, w as isize - 1) as usize;
+                    let x1 = (x as isize + ix + 1).clamp(0, w as isize - 1) as usize;
+                    let t = r0[x0] + fx * (r0[x1] - r0[x0]);
+                    let b = r1[x0] + fx * (r1[x1] - r1[x0]);
+                    let val = t + fy * (b - t);
+                    s1[x] += val;
+                    s2[x] += val * val;
+                }
+            }
+            for x in 0..w {
+                let m = s1[x] / nv;
+                row[x] = (s2[x] / nv - m * m).max(0.0);
+            }
+        });
+        let block = box_filter(&cost, w, h, p.block_radius);
+        for i in 0..n {
+            let c = block[i];
+            if j > 0 && best_j[i] as usize == j - 1 {
+                next[i] = c;
+            }
+            if c < best[i] {
+                best[i] = c;
+                best_j[i] = j as u16;
+                prev[i] = last[i];
+                next[i] = f32::NAN;
+            }
+            last[i] = c;
+            sum[i] += c;
+        }
+    }
+    let step = (k1 - k0) / (nc - 1) as f32;
+    let mut initial = vec![0f32; n];
+    let mut sharp = vec![0f32; n];
+    initial
+        .par_iter_mut()
+        .zip(sharp.par_iter_mut())
+        .enumerate()
+        .for_each(|(i, (d, s))| {
+            let j = best_j[i] as f32;
+            let (c0, c1, c2) = (prev[i], best[i], next[i]);
+            let mut off = 0.0;
+            if c0.is_finite() && c2.is_finite() {
+                let den = c0 - 2.0 * c1 + c2;
+                if den > 0.0 {
+                    off = (0.5 * (c0 - c2) / den).clamp(-0.5, 0.5);
+                }
+            }
+            *d = k0 + (j + off) * step;
+            let mean = sum[i] / nc as f32;
+            *s = (1.0 - c1 / (mean + 1e-12)).clamp(0.0, 1.0);
+        });
+    // Label term (eq. 10).
+    let matched: Vec<f32> = sharp.iter().map(|&s| if s > p.match_ratio { 1.0 } else { 0.0 }).collect();
+    let conf_n: Vec<f32> = box_filter(&matched, w, h, 2).iter().map(|v| v / 25.0).collect();
+    let tau2 = super::direct::median(&best) * p.tau2_factor;
+    let label: Vec<i8> = (0..n)
+        .map(|i| {
+            if conf_n[i] >= p.tau1 {
+                0
+            } else if best[i] < tau2 {
+                1
+            } else {
+                -1
+            }
+        })
+        .collect();
+    let lambda: Vec<f32> = (0..n)
+        .map(|i| sharp[i] * if label[i] == 0 { 1.0 } else { p.alpha })
+        .collect();
+    // Edge weights from the centre view.
+    let c = &lf.views[(a * a) / 2];
+    let grad: Vec<f32> = (0..n)
+        .map(|i| {
+            let (x, y) = (i % w, i / w);
+            let gx = if x + 1 < w { c[i + 1] - c[i] } else { 0.0 };
+            let gy = if y + 1 < h { c[i + w] - c[i] } else { 0.0 };
+            (gx * gx + gy * gy).sqrt()
+        })
+        .collect();
+    let gs = super::direct::median(&grad).max(1e-4) * 4.0;
+    let edge: Vec<f32> = grad.iter().map(|g| (-g / gs).exp()).collect();
+    // TV in normalised units (candidate range = 1).
+    let f: Vec<f32> = initial.iter().map(|d| (d - k0) / (k1 - k0)).collect();
+    let u = tv_l2(&f, &lambda, &edge, w, h, p.beta, p.tv_iterations);
+    let slope: Vec<f32> = u.iter().map(|v| k0 + v * (k1 - k0)).collect();
+    let counts = [1i8, 0, -1].map(|l| label.iter().filter(|&&x| x == l).count());
+    let log = serde_json::json!({
+        "candidates": nc,
+        "slope_range": [k0, k1],
+        "label_counts": {"smooth_mismatch": counts[0], "accurate": counts[1], "occlusion": counts[2]},
+        "tau2": tau2,
+    });
+    let confidence: Vec<f32> = (0..n)
+        .map(|i| sharp[i] * if label[i] == 0 { 1.0 } else { 0.5 })
+        .collect();
+    Disparity {
+        slope,
+        initial_slope: initial,
+        confidence,
+        label,
+        log,
+    }
+}
+
+/// Chambolle–Pock for min_u Σ β·g·|∇u| + ½ Σ λ (u − f)².
+pub fn tv_l2(f: &[f32], lambda: &[f32], g: &[f32], w: usize, h: usize, beta: f32, iters: usize) -> Vec<f32> {
+    let n = w * h;
+    let mut u = f.to_vec();
+    let mut ub = u.clone();
+    let mut px = vec![0f32; n];
+    let mut py = vec![0f32; n];
+    let (tau, sigma) = (0.35f32, 0.35f32);
+    for _ in 0..iters {
+        // Dual ascent + projection onto |p| ≤ β g.
+        px.par_chunks_mut(w)
+            .zip(py.par_chunks_mut(w))
+            .enumerate()
+            .for_each(|(y, (rx, ry))| {
+                for x in 0..w {
+                    let i = y * w + x;
+                    let gx = if x + 1 < w { ub[i + 1] - ub[i] } else { 0.0 };
+                    let gy = if y + 1 < h { ub[i + w] - ub[i] } else { 0.0 };
+                    let (nx, ny) = (rx[x] + sigma * gx, ry[x] + sigma * gy);
+                    let lim = (beta * g[i]).max(1e-12);
+                    let s = ((nx * nx + ny * ny).sqrt() / lim).max(1.0);
+                    rx[x] = nx / s;
+                    ry[x] = ny / s;
+                }
+            });
+        // Primal descent.
+        let old = u.clone();
+        u.par_chunks_mut(w).enumerate().for_each(|(y, row)| {
+            for x in 0..w {
+                let i = y * w + x;
+                let dx = (if x + 1 < w { px[i] } else { 0.0 }) - if x > 0 { px[i - 1] } else { 0.0 };
+                let dy = (if y + 1 < h { py[i] } else { 0.0 }) - if y > 0 { py[i - w] } else { 0.0 };
+                let l = lambda[i];
+                row[x] = (row[x] + tau * (dx + dy) + tau * l * f[i]) / (1.0 + tau * l);
+            }
+        });
+        ub.par_iter_mut()
+            .zip(u.par_iter().zip(&old))
+            .for_each(|(b, (n, o))| *b = 2.0 * n - o);
+    }
+    u
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn block_matching_finds_a_fronto_parallel_slope() {
+        let (w, h, a) = (40, 30, 3);
+        let offsets = vec![-0.2f32, 0.0, 0.2];
+        let k = 6.0f32;
+        let tex = |x: f32, y: f32| (x * 0.9).sin() * (y * 0.7).cos() + (x * 0.31 + y * 0.53).sin();
+        // View o shows the centre texture at x + o·κ.
+        let views = (0..a * a)
+            .map(|v| {
+                let (oy, ox) = (offsets[v / a], offsets[v % a]);
+                (0..w * h)
+                    .map(|i| tex((i % w) as f32 + ox * k, (i / w) as f32 + oy * k))
+                    .collect()
+            })
+            .collect();
+        let lf = LightField {
+            views_per_side: a,
+            width: w,
+            height: h,
+            offsets,
+            views,
+        };
+        let d = estimate(&lf, -10.0, 10.0, &DisparityParams::default());
+        let i = 15 * w + 20;
+        assert!((d.initial_slope[i] - k).abs() < 0.3, "{}", d.initial_slope[i]);
+        assert!((d.slope[i] - k).abs() < 0.3, "{}", d.slope[i]);
+        assert!(d.confidence[i] > 0.5);
+    }
+
+    #[test]
+    fn tv_fills_unweighted_pixels_from_neighbours() {
+        let (w, h) = (10, 8);
+        let f: Vec<f32> = (0..w * h).map(|i| if i == 35 { 9.0 } else { 1.0 }).collect();
+        let lambda: Vec<f32> = (0..w * h).map(|i| if i == 35 { 0.0 } else { 1.0 }).collect();
+        let u = tv_l2(&f, &lambda, &vec![1.0; w * h], w, h, 0.5, 200);
+        assert!((u[35] - 1.0).abs() < 0.05, "{}", u[35]);
+    }
+}
