@@ -8,8 +8,11 @@
 pub mod acquire;
 pub mod config;
 pub mod detect;
+pub mod eval;
+pub mod fuse;
 pub mod imageio;
 pub mod optics;
+pub mod ply;
 pub mod reconstruct;
 pub mod service;
 pub mod servo;
