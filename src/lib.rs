@@ -5,6 +5,7 @@
 //! `stack`, `imageio`, `optics`, `ply`, `reconstruct` and `detect` are pure: plain buffers in,
 //! plain buffers out, no tokio, HTTP or hardware.
 
+pub mod camera;
 pub mod detect;
 pub mod imageio;
 pub mod optics;

@@ -1,5 +1,6 @@
 //! The simulated focusd rig: a physically based focus-stack renderer, servo firmware and camera.
 
+pub mod camera;
 pub mod geometry;
 pub mod render;
 pub mod scene;

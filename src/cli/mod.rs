@@ -4,6 +4,7 @@ use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
 
+mod camera;
 mod detect;
 mod reconstruct;
 mod servo;
@@ -35,6 +36,8 @@ enum Command {
     Servo(servo::ServoArgs),
     /// Run the object detector on an image or a whole stack.
     Detect(detect::DetectArgs),
+    /// Talk to a GenICam camera (bench tool; prints JSON).
+    Camera(camera::CameraArgs),
 }
 
 /// Exit status for input the user must fix (bad stack, bad config, bad arguments).
@@ -49,6 +52,7 @@ pub fn run() -> ExitCode {
         Command::Eval(args) => reconstruct::run_eval(args),
         Command::Servo(args) => servo::run(args),
         Command::Detect(args) => detect::run(args),
+        Command::Camera(args) => camera::run(args),
     };
     match result {
         Ok(code) => code,

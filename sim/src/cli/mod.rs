@@ -5,6 +5,7 @@ use std::process::ExitCode;
 use clap::{Parser, Subcommand};
 
 mod render;
+mod rig;
 mod servo;
 
 /// The simulated focusd rig.
@@ -21,6 +22,8 @@ enum Command {
     Render(render::RenderArgs),
     /// Run the simulated lens-servo controller on a pseudo-terminal.
     Servo(servo::ServoArgs),
+    /// Run the simulated rig: a GigE Vision camera rendering what the simulated lens sees.
+    Rig(rig::RigArgs),
 }
 
 pub fn run() -> ExitCode {
@@ -28,6 +31,7 @@ pub fn run() -> ExitCode {
     let result = match cli.command {
         Command::Render(args) => render::run(args),
         Command::Servo(args) => servo::run(args),
+        Command::Rig(args) => rig::run(args),
     };
     match result {
         Ok(code) => code,

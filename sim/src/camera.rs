@@ -1,0 +1,615 @@
+//! The simulated GigE Vision camera: an Aravis `GvFakeCamera` on a (loopback) address whose
+//! frames are ray-traced from a scene at the *current* simulated lens position.
+//!
+//! Aravis calls the fill callback on the fake camera's own thread for every frame; it reads the
+//! lens position from a [`LensPositionSource`], renders (or fetches from the cache) the radiance
+//! for that position and the current ROI, and applies the sensor model with the exposure and
+//! gain the client set. Lens position → focus follows the thin lens: focusing moves the lens
+//! away from the sensor, `s = f + steps / steps_per_mm`, and the plane in focus is
+//! `z = f·s / (s − f)` (infinity at 0 steps).
+
+use std::collections::{HashMap, VecDeque};
+use std::ffi::c_void;
+use std::net::Ipv4Addr;
+use std::sync::atomic::{AtomicI64, AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
+
+use aravis::glib::translate::ToGlibPtr;
+use focusd::imageio::{Image, PixelData};
+use serde::Serialize;
+use thiserror::Error;
+
+use crate::render::{expose, Exposure, LensCamera, Radiance, Renderer};
+use crate::scene::{Scene, SensorSpec};
+
+/// Where the camera reads the lens position (motor steps from the infinity stop) for each frame.
+pub type LensPositionSource = Arc<dyn Fn() -> i64 + Send + Sync>;
+
+/// A lens-position source backed by an atomic the caller sets (fixed position, control channel).
+pub fn atomic_lens_source(position: Arc<AtomicI64>) -> LensPositionSource {
+    Arc::new(move || position.load(Ordering::Relaxed))
+}
+
+/// Lens-to-sensor distance (m) at `lens_position_steps`: the lens moves away from the sensor by
+/// one millimetre every `steps_per_mm` steps, starting from `f` (focus at infinity) at 0 steps.
+pub fn sensor_distance_m(lens_position_steps: i64, focal_length_m: f64, steps_per_mm: f64) -> f64 {
+    focal_length_m + lens_position_steps.max(0) as f64 / steps_per_mm / 1000.0
+}
+
+/// Distance (m) of the plane in focus at `lens_position_steps` (Gaussian thin lens
+/// 1/f = 1/z + 1/s); `f64::INFINITY` at or below 0 steps.
+pub fn focus_distance_m(lens_position_steps: i64, focal_length_m: f64, steps_per_mm: f64) -> f64 {
+    let s = sensor_distance_m(lens_position_steps, focal_length_m, steps_per_mm);
+    if s <= focal_length_m {
+        return f64::INFINITY;
+    }
+    focal_length_m * s / (s - focal_length_m)
+}
+
+/// Lens position (steps, fractional) that focuses the plane at `focus_distance_m`.
+pub fn lens_position_for_focus(focus_distance_m: f64, focal_length_m: f64, steps_per_mm: f64) -> f64 {
+    let s = focal_length_m * focus_distance_m / (focus_distance_m - focal_length_m);
+    (s - focal_length_m) * 1000.0 * steps_per_mm
+}
+
+#[derive(Debug, Error)]
+pub enum SimCameraError {
+    #[error("{0}")]
+    Invalid(String),
+    #[error(
+        "failed to start the fake GigE Vision camera on {0}: is the address on an interface? \
+         (e.g. `ip addr add {0}/32 dev lo`, as root)"
+    )]
+    NotRunning(Ipv4Addr),
+}
+
+/// Settings of one simulated camera.
+#[derive(Debug, Clone, Serialize)]
+pub struct SimCameraConfig {
+    pub address: Ipv4Addr,
+    pub serial: String,
+    /// Full sensor size in pixels (the field of view is the scene's; ROIs crop it).
+    pub sensor_width_px: u32,
+    pub sensor_height_px: u32,
+    pub steps_per_mm: f64,
+    /// Rays per pixel of each render.
+    pub samples: u32,
+    pub seed: u64,
+    /// Shot and read noise on (each frame draws its own); off: frames are cached whole.
+    pub noise: bool,
+    /// Fraction of GVSP packets the camera drops on purpose.
+    pub gvsp_lost_ratio: f64,
+    /// Renders kept (one per lens position and ROI).
+    pub cache_capacity: usize,
+}
+
+/// Counters of the simulated camera (updated on the fake camera's thread).
+#[derive(Debug, Default)]
+struct SimStats {
+    frames: AtomicU64,
+    renders: AtomicU64,
+    cache_hits: AtomicU64,
+    errors: AtomicU64,
+    last_lens_position_steps: AtomicI64,
+}
+
+/// A snapshot of the simulated camera's counters.
+#[derive(Debug, Clone, Copy, Serialize, PartialEq, Eq)]
+pub struct SimCameraStats {
+    pub frames: u64,
+    pub renders: u64,
+    pub cache_hits: u64,
+    pub errors: u64,
+    pub last_lens_position_steps: i64,
+}
+
+/// Key of one render: lens position, sensor size, ROI.
+type RenderKey = (i64, u32, u32, u32, u32);
+/// Key of one noise-free finished frame: the render key plus exposure, gain raw, pixel format.
+type FrameKey = (RenderKey, u32, u32, u32);
+
+#[derive(Default)]
+struct Cache {
+    radiance: HashMap<RenderKey, Arc<Radiance>>,
+    radiance_order: VecDeque<RenderKey>,
+    frames: HashMap<FrameKey, Arc<Vec<u8>>>,
+    frames_order: VecDeque<FrameKey>,
+}
+
+/// Everything the fill callback needs; lives (boxed, never moved) as long as the camera.
+struct FillState {
+    scene: Arc<Scene>,
+    lens: LensPositionSource,
+    config: SimCameraConfig,
+    fake: *mut aravis_sys::ArvFakeCamera,
+    cache: Mutex<Cache>,
+    stats: SimStats,
+}
+
+// SAFETY: `fake` is only used for register reads (plain memory reads inside Aravis) on the fake
+// camera's thread while the camera, which outlives this state, is alive; all else is Sync.
+unsafe impl Send for FillState {}
+unsafe impl Sync for FillState {}
+
+/// Register addresses of Aravis's fake camera (arvfakecamera.h).
+mod reg {
+    pub const SENSOR_WIDTH: u32 = 0x11c;
+    pub const SENSOR_HEIGHT: u32 = 0x118;
+    pub const WIDTH: u32 = 0x100;
+    pub const HEIGHT: u32 = 0x104;
+    pub const X_OFFSET: u32 = 0x130;
+    pub const Y_OFFSET: u32 = 0x134;
+}
+
+/// The pixel formats the simulated sensor produces.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum SimFormat {
+    Mono8,
+    Mono16,
+    Rgb8,
+    /// Bayer 8-bit; the colour (0 R, 1 G, 2 B) at (even row, even col), (even, odd), (odd, even),
+    /// (odd, odd).
+    Bayer8([usize; 4]),
+}
+
+impl SimFormat {
+    fn from_pfnc(code: u32) -> Option<Self> {
+        use aravis_sys::*;
+        Some(match code {
+            ARV_PIXEL_FORMAT_MONO_8 => Self::Mono8,
+            ARV_PIXEL_FORMAT_MONO_16 => Self::Mono16,
+            ARV_PIXEL_FORMAT_RGB_8_PACKED => Self::Rgb8,
+            ARV_PIXEL_FORMAT_BAYER_RG_8 => Self::Bayer8([0, 1, 1, 2]),
+            ARV_PIXEL_FORMAT_BAYER_GR_8 => Self::Bayer8([1, 0, 2, 1]),
+            ARV_PIXEL_FORMAT_BAYER_GB_8 => Self::Bayer8([1, 2, 0, 1]),
+            ARV_PIXEL_FORMAT_BAYER_BG_8 => Self::Bayer8([2, 1, 1, 0]),
+            _ => return None,
+        })
+    }
+}
+
+/// Geometry of one frame request read from the fake camera's registers.
+#[derive(Debug, Clone, Copy)]
+struct Request {
+    lens_position_steps: i64,
+    sensor: (u32, u32),
+    roi: (u32, u32, u32, u32),
+}
+
+impl FillState {
+    fn register(&self, address: u32) -> u32 {
+        let mut value = 0u32;
+        // SAFETY: `fake` is the live fake camera owning this state (see `SimCamera::drop`).
+        unsafe { aravis_sys::arv_fake_camera_read_register(self.fake, address, &mut value) };
+        value
+    }
+
+    fn payload(&self) -> usize {
+        // SAFETY: as above.
+        unsafe { aravis_sys::arv_fake_camera_get_payload(self.fake) }
+    }
+
+    /// Radiance of the ROI at the lens position, rendered once per key.
+    fn radiance(&self, req: &Request) -> Arc<Radiance> {
+        let key: RenderKey = (
+            req.lens_position_steps,
+            req.roi.0,
+            req.roi.1,
+            req.roi.2,
+            req.roi.3,
+        );
+        if let Ok(cache) = self.cache.lock() {
+            if let Some(r) = cache.radiance.get(&key) {
+                self.stats.cache_hits.fetch_add(1, Ordering::Relaxed);
+                return r.clone();
+            }
+        }
+        let r = Arc::new(render_roi(
+            &self.scene,
+            &self.config,
+            req.lens_position_steps,
+            req.sensor,
+            req.roi,
+        ));
+        self.stats.renders.fetch_add(1, Ordering::Relaxed);
+        if let Ok(mut cache) = self.cache.lock() {
+            if cache.radiance.insert(key, r.clone()).is_none() {
+                cache.radiance_order.push_back(key);
+            }
+            while cache.radiance.len() > self.config.cache_capacity.max(1) {
+                match cache.radiance_order.pop_front() {
+                    Some(old) => {
+                        cache.radiance.remove(&old);
+                    }
+                    None => break,
+                }
+            }
+        }
+        r
+    }
+
+    /// The frame bytes (GenICam layout: Mono16 little-endian) for one request.
+    fn frame_bytes(
+        &self,
+        req: &Request,
+        exposure_us: u32,
+        gain_raw: u32,
+        pixel_format: u32,
+        format: SimFormat,
+        frame_id: u64,
+    ) -> Arc<Vec<u8>> {
+        let key: FrameKey = (
+            (
+                req.lens_position_steps,
+                req.roi.0,
+                req.roi.1,
+                req.roi.2,
+                req.roi.3,
+            ),
+            exposure_us,
+            gain_raw,
+            pixel_format,
+        );
+        if !self.config.noise {
+            if let Ok(cache) = self.cache.lock() {
+                if let Some(f) = cache.frames.get(&key) {
+                    self.stats.cache_hits.fetch_add(1, Ordering::Relaxed);
+                    return f.clone();
+                }
+            }
+        }
+        let radiance = self.radiance(req);
+        let exposure = Exposure {
+            exposure_us: exposure_us as f64,
+            gain_db: gain_raw as f64,
+        };
+        let bytes = Arc::new(sensor_bytes(
+            &radiance,
+            &self.scene.file.sensor,
+            exposure,
+            format,
+            self.config.noise,
+            self.config.seed,
+            frame_id,
+        ));
+        if !self.config.noise {
+            if let Ok(mut cache) = self.cache.lock() {
+                if cache.frames.insert(key, bytes.clone()).is_none() {
+                    cache.frames_order.push_back(key);
+                }
+                while cache.frames.len() > self.config.cache_capacity.max(1) {
+                    match cache.frames_order.pop_front() {
+                        Some(old) => {
+                            cache.frames.remove(&old);
+                        }
+                        None => break,
+                    }
+                }
+            }
+        }
+        bytes
+    }
+}
+
+/// Render the ROI `(x, y, w, h)` of a `sensor`-sized sensor over the scene's field of view.
+fn render_roi(
+    scene: &Scene,
+    config: &SimCameraConfig,
+    lens_position_steps: i64,
+    sensor: (u32, u32),
+    roi: (u32, u32, u32, u32),
+) -> Radiance {
+    let full = LensCamera::new(scene, Some(sensor.0), Some(sensor.1));
+    let camera = LensCamera {
+        width_px: roi.2 as usize,
+        height_px: roi.3 as usize,
+        principal_point_px: [
+            full.principal_point_px[0] - roi.0 as f64,
+            full.principal_point_px[1] - roi.1 as f64,
+        ],
+        ..full
+    };
+    let focus_m = focus_distance_m(
+        lens_position_steps,
+        camera.focal_length_m,
+        config.steps_per_mm,
+    )
+    .min(1.0e6);
+    let renderer = Renderer::new(scene, camera, config.samples.max(1));
+    renderer.render_defocus(
+        focus_m,
+        config.seed,
+        lens_position_steps as u64,
+        scene.file.sensor.vignetting,
+    )
+}
+
+/// Apply the sensor model and pack the result in the GenICam pixel layout of `format`.
+fn sensor_bytes(
+    radiance: &Radiance,
+    base: &SensorSpec,
+    exposure: Exposure,
+    format: SimFormat,
+    noise: bool,
+    seed: u64,
+    frame_id: u64,
+) -> Vec<u8> {
+    let mut sensor = base.clone();
+    sensor.color = matches!(format, SimFormat::Rgb8 | SimFormat::Bayer8(_));
+    sensor.bit_depth = match format {
+        SimFormat::Mono16 if base.bit_depth > 8 => base.bit_depth,
+        SimFormat::Mono16 => 16,
+        _ => 8,
+    };
+    let img = expose(radiance, &sensor, exposure, noise, seed, frame_id);
+    pack(&img, format)
+}
+
+/// Pack an exposed image (grey or RGB) as the bytes of `format`.
+fn pack(img: &Image, format: SimFormat) -> Vec<u8> {
+    match (&img.data, format) {
+        (PixelData::U16(d), _) => d.iter().flat_map(|v| v.to_le_bytes()).collect(),
+        (PixelData::U8(d), SimFormat::Bayer8(cfa)) if img.channels == 3 => {
+            let (w, h) = (img.width, img.height);
+            let mut out = Vec::with_capacity(w * h);
+            for y in 0..h {
+                for x in 0..w {
+                    let c = cfa[(y & 1) * 2 + (x & 1)];
+                    out.push(d[(y * w + x) * 3 + c]);
+                }
+            }
+            out
+        }
+        (PixelData::U8(d), _) => d.clone(),
+    }
+}
+
+/// The fill callback Aravis calls on the fake camera's thread for every frame.
+unsafe extern "C" fn fill_pattern(
+    buffer: *mut aravis_sys::ArvBuffer,
+    data: *mut c_void,
+    exposure_us: u32,
+    gain_raw: u32,
+    pixel_format: aravis_sys::ArvPixelFormat,
+) {
+    if buffer.is_null() || data.is_null() {
+        return;
+    }
+    // SAFETY: `data` is the boxed `FillState` registered in `SimCamera::start`, alive until the
+    // callback is unregistered in `SimCamera::drop`.
+    let state = unsafe { &*(data as *const FillState) };
+    let mut size = 0usize;
+    // SAFETY: `buffer` is the fake camera's live frame buffer.
+    let ptr = unsafe { aravis_sys::arv_buffer_get_data(buffer, &mut size) };
+    let frame_id = unsafe { aravis_sys::arv_buffer_get_frame_id(buffer) };
+    if ptr.is_null() {
+        state.stats.errors.fetch_add(1, Ordering::Relaxed);
+        return;
+    }
+    // Never unwind into C.
+    let filled = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+        let Some(format) = SimFormat::from_pfnc(pixel_format) else {
+            return None;
+        };
+        let req = Request {
+            lens_position_steps: (state.lens)(),
+            sensor: (
+                state.register(reg::SENSOR_WIDTH),
+                state.register(reg::SENSOR_HEIGHT),
+            ),
+            roi: (
+                state.register(reg::X_OFFSET),
+                state.register(reg::Y_OFFSET),
+                state.register(reg::WIDTH),
+                state.register(reg::HEIGHT),
+            ),
+        };
+        if req.roi.2 == 0 || req.roi.3 == 0 || req.sensor.0 == 0 || req.sensor.1 == 0 {
+            return None;
+        }
+        state
+            .stats
+            .last_lens_position_steps
+            .store(req.lens_position_steps, Ordering::Relaxed);
+        Some(state.frame_bytes(&req, exposure_us, gain_raw, pixel_format, format, frame_id))
+    }));
+    match filled {
+        Ok(Some(bytes)) => {
+            // The buffer was checked by Aravis to hold at least the camera's payload (its
+            // reported size is still 0 here): write at most that much.
+            let expected = state.payload();
+            let n = bytes.len().min(expected);
+            // SAFETY: `ptr` points at an allocation of at least `payload()` bytes.
+            unsafe { std::ptr::copy_nonoverlapping(bytes.as_ptr(), ptr, n) };
+            if bytes.len() < expected {
+                // A format whose payload the sensor model does not fill (never expected).
+                state.stats.errors.fetch_add(1, Ordering::Relaxed);
+            }
+            state.stats.frames.fetch_add(1, Ordering::Relaxed);
+        }
+        _ => {
+            state.stats.errors.fetch_add(1, Ordering::Relaxed);
+        }
+    }
+}
+
+/// A running simulated GigE Vision camera.
+pub struct SimCamera {
+    gv: Option<aravis::GvFakeCamera>,
+    fake: Option<aravis::FakeCamera>,
+    state: Box<FillState>,
+}
+
+// SAFETY: the Aravis objects are Send; the state is Send + Sync (see `FillState`).
+unsafe impl Send for SimCamera {}
+
+impl SimCamera {
+    /// Start the fake camera on `config.address` with frames rendered from `scene`.
+    pub fn start(
+        scene: Arc<Scene>,
+        lens: LensPositionSource,
+        config: SimCameraConfig,
+    ) -> Result<Self, SimCameraError> {
+        if !(config.steps_per_mm > 0.0 && config.steps_per_mm.is_finite()) {
+            return Err(SimCameraError::Invalid(format!(
+                "steps_per_mm {} must be positive",
+                config.steps_per_mm
+            )));
+        }
+        if !(0.0..=1.0).contains(&config.gvsp_lost_ratio) {
+            return Err(SimCameraError::Invalid(format!(
+                "packet loss ratio {} must be within [0, 1]",
+                config.gvsp_lost_ratio
+            )));
+        }
+        if config.sensor_width_px == 0 || config.sensor_height_px == 0 {
+            return Err(SimCameraError::Invalid("sensor size must be non-zero".into()));
+        }
+        if config.serial.is_empty() || config.serial.len() >= 16 {
+            return Err(SimCameraError::Invalid(format!(
+                "serial {:?}: 1 to 15 characters",
+                config.serial
+            )));
+        }
+        let address = config.address.to_string();
+        let gv = aravis::GvFakeCamera::new_full(Some(&address), Some(&config.serial), None);
+        if !gv.is_running() {
+            return Err(SimCameraError::NotRunning(config.address));
+        }
+        let fake = gv
+            .fake_camera()
+            .ok_or_else(|| SimCameraError::Invalid("fake camera object missing".into()))?;
+        let fake_ptr: *mut aravis_sys::ArvFakeCamera = fake.to_glib_none().0;
+        let (sw, sh) = (config.sensor_width_px, config.sensor_height_px);
+        fake.write_register(reg::SENSOR_WIDTH, sw);
+        fake.write_register(reg::SENSOR_HEIGHT, sh);
+        fake.write_register(reg::WIDTH, sw);
+        fake.write_register(reg::HEIGHT, sh);
+        fake.write_register(reg::X_OFFSET, 0);
+        fake.write_register(reg::Y_OFFSET, 0);
+        gv.set_gvsp_lost_ratio(config.gvsp_lost_ratio);
+        let state = Box::new(FillState {
+            scene,
+            lens,
+            config,
+            fake: fake_ptr,
+            cache: Mutex::new(Cache::default()),
+            stats: SimStats::default(),
+        });
+        // SAFETY: the state is boxed (stable address) and outlives the registration (`drop`).
+        unsafe {
+            aravis_sys::arv_fake_camera_set_fill_pattern(
+                fake_ptr,
+                Some(fill_pattern),
+                &*state as *const FillState as *mut c_void,
+            );
+        }
+        Ok(Self {
+            gv: Some(gv),
+            fake: Some(fake),
+            state,
+        })
+    }
+
+    /// Render (and cache) the full sensor at `lens_position_steps` now, so the first frame at
+    /// that position costs no render on the camera's thread.
+    pub fn prerender(&self, lens_position_steps: i64) {
+        let s = &self.state;
+        let req = Request {
+            lens_position_steps,
+            sensor: (s.config.sensor_width_px, s.config.sensor_height_px),
+            roi: (0, 0, s.config.sensor_width_px, s.config.sensor_height_px),
+        };
+        s.radiance(&req);
+    }
+
+    pub fn set_gvsp_lost_ratio(&self, ratio: f64) -> Result<(), SimCameraError> {
+        if !(0.0..=1.0).contains(&ratio) {
+            return Err(SimCameraError::Invalid(format!(
+                "packet loss ratio {ratio} must be within [0, 1]"
+            )));
+        }
+        if let Some(gv) = &self.gv {
+            gv.set_gvsp_lost_ratio(ratio);
+        }
+        Ok(())
+    }
+
+    pub fn config(&self) -> &SimCameraConfig {
+        &self.state.config
+    }
+
+    pub fn stats(&self) -> SimCameraStats {
+        let s = &self.state.stats;
+        SimCameraStats {
+            frames: s.frames.load(Ordering::Relaxed),
+            renders: s.renders.load(Ordering::Relaxed),
+            cache_hits: s.cache_hits.load(Ordering::Relaxed),
+            errors: s.errors.load(Ordering::Relaxed),
+            last_lens_position_steps: s.last_lens_position_steps.load(Ordering::Relaxed),
+        }
+    }
+}
+
+impl Drop for SimCamera {
+    fn drop(&mut self) {
+        if let Some(fake) = &self.fake {
+            // Back to the built-in pattern: Aravis swaps it under the fill mutex, so once this
+            // returns our callback is not running and will not run again.
+            unsafe {
+                aravis_sys::arv_fake_camera_set_fill_pattern(
+                    fake.to_glib_none().0,
+                    None,
+                    std::ptr::null_mut(),
+                )
+            };
+        }
+        self.fake = None;
+        // Stops the camera's thread and closes its sockets.
+        self.gv = None;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn lens_mapping_round_trips_and_focuses_infinity_at_zero() {
+        let f = 0.025;
+        assert!(focus_distance_m(0, f, 1000.0).is_infinite());
+        for z in [0.3, 0.6, 1.0, 2.5, 10.0] {
+            let steps = lens_position_for_focus(z, f, 1000.0);
+            assert!(steps > 0.0);
+            let back = focus_distance_m(steps.round() as i64, f, 1000.0);
+            assert!((back - z).abs() / z < 2e-3, "z {z} → {steps} steps → {back}");
+        }
+        // Further from the sensor focuses nearer.
+        assert!(focus_distance_m(900, f, 1000.0) < focus_distance_m(300, f, 1000.0));
+    }
+
+    #[test]
+    fn bayer_packing_picks_the_pattern_colour() {
+        let img = Image::from_u8(2, 2, 3, (0..12).collect()).unwrap();
+        // RGGB: (0,0) R, (0,1) G, (1,0) G, (1,1) B.
+        let packed = pack(&img, SimFormat::Bayer8([0, 1, 1, 2]));
+        assert_eq!(packed, vec![0, 4, 7, 11]);
+        let packed = pack(&img, SimFormat::Bayer8([2, 1, 1, 0]));
+        assert_eq!(packed, vec![2, 4, 7, 9]);
+    }
+
+    #[test]
+    fn mono16_packs_little_endian() {
+        let img = Image::from_u16(2, 1, 1, vec![0x1234, 0xabcd]).unwrap();
+        assert_eq!(pack(&img, SimFormat::Mono16), vec![0x34, 0x12, 0xcd, 0xab]);
+    }
+
+    #[test]
+    fn pixel_format_codes_map_to_sensor_formats() {
+        use aravis_sys::*;
+        assert_eq!(SimFormat::from_pfnc(ARV_PIXEL_FORMAT_MONO_8), Some(SimFormat::Mono8));
+        assert_eq!(SimFormat::from_pfnc(ARV_PIXEL_FORMAT_MONO_16), Some(SimFormat::Mono16));
+        assert_eq!(SimFormat::from_pfnc(ARV_PIXEL_FORMAT_RGB_8_PACKED), Some(SimFormat::Rgb8));
+        assert!(SimFormat::from_pfnc(0).is_none());
+    }
+}

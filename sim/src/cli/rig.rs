@@ -1,0 +1,198 @@
+//! `focusd-sim rig --scene FILE --camera-ip 127.0.0.X [--lens-position STEPS] [--servo-link PATH]`:
+//! a simulated GigE Vision camera whose frames show the scene through the simulated lens.
+//!
+//! Control channel (one command a line on stdin, one JSON reply a line on stdout):
+//! `lens STEPS` sets the lens position, `loss RATIO` the GVSP packet-loss ratio, `stats`
+//! prints the counters, `quit` exits. The first stdout line is `{"event":"ready",...}`.
+
+use std::io::{BufRead, Write};
+use std::net::Ipv4Addr;
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::sync::atomic::{AtomicI64, Ordering};
+use std::sync::Arc;
+
+use anyhow::{bail, Context};
+use focusd_sim::camera::{atomic_lens_source, focus_distance_m, SimCamera, SimCameraConfig};
+use focusd_sim::scene::Scene;
+use serde_json::json;
+
+/// Arguments of `focusd-sim rig`.
+#[derive(Debug, clap::Args)]
+pub struct RigArgs {
+    /// Scene file (see `sim/scenes/`).
+    #[arg(long)]
+    scene: PathBuf,
+    /// IPv4 address the camera listens on; it must be on an interface (see `--add-address`).
+    #[arg(long)]
+    camera_ip: Ipv4Addr,
+    /// Pseudo-terminal of the simulated servo controller (not wired into the rig yet).
+    #[arg(long)]
+    servo_link: Option<PathBuf>,
+    /// Fixed lens position (motor steps from the infinity stop) until a `lens` command.
+    #[arg(long, default_value_t = 0, allow_negative_numbers = true)]
+    lens_position: i64,
+    /// Lens travel: steps per millimetre of lens-to-sensor distance.
+    #[arg(long, default_value_t = 1000.0)]
+    steps_per_mm: f64,
+    /// Sensor size `WxH` in pixels (default: the scene's camera); the field of view stays.
+    #[arg(long, value_parser = parse_size)]
+    sensor: Option<(u32, u32)>,
+    /// Rays per pixel (default: the scene's).
+    #[arg(long)]
+    samples: Option<u32>,
+    #[arg(long)]
+    seed: Option<u64>,
+    /// Frames without shot and read noise (then whole frames are cached).
+    #[arg(long)]
+    no_noise: bool,
+    /// Fraction of stream packets dropped on purpose (GVSP loss injection).
+    #[arg(long, default_value_t = 0.0)]
+    packet_loss: f64,
+    /// Renders kept in the cache (one per lens position and ROI).
+    #[arg(long, default_value_t = 64)]
+    cache: usize,
+    /// Device serial number.
+    #[arg(long, default_value = "FOCUSD-SIM")]
+    serial: String,
+    /// Render the full sensor at the start position before serving.
+    #[arg(long)]
+    prerender: bool,
+    /// Add the address to `lo` first (`ip addr add IP/32 dev lo`; needs root; idempotent).
+    #[arg(long)]
+    add_address: bool,
+    /// Exit when stdin closes (for a parent process that drives the control channel).
+    #[arg(long)]
+    exit_on_eof: bool,
+}
+
+fn parse_size(s: &str) -> Result<(u32, u32), String> {
+    let (w, h) = s
+        .split_once(['x', 'X'])
+        .ok_or_else(|| format!("{s:?}: expected WxH, e.g. 2736x2192"))?;
+    let w: u32 = w.trim().parse().map_err(|e| format!("{s:?}: width: {e}"))?;
+    let h: u32 = h.trim().parse().map_err(|e| format!("{s:?}: height: {e}"))?;
+    if w == 0 || h == 0 {
+        return Err(format!("{s:?}: width and height must be positive"));
+    }
+    Ok((w, h))
+}
+
+/// Add `ip/32` to the loopback interface unless it is there already.
+fn add_loopback_address(ip: Ipv4Addr) -> anyhow::Result<()> {
+    let out = std::process::Command::new("ip")
+        .args(["addr", "add", &format!("{ip}/32"), "dev", "lo"])
+        .output()
+        .context("running `ip addr add` (is iproute2 installed?)")?;
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    if out.status.success() || stderr.contains("File exists") {
+        return Ok(());
+    }
+    bail!("`ip addr add {ip}/32 dev lo` failed: {}", stderr.trim())
+}
+
+fn reply(value: serde_json::Value) {
+    let mut out = std::io::stdout().lock();
+    // A closed stdout only loses replies; the camera keeps serving.
+    let _ = writeln!(out, "{value}");
+    let _ = out.flush();
+}
+
+pub fn run(args: RigArgs) -> anyhow::Result<ExitCode> {
+    if let Some(link) = &args.servo_link {
+        bail!(
+            "--servo-link {}: the simulated servo is not wired into the rig yet; \
+             use --lens-position and the `lens` command",
+            link.display()
+        );
+    }
+    let scene = match Scene::load(&args.scene) {
+        Ok(s) => Arc::new(s),
+        Err(err) => {
+            eprintln!("error: {err}");
+            return Ok(ExitCode::from(2));
+        }
+    };
+    if args.add_address {
+        add_loopback_address(args.camera_ip)?;
+    }
+    let cam = &scene.file.camera;
+    let (sensor_w, sensor_h) = args.sensor.unwrap_or((cam.width_px, cam.height_px));
+    let focal_length_m = cam.focal_length_mm / 1000.0;
+    let config = SimCameraConfig {
+        address: args.camera_ip,
+        serial: args.serial.clone(),
+        sensor_width_px: sensor_w,
+        sensor_height_px: sensor_h,
+        steps_per_mm: args.steps_per_mm,
+        samples: args.samples.unwrap_or(scene.file.render.samples),
+        seed: args.seed.unwrap_or(scene.file.render.seed),
+        noise: !args.no_noise && scene.file.sensor.noise,
+        gvsp_lost_ratio: args.packet_loss,
+        cache_capacity: args.cache.max(1),
+    };
+    let position = Arc::new(AtomicI64::new(args.lens_position));
+    let camera = SimCamera::start(scene.clone(), atomic_lens_source(position.clone()), config)
+        .context("starting the simulated camera")?;
+    if args.prerender {
+        camera.prerender(args.lens_position);
+    }
+    let focus = |steps: i64| {
+        let z = focus_distance_m(steps, focal_length_m, args.steps_per_mm);
+        if z.is_finite() {
+            json!(z)
+        } else {
+            json!(null)
+        }
+    };
+    reply(json!({
+        "event": "ready",
+        "camera_ip": args.camera_ip.to_string(),
+        "serial": args.serial,
+        "sensor_px": [sensor_w, sensor_h],
+        "steps_per_mm": args.steps_per_mm,
+        "lens_position_steps": args.lens_position,
+        "focus_distance_m": focus(args.lens_position),
+    }));
+
+    let stdin = std::io::stdin();
+    for line in stdin.lock().lines() {
+        let Ok(line) = line else { break };
+        let mut words = line.split_whitespace();
+        match (words.next(), words.next()) {
+            (None, _) => {}
+            (Some("lens"), Some(v)) => match v.parse::<i64>() {
+                Ok(steps) => {
+                    position.store(steps, Ordering::Relaxed);
+                    reply(json!({"ok": true, "lens_position_steps": steps,
+                                 "focus_distance_m": focus(steps)}));
+                }
+                Err(e) => reply(json!({"ok": false, "error": format!("lens {v:?}: {e}")})),
+            },
+            (Some("loss"), Some(v)) => {
+                match v
+                    .parse::<f64>()
+                    .map_err(|e| e.to_string())
+                    .and_then(|r| camera.set_gvsp_lost_ratio(r).map_err(|e| e.to_string()))
+                {
+                    Ok(()) => reply(json!({"ok": true, "packet_loss": v})),
+                    Err(e) => reply(json!({"ok": false, "error": e})),
+                }
+            }
+            (Some("stats"), _) => reply(json!({"ok": true, "stats": camera.stats()})),
+            (Some("quit"), _) => {
+                reply(json!({"ok": true, "event": "quit"}));
+                return Ok(ExitCode::SUCCESS);
+            }
+            (Some(cmd), _) => reply(json!({"ok": false, "error": format!(
+                "unknown command {cmd:?}: use `lens STEPS`, `loss RATIO`, `stats` or `quit`")})),
+        }
+    }
+    if args.exit_on_eof {
+        return Ok(ExitCode::SUCCESS);
+    }
+    // No control channel: serve until killed.
+    loop {
+        std::thread::park();
+    }
+}
