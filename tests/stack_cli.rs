@@ -47,13 +47,28 @@ fn write_stack(dir: &Path, n: usize) -> Manifest {
 fn check_prints_a_summary_for_a_good_stack() {
     let dir = tempfile::tempdir().unwrap();
     write_stack(dir.path(), 3);
-    let out = focusd().args(["stack", "check"]).arg(dir.path()).output().unwrap();
+    let out = focusd()
+        .args(["stack", "check"])
+        .arg(dir.path())
+        .output()
+        .unwrap();
     let stdout = String::from_utf8_lossy(&out.stdout);
-    assert!(out.status.success(), "{stdout}{}", String::from_utf8_lossy(&out.stderr));
-    assert!(stdout.contains("frames: 3 (16-bit, 3 channel(s))"), "{stdout}");
+    assert!(
+        out.status.success(),
+        "{stdout}{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(
+        stdout.contains("frames: 3 (16-bit, 3 channel(s))"),
+        "{stdout}"
+    );
     assert!(stdout.contains("focus 1.000 … 2.000 m"), "{stdout}");
 
-    let out = focusd().args(["stack", "check", "--json"]).arg(dir.path()).output().unwrap();
+    let out = focusd()
+        .args(["stack", "check", "--json"])
+        .arg(dir.path())
+        .output()
+        .unwrap();
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(v["frames"].as_array().unwrap().len(), 3);
     assert_eq!(v["reference"], 2);
@@ -66,7 +81,11 @@ fn check_exits_2_and_names_every_problem() {
     m.frames[1].focus_distance_m = m.frames[0].focus_distance_m;
     m.frames[2].file = "gone.png".into();
     m.write(dir.path()).unwrap();
-    let out = focusd().args(["stack", "check"]).arg(dir.path()).output().unwrap();
+    let out = focusd()
+        .args(["stack", "check"])
+        .arg(dir.path())
+        .output()
+        .unwrap();
     assert_eq!(out.status.code(), Some(2));
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(stderr.contains("same focus_distance_m"), "{stderr}");
@@ -74,13 +93,24 @@ fn check_exits_2_and_names_every_problem() {
 
     // Unknown key, named.
     let text = std::fs::read_to_string(dir.path().join("stack.toml")).unwrap();
-    std::fs::write(dir.path().join("stack.toml"), text.replace("f_number", "fnumber")).unwrap();
-    let out = focusd().args(["stack", "check"]).arg(dir.path()).output().unwrap();
+    std::fs::write(
+        dir.path().join("stack.toml"),
+        text.replace("f_number", "fnumber"),
+    )
+    .unwrap();
+    let out = focusd()
+        .args(["stack", "check"])
+        .arg(dir.path())
+        .output()
+        .unwrap();
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("fnumber"));
 
     // Not a stack at all.
-    let out = focusd().args(["stack", "check", "/nonexistent/stack"]).output().unwrap();
+    let out = focusd()
+        .args(["stack", "check", "/nonexistent/stack"])
+        .output()
+        .unwrap();
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("/nonexistent/stack"));
 }
@@ -91,8 +121,15 @@ fn corrupt_frame_is_reported_not_panicked() {
     write_stack(dir.path(), 4);
     let bytes = std::fs::read(dir.path().join("f2.png")).unwrap();
     std::fs::write(dir.path().join("f2.png"), &bytes[..bytes.len() / 2]).unwrap();
-    let out = focusd().args(["stack", "check"]).arg(dir.path()).output().unwrap();
+    let out = focusd()
+        .args(["stack", "check"])
+        .arg(dir.path())
+        .output()
+        .unwrap();
     assert_eq!(out.status.code(), Some(2));
     let stderr = String::from_utf8_lossy(&out.stderr);
-    assert!(stderr.contains("f2.png") && !stderr.contains("panicked"), "{stderr}");
+    assert!(
+        stderr.contains("f2.png") && !stderr.contains("panicked"),
+        "{stderr}"
+    );
 }

@@ -47,7 +47,11 @@ pub fn focus_distance_m(lens_position_steps: i64, focal_length_m: f64, steps_per
 }
 
 /// Lens position (steps, fractional) that focuses the plane at `focus_distance_m`.
-pub fn lens_position_for_focus(focus_distance_m: f64, focal_length_m: f64, steps_per_mm: f64) -> f64 {
+pub fn lens_position_for_focus(
+    focus_distance_m: f64,
+    focal_length_m: f64,
+    steps_per_mm: f64,
+) -> f64 {
     let s = focal_length_m * focus_distance_m / (focus_distance_m - focal_length_m);
     (s - focal_length_m) * 1000.0 * steps_per_mm
 }
@@ -463,7 +467,9 @@ impl SimCamera {
             )));
         }
         if config.sensor_width_px == 0 || config.sensor_height_px == 0 {
-            return Err(SimCameraError::Invalid("sensor size must be non-zero".into()));
+            return Err(SimCameraError::Invalid(
+                "sensor size must be non-zero".into(),
+            ));
         }
         if config.serial.is_empty() || config.serial.len() >= 16 {
             return Err(SimCameraError::Invalid(format!(
@@ -487,6 +493,8 @@ impl SimCamera {
         fake.write_register(reg::HEIGHT, sh);
         fake.write_register(reg::X_OFFSET, 0);
         fake.write_register(reg::Y_OFFSET, 0);
+        // In trigger mode the fake camera polls for triggers at this rate (default 25 Hz).
+        fake.set_trigger_frequency(1000.0);
         gv.set_gvsp_lost_ratio(config.gvsp_lost_ratio);
         let state = Box::new(FillState {
             scene,
@@ -582,7 +590,10 @@ mod tests {
             let steps = lens_position_for_focus(z, f, 1000.0);
             assert!(steps > 0.0);
             let back = focus_distance_m(steps.round() as i64, f, 1000.0);
-            assert!((back - z).abs() / z < 2e-3, "z {z} → {steps} steps → {back}");
+            assert!(
+                (back - z).abs() / z < 2e-3,
+                "z {z} → {steps} steps → {back}"
+            );
         }
         // Further from the sensor focuses nearer.
         assert!(focus_distance_m(900, f, 1000.0) < focus_distance_m(300, f, 1000.0));
@@ -607,9 +618,18 @@ mod tests {
     #[test]
     fn pixel_format_codes_map_to_sensor_formats() {
         use aravis_sys::*;
-        assert_eq!(SimFormat::from_pfnc(ARV_PIXEL_FORMAT_MONO_8), Some(SimFormat::Mono8));
-        assert_eq!(SimFormat::from_pfnc(ARV_PIXEL_FORMAT_MONO_16), Some(SimFormat::Mono16));
-        assert_eq!(SimFormat::from_pfnc(ARV_PIXEL_FORMAT_RGB_8_PACKED), Some(SimFormat::Rgb8));
+        assert_eq!(
+            SimFormat::from_pfnc(ARV_PIXEL_FORMAT_MONO_8),
+            Some(SimFormat::Mono8)
+        );
+        assert_eq!(
+            SimFormat::from_pfnc(ARV_PIXEL_FORMAT_MONO_16),
+            Some(SimFormat::Mono16)
+        );
+        assert_eq!(
+            SimFormat::from_pfnc(ARV_PIXEL_FORMAT_RGB_8_PACKED),
+            Some(SimFormat::Rgb8)
+        );
         assert!(SimFormat::from_pfnc(0).is_none());
     }
 }

@@ -16,10 +16,15 @@ use crate::imageio::Image;
 pub enum PixelFormat {
     Mono8,
     Mono16,
+    #[serde(rename = "RGB8")]
     Rgb8,
+    #[serde(rename = "BayerRG8")]
     BayerRg8,
+    #[serde(rename = "BayerGR8")]
     BayerGr8,
+    #[serde(rename = "BayerGB8")]
     BayerGb8,
+    #[serde(rename = "BayerBG8")]
     BayerBg8,
 }
 
@@ -107,7 +112,10 @@ impl FromStr for PixelFormat {
             .find(|f| f.genicam_name().eq_ignore_ascii_case(s))
             .ok_or_else(|| {
                 let names: Vec<_> = Self::ALL.iter().map(|f| f.genicam_name()).collect();
-                format!("unknown pixel format {s:?}: use one of {}", names.join(", "))
+                format!(
+                    "unknown pixel format {s:?}: use one of {}",
+                    names.join(", ")
+                )
             })
     }
 }
@@ -165,7 +173,12 @@ pub fn decode(
         }
         bayer => {
             let cfa = bayer.cfa().ok_or_else(short)?;
-            Image::from_u8(width, height, 3, demosaic_bilinear(bytes, width, height, cfa))
+            Image::from_u8(
+                width,
+                height,
+                3,
+                demosaic_bilinear(bytes, width, height, cfa),
+            )
         }
     };
     image.ok_or_else(short)
@@ -209,7 +222,12 @@ mod tests {
     use super::*;
     use crate::imageio::PixelData;
 
-    fn mosaic(rgb: impl Fn(usize, usize) -> [u8; 3], w: usize, h: usize, cfa: [usize; 4]) -> Vec<u8> {
+    fn mosaic(
+        rgb: impl Fn(usize, usize) -> [u8; 3],
+        w: usize,
+        h: usize,
+        cfa: [usize; 4],
+    ) -> Vec<u8> {
         let mut raw = Vec::with_capacity(w * h);
         for y in 0..h {
             for x in 0..w {
@@ -232,12 +250,30 @@ mod tests {
     #[test]
     fn codes_match_aravis() {
         assert_eq!(PixelFormat::Mono8.pfnc(), aravis::PixelFormat::MONO_8.raw());
-        assert_eq!(PixelFormat::Mono16.pfnc(), aravis::PixelFormat::MONO_16.raw());
-        assert_eq!(PixelFormat::Rgb8.pfnc(), aravis::PixelFormat::RGB_8_PACKED.raw());
-        assert_eq!(PixelFormat::BayerRg8.pfnc(), aravis::PixelFormat::BAYER_RG_8.raw());
-        assert_eq!(PixelFormat::BayerGr8.pfnc(), aravis::PixelFormat::BAYER_GR_8.raw());
-        assert_eq!(PixelFormat::BayerGb8.pfnc(), aravis::PixelFormat::BAYER_GB_8.raw());
-        assert_eq!(PixelFormat::BayerBg8.pfnc(), aravis::PixelFormat::BAYER_BG_8.raw());
+        assert_eq!(
+            PixelFormat::Mono16.pfnc(),
+            aravis::PixelFormat::MONO_16.raw()
+        );
+        assert_eq!(
+            PixelFormat::Rgb8.pfnc(),
+            aravis::PixelFormat::RGB_8_PACKED.raw()
+        );
+        assert_eq!(
+            PixelFormat::BayerRg8.pfnc(),
+            aravis::PixelFormat::BAYER_RG_8.raw()
+        );
+        assert_eq!(
+            PixelFormat::BayerGr8.pfnc(),
+            aravis::PixelFormat::BAYER_GR_8.raw()
+        );
+        assert_eq!(
+            PixelFormat::BayerGb8.pfnc(),
+            aravis::PixelFormat::BAYER_GB_8.raw()
+        );
+        assert_eq!(
+            PixelFormat::BayerBg8.pfnc(),
+            aravis::PixelFormat::BAYER_BG_8.raw()
+        );
     }
 
     #[test]
@@ -253,7 +289,11 @@ mod tests {
         assert!(decode(&[0; 5], 2, 2, PixelFormat::Mono8).is_ok());
         assert!(matches!(
             decode(&[0; 11], 2, 2, PixelFormat::Rgb8),
-            Err(DecodeError::Short { expected: 12, got: 11, .. })
+            Err(DecodeError::Short {
+                expected: 12,
+                got: 11,
+                ..
+            })
         ));
         assert!(matches!(
             decode(&[], 0, 2, PixelFormat::Mono8),
@@ -272,7 +312,9 @@ mod tests {
             let cfa = f.cfa().unwrap();
             let raw = mosaic(|_, _| [200, 100, 30], 6, 5, cfa);
             let img = decode(&raw, 6, 5, f).unwrap();
-            let PixelData::U8(d) = img.data else { panic!("8-bit") };
+            let PixelData::U8(d) = img.data else {
+                panic!("8-bit")
+            };
             for p in d.chunks(3) {
                 assert_eq!(p, [200, 100, 30], "{f}");
             }

@@ -274,10 +274,10 @@ impl Worker {
                     .ok_or_else(|| open_err(format!("bad local address {local}")))?;
                 let dev = gio::InetAddress::from_string(&ip.to_string())
                     .ok_or_else(|| open_err(format!("bad address {ip}")))?;
-                let device = aravis::GvDevice::new(&iface, &dev)
-                    .map_err(|e| open_err(e.to_string()))?;
-                let camera = aravis::Camera::with_device(&device)
-                    .map_err(|e| open_err(e.to_string()))?;
+                let device =
+                    aravis::GvDevice::new(&iface, &dev).map_err(|e| open_err(e.to_string()))?;
+                let camera =
+                    aravis::Camera::with_device(&device).map_err(|e| open_err(e.to_string()))?;
                 (camera, Some(*ip))
             }
             DeviceSelector::Serial(s) | DeviceSelector::UserId(s) => (
@@ -494,7 +494,10 @@ fn configure(camera: &aravis::Camera, config: &CameraConfig) -> Result<(), Camer
 }
 
 /// What the camera actually uses now.
-fn read_back(camera: &aravis::Camera, config: &CameraConfig) -> Result<CameraSettings, CameraError> {
+fn read_back(
+    camera: &aravis::Camera,
+    config: &CameraConfig,
+) -> Result<CameraSettings, CameraError> {
     let text = |r: Result<aravis::glib::GString, aravis::glib::Error>| {
         r.map(|s| s.to_string()).unwrap_or_default()
     };
@@ -502,8 +505,8 @@ fn read_back(camera: &aravis::Camera, config: &CameraConfig) -> Result<CameraSet
         .pixel_format()
         .map_err(glib_err("PixelFormat"))?
         .raw();
-    let pixel_format =
-        PixelFormat::from_pfnc(raw_format).ok_or(CameraError::UnsupportedPixelFormat(raw_format))?;
+    let pixel_format = PixelFormat::from_pfnc(raw_format)
+        .ok_or(CameraError::UnsupportedPixelFormat(raw_format))?;
     let (x, y, w, h) = camera.region().map_err(glib_err("region of interest"))?;
     let (sw, sh) = camera.sensor_size().unwrap_or((w, h));
     let trigger_on = camera

@@ -65,9 +65,7 @@ enum Action {
         out: PathBuf,
     },
     /// Capture N frames and report the frame rate and counters.
-    Bench {
-        frames: u32,
-    },
+    Bench { frames: u32 },
 }
 
 fn parse_roi(s: &str) -> Result<Roi, String> {

@@ -71,21 +71,35 @@ fn parse_size(s: &str) -> Result<(u32, u32), String> {
         .split_once(['x', 'X'])
         .ok_or_else(|| format!("{s:?}: expected WxH, e.g. 2736x2192"))?;
     let w: u32 = w.trim().parse().map_err(|e| format!("{s:?}: width: {e}"))?;
-    let h: u32 = h.trim().parse().map_err(|e| format!("{s:?}: height: {e}"))?;
+    let h: u32 = h
+        .trim()
+        .parse()
+        .map_err(|e| format!("{s:?}: height: {e}"))?;
     if w == 0 || h == 0 {
         return Err(format!("{s:?}: width and height must be positive"));
     }
     Ok((w, h))
 }
 
+fn on_loopback(ip: Ipv4Addr) -> bool {
+    std::process::Command::new("ip")
+        .args(["-4", "addr", "show", "dev", "lo"])
+        .output()
+        .map(|o| String::from_utf8_lossy(&o.stdout).contains(&format!("inet {ip}/")))
+        .unwrap_or(false)
+}
+
 /// Add `ip/32` to the loopback interface unless it is there already.
 fn add_loopback_address(ip: Ipv4Addr) -> anyhow::Result<()> {
+    if on_loopback(ip) {
+        return Ok(());
+    }
     let out = std::process::Command::new("ip")
         .args(["addr", "add", &format!("{ip}/32"), "dev", "lo"])
         .output()
         .context("running `ip addr add` (is iproute2 installed?)")?;
     let stderr = String::from_utf8_lossy(&out.stderr);
-    if out.status.success() || stderr.contains("File exists") {
+    if out.status.success() || on_loopback(ip) {
         return Ok(());
     }
     bail!("`ip addr add {ip}/32 dev lo` failed: {}", stderr.trim())
