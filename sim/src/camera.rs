@@ -392,9 +392,7 @@ unsafe extern "C" fn fill_pattern(
     }
     // Never unwind into C.
     let filled = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-        let Some(format) = SimFormat::from_pfnc(pixel_format) else {
-            return None;
-        };
+        let format = SimFormat::from_pfnc(pixel_format)?;
         let req = Request {
             lens_position_steps: (state.lens)(),
             sensor: (
@@ -586,15 +584,15 @@ mod tests {
     fn lens_mapping_round_trips_and_focuses_infinity_at_zero() {
         let f = 0.025;
         assert!(focus_distance_m(0, f, 1000.0).is_infinite());
-        for z in [0.3, 0.6, 1.0, 2.5, 10.0] {
-            let steps = lens_position_for_focus(z, f, 1000.0);
-            assert!(steps > 0.0);
-            let back = focus_distance_m(steps.round() as i64, f, 1000.0);
-            assert!(
-                (back - z).abs() / z < 2e-3,
-                "z {z} → {steps} steps → {back}"
-            );
+        for n in [1, 50, 300, 641, 2000, 20_000] {
+            let z = focus_distance_m(n, f, 1000.0);
+            assert!(z.is_finite() && z > f);
+            let back = lens_position_for_focus(z, f, 1000.0);
+            assert!((back - n as f64).abs() < 1e-6, "{n} steps → {z} m → {back}");
         }
+        // The test scene's plane at 1 m: s = 25·1000/975 mm, 0.641 mm out → 641 steps.
+        assert!((lens_position_for_focus(1.0, f, 1000.0) - 641.03).abs() < 0.01);
+        assert!(focus_distance_m(-5, f, 1000.0).is_infinite());
         // Further from the sensor focuses nearer.
         assert!(focus_distance_m(900, f, 1000.0) < focus_distance_m(300, f, 1000.0));
     }

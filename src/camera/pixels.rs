@@ -205,11 +205,11 @@ pub fn demosaic_bilinear(raw: &[u8], width: usize, height: usize, cfa: [usize; 4
             for c in 0..3 {
                 out[o + c] = if c == own {
                     raw[y * width + x]
-                } else if count[c] > 0 {
-                    ((sum[c] + count[c] / 2) / count[c]) as u8
                 } else {
-                    // A 1-pixel-wide image lacks this colour entirely.
-                    raw[y * width + x]
+                    // A 1-pixel-wide image may lack this colour entirely: keep the sample.
+                    (sum[c] + count[c] / 2)
+                        .checked_div(count[c])
+                        .map_or(raw[y * width + x], |v| v as u8)
                 };
             }
         }
