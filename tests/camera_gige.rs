@@ -438,3 +438,114 @@ async fn killing_and_restarting_the_rig_mid_stream_is_reported_and_recovered() {
     cam.close(Duration::from_secs(5)).await;
     let _rig = restarter.join().expect("restarted rig");
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_camera_lost_while_idle_is_reported_and_reconnected_in_the_background() {
+    let ip = Ipv4Addr::new(127, 0, 0, 66);
+    if !ensure_address(ip) {
+        return;
+    }
+    let rig = Rig::start(ip, &["--lens-position", "641"]);
+    let mut c = config(ip);
+    c.reconnect.max_backoff_ms = 500;
+    let cam = Camera::open(c).await.expect("open camera");
+    let mut events = cam.subscribe();
+    cam.capture().await.expect("capture");
+    rig.kill();
+    let wait = |events: &mut tokio::sync::broadcast::Receiver<CameraEvent>| {
+        let mut events = events.resubscribe();
+        async move {
+            loop {
+                match events.recv().await {
+                    Ok(e) => return e,
+                    Err(tokio::sync::broadcast::error::RecvError::Lagged(_)) => continue,
+                    Err(e) => panic!("event channel closed: {e}"),
+                }
+            }
+        }
+    };
+    // Nobody is capturing: the heartbeat's control-lost signal alone must surface the loss.
+    let lost = tokio::time::timeout(Duration::from_secs(20), wait(&mut events))
+        .await
+        .expect("no disconnect reported while idle");
+    assert!(matches!(lost, CameraEvent::Disconnected { .. }), "{lost:?}");
+    assert_eq!(cam.stats().disconnects, 1);
+    let pending = wait(&mut events);
+    let _rig = Rig::start(ip, &["--lens-position", "641"]);
+    let back = tokio::time::timeout(Duration::from_secs(30), pending)
+        .await
+        .expect("no background reconnect");
+    assert!(matches!(back, CameraEvent::Reconnected { .. }), "{back:?}");
+    assert_eq!(cam.stats().reconnects, 1);
+    let f = cam.capture().await.expect("capture after reconnect");
+    assert_eq!(f.meta.attempts, 1);
+    cam.close(Duration::from_secs(5)).await;
+}
+
+#[test]
+fn rig_refuses_an_address_no_interface_carries() {
+    // 127.0.0.249 is never added to lo by these tests.
+    let out = Command::new(sim_binary())
+        .args(["rig", "--scene"])
+        .arg(scene("test_plane.toml"))
+        .args(["--camera-ip", "127.0.0.249", "--exit-on-eof"])
+        .stdin(Stdio::null())
+        .output()
+        .expect("run focusd-sim rig");
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("is the address on an interface"), "{err}");
+}
+
+#[test]
+fn cli_reports_settings_and_grabs_a_frame_to_png() {
+    let ip = Ipv4Addr::new(127, 0, 0, 65);
+    if !ensure_address(ip) {
+        return;
+    }
+    let _rig = Rig::start(ip, &["--lens-position", "641"]);
+    let focusd = env!("CARGO_BIN_EXE_focusd");
+    let out = Command::new(focusd)
+        .args(["camera", "--ip", &ip.to_string(), "--exposure-us", "7000"])
+        .args(["--pixel-format", "Mono16", "--roi", "0,0,64,32", "info"])
+        .output()
+        .expect("run focusd camera info");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let info: Value = serde_json::from_slice(&out.stdout).expect("info JSON");
+    assert_eq!(info["serial"], "FOCUSD-SIM");
+    assert_eq!(info["pixel_format"], "Mono16");
+    assert_eq!(info["exposure_us"], 7000.0);
+    assert_eq!(info["roi"]["width"], 64);
+
+    let dir = tempfile::tempdir().expect("tempdir");
+    let png = dir.path().join("frame.png");
+    let out = Command::new(focusd)
+        .args(["camera", "--ip", &ip.to_string(), "grab", "--out"])
+        .arg(&png)
+        .output()
+        .expect("run focusd camera grab");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let meta: Value = serde_json::from_slice(&out.stdout).expect("grab JSON");
+    assert_eq!(meta["meta"]["attempts"], 1);
+    // Settings live on the device: the ROI and format of the previous call still hold.
+    let img = focusd::imageio::read_image(&png).expect("read grabbed PNG");
+    assert_eq!((img.width, img.height, img.bit_depth()), (64, 32, 16));
+    assert_eq!(meta["meta"]["pixel_format"], "Mono16");
+
+    // Nobody there: a clear error, not a hang or a panic.
+    let out = Command::new(focusd)
+        .args(["camera", "--ip", "127.0.0.248", "info"])
+        .output()
+        .expect("run focusd camera info");
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("cannot open camera"), "{err}");
+}
