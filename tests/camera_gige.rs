@@ -549,3 +549,23 @@ fn cli_reports_settings_and_grabs_a_frame_to_png() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("cannot open camera"), "{err}");
 }
+
+#[test]
+fn a_camera_opens_by_serial_number_through_discovery() {
+    let ip = Ipv4Addr::new(127, 0, 0, 67);
+    if !ensure_address(ip) {
+        return;
+    }
+    let _rig = Rig::start(ip, &["--serial", "SIM67"]);
+    let cam = Camera::open_blocking(CameraConfig::new(DeviceSelector::Serial("SIM67".into())))
+        .expect("open by serial");
+    // Found by discovery, then opened by address (GigE).
+    assert_eq!(cam.opened_settings().serial, "SIM67");
+    assert_eq!(cam.opened_settings().address, Some(ip));
+    cam.capture_blocking().expect("capture");
+    cam.close_blocking();
+    assert!(matches!(
+        Camera::open_blocking(CameraConfig::new(DeviceSelector::Serial("NO-SUCH".into()))),
+        Err(focusd::camera::CameraError::Open { .. })
+    ));
+}

@@ -57,6 +57,8 @@ pub enum DeviceSelector {
     Serial(String),
     /// The device with this user-defined name (discovery).
     UserId(String),
+    /// The device with this Aravis device id (e.g. `Aravis-Fake-GV01`, as `arv-tool-0.8` lists).
+    DeviceId(String),
     /// The first device found.
     First,
 }
@@ -67,6 +69,7 @@ impl std::fmt::Display for DeviceSelector {
             Self::Ip(ip) => write!(f, "ip {ip}"),
             Self::Serial(s) => write!(f, "serial {s:?}"),
             Self::UserId(s) => write!(f, "user id {s:?}"),
+            Self::DeviceId(s) => write!(f, "device id {s:?}"),
             Self::First => f.write_str("(first found)"),
         }
     }

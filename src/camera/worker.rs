@@ -267,7 +267,14 @@ impl Worker {
             device: self.config.device.to_string(),
             reason,
         };
-        let (camera, address) = match &self.config.device {
+        let device = match &self.config.device {
+            DeviceSelector::Serial(serial) => match find_by_serial(serial) {
+                Some(found) => found,
+                None => return Err(open_err("no device with this serial number found".into())),
+            },
+            other => other.clone(),
+        };
+        let (camera, address) = match &device {
             DeviceSelector::Ip(ip) => {
                 let local = local_address_towards(*ip).map_err(|e| open_err(e.to_string()))?;
                 let iface = gio::InetAddress::from_string(&local.to_string())
@@ -280,10 +287,13 @@ impl Worker {
                     aravis::Camera::with_device(&device).map_err(|e| open_err(e.to_string()))?;
                 (camera, Some(*ip))
             }
-            DeviceSelector::Serial(s) | DeviceSelector::UserId(s) => (
-                aravis::Camera::new(Some(s)).map_err(|e| open_err(e.to_string()))?,
-                None,
-            ),
+            // Serial numbers were resolved to an address or a device id above.
+            DeviceSelector::Serial(s) | DeviceSelector::UserId(s) | DeviceSelector::DeviceId(s) => {
+                (
+                    aravis::Camera::new(Some(s)).map_err(|e| open_err(e.to_string()))?,
+                    None,
+                )
+            }
             DeviceSelector::First => (
                 aravis::Camera::new(None).map_err(|e| open_err(e.to_string()))?,
                 None,
@@ -422,6 +432,40 @@ impl Worker {
                 .store(missing, Ordering::Relaxed);
         }
     }
+}
+
+/// Resolve a serial number through discovery: GigE devices to their address (opened
+/// directly), others to their device id. Aravis's device list is global state: one at a time.
+fn find_by_serial(serial: &str) -> Option<DeviceSelector> {
+    static LIST: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    let _guard = LIST.lock().unwrap_or_else(|p| p.into_inner());
+    let text = |p: *const std::ffi::c_char| {
+        // SAFETY: Aravis returns NUL-terminated strings owned by its device list (or NULL),
+        // valid until the next update, which the lock excludes.
+        (!p.is_null()).then(|| {
+            unsafe { std::ffi::CStr::from_ptr(p) }
+                .to_string_lossy()
+                .into_owned()
+        })
+    };
+    // SAFETY: plain calls into Aravis's device list, serialised by `LIST`.
+    unsafe {
+        aravis_sys::arv_update_device_list();
+        for i in 0..aravis_sys::arv_get_n_devices() {
+            if text(aravis_sys::arv_get_device_serial_nbr(i)).as_deref() != Some(serial) {
+                continue;
+            }
+            let protocol = text(aravis_sys::arv_get_device_protocol(i)).unwrap_or_default();
+            let address = text(aravis_sys::arv_get_device_address(i)).unwrap_or_default();
+            if protocol.contains("GigE") {
+                if let Ok(ip) = address.parse::<Ipv4Addr>() {
+                    return Some(DeviceSelector::Ip(ip));
+                }
+            }
+            return text(aravis_sys::arv_get_device_id(i)).map(DeviceSelector::DeviceId);
+        }
+    }
+    None
 }
 
 /// The local address the kernel routes towards `ip` (the interface to bind the stream on).

@@ -13,14 +13,17 @@ use serde_json::json;
 #[derive(Debug, clap::Args)]
 pub struct CameraArgs {
     /// GigE Vision camera address (opened directly).
-    #[arg(long, conflicts_with_all = ["serial", "user_id"])]
+    #[arg(long, conflicts_with_all = ["serial", "user_id", "device_id"])]
     ip: Option<Ipv4Addr>,
     /// Open the device with this serial number.
-    #[arg(long, conflicts_with = "user_id")]
+    #[arg(long, conflicts_with_all = ["user_id", "device_id"])]
     serial: Option<String>,
     /// Open the device with this user-defined name.
-    #[arg(long)]
+    #[arg(long, conflicts_with = "device_id")]
     user_id: Option<String>,
+    /// Open the device with this Aravis device id (as `arv-tool-0.8` lists it).
+    #[arg(long)]
+    device_id: Option<String>,
     #[arg(long)]
     exposure_us: Option<f64>,
     #[arg(long)]
@@ -86,11 +89,16 @@ fn parse_roi(s: &str) -> Result<Roi, String> {
 }
 
 pub fn run(args: CameraArgs) -> anyhow::Result<ExitCode> {
-    let device = match (&args.ip, &args.serial, &args.user_id) {
-        (Some(ip), _, _) => DeviceSelector::Ip(*ip),
-        (_, Some(s), _) => DeviceSelector::Serial(s.clone()),
-        (_, _, Some(u)) => DeviceSelector::UserId(u.clone()),
-        _ => DeviceSelector::First,
+    let device = if let Some(ip) = args.ip {
+        DeviceSelector::Ip(ip)
+    } else if let Some(s) = &args.serial {
+        DeviceSelector::Serial(s.clone())
+    } else if let Some(u) = &args.user_id {
+        DeviceSelector::UserId(u.clone())
+    } else if let Some(d) = &args.device_id {
+        DeviceSelector::DeviceId(d.clone())
+    } else {
+        DeviceSelector::First
     };
     let mut config = CameraConfig::new(device);
     config.exposure_us = args.exposure_us;
