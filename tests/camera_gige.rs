@@ -10,7 +10,8 @@ use std::sync::mpsc;
 use std::time::Duration;
 
 use focusd::camera::{
-    Camera, CameraConfig, CameraEvent, DeviceSelector, Frame, PixelFormat, Roi, TriggerMode,
+    Camera, CameraConfig, CameraError, CameraEvent, DeviceSelector, Frame, PixelFormat, Roi,
+    TriggerMode,
 };
 use focusd::imageio::PixelData;
 use serde_json::Value;
@@ -335,7 +336,7 @@ fn with_packet_loss_no_corrupt_frame_is_accepted_and_frames_are_reacquired() {
     c.packet_resend = false;
     c.max_reacquire = 20;
     c.frame_timeout_ms = 1_000;
-    let cam = Camera::open_blocking(c).expect("open camera");
+    let mut cam = Camera::open_blocking(c.clone()).expect("open camera");
     assert_eq!(cam.opened_settings().packet_size_bytes, Some(576));
 
     let positions = [641, 420];
@@ -387,6 +388,20 @@ fn with_packet_loss_no_corrupt_frame_is_accepted_and_frames_are_reacquired() {
         served >= stats.frames + stats.incomplete_buffers - stats.timeouts,
         "rig served {served} frames for {stats:?}"
     );
+
+    // Past the re-acquisition bound the capture fails with a clear error, never a bad frame.
+    rig.command("loss 0.5");
+    let mut c2 = c.clone();
+    c2.max_reacquire = 2;
+    cam.configure_blocking(c2).expect("reconfigure");
+    match cam.capture_blocking() {
+        Err(CameraError::Incomplete { attempts, last }) => {
+            assert_eq!(attempts, 3);
+            eprintln!("50% loss: gave up after {attempts} attempts, last: {last}");
+        }
+        Ok(f) => panic!("accepted frame {} at 50% packet loss", f.meta.frame_id),
+        Err(e) => panic!("unexpected error {e}"),
+    }
     cam.close_blocking();
 }
 
@@ -566,6 +581,6 @@ fn a_camera_opens_by_serial_number_through_discovery() {
     cam.close_blocking();
     assert!(matches!(
         Camera::open_blocking(CameraConfig::new(DeviceSelector::Serial("NO-SUCH".into()))),
-        Err(focusd::camera::CameraError::Open { .. })
+        Err(CameraError::Open { .. })
     ));
 }

@@ -300,6 +300,24 @@ enum Request {
     Shutdown(oneshot::Sender<()>),
 }
 
+/// A started camera thread still waiting for its first connection.
+struct Spawned {
+    tx: mpsc::Sender<Request>,
+    counters: Arc<Counters>,
+    events: broadcast::Sender<CameraEvent>,
+}
+
+impl Spawned {
+    fn with_settings(self, settings: CameraSettings) -> Camera {
+        Camera {
+            tx: self.tx,
+            counters: self.counters,
+            events: self.events,
+            settings,
+        }
+    }
+}
+
 /// Handle to one camera; its thread stops when the last handle is dropped or on `close`.
 pub struct Camera {
     tx: mpsc::Sender<Request>,
@@ -311,21 +329,27 @@ pub struct Camera {
 impl Camera {
     /// Open and configure the camera on its own thread.
     pub async fn open(config: CameraConfig) -> Result<Self, CameraError> {
-        let (handle, ready) = Self::spawn(config)?;
+        let (parts, ready) = Self::spawn(config)?;
         let settings = ready.await.map_err(|_| CameraError::Closed)??;
-        Ok(handle.with_settings(settings))
+        Ok(parts.with_settings(settings))
     }
 
     /// `open` for synchronous callers (not from inside an async runtime).
     pub fn open_blocking(config: CameraConfig) -> Result<Self, CameraError> {
-        let (handle, ready) = Self::spawn(config)?;
+        let (parts, ready) = Self::spawn(config)?;
         let settings = ready.blocking_recv().map_err(|_| CameraError::Closed)??;
-        Ok(handle.with_settings(settings))
+        Ok(parts.with_settings(settings))
     }
 
     fn spawn(
         config: CameraConfig,
-    ) -> Result<(Self, oneshot::Receiver<Result<CameraSettings, CameraError>>), CameraError> {
+    ) -> Result<
+        (
+            Spawned,
+            oneshot::Receiver<Result<CameraSettings, CameraError>>,
+        ),
+        CameraError,
+    > {
         config.validate()?;
         let (tx, rx) = mpsc::channel();
         let (ready_tx, ready_rx) = oneshot::channel();
@@ -339,42 +363,14 @@ impl Camera {
                 device: "camera thread".into(),
                 reason: e.to_string(),
             })?;
-        let placeholder = CameraSettings {
-            vendor: String::new(),
-            model: String::new(),
-            serial: String::new(),
-            device_id: String::new(),
-            address: None,
-            sensor_px: (0, 0),
-            exposure_us: 0.0,
-            gain_db: 0.0,
-            pixel_format: PixelFormat::Mono8,
-            roi: Roi {
-                x: 0,
-                y: 0,
-                width: 0,
-                height: 0,
-            },
-            packet_size_bytes: None,
-            trigger: TriggerMode::Software,
-            frame_rate_hz: None,
-            payload_bytes: 0,
-            buffer_count: 0,
-        };
         Ok((
-            Self {
+            Spawned {
                 tx,
                 counters,
                 events,
-                settings: placeholder,
             },
             ready_rx,
         ))
-    }
-
-    fn with_settings(mut self, settings: CameraSettings) -> Self {
-        self.settings = settings;
-        self
     }
 
     /// The settings read back when the camera was (last) configured through this handle.
