@@ -366,8 +366,18 @@ impl Worker {
 
     /// One accepted frame, re-acquiring after rejected buffers and reconnecting if lost.
     fn capture(&mut self, fresh: bool) -> Result<Frame, CameraError> {
+        /// A camera that keeps dropping right after each reconnect is as good as gone.
+        const MAX_LOSSES_PER_CAPTURE: u32 = 3;
         let mut attempts = 0u32;
+        let mut losses = 0u32;
+        let started = Instant::now();
         loop {
+            if losses > MAX_LOSSES_PER_CAPTURE {
+                return Err(CameraError::Disconnected {
+                    reason: format!("lost {losses} times during one capture"),
+                    waited_ms: started.elapsed().as_millis() as u64,
+                });
+            }
             self.ensure_connected()?;
             attempts += 1;
             let result = match self.conn.as_ref() {
@@ -401,6 +411,7 @@ impl Worker {
                             self.config.device
                         ));
                         attempts = 0;
+                        losses += 1;
                         continue;
                     }
                     format!("no frame within {} ms", self.config.frame_timeout_ms)
@@ -408,6 +419,7 @@ impl Worker {
                 Miss::Lost(why) => {
                     self.disconnected(why);
                     attempts = 0;
+                    losses += 1;
                     continue;
                 }
             };
