@@ -584,3 +584,52 @@ fn a_camera_opens_by_serial_number_through_discovery() {
         Err(CameraError::Open { .. })
     ));
 }
+
+#[test]
+fn free_run_capture_never_returns_a_frame_from_before_the_lens_move() {
+    let ip = Ipv4Addr::new(127, 0, 0, 68);
+    if !ensure_address(ip) {
+        return;
+    }
+    let mut rig = Rig::start(ip, &["--lens-position", "641", "--no-noise"]);
+    let c = config(ip);
+    let mut cam = Camera::open_blocking(c.clone()).expect("open camera");
+    let positions = [641, 420];
+    let mut reference = Vec::new();
+    for p in positions {
+        rig.command(&format!("lens {p}"));
+        reference.push(cam.capture_blocking().expect("reference frame").image);
+    }
+    let mut free = c;
+    free.trigger = TriggerMode::FreeRun;
+    free.frame_rate_hz = Some(100.0);
+    let s = cam.configure_blocking(free).expect("free run");
+    assert_eq!(s.trigger, TriggerMode::FreeRun);
+    assert_eq!(s.frame_rate_hz, Some(100.0));
+    for i in 0..12 {
+        let k = i % 2;
+        rig.command(&format!("lens {}", positions[k]));
+        let f = cam.capture_blocking().expect("free-run capture");
+        assert!(
+            f.image == reference[k],
+            "frame {i} predates the move to {}",
+            positions[k]
+        );
+    }
+    // Streaming in order: consecutive deliveries, each frame once.
+    let mut ids = std::collections::HashSet::new();
+    let mut last_seq = None;
+    for _ in 0..20 {
+        let f = cam.next_frame_blocking().expect("next frame");
+        assert!(
+            ids.insert(f.meta.frame_id),
+            "frame {} twice",
+            f.meta.frame_id
+        );
+        if let Some(prev) = last_seq {
+            assert_eq!(f.meta.sequence, prev + 1);
+        }
+        last_seq = Some(f.meta.sequence);
+    }
+    cam.close_blocking();
+}

@@ -89,7 +89,8 @@ pub struct Roi {
 pub enum TriggerMode {
     /// One frame per `capture`, started by a software trigger (focus stacks: frame after move).
     Software,
-    /// The camera streams continuously; `capture` takes the first frame begun after the call.
+    /// The camera streams continuously; `capture` skips every frame that may have been exposed
+    /// before the call (those arriving earlier, and the first one after), `next_frame` none.
     FreeRun,
 }
 

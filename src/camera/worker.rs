@@ -628,6 +628,7 @@ fn acquire_once(c: &Connection, config: &CameraConfig, fresh: bool) -> Result<Fr
         }
     }
     let deadline = Instant::now() + Duration::from_millis(config.frame_timeout_ms);
+    let mut seen_after_request = false;
     loop {
         let left = deadline.saturating_duration_since(Instant::now());
         if left.is_zero() {
@@ -640,10 +641,19 @@ fn acquire_once(c: &Connection, config: &CameraConfig, fresh: bool) -> Result<Fr
                 Miss::Timeout
             });
         };
-        // Free run: a frame begun before the request may predate the lens move; skip it.
-        let stale = fresh
-            && c.settings.trigger == TriggerMode::FreeRun
-            && buffer.system_timestamp() < requested_ns;
+        // Free run: frames that started arriving before the request predate it, and the first
+        // one after it may have been exposed while the request came in: skip those.
+        let stale = if fresh && c.settings.trigger == TriggerMode::FreeRun {
+            if buffer.system_timestamp() < requested_ns {
+                true
+            } else {
+                let first = !seen_after_request;
+                seen_after_request = true;
+                first
+            }
+        } else {
+            false
+        };
         let result = if stale {
             None
         } else {
