@@ -20,7 +20,7 @@ use serde::Serialize;
 use thiserror::Error;
 use tokio::sync::{broadcast, oneshot};
 
-pub use pixels::{decode, demosaic_bilinear, DecodeError, PixelFormat};
+pub use pixels::{decode, decode_vec, demosaic_bilinear, DecodeError, PixelFormat};
 
 use crate::imageio::Image;
 

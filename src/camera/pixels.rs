@@ -184,6 +184,32 @@ pub fn decode(
     image.ok_or_else(short)
 }
 
+/// `decode` taking the buffer by value: Mono8 and RGB8 frames are wrapped without a copy.
+pub fn decode_vec(
+    mut bytes: Vec<u8>,
+    width: usize,
+    height: usize,
+    format: PixelFormat,
+) -> Result<Image, DecodeError> {
+    if matches!(format, PixelFormat::Mono8 | PixelFormat::Rgb8) {
+        let expected = width * height * format.bytes_per_pixel();
+        if width > 0 && height > 0 && bytes.len() >= expected {
+            bytes.truncate(expected);
+            let got = bytes.len();
+            return Image::from_u8(width, height, format.channels(), bytes).ok_or(
+                DecodeError::Short {
+                    format,
+                    width,
+                    height,
+                    got,
+                    expected,
+                },
+            );
+        }
+    }
+    decode(&bytes, width, height, format)
+}
+
 /// Bilinear demosaic: each pixel keeps its own colour; a missing colour is the mean of the
 /// same-colour pixels in its 3×3 neighbourhood (2 or 4 of them; fewer at the border).
 pub fn demosaic_bilinear(raw: &[u8], width: usize, height: usize, cfa: [usize; 4]) -> Vec<u8> {
@@ -274,6 +300,19 @@ mod tests {
             PixelFormat::BayerBg8.pfnc(),
             aravis::PixelFormat::BAYER_BG_8.raw()
         );
+    }
+
+    #[test]
+    fn decoding_by_value_matches_decoding_by_reference() {
+        let bytes: Vec<u8> = (0..=255u8).cycle().take(6 * 4 * 3 + 5).collect();
+        for f in PixelFormat::ALL {
+            assert_eq!(
+                decode_vec(bytes.clone(), 6, 4, f),
+                decode(&bytes, 6, 4, f),
+                "{f}"
+            );
+            assert_eq!(decode_vec(vec![1, 2], 6, 4, f), decode(&[1, 2], 6, 4, f));
+        }
     }
 
     #[test]

@@ -687,8 +687,7 @@ fn accept(buffer: &aravis::Buffer, s: &CameraSettings) -> Result<Frame, Miss> {
             s.roi.width, s.roi.height, s.pixel_format
         )));
     }
-    let data = buffer.image_data();
-    let image = pixels::decode(&data, w as usize, h as usize, format)
+    let image = pixels::decode_vec(buffer.image_data(), w as usize, h as usize, format)
         .map_err(|e| Miss::Rejected(format!("size mismatch: {e}")))?;
     Ok(Frame {
         image,
