@@ -7,7 +7,8 @@ cd "$(dirname "$0")/.."
 
 as_root() { if [ "$(id -u)" -eq 0 ]; then "$@"; else sudo "$@"; fi; }
 
-APT_PACKAGES=(pkg-config build-essential ca-certificates python3 python3-venv iproute2 systemd)
+APT_PACKAGES=(pkg-config build-essential ca-certificates python3 python3-venv iproute2 systemd
+  libaravis-dev aravis-tools-cli libusb-1.0-0-dev libglib2.0-dev)
 missing=()
 for p in "${APT_PACKAGES[@]}"; do
   dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")
