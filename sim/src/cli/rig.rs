@@ -2,7 +2,8 @@
 //! a simulated GigE Vision camera whose frames show the scene through the simulated lens.
 //!
 //! Control channel (one command a line on stdin, one JSON reply a line on stdout):
-//! `lens STEPS` sets the lens position, `loss RATIO` the GVSP packet-loss ratio, `stats`
+//! `lens STEPS` sets the lens position (without `--servo-link`), `loss RATIO` the GVSP
+//! packet-loss ratio, `servo-disconnect MS` unplugs the simulated servo for a while, `stats`
 //! prints the counters, `quit` exits. The first stdout line is `{"event":"ready",...}`.
 
 use std::io::{BufRead, Write};
@@ -13,8 +14,11 @@ use std::sync::atomic::{AtomicI64, Ordering};
 use std::sync::Arc;
 
 use anyhow::{bail, Context};
-use focusd_sim::camera::{atomic_lens_source, focus_distance_m, SimCamera, SimCameraConfig};
+use focusd_sim::camera::{
+    atomic_lens_source, focus_distance_m, LensPositionSource, SimCamera, SimCameraConfig,
+};
 use focusd_sim::scene::Scene;
+use focusd_sim::servo::{SimServo, SimServoConfig};
 use serde_json::json;
 
 /// Arguments of `focusd-sim rig`.
@@ -26,9 +30,13 @@ pub struct RigArgs {
     /// IPv4 address the camera listens on; it must be on an interface (see `--add-address`).
     #[arg(long)]
     camera_ip: Ipv4Addr,
-    /// Pseudo-terminal of the simulated servo controller (not wired into the rig yet).
+    /// Also run the simulated servo controller on a pty published at this path; the camera then
+    /// renders at the servo's true lens position (and `lens` commands are refused).
     #[arg(long)]
     servo_link: Option<PathBuf>,
+    /// Servo soft limit (steps); 0 … this is the focus travel.
+    #[arg(long, default_value_t = 4000)]
+    servo_max_steps: i32,
     /// Fixed lens position (motor steps from the infinity stop) until a `lens` command.
     #[arg(long, default_value_t = 0, allow_negative_numbers = true)]
     lens_position: i64,
@@ -113,13 +121,6 @@ fn reply(value: serde_json::Value) {
 }
 
 pub fn run(args: RigArgs) -> anyhow::Result<ExitCode> {
-    if let Some(link) = &args.servo_link {
-        bail!(
-            "--servo-link {}: the simulated servo is not wired into the rig yet; \
-             use --lens-position and the `lens` command",
-            link.display()
-        );
-    }
     let scene = match Scene::load(&args.scene) {
         Ok(s) => Arc::new(s),
         Err(err) => {
@@ -146,8 +147,28 @@ pub fn run(args: RigArgs) -> anyhow::Result<ExitCode> {
         cache_capacity: args.cache.max(1),
     };
     let position = Arc::new(AtomicI64::new(args.lens_position));
-    let camera = SimCamera::start(scene.clone(), atomic_lens_source(position.clone()), config)
-        .context("starting the simulated camera")?;
+    // With a simulated servo, the lens is where the servo's motion model has it.
+    let servo = match &args.servo_link {
+        Some(link) => {
+            let mut cfg = SimServoConfig::new(link.clone());
+            cfg.axis.steps_per_mm = args.steps_per_mm as f32;
+            cfg.axis.min_position_steps = 0;
+            cfg.axis.max_position_steps = args.servo_max_steps.max(1);
+            cfg.axis.initial_lens_position_steps = args.lens_position.max(0) as f64;
+            cfg.seed = args.seed.unwrap_or(1);
+            Some(SimServo::start(cfg).context("starting the simulated servo")?)
+        }
+        None => None,
+    };
+    let source: LensPositionSource = match &servo {
+        Some(sim) => {
+            let h = sim.handle();
+            Arc::new(move || h.lens_position_steps().round() as i64)
+        }
+        None => atomic_lens_source(position.clone()),
+    };
+    let camera =
+        SimCamera::start(scene.clone(), source, config).context("starting the simulated camera")?;
     if args.prerender {
         camera.prerender(args.lens_position);
     }
@@ -166,6 +187,7 @@ pub fn run(args: RigArgs) -> anyhow::Result<ExitCode> {
         "sensor_px": [sensor_w, sensor_h],
         "steps_per_mm": args.steps_per_mm,
         "lens_position_steps": args.lens_position,
+        "servo_link": args.servo_link.as_ref().map(|p| p.display().to_string()),
         "focus_distance_m": focus(args.lens_position),
     }));
 
@@ -175,6 +197,15 @@ pub fn run(args: RigArgs) -> anyhow::Result<ExitCode> {
         let mut words = line.split_whitespace();
         match (words.next(), words.next()) {
             (None, _) => {}
+            (Some("lens"), Some(_)) if servo.is_some() => reply(json!({"ok": false,
+                "error": "the simulated servo moves the lens: use the servo"})),
+            (Some("servo-disconnect"), Some(v)) => match (&servo, v.parse::<u64>()) {
+                (Some(sim), Ok(ms)) => match sim.disconnect(std::time::Duration::from_millis(ms)) {
+                    Ok(()) => reply(json!({"ok": true, "servo": "disconnected", "ms": ms})),
+                    Err(e) => reply(json!({"ok": false, "error": e.to_string()})),
+                },
+                _ => reply(json!({"ok": false, "error": "servo-disconnect MS needs --servo-link"})),
+            },
             (Some("lens"), Some(v)) => match v.parse::<i64>() {
                 Ok(steps) => {
                     position.store(steps, Ordering::Relaxed);
@@ -199,7 +230,7 @@ pub fn run(args: RigArgs) -> anyhow::Result<ExitCode> {
                 return Ok(ExitCode::SUCCESS);
             }
             (Some(cmd), _) => reply(json!({"ok": false, "error": format!(
-                "unknown command {cmd:?}: use `lens STEPS`, `loss RATIO`, `stats` or `quit`")})),
+                "unknown command {cmd:?}: use `lens STEPS`, `loss RATIO`, `servo-disconnect MS`, `stats` or `quit`")})),
         }
     }
     if args.exit_on_eof {
