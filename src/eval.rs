@@ -55,7 +55,16 @@ fn bumpiness(e: &[f64], mask: &[bool], w: usize, h: usize, clip: f64) -> f64 {
     for y in 1..h.saturating_sub(1) {
         for x in 1..w.saturating_sub(1) {
             let i = y * w + x;
-            let nb = [i - 1, i + 1, i - w, i + w, i - w - 1, i - w + 1, i + w - 1, i + w + 1];
+            let nb = [
+                i - 1,
+                i + 1,
+                i - w,
+                i + w,
+                i - w - 1,
+                i - w + 1,
+                i + w - 1,
+                i + w + 1,
+            ];
             if !mask[i] || nb.iter().any(|&j| !mask[j]) {
                 continue;
             }
@@ -83,7 +92,13 @@ fn median(mut v: Vec<f64>) -> f64 {
 }
 
 /// Depth metrics; `mask` (optional) restricts the pixels (e.g. textured ones).
-pub fn depth_metrics(pred: &[f32], truth: &[f32], w: usize, h: usize, mask: Option<&[bool]>) -> DepthMetrics {
+pub fn depth_metrics(
+    pred: &[f32],
+    truth: &[f32],
+    w: usize,
+    h: usize,
+    mask: Option<&[bool]>,
+) -> DepthMetrics {
     let sel = |i: usize| match mask {
         None => true,
         Some(m) => m[i],
@@ -108,7 +123,13 @@ pub fn depth_metrics(pred: &[f32], truth: &[f32], w: usize, h: usize, mask: Opti
         }
     }
     let e: Vec<f64> = (0..w * h)
-        .map(|i| if both[i] { (pred[i] - truth[i]) as f64 } else { 0.0 })
+        .map(|i| {
+            if both[i] {
+                (pred[i] - truth[i]) as f64
+            } else {
+                0.0
+            }
+        })
         .collect();
     DepthMetrics {
         rmse_m: (se / n).sqrt(),
@@ -124,7 +145,13 @@ pub fn depth_metrics(pred: &[f32], truth: &[f32], w: usize, h: usize, mask: Opti
 
 /// HCI disparity metrics ignoring `border` pixels on each side. Invalid predictions count as
 /// bad pixels with error 0 in the MSE (they are reported through coverage elsewhere).
-pub fn disparity_metrics(pred: &[f32], gt: &[f32], w: usize, h: usize, border: usize) -> DisparityMetrics {
+pub fn disparity_metrics(
+    pred: &[f32],
+    gt: &[f32],
+    w: usize,
+    h: usize,
+    border: usize,
+) -> DisparityMetrics {
     let (mut se, mut n) = (0.0, 0usize);
     let mut bad = [0usize; 3];
     let mut e = vec![0f64; w * h];
@@ -179,14 +206,18 @@ pub fn psnr(a: &[f32], b: &[f32]) -> f64 {
 
 fn gauss_blur(v: &[f64], w: usize, h: usize) -> Vec<f64> {
     // 11-tap Gaussian, σ = 1.5 (Wang et al. 2004), clamped borders.
-    let k: Vec<f64> = (-5i32..=5).map(|i| (-(i * i) as f64 / (2.0 * 2.25)).exp()).collect();
+    let k: Vec<f64> = (-5i32..=5)
+        .map(|i| (-(i * i) as f64 / (2.0 * 2.25)).exp())
+        .collect();
     let s: f64 = k.iter().sum();
     let k: Vec<f64> = k.iter().map(|x| x / s).collect();
     let mut t = vec![0f64; w * h];
     for y in 0..h {
         for x in 0..w {
             t[y * w + x] = (0..11)
-                .map(|j| k[j] * v[y * w + (x as i64 + j as i64 - 5).clamp(0, w as i64 - 1) as usize])
+                .map(|j| {
+                    k[j] * v[y * w + (x as i64 + j as i64 - 5).clamp(0, w as i64 - 1) as usize]
+                })
                 .sum();
         }
     }
@@ -194,7 +225,9 @@ fn gauss_blur(v: &[f64], w: usize, h: usize) -> Vec<f64> {
     for y in 0..h {
         for x in 0..w {
             o[y * w + x] = (0..11)
-                .map(|j| k[j] * t[(y as i64 + j as i64 - 5).clamp(0, h as i64 - 1) as usize * w + x])
+                .map(|j| {
+                    k[j] * t[(y as i64 + j as i64 - 5).clamp(0, h as i64 - 1) as usize * w + x]
+                })
                 .sum();
         }
     }
@@ -212,10 +245,18 @@ pub fn ssim(a: &[f32], b: &[f32], w: usize, h: usize, channels: usize) -> f64 {
         let my = gauss_blur(&y, w, h);
         let xx = gauss_blur(&x.iter().map(|v| v * v).collect::<Vec<_>>(), w, h);
         let yy = gauss_blur(&y.iter().map(|v| v * v).collect::<Vec<_>>(), w, h);
-        let xy = gauss_blur(&x.iter().zip(&y).map(|(p, q)| p * q).collect::<Vec<_>>(), w, h);
+        let xy = gauss_blur(
+            &x.iter().zip(&y).map(|(p, q)| p * q).collect::<Vec<_>>(),
+            w,
+            h,
+        );
         let s: f64 = (0..w * h)
             .map(|i| {
-                let (sx, sy, sxy) = (xx[i] - mx[i] * mx[i], yy[i] - my[i] * my[i], xy[i] - mx[i] * my[i]);
+                let (sx, sy, sxy) = (
+                    xx[i] - mx[i] * mx[i],
+                    yy[i] - my[i] * my[i],
+                    xy[i] - mx[i] * my[i],
+                );
                 ((2.0 * mx[i] * my[i] + c1) * (2.0 * sxy + c2))
                     / ((mx[i] * mx[i] + my[i] * my[i] + c1) * (sx + sy + c2))
             })
@@ -301,9 +342,14 @@ pub fn evaluate(out_dir: &Path, stack: &Stack) -> Result<serde_json::Value, Eval
     };
     if let Some(td) = &truth_depth {
         if (td.width, td.height) != (w, h) {
-            return Err(EvalError::Mismatch("truth depth size differs from the stack".into()));
+            return Err(EvalError::Mismatch(
+                "truth depth size differs from the stack".into(),
+            ));
         }
-        report.insert("depth".into(), json!(depth_metrics(&pred_depth.data, &td.data, w, h, None)));
+        report.insert(
+            "depth".into(),
+            json!(depth_metrics(&pred_depth.data, &td.data, w, h, None)),
+        );
         if let Some(af) = &truth_af {
             let mask = texture_mask(&af.to_luma_f32(), w, h, 0.02);
             report.insert(
@@ -345,7 +391,9 @@ pub fn evaluate(out_dir: &Path, stack: &Stack) -> Result<serde_json::Value, Eval
     if let Some(af) = &truth_af {
         let pred = imageio::read_image(&out_dir.join("allfocus.png"))?;
         if (pred.width, pred.height, pred.channels) != (af.width, af.height, af.channels) {
-            return Err(EvalError::Mismatch("allfocus.png and the truth differ in size".into()));
+            return Err(EvalError::Mismatch(
+                "allfocus.png and the truth differ in size".into(),
+            ));
         }
         let (p, t) = (pred.to_f32(), af.to_f32());
         let mut afj = json!({
@@ -356,7 +404,13 @@ pub fn evaluate(out_dir: &Path, stack: &Stack) -> Result<serde_json::Value, Eval
             let oracle = oracle_allfocus(stack, &td.data)?;
             afj["oracle_psnr_db"] = json!(psnr(&oracle, &t));
             afj["oracle_ssim"] = json!(ssim(&oracle, &t, w, h, af.channels));
-            afj["reference_frame_psnr_db"] = json!(psnr(&stack.load_frame(stack.reference).map_err(ReconstructError::from)?.to_f32(), &t));
+            afj["reference_frame_psnr_db"] = json!(psnr(
+                &stack
+                    .load_frame(stack.reference)
+                    .map_err(ReconstructError::from)?
+                    .to_f32(),
+                &t
+            ));
         }
         report.insert("allfocus".into(), afj);
         let _ = luma_of(&p, pred.channels);
@@ -378,7 +432,10 @@ pub fn evaluate(out_dir: &Path, stack: &Stack) -> Result<serde_json::Value, Eval
                 }
             }
             if !per_view.is_empty() {
-                let mean = per_view.iter().filter_map(|v| v["psnr_db"].as_f64()).sum::<f64>()
+                let mean = per_view
+                    .iter()
+                    .filter_map(|v| v["psnr_db"].as_f64())
+                    .sum::<f64>()
                     / per_view.len() as f64;
                 report.insert(
                     "lightfield".into(),
@@ -458,7 +515,11 @@ mod tests {
         assert!((ssim(&a, &a, w, h, 1) - 1.0).abs() < 1e-9);
         let b: Vec<f32> = a.iter().map(|v| v + 0.1).collect();
         assert!((psnr(&a, &b) - 20.0).abs() < 1e-3);
-        let noisy: Vec<f32> = a.iter().enumerate().map(|(i, v)| v + if i % 2 == 0 { 0.2 } else { -0.2 }).collect();
+        let noisy: Vec<f32> = a
+            .iter()
+            .enumerate()
+            .map(|(i, v)| v + if i % 2 == 0 { 0.2 } else { -0.2 })
+            .collect();
         assert!(ssim(&a, &noisy, w, h, 1) < 0.9);
     }
 

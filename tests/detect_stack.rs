@@ -297,21 +297,6 @@ fn without_a_model_targets_come_from_the_depth_map() {
     assert!(stderr(&o).contains("4x4"), "{}", stderr(&o));
 }
 
-/// The simulator binary next to focusd's (built by `cargo test --workspace`), or None.
-fn focusd_sim() -> Option<std::path::PathBuf> {
-    let bin = Path::new(env!("CARGO_BIN_EXE_focusd"))
-        .with_file_name(format!("focusd-sim{}", std::env::consts::EXE_SUFFIX));
-    if bin.is_file() {
-        Some(bin)
-    } else {
-        eprintln!(
-            "SKIP: {} not built (run `cargo test --workspace` or `cargo build -p focusd-sim`)",
-            bin.display()
-        );
-        None
-    }
-}
-
 /// The rendered tabletop scene (photo cards with a dog, a bicycle, a bus and people): every
 /// clearly visible object becomes exactly one target, and its union box covers the object as
 /// the all-in-focus (pinhole) reference image shows it, although the frames' magnification
@@ -322,32 +307,23 @@ fn rendered_tabletop_stack_gives_one_target_per_object() {
     if !ort_available() {
         return;
     }
-    let Some(sim) = focusd_sim() else { return };
     let dir = tempfile::tempdir().unwrap();
     let stack = dir.path().join("tabletop");
-    let o = Command::new(&sim)
-        .args(["render", "--scene"])
-        .arg(repo_path("sim/scenes/tabletop.toml"))
-        .arg("--out")
-        .arg(&stack)
-        .args([
-            "--width",
-            "640",
-            "--frames",
-            "7",
-            "--samples",
-            "16",
-            "--quiet",
-        ])
-        .env("FOCUSD_SHARED_DATA", &data)
-        .output()
-        .unwrap();
-    assert!(o.status.success(), "render failed: {}", stderr(&o));
+    // The simulator's renderer (a dev-dependency): photo textures resolve through
+    // FOCUSD_SHARED_DATA or its default, like `shared_data()`.
+    let scene = focusd_sim::scene::Scene::load(&repo_path("sim/scenes/tabletop.toml")).unwrap();
     assert!(
-        !stderr(&o).contains("fallback"),
-        "photo textures missing: {}",
-        stderr(&o)
+        scene.fallbacks_used.is_empty(),
+        "photo textures missing: {:?}",
+        scene.fallbacks_used
     );
+    let opts = focusd_sim::render::StackOptions {
+        width_px: Some(640),
+        frames: Some(7),
+        samples: Some(16),
+        ..Default::default()
+    };
+    focusd_sim::render::render_stack(&scene, &opts, &stack, |_, _| {}).unwrap();
 
     let config = repo_path("config/detectors/yolox_nano.toml");
     let env = [("FOCUSD_SHARED_DATA", data.to_str().unwrap())];

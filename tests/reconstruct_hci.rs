@@ -20,7 +20,10 @@ fn hci_dir() -> Option<PathBuf> {
     if d.join("input_Cam040.png").exists() {
         Some(d)
     } else {
-        eprintln!("skipping: {} not found (set FOCUSD_SHARED_DATA)", d.display());
+        eprintln!(
+            "skipping: {} not found (set FOCUSD_SHARED_DATA)",
+            d.display()
+        );
         None
     }
 }
@@ -38,11 +41,21 @@ fn focusd(args: &[&str]) -> (i32, String, String) {
 }
 
 fn reconstruct_and_eval(stack: &Path, out: &Path, extra: &[&str]) -> serde_json::Value {
-    let mut args = vec!["reconstruct", stack.to_str().unwrap(), "--out", out.to_str().unwrap()];
+    let mut args = vec![
+        "reconstruct",
+        stack.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ];
     args.extend_from_slice(extra);
     let (code, _, err) = focusd(&args);
     assert_eq!(code, 0, "{err}");
-    let (code, json, err) = focusd(&["eval", out.to_str().unwrap(), "--truth", stack.to_str().unwrap()]);
+    let (code, json, err) = focusd(&[
+        "eval",
+        out.to_str().unwrap(),
+        "--truth",
+        stack.to_str().unwrap(),
+    ]);
     assert_eq!(code, 0, "{err}");
     serde_json::from_str(&json).expect("eval prints JSON")
 }
@@ -64,19 +77,44 @@ fn hci_crop_round_trip_direct_beats_naive_sml() {
     let naive = reconstruct_and_eval(
         &stack,
         &tmp.path().join("naive"),
-        &["--no-regularise", "--peak-fit", "parabola", "--window-radius", "1"],
+        &[
+            "--no-regularise",
+            "--peak-fit",
+            "parabola",
+            "--window-radius",
+            "1",
+        ],
     );
     let mse = |v: &serde_json::Value| v["disparity"]["mse_x100"].as_f64().unwrap();
     let bad = |v: &serde_json::Value| v["disparity"]["badpix_0_07"].as_f64().unwrap();
-    eprintln!("direct: {}\nnaive: {}", ours["disparity"], naive["disparity"]);
-    assert!(mse(&ours) < mse(&naive), "{} vs {}", mse(&ours), mse(&naive));
+    eprintln!(
+        "direct: {}\nnaive: {}",
+        ours["disparity"], naive["disparity"]
+    );
+    assert!(
+        mse(&ours) < mse(&naive),
+        "{} vs {}",
+        mse(&ours),
+        mse(&naive)
+    );
     assert!(bad(&ours) < bad(&naive));
-    for f in ["depth_m.pfm", "depth_mm.png", "confidence.png", "depth_preview.png", "allfocus.png", "cloud.ply", "report.json"] {
+    for f in [
+        "depth_m.pfm",
+        "depth_mm.png",
+        "confidence.png",
+        "depth_preview.png",
+        "allfocus.png",
+        "cloud.ply",
+        "report.json",
+    ] {
         assert!(tmp.path().join("direct").join(f).exists(), "{f}");
     }
     // All-in-focus close to the centre view and not below the oracle by more than 0.5 dB.
     let af = &ours["allfocus"];
-    assert!(af["psnr_db"].as_f64().unwrap() > af["oracle_psnr_db"].as_f64().unwrap() - 0.5, "{af}");
+    assert!(
+        af["psnr_db"].as_f64().unwrap() > af["oracle_psnr_db"].as_f64().unwrap() - 0.5,
+        "{af}"
+    );
 }
 
 #[test]
@@ -96,9 +134,29 @@ fn hci_full_measurement() {
         hci::build_stack(&src, &stack, &opts).unwrap();
     }
     let runs: Vec<(&str, Vec<&str>)> = vec![
-        ("naive_sml", vec!["--no-regularise", "--peak-fit", "parabola", "--window-radius", "1"]),
+        (
+            "naive_sml",
+            vec![
+                "--no-regularise",
+                "--peak-fit",
+                "parabola",
+                "--window-radius",
+                "1",
+            ],
+        ),
         ("direct", vec![]),
-        ("lightfield", vec!["--method", "lightfield", "--views", "5", "--view-spacing", "0.111111111", "--write-views"]),
+        (
+            "lightfield",
+            vec![
+                "--method",
+                "lightfield",
+                "--views",
+                "5",
+                "--view-spacing",
+                "0.111111111",
+                "--write-views",
+            ],
+        ),
     ];
     for (name, extra) in runs {
         let v = reconstruct_and_eval(&stack, &base.join(name), &extra);

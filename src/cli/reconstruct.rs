@@ -129,7 +129,11 @@ pub fn run(args: ReconstructArgs) -> anyhow::Result<ExitCode> {
             last_stage = stage.to_string();
         }
         let width = 24;
-        let filled = if total == 0 { width } else { done * width / total };
+        let filled = if total == 0 {
+            width
+        } else {
+            done * width / total
+        };
         eprint!(
             "\r[{:>6.2}s] {stage:<16} [{}{}] {done}/{total}",
             t0.elapsed().as_secs_f64(),
@@ -234,14 +238,23 @@ fn write_outputs(
         })
         .collect();
     let img = |r: Option<Image>| r.context("image buffer size");
-    imageio::write_png(&dir.join("depth_mm.png"), &img(Image::from_u16(w, h, 1, mm))?)?;
+    imageio::write_png(
+        &dir.join("depth_mm.png"),
+        &img(Image::from_u16(w, h, 1, mm))?,
+    )?;
     let conf: Vec<u8> = out
         .confidence
         .iter()
         .map(|&c| (c.clamp(0.0, 1.0) * 255.0).round() as u8)
         .collect();
-    imageio::write_png(&dir.join("confidence.png"), &img(Image::from_u8(w, h, 1, conf))?)?;
-    imageio::write_png(&dir.join("depth_preview.png"), &img(preview(&out.depth_m, w, h))?)?;
+    imageio::write_png(
+        &dir.join("confidence.png"),
+        &img(Image::from_u8(w, h, 1, conf))?,
+    )?;
+    imageio::write_png(
+        &dir.join("depth_preview.png"),
+        &img(preview(&out.depth_m, w, h))?,
+    )?;
     let bits = if out.bit_depth == 16 { 16 } else { 8 };
     imageio::write_png(
         &dir.join("allfocus.png"),
@@ -281,7 +294,9 @@ fn preview(depth: &[f32], w: usize, h: usize) -> Option<Image> {
         let t = ((d - lo) / (hi - lo)).clamp(0.0, 1.0);
         // A compact turbo-like ramp: red → yellow → green → cyan → blue.
         let (r, g, b) = (
-            (1.5 - (4.0 * t - 0.5).abs()).clamp(0.0, 1.0).max(if t < 0.25 { 1.0 } else { 0.0 }),
+            (1.5 - (4.0 * t - 0.5).abs())
+                .clamp(0.0, 1.0)
+                .max(if t < 0.25 { 1.0 } else { 0.0 }),
             (1.5 - (4.0 * t - 2.0).abs()).clamp(0.0, 1.0),
             (1.5 - (4.0 * t - 3.5).abs()).clamp(0.0, 1.0),
         );

@@ -24,7 +24,10 @@ pub fn bracket(dioptres: &[f64], d: f32) -> (usize, f32) {
         return (n - 2, 1.0);
     }
     // First k with dioptres[k + 1] < d ≤ dioptres[k].
-    let k = dioptres.partition_point(|&x| x >= d).saturating_sub(1).min(n - 2);
+    let k = dioptres
+        .partition_point(|&x| x >= d)
+        .saturating_sub(1)
+        .min(n - 2);
     let span = dioptres[k] - dioptres[k + 1];
     let t = if span > 0.0 {
         ((dioptres[k] - d) / span).clamp(0.0, 1.0)

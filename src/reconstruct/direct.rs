@@ -122,7 +122,11 @@ fn band_measure(
     let my0 = rows.start.saturating_sub(r);
     let my1 = (rows.end + r).min(win_h);
     let mrows = my1 - my0;
-    let planes = if measure == FocusMeasure::Variance { 2 } else { 1 };
+    let planes = if measure == FocusMeasure::Variance {
+        2
+    } else {
+        1
+    };
     let mut m = vec![0f32; planes * mrows * w];
     for y in my0..my1 {
         let (ym, yp) = (y.saturating_sub(1), (y + 1).min(win_h - 1));
@@ -165,7 +169,11 @@ fn band_measure(
     for (oy, y) in rows.clone().enumerate() {
         let o = &mut out[oy * w..(oy + 1) * w];
         o.iter_mut().for_each(|v| *v = 0.0);
-        let mut sq = if planes == 2 { vec![0f32; w] } else { Vec::new() };
+        let mut sq = if planes == 2 {
+            vec![0f32; w]
+        } else {
+            Vec::new()
+        };
         for dy in 0..=2 * r {
             let yy = (y + dy).saturating_sub(r).clamp(my0, my1 - 1) - my0;
             let src = &hs[yy * w..(yy + 1) * w];
@@ -242,45 +250,47 @@ impl FocusState {
             .zip(self.guide.par_chunks_mut(chunk))
             .enumerate();
         let total: f64 = bands
-            .map(|(b, (((((((best_v, best_i), prev_v), next_v), last_v), sum_v), min_v), guide))| {
-                let y0 = b * BAND_ROWS;
-                let y1 = y0 + best_v.len() / w;
-                let ly0 = y0.saturating_sub(halo);
-                let ly1 = (y1 + halo).min(win.height);
-                let mut luma = vec![0f32; (ly1 - ly0) * w];
-                warp.luma_into(
-                    img,
-                    win.y0 + ly0..win.y0 + ly1,
-                    win.x0..win.x0 + w,
-                    &mut luma,
-                );
-                let mut fm = vec![0f32; (y1 - y0) * w];
-                band_measure(measure, radius, &luma, ly0, win.height, w, y0..y1, &mut fm);
-                let mut band = Band {
-                    best_v,
-                    best_i,
-                    prev_v,
-                    next_v,
-                    last_v,
-                    sum_v,
-                    min_v,
-                    guide,
-                };
-                band.fold(k, &fm, &luma[(y0 - ly0) * w..]);
-                // Average-gradient contribution of rows y0..y1 (forward differences).
-                let mut g = 0f64;
-                for y in y0..y1.min(win.height - 1) {
-                    let r = (y - ly0) * w;
-                    let mut acc = 0f32;
-                    for x in 0..w - 1 {
-                        let gx = (luma[r + x + 1] - luma[r + x]) * 255.0;
-                        let gy = (luma[r + x + w] - luma[r + x]) * 255.0;
-                        acc += ((gx * gx + gy * gy) * 0.5).sqrt();
+            .map(
+                |(b, (((((((best_v, best_i), prev_v), next_v), last_v), sum_v), min_v), guide))| {
+                    let y0 = b * BAND_ROWS;
+                    let y1 = y0 + best_v.len() / w;
+                    let ly0 = y0.saturating_sub(halo);
+                    let ly1 = (y1 + halo).min(win.height);
+                    let mut luma = vec![0f32; (ly1 - ly0) * w];
+                    warp.luma_into(
+                        img,
+                        win.y0 + ly0..win.y0 + ly1,
+                        win.x0..win.x0 + w,
+                        &mut luma,
+                    );
+                    let mut fm = vec![0f32; (y1 - y0) * w];
+                    band_measure(measure, radius, &luma, ly0, win.height, w, y0..y1, &mut fm);
+                    let mut band = Band {
+                        best_v,
+                        best_i,
+                        prev_v,
+                        next_v,
+                        last_v,
+                        sum_v,
+                        min_v,
+                        guide,
+                    };
+                    band.fold(k, &fm, &luma[(y0 - ly0) * w..]);
+                    // Average-gradient contribution of rows y0..y1 (forward differences).
+                    let mut g = 0f64;
+                    for y in y0..y1.min(win.height - 1) {
+                        let r = (y - ly0) * w;
+                        let mut acc = 0f32;
+                        for x in 0..w - 1 {
+                            let gx = (luma[r + x + 1] - luma[r + x]) * 255.0;
+                            let gy = (luma[r + x + w] - luma[r + x]) * 255.0;
+                            acc += ((gx * gx + gy * gy) * 0.5).sqrt();
+                        }
+                        g += acc as f64;
                     }
-                    g += acc as f64;
-                }
-                g
-            })
+                    g
+                },
+            )
             .sum();
         let n = (win.width.saturating_sub(1) * win.height.saturating_sub(1)).max(1);
         total / n as f64
@@ -394,7 +404,16 @@ pub fn regularise(
 ) -> (Vec<f32>, Vec<f32>) {
     let mut num: Vec<f32> = values.iter().zip(conf).map(|(v, c)| v * c).collect();
     let mut den: Vec<f32> = conf.to_vec();
-    domain_transform(&mut num, &mut den, guide, w, h, sigma_spatial_px, sigma_range, 3);
+    domain_transform(
+        &mut num,
+        &mut den,
+        guide,
+        w,
+        h,
+        sigma_spatial_px,
+        sigma_range,
+        3,
+    );
     // Coarse level.
     let f = 8usize;
     let (cw, ch) = (w.div_ceil(f), h.div_ceil(f));
@@ -416,7 +435,16 @@ pub fn regularise(
         cnum[j] /= cnt[j];
         cden[j] /= cnt[j];
     }
-    domain_transform(&mut cnum, &mut cden, &cg, cw, ch, sigma_spatial_px, sigma_range, 3);
+    domain_transform(
+        &mut cnum,
+        &mut cden,
+        &cg,
+        cw,
+        ch,
+        sigma_spatial_px,
+        sigma_range,
+        3,
+    );
     let lambda = 0.05f32;
     let mut out = vec![0f32; w * h];
     out.par_chunks_mut(w).enumerate().for_each(|(y, row)| {
@@ -495,7 +523,10 @@ pub fn domain_transform(
                 }
             });
         // Vertical pass: rows in sequence, vectorised across columns.
-        let wt: Vec<f32> = dv.par_iter().map(|&g| (ln_a * (1.0 + k * g)).exp()).collect();
+        let wt: Vec<f32> = dv
+            .par_iter()
+            .map(|&g| (ln_a * (1.0 + k * g)).exp())
+            .collect();
         for y in 1..h {
             let (top, cur) = a.split_at_mut(y * w);
             let (tb, cb) = b.split_at_mut(y * w);
@@ -537,7 +568,13 @@ mod tests {
     fn measures_prefer_the_sharper_image_and_vanish_on_flat() {
         let (w, h) = (24, 20);
         let sharp: Vec<f32> = (0..w * h)
-            .map(|i| if (i % w / 2 + i / w / 2) % 2 == 0 { 0.8 } else { 0.2 })
+            .map(|i| {
+                if (i % w / 2 + i / w / 2) % 2 == 0 {
+                    0.8
+                } else {
+                    0.2
+                }
+            })
             .collect();
         // Box-blurred copy.
         let mut blur = sharp.clone();
@@ -552,7 +589,11 @@ mod tests {
                 blur[y * w + x] = s / 9.0;
             }
         }
-        for m in [FocusMeasure::Sml, FocusMeasure::Tenengrad, FocusMeasure::Variance] {
+        for m in [
+            FocusMeasure::Sml,
+            FocusMeasure::Tenengrad,
+            FocusMeasure::Variance,
+        ] {
             let run = |img: &[f32]| {
                 let mut out = vec![0.0; w * h];
                 band_measure(m, 2, img, 0, h, w, 0..h, &mut out);
@@ -576,22 +617,44 @@ mod tests {
         let (g, conf) = st.finish(&d, PeakFit::Gaussian);
         assert!((g[0] - 1.3).abs() < 1e-3, "{}", g[0]);
         let (p, _) = st.finish(&d, PeakFit::Parabola);
-        assert!((p[0] - 1.3).abs() < 0.1 && (p[0] - 1.3).abs() > 1e-3, "{}", p[0]);
+        assert!(
+            (p[0] - 1.3).abs() < 0.1 && (p[0] - 1.3).abs() > 1e-3,
+            "{}",
+            p[0]
+        );
         assert!(conf[0] > 0.0);
     }
 
     #[test]
     fn regularise_fills_low_confidence_and_keeps_edges() {
         let (w, h) = (40, 30);
-        let guide: Vec<f32> = (0..w * h).map(|i| if i % w < 20 { 0.1 } else { 0.9 }).collect();
-        let truth: Vec<f32> = (0..w * h).map(|i| if i % w < 20 { 1.0 } else { 3.0 }).collect();
+        let guide: Vec<f32> = (0..w * h)
+            .map(|i| if i % w < 20 { 0.1 } else { 0.9 })
+            .collect();
+        let truth: Vec<f32> = (0..w * h)
+            .map(|i| if i % w < 20 { 1.0 } else { 3.0 })
+            .collect();
         // Noisy values, confident only on every 7th pixel.
         let vals: Vec<f32> = (0..w * h)
-            .map(|i| truth[i] + if i % 7 == 0 { 0.0 } else { ((i * 37) % 11) as f32 - 5.0 })
+            .map(|i| {
+                truth[i]
+                    + if i % 7 == 0 {
+                        0.0
+                    } else {
+                        ((i * 37) % 11) as f32 - 5.0
+                    }
+            })
             .collect();
-        let conf: Vec<f32> = (0..w * h).map(|i| if i % 7 == 0 { 1.0 } else { 1e-4 }).collect();
+        let conf: Vec<f32> = (0..w * h)
+            .map(|i| if i % 7 == 0 { 1.0 } else { 1e-4 })
+            .collect();
         let (out, _) = regularise(&vals, &conf, &guide, w, h, 6.0, 0.05);
-        let err: f32 = out.iter().zip(&truth).map(|(a, b)| (a - b).abs()).sum::<f32>() / (w * h) as f32;
+        let err: f32 = out
+            .iter()
+            .zip(&truth)
+            .map(|(a, b)| (a - b).abs())
+            .sum::<f32>()
+            / (w * h) as f32;
         assert!(err < 0.1, "mean error {err}");
         // Right next to the edge the values stay on their side.
         assert!((out[15 * w + 19] - 1.0).abs() < 0.2 && (out[15 * w + 20] - 3.0).abs() < 0.2);

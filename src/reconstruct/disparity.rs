@@ -61,19 +61,23 @@ pub struct Disparity {
 
 fn box_filter(src: &[f32], w: usize, h: usize, r: usize) -> Vec<f32> {
     let mut t = vec![0f32; w * h];
-    t.par_chunks_mut(w).zip(src.par_chunks(w)).for_each(|(o, s)| {
-        let at = |i: isize| s[i.clamp(0, w as isize - 1) as usize];
-        let mut acc: f32 = (-(r as isize)..=r as isize).map(at).sum();
-        for (x, d) in o.iter_mut().enumerate() {
-            *d = acc;
-            acc += at(x as isize + r as isize + 1) - at(x as isize - r as isize);
-        }
-    });
+    t.par_chunks_mut(w)
+        .zip(src.par_chunks(w))
+        .for_each(|(o, s)| {
+            let at = |i: isize| s[i.clamp(0, w as isize - 1) as usize];
+            let mut acc: f32 = (-(r as isize)..=r as isize).map(at).sum();
+            for (x, d) in o.iter_mut().enumerate() {
+                *d = acc;
+                acc += at(x as isize + r as isize + 1) - at(x as isize - r as isize);
+            }
+        });
     let mut out = vec![0f32; w * h];
     out.par_chunks_mut(w).enumerate().for_each(|(y, o)| {
         for dy in -(r as isize)..=r as isize {
             let yy = (y as isize + dy).clamp(0, h as isize - 1) as usize;
-            o.iter_mut().zip(&t[yy * w..(yy + 1) * w]).for_each(|(a, b)| *a += b);
+            o.iter_mut()
+                .zip(&t[yy * w..(yy + 1) * w])
+                .for_each(|(a, b)| *a += b);
         }
     });
     out
@@ -83,11 +87,17 @@ fn box_filter(src: &[f32], w: usize, h: usize, r: usize) -> Vec<f32> {
 pub fn estimate(lf: &LightField, kmin: f32, kmax: f32, p: &DisparityParams) -> Disparity {
     let (w, h) = (lf.width, lf.height);
     let a = lf.views_per_side;
-    let omax = lf.offsets.iter().fold(0f32, |m, o| m.max(o.abs())).max(1e-6);
+    let omax = lf
+        .offsets
+        .iter()
+        .fold(0f32, |m, o| m.max(o.abs()))
+        .max(1e-6);
     let span = (kmax - kmin).max(1e-3);
     let (k0, k1) = (kmin - 0.05 * span, kmax + 0.05 * span);
     let nc = (((k1 - k0) * omax / p.step_px).ceil() as usize + 1).clamp(8, 512);
-    let cand: Vec<f32> = (0..nc).map(|j| k0 + (k1 - k0) * j as f32 / (nc - 1) as f32).collect();
+    let cand: Vec<f32> = (0..nc)
+        .map(|j| k0 + (k1 - k0) * j as f32 / (nc - 1) as f32)
+        .collect();
     let n = w * h;
     let mut best = vec![f32::INFINITY; n];
     let mut best_j = vec![0u16; n];
@@ -102,7 +112,12 @@ pub fn estimate(lf: &LightField, kmin: f32, kmax: f32, p: &DisparityParams) -> D
             .map(|v| {
                 let (oy, ox) = (lf.offsets[v / a], lf.offsets[v % a]);
                 let (sx, sy) = (-ox * k, -oy * k);
-                (sx.floor() as isize, sy.floor() as isize, sx - sx.floor(), sy - sy.floor())
+                (
+                    sx.floor() as isize,
+                    sy.floor() as isize,
+                    sx - sx.floor(),
+                    sy - sy.floor(),
+                )
             })
             .collect();
         let mut cost = vec![0f32; n];
@@ -167,8 +182,14 @@ pub fn estimate(lf: &LightField, kmin: f32, kmax: f32, p: &DisparityParams) -> D
             *s = (1.0 - c1 / (mean + 1e-12)).clamp(0.0, 1.0);
         });
     // Label term (eq. 10).
-    let matched: Vec<f32> = sharp.iter().map(|&s| if s > p.match_ratio { 1.0 } else { 0.0 }).collect();
-    let conf_n: Vec<f32> = box_filter(&matched, w, h, 2).iter().map(|v| v / 25.0).collect();
+    let matched: Vec<f32> = sharp
+        .iter()
+        .map(|&s| if s > p.match_ratio { 1.0 } else { 0.0 })
+        .collect();
+    let conf_n: Vec<f32> = box_filter(&matched, w, h, 2)
+        .iter()
+        .map(|v| v / 25.0)
+        .collect();
     let tau2 = super::direct::median(&best) * p.tau2_factor;
     let label: Vec<i8> = (0..n)
         .map(|i| {
@@ -220,7 +241,15 @@ pub fn estimate(lf: &LightField, kmin: f32, kmax: f32, p: &DisparityParams) -> D
 }
 
 /// Chambolle–Pock for min_u Σ β·g·|∇u| + ½ Σ λ (u − f)².
-pub fn tv_l2(f: &[f32], lambda: &[f32], g: &[f32], w: usize, h: usize, beta: f32, iters: usize) -> Vec<f32> {
+pub fn tv_l2(
+    f: &[f32],
+    lambda: &[f32],
+    g: &[f32],
+    w: usize,
+    h: usize,
+    beta: f32,
+    iters: usize,
+) -> Vec<f32> {
     let n = w * h;
     let mut u = f.to_vec();
     let mut ub = u.clone();
@@ -249,8 +278,10 @@ pub fn tv_l2(f: &[f32], lambda: &[f32], g: &[f32], w: usize, h: usize, beta: f32
         u.par_chunks_mut(w).enumerate().for_each(|(y, row)| {
             for x in 0..w {
                 let i = y * w + x;
-                let dx = (if x + 1 < w { px[i] } else { 0.0 }) - if x > 0 { px[i - 1] } else { 0.0 };
-                let dy = (if y + 1 < h { py[i] } else { 0.0 }) - if y > 0 { py[i - w] } else { 0.0 };
+                let dx =
+                    (if x + 1 < w { px[i] } else { 0.0 }) - if x > 0 { px[i - 1] } else { 0.0 };
+                let dy =
+                    (if y + 1 < h { py[i] } else { 0.0 }) - if y > 0 { py[i - w] } else { 0.0 };
                 let l = lambda[i];
                 row[x] = (row[x] + tau * (dx + dy) + tau * l * f[i]) / (1.0 + tau * l);
             }
@@ -290,7 +321,11 @@ mod tests {
         };
         let d = estimate(&lf, -10.0, 10.0, &DisparityParams::default());
         let i = 15 * w + 20;
-        assert!((d.initial_slope[i] - k).abs() < 0.3, "{}", d.initial_slope[i]);
+        assert!(
+            (d.initial_slope[i] - k).abs() < 0.3,
+            "{}",
+            d.initial_slope[i]
+        );
         assert!((d.slope[i] - k).abs() < 0.3, "{}", d.slope[i]);
         assert!(d.confidence[i] > 0.5);
     }
@@ -298,8 +333,12 @@ mod tests {
     #[test]
     fn tv_fills_unweighted_pixels_from_neighbours() {
         let (w, h) = (10, 8);
-        let f: Vec<f32> = (0..w * h).map(|i| if i == 35 { 9.0 } else { 1.0 }).collect();
-        let lambda: Vec<f32> = (0..w * h).map(|i| if i == 35 { 0.0 } else { 1.0 }).collect();
+        let f: Vec<f32> = (0..w * h)
+            .map(|i| if i == 35 { 9.0 } else { 1.0 })
+            .collect();
+        let lambda: Vec<f32> = (0..w * h)
+            .map(|i| if i == 35 { 0.0 } else { 1.0 })
+            .collect();
         let u = tv_l2(&f, &lambda, &vec![1.0; w * h], w, h, 0.5, 200);
         assert!((u[35] - 1.0).abs() < 0.05, "{}", u[35]);
     }

@@ -26,18 +26,20 @@ fn run(plan: &Arc<dyn Fft<f32>>, data: &mut [Complex32], len: usize) {
 fn transpose(src: &[Complex32], w: usize, h: usize, dst: &mut [Complex32]) {
     const B: usize = 32;
     // dst is h wide and w tall; fill it in parallel over blocks of destination rows.
-    dst.par_chunks_mut(h * B).enumerate().for_each(|(bx, chunk)| {
-        let x0 = bx * B;
-        let xs = chunk.len() / h;
-        for y0 in (0..h).step_by(B) {
-            for y in y0..(y0 + B).min(h) {
-                let row = &src[y * w..];
-                for dx in 0..xs {
-                    chunk[dx * h + y] = row[x0 + dx];
+    dst.par_chunks_mut(h * B)
+        .enumerate()
+        .for_each(|(bx, chunk)| {
+            let x0 = bx * B;
+            let xs = chunk.len() / h;
+            for y0 in (0..h).step_by(B) {
+                for y in y0..(y0 + B).min(h) {
+                    let row = &src[y * w..];
+                    for dx in 0..xs {
+                        chunk[dx * h + y] = row[x0 + dx];
+                    }
                 }
             }
-        }
-    });
+        });
 }
 
 impl Fft2 {
@@ -90,7 +92,11 @@ impl Fft2 {
 /// Signed angular frequency of DFT bin `k` of an `n`-point transform, in (−π, π].
 #[inline]
 pub fn omega(k: usize, n: usize) -> f32 {
-    let k = if 2 * k > n { k as f64 - n as f64 } else { k as f64 };
+    let k = if 2 * k > n {
+        k as f64 - n as f64
+    } else {
+        k as f64
+    };
     (2.0 * std::f64::consts::PI * k / n as f64) as f32
 }
 

@@ -23,9 +23,7 @@ use rustfft::num_complex::Complex32;
 use serde::{Deserialize, Serialize};
 
 use crate::imageio::{self, FloatMap, Image};
-use crate::stack::{
-    CameraManifest, FrameManifest, Manifest, Stack, TruthManifest, SCHEMA_VERSION,
-};
+use crate::stack::{CameraManifest, FrameManifest, Manifest, Stack, TruthManifest, SCHEMA_VERSION};
 
 use super::fft::{omega, Fft2};
 use super::ReconstructError;
@@ -150,7 +148,10 @@ pub fn refocus_stack(
         acc.par_iter_mut().zip(disparities).for_each(|(a, &d)| {
             // Shift by s = ((c − m)·d, (r − m)·d): multiply by exp(−i ω·s).
             let (sx, sy) = (((c as f64 - m) * d) as f32, ((r as f64 - m) * d) as f32);
-            let px: Vec<Complex32> = wx.iter().map(|&o| Complex32::from_polar(1.0, -o * sx)).collect();
+            let px: Vec<Complex32> = wx
+                .iter()
+                .map(|&o| Complex32::from_polar(1.0, -o * sx))
+                .collect();
             for (y, row) in a.chunks_exact_mut(w).enumerate() {
                 let py = Complex32::from_polar(1.0, -wy[y] * sy);
                 let srow = &spec[y * w..(y + 1) * w];
@@ -185,7 +186,9 @@ pub fn linspace(a: f64, b: f64, n: usize) -> Vec<f64> {
     if n < 2 {
         return vec![a; n];
     }
-    (0..n).map(|i| a + (b - a) * i as f64 / (n - 1) as f64).collect()
+    (0..n)
+        .map(|i| a + (b - a) * i as f64 / (n - 1) as f64)
+        .collect()
 }
 
 /// Build a focusd stack directory from an HCI scene directory (input_CamNNN.png,
@@ -198,16 +201,22 @@ pub fn build_stack(src: &Path, out: &Path, opts: &HciStackOptions) -> Result<(),
     };
     let cfg = std::fs::read_to_string(src.join("parameters.cfg"))
         .map_err(|e| bad(format!("parameters.cfg: {e}")))?;
-    let cam = HciCamera::from_cfg(&cfg).ok_or_else(|| bad("parameters.cfg: missing keys".into()))?;
+    let cam =
+        HciCamera::from_cfg(&cfg).ok_or_else(|| bad("parameters.cfg: missing keys".into()))?;
     let n = 9usize;
     let mut views: Vec<Image> = Vec::with_capacity(n * n);
     for i in 0..n * n {
-        views.push(imageio::read_image(&src.join(format!("input_Cam{i:03}.png")))?);
+        views.push(imageio::read_image(
+            &src.join(format!("input_Cam{i:03}.png")),
+        )?);
     }
     let (fw, fh, ch) = (views[0].width, views[0].height, views[0].channels);
     let [cx0, cy0, cw, chh] = opts.crop.unwrap_or([0, 0, fw, fh]);
     if cx0 + cw > fw || cy0 + chh > fh || cw < 8 || chh < 8 {
-        return Err(bad(format!("crop {:?} outside the {fw}x{fh} views", opts.crop)));
+        return Err(bad(format!(
+            "crop {:?} outside the {fw}x{fh} views",
+            opts.crop
+        )));
     }
     // Work on the crop plus a margin wide enough for the largest shift, so the FFT's wrap-around
     // stays outside the crop.
@@ -254,8 +263,8 @@ pub fn build_stack(src: &Path, out: &Path, opts: &HciStackOptions) -> Result<(),
     let mut lf_frames = Vec::new();
     for (i, (s, &d)) in slices.iter().zip(&opts.disparities).enumerate() {
         let file = PathBuf::from(format!("frame_{i:02}.png"));
-        let img = Image::from_f32(cw, chh, ch, s, 16)
-            .ok_or_else(|| bad("slice buffer size".into()))?;
+        let img =
+            Image::from_f32(cw, chh, ch, s, 16).ok_or_else(|| bad("slice buffer size".into()))?;
         imageio::write_png(&out.join(&file), &img)?;
         frames.push(FrameManifest {
             file: file.clone(),
@@ -347,7 +356,10 @@ mod tests {
         // 3×3 views of a random texture with disparity 1.0: view (r, c) = T(x + (c−1), y + (r−1)).
         let (w, h, n) = (21, 15, 3);
         let tex = |x: i64, y: i64| -> f32 {
-            let (x, y) = (x.rem_euclid(w as i64) as usize, y.rem_euclid(h as i64) as usize);
+            let (x, y) = (
+                x.rem_euclid(w as i64) as usize,
+                y.rem_euclid(h as i64) as usize,
+            );
             (((x * 7 + y * 13) * 2654435761usize) % 1000) as f32 / 1000.0
         };
         let views: Vec<Vec<f32>> = (0..n * n)
@@ -393,7 +405,9 @@ mod tests {
         };
         let text = toml::to_string_pretty(&m).unwrap();
         assert_eq!(toml::from_str::<LightfieldManifest>(&text).unwrap(), m);
-        assert!(toml::from_str::<LightfieldManifest>("views_per_side = 3\nbogus = 1\nframes = []")
-            .is_err());
+        assert!(
+            toml::from_str::<LightfieldManifest>("views_per_side = 3\nbogus = 1\nframes = []")
+                .is_err()
+        );
     }
 }

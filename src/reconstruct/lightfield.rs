@@ -312,7 +312,11 @@ pub fn solve(
             let g = fbp_gain(omega(f % w, w), omega(f / w, op.h), v, n);
             xv.iter_mut().for_each(|c| *c *= g);
         });
-    let b_norm: f64 = b.par_iter().map(|c| c.norm_sqr() as f64).sum::<f64>().max(1e-30);
+    let b_norm: f64 = b
+        .par_iter()
+        .map(|c| c.norm_sqr() as f64)
+        .sum::<f64>()
+        .max(1e-30);
     let residual = |x: &[Complex32]| -> f64 {
         let r: f64 = x
             .par_chunks(v)
@@ -321,7 +325,10 @@ pub fn solve(
             .map(|(f, (xv, bv))| {
                 let mut e = vec![Complex32::default(); n];
                 op.p_at(f, xv, &mut e);
-                e.iter().zip(bv).map(|(a, b)| (b - a).norm_sqr() as f64).sum::<f64>()
+                e.iter()
+                    .zip(bv)
+                    .map(|(a, b)| (b - a).norm_sqr() as f64)
+                    .sum::<f64>()
             })
             .sum();
         (r / b_norm).sqrt()
@@ -419,7 +426,9 @@ pub fn run_pipeline(
             win.x0..win.x0 + win.width,
             &mut luma,
         );
-        grads.push(super::allfocus::average_gradient(&luma, win.width, win.height));
+        grads.push(super::allfocus::average_gradient(
+            &luma, win.width, win.height,
+        ));
         spectra.push(op.spectrum(&pad(&luma, win.width, win.height, pw, ph, margin)));
         frames.push(img);
     }
@@ -431,14 +440,18 @@ pub fn run_pipeline(
     let crop = |img: &[f32]| -> Vec<f32> {
         let mut o = Vec::with_capacity(win.len());
         for y in 0..win.height {
-            o.extend_from_slice(&img[(y + margin) * pw + margin..(y + margin) * pw + margin + win.width]);
+            o.extend_from_slice(
+                &img[(y + margin) * pw + margin..(y + margin) * pw + margin + win.width],
+            );
         }
         o
     };
     let mut centre_gradient = |x: &[Complex32]| -> Option<f64> {
         let s: Vec<Complex32> = x.iter().skip(centre).step_by(v).copied().collect();
         let img = crop(&op.image(&s));
-        Some(super::allfocus::average_gradient(&img, win.width, win.height))
+        Some(super::allfocus::average_gradient(
+            &img, win.width, win.height,
+        ))
     };
     let iters = p.iterations;
     let sol = solve(&op, &b, p, &mut centre_gradient, &mut |i| {
@@ -470,7 +483,11 @@ pub fn run_pipeline(
         &geo.slopes.iter().map(|&k| k as f64).collect::<Vec<_>>(),
         &g.dioptres(),
     );
-    let dio_raw: Vec<f32> = disp.slope.iter().map(|&k| (a0 + a1 * k as f64) as f32).collect();
+    let dio_raw: Vec<f32> = disp
+        .slope
+        .iter()
+        .map(|&k| (a0 + a1 * k as f64) as f32)
+        .collect();
     progress("nl-means", 0, 1);
     let dio = nlmeans::denoise(&dio_raw, win.width, win.height, &params.nlmeans);
     timer.lap("nlmeans");
@@ -484,7 +501,18 @@ pub fn run_pipeline(
         "dioptres_from_slope": [a0, a1],
     });
     finish_output(
-        g, params, win, &frames, &dio, disp.confidence, grads, timer, load_s, log, Some(lf), progress,
+        g,
+        params,
+        win,
+        &frames,
+        &dio,
+        disp.confidence,
+        grads,
+        timer,
+        load_s,
+        log,
+        Some(lf),
+        progress,
     )
 }
 
@@ -507,10 +535,14 @@ mod tests {
     use super::*;
 
     fn rand_vec(n: usize, seed: u64) -> Vec<f32> {
-        let mut s = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+        let mut s = seed
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
         (0..n)
             .map(|_| {
-                s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+                s = s
+                    .wrapping_mul(6364136223846793005)
+                    .wrapping_add(1442695040888963407);
                 ((s >> 33) as f32 / (1u64 << 31) as f32) - 0.5
             })
             .collect()
@@ -534,7 +566,12 @@ mod tests {
         let dot = |a: &[Vec<f32>], b: &[Vec<f32>]| -> f64 {
             a.iter()
                 .zip(b)
-                .map(|(u, v)| u.iter().zip(v).map(|(p, q)| (*p as f64) * (*q as f64)).sum::<f64>())
+                .map(|(u, v)| {
+                    u.iter()
+                        .zip(v)
+                        .map(|(p, q)| (*p as f64) * (*q as f64))
+                        .sum::<f64>()
+                })
                 .sum()
         };
         let (l, r) = (dot(&px, &y), dot(&x, &pty));
@@ -562,7 +599,12 @@ mod tests {
             }
         }
         let frames = op.forward(&views);
-        let err = |a: &[f32]| a.iter().zip(&centre).map(|(p, q)| (p - q).abs()).fold(0f32, f32::max);
+        let err = |a: &[f32]| {
+            a.iter()
+                .zip(&centre)
+                .map(|(p, q)| (p - q).abs())
+                .fold(0f32, f32::max)
+        };
         assert!(err(&frames[3]) < 1e-4, "{}", err(&frames[3]));
         assert!(err(&frames[0]) > 0.05);
     }
@@ -579,7 +621,11 @@ mod tests {
             ..LightfieldParams::default()
         };
         let sol = solve(&op, &b, &p, &mut |_| None, &mut |_| {});
-        let r: Vec<f64> = sol.log.iter().map(|l| l["relative_residual"].as_f64().unwrap()).collect();
+        let r: Vec<f64> = sol
+            .log
+            .iter()
+            .map(|l| l["relative_residual"].as_f64().unwrap())
+            .collect();
         assert!(r.windows(2).all(|w| w[1] <= w[0] + 1e-9), "{r:?}");
         assert!(r[6] < 0.7 * r[0], "{r:?}");
     }

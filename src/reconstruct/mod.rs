@@ -12,8 +12,8 @@
 
 pub mod allfocus;
 pub mod direct;
-pub mod fft;
 pub mod disparity;
+pub mod fft;
 pub mod hci;
 pub mod lightfield;
 pub mod nlmeans;
@@ -93,7 +93,9 @@ impl StackGeometry {
                 focus_distance_m: f.focus_distance_m,
                 sensor_distance_mm: f.sensor_distance_mm,
                 scale: f.scale,
-                disparity_px: lf.as_ref().and_then(|m| m.disparity_of(&f.path, &stack.dir)),
+                disparity_px: lf
+                    .as_ref()
+                    .and_then(|m| m.disparity_of(&f.path, &stack.dir)),
             })
             .collect::<Vec<_>>();
         if let Some(m) = &lf {
@@ -121,7 +123,10 @@ impl StackGeometry {
 
     /// Frame focus in dioptres (decreasing, frames near → far).
     pub fn dioptres(&self) -> Vec<f64> {
-        self.frames.iter().map(|f| 1.0 / f.focus_distance_m).collect()
+        self.frames
+            .iter()
+            .map(|f| 1.0 / f.focus_distance_m)
+            .collect()
     }
 
     pub fn warps(&self) -> Vec<Warp> {
@@ -323,7 +328,11 @@ pub fn compute_window(
     };
     let [x0, y0, x1, y1] = r;
     if x1 <= x0 || y1 <= y0 || x0 >= width || y0 >= height {
-        return Err(ReconstructError::Roi { roi: r, width, height });
+        return Err(ReconstructError::Roi {
+            roi: r,
+            width,
+            height,
+        });
     }
     let (x0, y0) = (x0.saturating_sub(margin), y0.saturating_sub(margin));
     let (x1, y1) = ((x1 + margin).min(width), (y1 + margin).min(height));
@@ -343,7 +352,9 @@ pub fn reconstruct(
 ) -> Result<Output, ReconstructError> {
     let g = src.geometry();
     if g.frames.len() < 2 {
-        return Err(ReconstructError::Param("a stack needs at least 2 frames".into()));
+        return Err(ReconstructError::Param(
+            "a stack needs at least 2 frames".into(),
+        ));
     }
     let win = compute_window(params.roi, params.roi_margin_px, g.width, g.height)?;
     if win.width < 4 || win.height < 4 {
@@ -419,7 +430,20 @@ fn run_direct(
     };
     drop(state);
     timer.lap("regularise");
-    finish_output(g, params, win, &frames, &dio, conf, grads, timer, load_s, serde_json::json!({}), None, progress)
+    finish_output(
+        g,
+        params,
+        win,
+        &frames,
+        &dio,
+        conf,
+        grads,
+        timer,
+        load_s,
+        serde_json::json!({}),
+        None,
+        progress,
+    )
 }
 
 /// Shared tail of both paths: all-in-focus (eq. 13), full-size maps, gradients, timings.
@@ -446,7 +470,10 @@ fn finish_output(
     let c = g.channels;
     let full = win == Window::full(g.width, g.height);
     let (depth_m, confidence, allfocus) = if full {
-        let depth: Vec<f32> = dio.iter().map(|&d| if d > 0.0 { 1.0 / d } else { f32::NAN }).collect();
+        let depth: Vec<f32> = dio
+            .iter()
+            .map(|&d| if d > 0.0 { 1.0 / d } else { f32::NAN })
+            .collect();
         (depth, conf, af_win)
     } else {
         let mut depth = vec![f32::NAN; g.width * g.height];
@@ -525,8 +552,14 @@ mod tests {
         let m = crate::eval::depth_metrics(&out.depth_m, &s.depth_m, w, h, None);
         assert!(m.abs_rel_median < 0.03, "{m:?}");
         let af = crate::eval::psnr(&out.allfocus, &s.allfocus);
-        let reference = crate::eval::psnr(&s.source.frames[s.source.geometry.reference].to_f32(), &s.allfocus);
-        assert!(af > reference + 3.0, "all-in-focus {af} dB vs reference frame {reference} dB");
+        let reference = crate::eval::psnr(
+            &s.source.frames[s.source.geometry.reference].to_f32(),
+            &s.allfocus,
+        );
+        assert!(
+            af > reference + 3.0,
+            "all-in-focus {af} dB vs reference frame {reference} dB"
+        );
         assert!(out.average_gradient_allfocus > out.average_gradient_frames[8]);
     }
 
@@ -540,7 +573,15 @@ mod tests {
             ..Params::default()
         };
         let out = reconstruct(&s.source, &params, &mut |_, _, _| {}).unwrap();
-        assert_eq!(out.window, Window { x0: 16, y0: 6, width: 18, height: 18 });
+        assert_eq!(
+            out.window,
+            Window {
+                x0: 16,
+                y0: 6,
+                width: 18,
+                height: 18
+            }
+        );
         assert!(out.depth_m[0].is_nan() && out.depth_m[15 * w + 25].is_finite());
         let bad = Params {
             roi: Some([60, 0, 70, 10]),

@@ -30,7 +30,11 @@ impl Default for NlMeansParams {
 pub fn noise_sigma(map: &[f32], w: usize) -> f32 {
     let d: Vec<f32> = map
         .par_chunks(w)
-        .flat_map_iter(|r| r.windows(2).map(|p| (p[1] - p[0]).abs()).filter(|v| v.is_finite()))
+        .flat_map_iter(|r| {
+            r.windows(2)
+                .map(|p| (p[1] - p[0]).abs())
+                .filter(|v| v.is_finite())
+        })
         .collect();
     super::direct::median(&d) * 1.4826 / std::f32::consts::SQRT_2
 }
@@ -46,7 +50,8 @@ pub fn denoise(map: &[f32], w: usize, h: usize, p: &NlMeansParams) -> Vec<f32> {
     let sr = p.search_radius as isize;
     let npatch = ((2 * r + 1) * (2 * r + 1)) as f32;
     let at = |x: isize, y: isize| -> f32 {
-        let v = map[(y.clamp(0, h as isize - 1) as usize) * w + x.clamp(0, w as isize - 1) as usize];
+        let v =
+            map[(y.clamp(0, h as isize - 1) as usize) * w + x.clamp(0, w as isize - 1) as usize];
         if v.is_finite() {
             v
         } else {
@@ -99,15 +104,29 @@ mod tests {
     #[test]
     fn removes_noise_keeps_a_step() {
         let (w, h) = (32, 24);
-        let truth: Vec<f32> = (0..w * h).map(|i| if i % w < 16 { 1.0 } else { 2.0 }).collect();
+        let truth: Vec<f32> = (0..w * h)
+            .map(|i| if i % w < 16 { 1.0 } else { 2.0 })
+            .collect();
         let noisy: Vec<f32> = truth
             .iter()
             .enumerate()
-            .map(|(i, t)| t + 0.05 * (((i as u64).wrapping_mul(2654435761) % 1000) as f32 / 500.0 - 1.0))
+            .map(|(i, t)| {
+                t + 0.05 * (((i as u64).wrapping_mul(2654435761) % 1000) as f32 / 500.0 - 1.0)
+            })
             .collect();
         let out = denoise(&noisy, w, h, &NlMeansParams::default());
-        let err = |a: &[f32]| a.iter().zip(&truth).map(|(p, q)| (p - q).abs()).sum::<f32>();
-        assert!(err(&out) < 0.6 * err(&noisy), "{} vs {}", err(&out), err(&noisy));
+        let err = |a: &[f32]| {
+            a.iter()
+                .zip(&truth)
+                .map(|(p, q)| (p - q).abs())
+                .sum::<f32>()
+        };
+        assert!(
+            err(&out) < 0.6 * err(&noisy),
+            "{} vs {}",
+            err(&out),
+            err(&noisy)
+        );
         assert!((out[10 * w + 15] - 1.0).abs() < 0.1 && (out[10 * w + 16] - 2.0).abs() < 0.1);
     }
 }

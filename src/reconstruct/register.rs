@@ -81,7 +81,8 @@ impl Warp {
             if c == 1 {
                 d[i].into() * norm
             } else {
-                let (r, g, b): (f32, f32, f32) = (d[3 * i].into(), d[3 * i + 1].into(), d[3 * i + 2].into());
+                let (r, g, b): (f32, f32, f32) =
+                    (d[3 * i].into(), d[3 * i + 1].into(), d[3 * i + 2].into());
                 (0.2126 * r + 0.7152 * g + 0.0722 * b) * norm
             }
         };

@@ -50,7 +50,9 @@ fn texture(w: usize, h: usize, c: usize, seed: u64) -> Vec<f32> {
         let gw = w / scale + 2;
         let gh = h / scale + 2;
         let grid: Vec<f32> = (0..gw * gh * c)
-            .map(|i| (hash(seed ^ (i as u64 * 31 + scale as u64 * 1_000_003)) % 10_000) as f32 / 10_000.0)
+            .map(|i| {
+                (hash(seed ^ (i as u64 * 31 + scale as u64 * 1_000_003)) % 10_000) as f32 / 10_000.0
+            })
             .collect();
         for y in 0..h {
             for x in 0..w {
@@ -116,8 +118,13 @@ pub fn render(spec: &SynthSpec, depth_m: Vec<f32>) -> Synth {
                     // Reference position seen by frame pixel (x, y).
                     let rx = (pp[0] + (x as f64 - pp[0]) / scale) as f32;
                     let ry = (pp[1] + (y as f64 - pp[1]) / scale) as f32;
-                    let di = (ry.round() as usize).min(h - 1) * w + (rx.round() as usize).min(w - 1);
-                    let z = if spec.uniform_blur { mean_depth } else { depth_m[di] as f64 };
+                    let di =
+                        (ry.round() as usize).min(h - 1) * w + (rx.round() as usize).min(w - 1);
+                    let z = if spec.uniform_blur {
+                        mean_depth
+                    } else {
+                        depth_m[di] as f64
+                    };
                     let blur_mm = optics::blur_diameter_mm(f, spec.f_number, s, z).unwrap_or(0.0);
                     // Radius in reference pixels.
                     let r = (blur_mm / pitch_mm / scale / 2.0) as f32;
@@ -128,7 +135,9 @@ pub fn render(spec: &SynthSpec, depth_m: Vec<f32>) -> Synth {
                             .sum::<f32>()
                             / disc.len() as f32;
                         let n = if spec.noise > 0.0 {
-                            let u = hash(spec.seed ^ ((i * w * h + y * w + x) * c + k) as u64 ^ 0x5bd1e995);
+                            let u = hash(
+                                spec.seed ^ ((i * w * h + y * w + x) * c + k) as u64 ^ 0x5bd1e995,
+                            );
                             ((u % 20_001) as f32 / 10_000.0 - 1.0) * spec.noise * 1.732
                         } else {
                             0.0
