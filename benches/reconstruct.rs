@@ -1,1 +1,72 @@
-fn main() {}
+//! Speed targets of issue 3 on synthetic stacks generated in memory (no decoding):
+//! direct path on 17 × 1024×768 RGB (target ≤ 0.35 s: depth + all-in-focus + cloud), on
+//! 17 × 2736×2192 Mono8 (≤ 1.5 s), light-field path 5×5 views × 8 iterations on 17 × 1024×768
+//! (≤ 10 s). Run: `cargo bench --bench reconstruct` (`-- direct` etc. to filter).
+
+use criterion::{criterion_group, criterion_main, Criterion};
+use focusd::fuse::{point_cloud, Pinhole};
+use focusd::reconstruct::{self, synth, Method, Params};
+
+fn stack(w: usize, h: usize, channels: usize) -> synth::Synth {
+    let spec = synth::SynthSpec {
+        width: w,
+        height: h,
+        channels,
+        focal_length_mm: 25.0,
+        f_number: 1.6,
+        pixel_pitch_um: 4.54,
+        focus_distances_m: synth::focus_sweep(1.0, 5.8, 17),
+        seed: 1,
+        // Per-frame uniform blur keeps the set-up fast; the timing does not depend on content.
+        uniform_blur: true,
+        noise: 0.005,
+    };
+    synth::render(&spec, synth::slanted_plane(w, h, 1.2, 5.0))
+}
+
+fn run(s: &synth::Synth, params: &Params) -> usize {
+    let out = reconstruct::reconstruct(&s.source, params, &mut |_, _, _| {}).expect("reconstruct");
+    let g = &s.source.geometry;
+    let cam = Pinhole {
+        focal_length_px: g.focal_length_px(),
+        principal_point_px: g.principal_point_px,
+    };
+    point_cloud(
+        &out.depth_m,
+        &out.confidence,
+        &out.allfocus,
+        out.channels,
+        out.width,
+        out.height,
+        &cam,
+        0.2,
+        None,
+    )
+    .len()
+}
+
+fn benches(c: &mut Criterion) {
+    let mut g = c.benchmark_group("reconstruct");
+    g.sample_size(10);
+    let rgb = stack(1024, 768, 3);
+    g.bench_function("direct_17x1024x768_rgb", |b| b.iter(|| run(&rgb, &Params::default())));
+    let lf = Params {
+        method: Method::Lightfield,
+        ..Params::default()
+    };
+    let grey = stack(1024, 768, 1);
+    g.bench_function("lightfield_5x5_8it_17x1024x768", |b| b.iter(|| run(&grey, &lf)));
+    drop((rgb, grey));
+    let big = stack(2736, 2192, 1);
+    g.bench_function("direct_17x2736x2192_mono8", |b| b.iter(|| run(&big, &Params::default())));
+    g.finish();
+    // Peak RSS of the whole bench process (includes the synthetic stacks themselves).
+    if let Ok(st) = std::fs::read_to_string("/proc/self/status") {
+        if let Some(l) = st.lines().find(|l| l.starts_with("VmHWM")) {
+            eprintln!("bench process {l}");
+        }
+    }
+}
+
+criterion_group!(reconstruct_benches, benches);
+criterion_main!(reconstruct_benches);

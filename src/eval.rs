@@ -364,6 +364,9 @@ pub fn evaluate(out_dir: &Path, stack: &Stack) -> Result<serde_json::Value, Eval
     if let Some(lf) = LightfieldManifest::load(&stack.dir)? {
         if let Some(a) = lf.truth_views_per_side {
             let mut per_view = Vec::new();
+            // Baseline: every view = the centre view (the all-in-focus truth of an HCI stack).
+            let centre = truth_af.as_ref().map(|c| c.to_luma_f32());
+            let mut trivial = Vec::new();
             for (k, file) in lf.truth_views.iter().enumerate() {
                 let (r, c) = (k / a, k % a);
                 let ours = out_dir.join(format!("views/view_{r}_{c}.png"));
@@ -373,6 +376,9 @@ pub fn evaluate(out_dir: &Path, stack: &Stack) -> Result<serde_json::Value, Eval
                 let t = imageio::read_image(&stack.dir.join(file))?;
                 let o = imageio::read_image(&ours)?;
                 let (tl, ol) = (t.to_luma_f32(), o.to_luma_f32());
+                if let Some(c) = centre.as_ref().filter(|c| c.len() == tl.len()) {
+                    trivial.push(psnr(c, &tl));
+                }
                 if tl.len() == ol.len() {
                     per_view.push(json!({"row": r, "col": c, "psnr_db": psnr(&ol, &tl)}));
                 }
@@ -382,7 +388,7 @@ pub fn evaluate(out_dir: &Path, stack: &Stack) -> Result<serde_json::Value, Eval
                     / per_view.len() as f64;
                 report.insert(
                     "lightfield".into(),
-                    json!({"mean_view_psnr_db": mean, "views": per_view, "note": "luma PSNR against the true inner views"}),
+                    json!({"mean_view_psnr_db": mean, "centre_view_everywhere_mean_psnr_db": trivial.iter().sum::<f64>() / trivial.len().max(1) as f64, "views": per_view, "note": "luma PSNR against the true inner views"}),
                 );
             }
         }

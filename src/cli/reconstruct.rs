@@ -40,14 +40,38 @@ pub struct ReconstructArgs {
     #[arg(long, value_enum, default_value_t = FocusMeasure::Sml)]
     pub focus_measure: FocusMeasure,
     /// Focus-measure window radius (px) of the direct path.
-    #[arg(long, default_value_t = 3)]
+    #[arg(long, default_value_t = 5)]
     pub window_radius: usize,
     /// Sub-frame peak interpolation of the direct path.
-    #[arg(long, value_enum, default_value_t = PeakFit::Gaussian)]
+    #[arg(long, value_enum, default_value_t = PeakFit::Lorentzian)]
     pub peak_fit: PeakFit,
     /// Skip the edge-aware regularisation (direct path; for comparisons).
     #[arg(long)]
     pub no_regularise: bool,
+    /// Spatial scale (px) of the direct path's edge-aware smoothing.
+    #[arg(long, default_value_t = 8.0)]
+    pub sigma_spatial: f32,
+    /// Range scale (luma 0–1) of the direct path's edge-aware smoothing.
+    #[arg(long, default_value_t = 0.08)]
+    pub sigma_range: f32,
+    /// Landweber relaxation α (eq. 8).
+    #[arg(long, default_value_t = 1.0)]
+    pub relaxation: f32,
+    /// Sinusoidal window on the Landweber corrections.
+    #[arg(long)]
+    pub sine_window: bool,
+    /// Block radius of the light-field block matching (1 → 3×3, 2 → 5×5).
+    #[arg(long, default_value_t = 2)]
+    pub block_radius: usize,
+    /// TV weight β of the disparity regularisation (eq. 9).
+    #[arg(long, default_value_t = 0.01)]
+    pub tv_beta: f32,
+    /// Primal–dual iterations of the TV step (0 = block matching only).
+    #[arg(long, default_value_t = 150)]
+    pub tv_iterations: usize,
+    /// NL-means strength h in units of the map's noise σ (0 = off).
+    #[arg(long, default_value_t = 1.5)]
+    pub nlmeans_h: f32,
     /// Points below this confidence are left out of cloud.ply.
     #[arg(long, default_value_t = 0.2)]
     pub min_confidence: f32,
@@ -117,6 +141,14 @@ pub fn run(args: ReconstructArgs) -> anyhow::Result<ExitCode> {
     params.lightfield.views_per_side = args.views;
     params.lightfield.iterations = args.iterations;
     params.lightfield.view_spacing = args.view_spacing;
+    params.direct.sigma_spatial_px = args.sigma_spatial;
+    params.direct.sigma_range = args.sigma_range;
+    params.lightfield.relaxation = args.relaxation;
+    params.lightfield.sine_window = args.sine_window;
+    params.disparity.block_radius = args.block_radius;
+    params.disparity.beta = args.tv_beta;
+    params.disparity.tv_iterations = args.tv_iterations;
+    params.nlmeans.h_factor = args.nlmeans_h;
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("creating {}", args.out.display()))?;
 

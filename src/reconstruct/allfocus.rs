@@ -4,10 +4,10 @@
 
 use rayon::prelude::*;
 
-use crate::imageio::Image;
+use crate::imageio::{Image, PixelData};
 
 use super::direct::Window;
-use super::register::Warp;
+use super::register::{taps, Tap, Warp};
 
 /// Bracketing frame `k` and weight `t` of frame `k + 1` for a depth of `d` dioptres, with frame
 /// dioptres `dioptres` decreasing (frames near → far). Outside the stack's range: the end frame.
@@ -38,6 +38,91 @@ pub fn bracket(dioptres: &[f64], d: f32) -> (usize, f32) {
 /// held in memory, given a dioptre value per window pixel. Pixels with a non-finite dioptre
 /// value take the reference frame (`reference`).
 pub fn compose(
+    frames: &[Image],
+    warps: &[Warp],
+    dioptres: &[f64],
+    dioptre_map: &[f32],
+    win: Window,
+    reference: usize,
+) -> Vec<f32> {
+    let u8s: Option<Vec<&[u8]>> = frames
+        .iter()
+        .map(|f| match &f.data {
+            PixelData::U8(d) => Some(d.as_slice()),
+            PixelData::U16(_) => None,
+        })
+        .collect();
+    if let Some(d) = u8s {
+        return compose_typed(&d, 1.0 / 255.0, frames, warps, dioptres, dioptre_map, win, reference);
+    }
+    let u16s: Option<Vec<&[u16]>> = frames
+        .iter()
+        .map(|f| match &f.data {
+            PixelData::U16(d) => Some(d.as_slice()),
+            PixelData::U8(_) => None,
+        })
+        .collect();
+    match u16s {
+        Some(d) => compose_typed(&d, 1.0 / 65535.0, frames, warps, dioptres, dioptre_map, win, reference),
+        None => compose_any(frames, warps, dioptres, dioptre_map, win, reference),
+    }
+}
+
+/// Fast path: all frames share a sample type; per-frame tap tables, typed reads.
+#[allow(clippy::too_many_arguments)]
+fn compose_typed<T: Copy + Into<f32> + Sync>(
+    data: &[&[T]],
+    norm: f32,
+    frames: &[Image],
+    warps: &[Warp],
+    dioptres: &[f64],
+    dioptre_map: &[f32],
+    win: Window,
+    reference: usize,
+) -> Vec<f32> {
+    let Some(first) = frames.first() else {
+        return Vec::new();
+    };
+    let (iw, ih, c) = (first.width, first.height, first.channels);
+    let tx: Vec<Vec<Tap>> = warps
+        .iter()
+        .map(|w| taps(win.x0..win.x0 + win.width, iw, w.principal_point_px[0], w.scale))
+        .collect();
+    let ty: Vec<Vec<Tap>> = warps
+        .iter()
+        .map(|w| taps(win.y0..win.y0 + win.height, ih, w.principal_point_px[1], w.scale))
+        .collect();
+    let mut out = vec![0f32; win.len() * c];
+    out.par_chunks_mut(win.width * c)
+        .enumerate()
+        .for_each(|(y, row)| {
+            let sample = |k: usize, x: usize, ch: usize| -> f32 {
+                let (sx, sy) = (tx[k][x], ty[k][y]);
+                let d = data[k];
+                let at = |xx: usize, yy: usize| -> f32 { d[(yy * iw + xx) * c + ch].into() };
+                let top = at(sx.i0, sy.i0) + sx.t * (at(sx.i1, sy.i0) - at(sx.i0, sy.i0));
+                let bot = at(sx.i0, sy.i1) + sx.t * (at(sx.i1, sy.i1) - at(sx.i0, sy.i1));
+                (top + sy.t * (bot - top)) * norm
+            };
+            for x in 0..win.width {
+                let d = dioptre_map[y * win.width + x];
+                let o = &mut row[x * c..(x + 1) * c];
+                let (k, t) = if d.is_finite() {
+                    bracket(dioptres, d)
+                } else {
+                    (reference, 0.0)
+                };
+                for (ch, v) in o.iter_mut().enumerate() {
+                    let a = sample(k, x, ch);
+                    *v = if t > 0.0 { a + t * (sample(k + 1, x, ch) - a) } else { a };
+                }
+            }
+        });
+    out
+}
+
+/// General path (mixed sample types).
+fn compose_any(
     frames: &[Image],
     warps: &[Warp],
     dioptres: &[f64],

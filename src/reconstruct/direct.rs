@@ -52,6 +52,25 @@ impl Window {
 
 /// Rows per parallel work item.
 const BAND_ROWS: usize = 32;
+/// Rows per work item when all frames are folded band by band (accumulators stay in cache).
+const FUSED_BAND_ROWS: usize = 16;
+
+/// Sum over `rows` of the paper's average-gradient term sqrt((gx² + gy²)/2) (0–255 luma,
+/// forward differences); `luma` starts at row `ly0` and must hold the row after each.
+fn band_gradient(luma: &[f32], ly0: usize, rows: std::ops::Range<usize>, w: usize) -> f64 {
+    let mut g = 0f64;
+    for y in rows {
+        let r = (y - ly0) * w;
+        let mut acc = 0f32;
+        for x in 0..w - 1 {
+            let gx = (luma[r + x + 1] - luma[r + x]) * 255.0;
+            let gy = (luma[r + x + w] - luma[r + x]) * 255.0;
+            acc += ((gx * gx + gy * gy) * 0.5).sqrt();
+        }
+        g += acc as f64;
+    }
+    g
+}
 
 /// Per-pixel running accumulators of the focus measure over the frames seen so far.
 pub struct FocusState {
@@ -103,7 +122,9 @@ impl Band<'_> {
 }
 
 /// Focus measure of a band of `rows` (reference rows, inside `win`) of one registered frame.
-/// `luma` holds registered luma for rows `ly0 .. ly0 + luma.len() / w` (window columns).
+/// `luma` holds registered luma for rows `ly0 .. ly0 + luma.len() / w` (window columns) and
+/// must cover `rows` widened by `radius + 1` (clamped to the window).
+#[allow(clippy::too_many_arguments)]
 fn band_measure(
     measure: FocusMeasure,
     radius: usize,
@@ -116,69 +137,88 @@ fn band_measure(
 ) {
     let lrows = luma.len() / w;
     let ly1 = ly0 + lrows;
-    let l = |x: usize, y: usize| -> f32 { luma[(y.clamp(ly0, ly1 - 1) - ly0) * w + x] };
     let r = radius;
     // Rows of the per-pixel measure needed by the box filter.
     let my0 = rows.start.saturating_sub(r);
     let my1 = (rows.end + r).min(win_h);
     let mrows = my1 - my0;
+    // Luma rows my0−1 ..= my1 (clamped), each with one replicated column on either side.
+    let pw = w + 2;
+    let mut pad = vec![0f32; (mrows + 2) * pw];
+    for (j, prow) in pad.chunks_exact_mut(pw).enumerate() {
+        let y = (my0 + j).saturating_sub(1).clamp(ly0, ly1 - 1).min(win_h - 1);
+        let src = &luma[(y - ly0) * w..(y - ly0 + 1) * w];
+        prow[1..=w].copy_from_slice(src);
+        prow[0] = src[0];
+        prow[w + 1] = src[w - 1];
+    }
     let planes = if measure == FocusMeasure::Variance { 2 } else { 1 };
     let mut m = vec![0f32; planes * mrows * w];
-    for y in my0..my1 {
-        let (ym, yp) = (y.saturating_sub(1), (y + 1).min(win_h - 1));
-        let row = (y - my0) * w;
-        for x in 0..w {
-            let (xm, xp) = (x.saturating_sub(1), (x + 1).min(w - 1));
-            let c = l(x, y);
-            m[row + x] = match measure {
-                FocusMeasure::Sml => {
-                    (2.0 * c - l(xm, y) - l(xp, y)).abs() + (2.0 * c - l(x, ym) - l(x, yp)).abs()
+    let (m1, m2) = m.split_at_mut(mrows * w);
+    for j in 0..mrows {
+        let up = &pad[j * pw..(j + 1) * pw];
+        let mid = &pad[(j + 1) * pw..(j + 2) * pw];
+        let dn = &pad[(j + 2) * pw..(j + 3) * pw];
+        let row = &mut m1[j * w..(j + 1) * w];
+        match measure {
+            FocusMeasure::Sml => {
+                for x in 0..w {
+                    let c2 = 2.0 * mid[x + 1];
+                    row[x] = (c2 - mid[x] - mid[x + 2]).abs() + (c2 - up[x + 1] - dn[x + 1]).abs();
                 }
-                FocusMeasure::Tenengrad => {
-                    let gx = l(xp, ym) + 2.0 * l(xp, y) + l(xp, yp)
-                        - l(xm, ym)
-                        - 2.0 * l(xm, y)
-                        - l(xm, yp);
-                    let gy = l(xm, yp) + 2.0 * l(x, yp) + l(xp, yp)
-                        - l(xm, ym)
-                        - 2.0 * l(x, ym)
-                        - l(xp, ym);
-                    gx * gx + gy * gy
+            }
+            FocusMeasure::Tenengrad => {
+                for x in 0..w {
+                    let gx = up[x + 2] + 2.0 * mid[x + 2] + dn[x + 2]
+                        - up[x]
+                        - 2.0 * mid[x]
+                        - dn[x];
+                    let gy = dn[x] + 2.0 * dn[x + 1] + dn[x + 2] - up[x] - 2.0 * up[x + 1] - up[x + 2];
+                    row[x] = gx * gx + gy * gy;
                 }
-                FocusMeasure::Variance => {
-                    m[mrows * w + row + x] = c * c;
-                    c
+            }
+            FocusMeasure::Variance => {
+                let row2 = &mut m2[j * w..(j + 1) * w];
+                for x in 0..w {
+                    let c = mid[x + 1];
+                    row[x] = c;
+                    row2[x] = c * c;
                 }
-            };
-        }
-    }
-    // Separable box sum over (2r+1)² with clamped borders.
-    let mut hs = vec![0f32; planes * mrows * w];
-    for p in 0..planes {
-        for yy in 0..mrows {
-            let src = &m[(p * mrows + yy) * w..(p * mrows + yy + 1) * w];
-            let dst = &mut hs[(p * mrows + yy) * w..(p * mrows + yy + 1) * w];
-            box_row(src, r, dst);
-        }
-    }
-    let n = ((2 * r + 1) * (2 * r + 1)) as f32;
-    for (oy, y) in rows.clone().enumerate() {
-        let o = &mut out[oy * w..(oy + 1) * w];
-        o.iter_mut().for_each(|v| *v = 0.0);
-        let mut sq = if planes == 2 { vec![0f32; w] } else { Vec::new() };
-        for dy in 0..=2 * r {
-            let yy = (y + dy).saturating_sub(r).clamp(my0, my1 - 1) - my0;
-            let src = &hs[yy * w..(yy + 1) * w];
-            o.iter_mut().zip(src).for_each(|(a, b)| *a += b);
-            if planes == 2 {
-                let src2 = &hs[(mrows + yy) * w..(mrows + yy + 1) * w];
-                sq.iter_mut().zip(src2).for_each(|(a, b)| *a += b);
             }
         }
-        if planes == 2 {
-            for (a, s2) in o.iter_mut().zip(&sq) {
-                let mean = *a / n;
-                *a = (s2 / n - mean * mean).max(0.0);
+    }
+    // Separable box sum over (2r+1)² with clamped borders: running sums both ways.
+    let mut hs = vec![0f32; planes * mrows * w];
+    for (src, dst) in m.chunks_exact(w).zip(hs.chunks_exact_mut(w)) {
+        box_row(src, r, dst);
+    }
+    let n = ((2 * r + 1) * (2 * r + 1)) as f32;
+    for p in 0..planes {
+        let hp = &hs[p * mrows * w..(p + 1) * mrows * w];
+        let hrow = |y: isize| -> &[f32] {
+            let yy = (y.clamp(my0 as isize, my1 as isize - 1) as usize) - my0;
+            &hp[yy * w..(yy + 1) * w]
+        };
+        let mut acc = vec![0f32; w];
+        let y0 = rows.start as isize;
+        for dy in -(r as isize)..=r as isize {
+            acc.iter_mut().zip(hrow(y0 + dy)).for_each(|(a, b)| *a += b);
+        }
+        for (oy, y) in rows.clone().enumerate() {
+            let o = &mut out[oy * w..(oy + 1) * w];
+            if p == 0 {
+                o.copy_from_slice(&acc);
+            } else {
+                // Variance = E[I²] − E[I]² (plane 0 already holds Σ I).
+                for (v, s2) in o.iter_mut().zip(&acc) {
+                    let mean = *v / n;
+                    *v = (s2 / n - mean * mean).max(0.0);
+                }
+            }
+            let y = y as isize;
+            let (add, sub) = (hrow(y + r as isize + 1), hrow(y - r as isize));
+            for ((a, &ad), &sb) in acc.iter_mut().zip(add).zip(sub) {
+                *a += ad - sb;
             }
         }
     }
@@ -267,23 +307,71 @@ impl FocusState {
                     guide,
                 };
                 band.fold(k, &fm, &luma[(y0 - ly0) * w..]);
-                // Average-gradient contribution of rows y0..y1 (forward differences).
-                let mut g = 0f64;
-                for y in y0..y1.min(win.height - 1) {
-                    let r = (y - ly0) * w;
-                    let mut acc = 0f32;
-                    for x in 0..w - 1 {
-                        let gx = (luma[r + x + 1] - luma[r + x]) * 255.0;
-                        let gy = (luma[r + x + w] - luma[r + x]) * 255.0;
-                        acc += ((gx * gx + gy * gy) * 0.5).sqrt();
-                    }
-                    g += acc as f64;
-                }
-                g
+                band_gradient(&luma, ly0, y0..y1.min(win.height - 1), w)
             })
             .sum();
         let n = (win.width.saturating_sub(1) * win.height.saturating_sub(1)).max(1);
         total / n as f64
+    }
+
+    /// Fold all `frames` (near → far) at once, band by band: each band of rows runs through
+    /// every frame while its accumulators stay in cache. Same result as calling
+    /// [`Self::update`] per frame; returns the average gradient of each registered frame.
+    pub fn update_all(
+        &mut self,
+        frames: &[Image],
+        warps: &[Warp],
+        measure: FocusMeasure,
+        radius: usize,
+    ) -> Vec<f64> {
+        debug_assert_eq!(self.frames_seen, 0);
+        self.frames_seen = frames.len();
+        let win = self.window;
+        let w = win.width;
+        let halo = radius + 1;
+        let chunk = FUSED_BAND_ROWS * w;
+        let nf = frames.len();
+        let bands = self
+            .best_v
+            .par_chunks_mut(chunk)
+            .zip(self.best_i.par_chunks_mut(chunk))
+            .zip(self.prev_v.par_chunks_mut(chunk))
+            .zip(self.next_v.par_chunks_mut(chunk))
+            .zip(self.last_v.par_chunks_mut(chunk))
+            .zip(self.sum_v.par_chunks_mut(chunk))
+            .zip(self.min_v.par_chunks_mut(chunk))
+            .zip(self.guide.par_chunks_mut(chunk))
+            .enumerate();
+        let totals: Vec<f64> = bands
+            .map(|(b, (((((((best_v, best_i), prev_v), next_v), last_v), sum_v), min_v), guide))| {
+                let y0 = b * FUSED_BAND_ROWS;
+                let y1 = y0 + best_v.len() / w;
+                let ly0 = y0.saturating_sub(halo);
+                let ly1 = (y1 + halo).min(win.height);
+                let mut luma = vec![0f32; (ly1 - ly0) * w];
+                let mut fm = vec![0f32; (y1 - y0) * w];
+                let mut band = Band {
+                    best_v,
+                    best_i,
+                    prev_v,
+                    next_v,
+                    last_v,
+                    sum_v,
+                    min_v,
+                    guide,
+                };
+                let mut grads = vec![0f64; nf];
+                for (k, (img, warp)) in frames.iter().zip(warps).enumerate() {
+                    warp.luma_into(img, win.y0 + ly0..win.y0 + ly1, win.x0..win.x0 + w, &mut luma);
+                    band_measure(measure, radius, &luma, ly0, win.height, w, y0..y1, &mut fm);
+                    band.fold(k, &fm, &luma[(y0 - ly0) * w..]);
+                    grads[k] = band_gradient(&luma, ly0, y0..y1.min(win.height - 1), w);
+                }
+                grads
+            })
+            .reduce(|| vec![0f64; nf], |a, b| a.iter().zip(&b).map(|(x, y)| x + y).collect());
+        let n = (win.width.saturating_sub(1) * win.height.saturating_sub(1)).max(1) as f64;
+        totals.iter().map(|t| t / n).collect()
     }
 
     /// Fold already computed focus-measure values of frame `k` for the whole window.
@@ -335,13 +423,26 @@ impl FocusState {
                     return;
                 }
                 let (x0, x1, x2) = (d[k - 1], d[k], d[k + 1]);
+                if fit == PeakFit::Equiangular {
+                    // Two lines of opposite slope through the peak (a cusp-shaped focus curve).
+                    let den = 2.0 * (f1 - f0.min(f2));
+                    if den > 0.0 {
+                        let t = ((f2 - f0) / den).clamp(-0.5, 0.5);
+                        *o = if t >= 0.0 { x1 + t * (x2 - x1) } else { x1 - t * (x0 - x1) };
+                    }
+                    return;
+                }
                 let (y0, y1, y2) = match fit {
                     PeakFit::Gaussian => {
                         let e = 1e-3 * floor;
                         ((f0 + e).ln(), (f1 + e).ln(), (f2 + e).ln())
                     }
                     PeakFit::Parabola => (f0, f1, f2),
-                    PeakFit::None => return,
+                    PeakFit::Lorentzian => {
+                        let e = 1e-3 * floor;
+                        (-1.0 / (f0 + e), -1.0 / (f1 + e), -1.0 / (f2 + e))
+                    }
+                    PeakFit::None | PeakFit::Equiangular => return,
                 };
                 let num = (x1 - x0).powi(2) * (y1 - y2) - (x1 - x2).powi(2) * (y1 - y0);
                 let den = (x1 - x0) * (y1 - y2) - (x1 - x2) * (y1 - y0);
@@ -361,8 +462,12 @@ impl FocusState {
 pub enum PeakFit {
     /// Parabola through log focus measure (a Gaussian peak model).
     Gaussian,
+    /// Parabola through −1/focus measure (a Lorentzian peak model).
+    Lorentzian,
     /// Parabola through the focus measure itself.
     Parabola,
+    /// Equiangular (V-shaped) line fit: suits focus curves with a cusp at the peak.
+    Equiangular,
     /// No refinement: the best frame's dioptres.
     None,
 }
@@ -479,12 +584,18 @@ pub fn domain_transform(
     for it in 0..n {
         let sigma_i = sigma_s * 3f32.sqrt() * 2f32.powi(n - it - 1) / (4f32.powi(n) - 1.0).sqrt();
         let ln_a = -(2f32.sqrt()) / sigma_i;
+        // a^(1 + k·|ΔI|) from a table over |ΔI| ∈ [0, 1] (guides are normalised luma).
+        const Q: usize = 4096;
+        let lut: Vec<f32> = (0..=Q)
+            .map(|q| (ln_a * (1.0 + k * q as f32 / Q as f32)).exp())
+            .collect();
+        let weight = |g: f32| lut[((g * Q as f32) as usize).min(Q)];
         // Horizontal pass, rows in parallel.
         a.par_chunks_mut(w)
             .zip(b.par_chunks_mut(w))
             .zip(dh.par_chunks(w))
             .for_each(|((ra, rb), d)| {
-                let wt: Vec<f32> = d.iter().map(|&g| (ln_a * (1.0 + k * g)).exp()).collect();
+                let wt: Vec<f32> = d.iter().map(|&g| weight(g)).collect();
                 for x in 1..w {
                     ra[x] += wt[x] * (ra[x - 1] - ra[x]);
                     rb[x] += wt[x] * (rb[x - 1] - rb[x]);
@@ -495,7 +606,7 @@ pub fn domain_transform(
                 }
             });
         // Vertical pass: rows in sequence, vectorised across columns.
-        let wt: Vec<f32> = dv.par_iter().map(|&g| (ln_a * (1.0 + k * g)).exp()).collect();
+        let wt: Vec<f32> = dv.par_iter().map(|&g| weight(g)).collect();
         for y in 1..h {
             let (top, cur) = a.split_at_mut(y * w);
             let (tb, cb) = b.split_at_mut(y * w);

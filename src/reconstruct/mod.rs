@@ -218,10 +218,10 @@ impl Default for DirectParams {
     fn default() -> Self {
         DirectParams {
             measure: FocusMeasure::Sml,
-            window_radius: 3,
-            peak_fit: PeakFit::Gaussian,
+            window_radius: 5,
+            peak_fit: PeakFit::Lorentzian,
             regularise: true,
-            sigma_spatial_px: 4.0,
+            sigma_spatial_px: 8.0,
             sigma_range: 0.08,
         }
     }
@@ -389,15 +389,19 @@ fn run_direct(
     let mut frames = Vec::with_capacity(n);
     let mut grads = Vec::with_capacity(n);
     let mut load_s = 0.0;
+    // Frames are decoded one at a time and kept as integers (needed again for eq. 13); the
+    // focus measure then runs band by band through all of them.
     for k in 0..n {
-        progress("focus measure", k, n);
+        progress("load frames", k, n);
         let t = Instant::now();
         let img = src.load(k)?;
         check_frame(g, k, &img)?;
         load_s += t.elapsed().as_secs_f64();
-        grads.push(state.update(k, &img, &warps[k], p.measure, p.window_radius));
         frames.push(img);
     }
+    timer.lap("load_frames");
+    progress("focus measure", 0, 1);
+    grads.extend(state.update_all(&frames, &warps, p.measure, p.window_radius));
     timer.lap("focus_measure");
     progress("peak", 0, 1);
     let (raw, conf) = state.finish(&dioptres, p.peak_fit);

@@ -15,15 +15,17 @@ pub struct Warp {
     pub principal_point_px: [f64; 2],
 }
 
-/// Bilinear tap along one axis: `i0` and weight `t` of `i0 + 1`.
+/// Bilinear tap along one axis: samples `i0`, `i1` with weight `t` of `i1`.
 #[derive(Debug, Clone, Copy)]
-struct Tap {
-    i0: usize,
-    i1: usize,
-    t: f32,
+pub struct Tap {
+    pub i0: usize,
+    pub i1: usize,
+    pub t: f32,
 }
 
-fn taps(range: std::ops::Range<usize>, len: usize, centre: f64, scale: f64) -> Vec<Tap> {
+/// Taps of reference coordinates `range` on an axis of `len` samples, magnified by `scale`
+/// about `centre`.
+pub fn taps(range: std::ops::Range<usize>, len: usize, centre: f64, scale: f64) -> Vec<Tap> {
     let max = len.saturating_sub(1) as f64;
     range
         .map(|p| {
