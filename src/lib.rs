@@ -5,6 +5,8 @@
 //! `stack`, `imageio`, `optics`, `ply`, `reconstruct` and `detect` are pure: plain buffers in,
 //! plain buffers out, no tokio, HTTP or hardware.
 
+pub mod acquire;
+pub mod config;
 pub mod detect;
 pub mod eval;
 pub mod fuse;
@@ -12,5 +14,7 @@ pub mod imageio;
 pub mod optics;
 pub mod ply;
 pub mod reconstruct;
+pub mod service;
 pub mod servo;
 pub mod stack;
+pub mod store;
