@@ -49,16 +49,22 @@ fn benches(c: &mut Criterion) {
     let mut g = c.benchmark_group("reconstruct");
     g.sample_size(10);
     let rgb = stack(1024, 768, 3);
-    g.bench_function("direct_17x1024x768_rgb", |b| b.iter(|| run(&rgb, &Params::default())));
+    g.bench_function("direct_17x1024x768_rgb", |b| {
+        b.iter(|| run(&rgb, &Params::default()))
+    });
     let lf = Params {
         method: Method::Lightfield,
         ..Params::default()
     };
     let grey = stack(1024, 768, 1);
-    g.bench_function("lightfield_5x5_8it_17x1024x768", |b| b.iter(|| run(&grey, &lf)));
+    g.bench_function("lightfield_5x5_8it_17x1024x768", |b| {
+        b.iter(|| run(&grey, &lf))
+    });
     drop((rgb, grey));
     let big = stack(2736, 2192, 1);
-    g.bench_function("direct_17x2736x2192_mono8", |b| b.iter(|| run(&big, &Params::default())));
+    g.bench_function("direct_17x2736x2192_mono8", |b| {
+        b.iter(|| run(&big, &Params::default()))
+    });
     g.finish();
     // Peak RSS of the whole bench process (includes the synthetic stacks themselves).
     if let Ok(st) = std::fs::read_to_string("/proc/self/status") {

@@ -44,7 +44,7 @@ pub fn point_cloud(
             (x0..x1).filter_map(move |x| {
                 let i = y * width + x;
                 let z = depth_m[i];
-                if !(z.is_finite() && z > 0.0) || !(confidence[i] >= min_confidence) {
+                if !(z.is_finite() && z > 0.0 && confidence[i] >= min_confidence) {
                     return None;
                 }
                 let q = |v: f32| (v.clamp(0.0, 1.0) * 255.0).round() as u8;
@@ -65,6 +65,46 @@ pub fn point_cloud(
             })
         })
         .collect()
+}
+
+/// The pixels a box `[x0, y0, x1, y1]` (float pixel edges) covers, clipped to the image;
+/// `None` when nothing is left.
+pub fn pixel_region(b: [f32; 4], width: usize, height: usize) -> Option<PixelBox> {
+    if !b.iter().all(|v| v.is_finite()) {
+        return None;
+    }
+    let clip = |v: f32, hi: usize| (v.max(0.0) as usize).min(hi);
+    let (x0, y0) = (clip(b[0].floor(), width), clip(b[1].floor(), height));
+    let (x1, y1) = (clip(b[2].ceil(), width), clip(b[3].ceil(), height));
+    (x1 > x0 && y1 > y0).then_some([x0, y0, x1, y1])
+}
+
+/// Depth statistics of a target's region (valid depths only).
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct DepthStats {
+    pub median: f32,
+    pub min: f32,
+    pub max: f32,
+    pub valid_px: usize,
+}
+
+/// Median, minimum and maximum of the valid depths inside `region`; `None` if there are none.
+pub fn depth_stats(depth_m: &[f32], width: usize, region: PixelBox) -> Option<DepthStats> {
+    let [x0, y0, x1, y1] = region;
+    let mut v: Vec<f32> = (y0..y1)
+        .flat_map(|y| depth_m[y * width + x0..y * width + x1].iter().copied())
+        .filter(|d| d.is_finite() && *d > 0.0)
+        .collect();
+    if v.is_empty() {
+        return None;
+    }
+    v.sort_by(f32::total_cmp);
+    Some(DepthStats {
+        median: v[v.len() / 2],
+        min: v[0],
+        max: v[v.len() - 1],
+        valid_px: v.len(),
+    })
 }
 
 #[cfg(test)]
@@ -94,5 +134,24 @@ mod tests {
         assert!((u - 3.0).abs() < 1e-5);
         let boxed = point_cloud(&depth, &conf, &af, 1, w, h, &cam, 0.5, Some([2, 1, 4, 3]));
         assert_eq!(boxed.len(), 4);
+    }
+
+    #[test]
+    fn pixel_region_covers_the_box_and_clips() {
+        assert_eq!(pixel_region([1.2, 0.5, 2.1, 2.0], 4, 3), Some([1, 0, 3, 2]));
+        assert_eq!(
+            pixel_region([-5.0, -1.0, 10.0, 9.0], 4, 3),
+            Some([0, 0, 4, 3])
+        );
+        assert_eq!(pixel_region([5.0, 0.0, 9.0, 2.0], 4, 3), None);
+        assert_eq!(pixel_region([f32::NAN, 0.0, 1.0, 1.0], 4, 3), None);
+    }
+
+    #[test]
+    fn depth_stats_ignore_invalid_depths() {
+        let d = [1.0, f32::NAN, 3.0, 0.0, 2.0, 5.0];
+        let s = depth_stats(&d, 3, [0, 0, 3, 2]).unwrap();
+        assert_eq!((s.median, s.min, s.max, s.valid_px), (3.0, 1.0, 5.0, 4));
+        assert_eq!(depth_stats(&d, 3, [1, 0, 2, 1]), None);
     }
 }

@@ -56,7 +56,16 @@ pub fn compose(
         })
         .collect();
     if let Some(d) = u8s {
-        return compose_typed(&d, 1.0 / 255.0, frames, warps, dioptres, dioptre_map, win, reference);
+        return compose_typed(
+            &d,
+            1.0 / 255.0,
+            frames,
+            warps,
+            dioptres,
+            dioptre_map,
+            win,
+            reference,
+        );
     }
     let u16s: Option<Vec<&[u16]>> = frames
         .iter()
@@ -66,7 +75,16 @@ pub fn compose(
         })
         .collect();
     match u16s {
-        Some(d) => compose_typed(&d, 1.0 / 65535.0, frames, warps, dioptres, dioptre_map, win, reference),
+        Some(d) => compose_typed(
+            &d,
+            1.0 / 65535.0,
+            frames,
+            warps,
+            dioptres,
+            dioptre_map,
+            win,
+            reference,
+        ),
         None => compose_any(frames, warps, dioptres, dioptre_map, win, reference),
     }
 }
@@ -89,11 +107,25 @@ fn compose_typed<T: Copy + Into<f32> + Sync>(
     let (iw, ih, c) = (first.width, first.height, first.channels);
     let tx: Vec<Vec<Tap>> = warps
         .iter()
-        .map(|w| taps(win.x0..win.x0 + win.width, iw, w.principal_point_px[0], w.scale))
+        .map(|w| {
+            taps(
+                win.x0..win.x0 + win.width,
+                iw,
+                w.principal_point_px[0],
+                w.scale,
+            )
+        })
         .collect();
     let ty: Vec<Vec<Tap>> = warps
         .iter()
-        .map(|w| taps(win.y0..win.y0 + win.height, ih, w.principal_point_px[1], w.scale))
+        .map(|w| {
+            taps(
+                win.y0..win.y0 + win.height,
+                ih,
+                w.principal_point_px[1],
+                w.scale,
+            )
+        })
         .collect();
     let mut out = vec![0f32; win.len() * c];
     out.par_chunks_mut(win.width * c)
@@ -117,7 +149,11 @@ fn compose_typed<T: Copy + Into<f32> + Sync>(
                 };
                 for (ch, v) in o.iter_mut().enumerate() {
                     let a = sample(k, x, ch);
-                    *v = if t > 0.0 { a + t * (sample(k + 1, x, ch) - a) } else { a };
+                    *v = if t > 0.0 {
+                        a + t * (sample(k + 1, x, ch) - a)
+                    } else {
+                        a
+                    };
                 }
             }
         });

@@ -146,13 +146,20 @@ fn band_measure(
     let pw = w + 2;
     let mut pad = vec![0f32; (mrows + 2) * pw];
     for (j, prow) in pad.chunks_exact_mut(pw).enumerate() {
-        let y = (my0 + j).saturating_sub(1).clamp(ly0, ly1 - 1).min(win_h - 1);
+        let y = (my0 + j)
+            .saturating_sub(1)
+            .clamp(ly0, ly1 - 1)
+            .min(win_h - 1);
         let src = &luma[(y - ly0) * w..(y - ly0 + 1) * w];
         prow[1..=w].copy_from_slice(src);
         prow[0] = src[0];
         prow[w + 1] = src[w - 1];
     }
-    let planes = if measure == FocusMeasure::Variance { 2 } else { 1 };
+    let planes = if measure == FocusMeasure::Variance {
+        2
+    } else {
+        1
+    };
     let mut m = vec![0f32; planes * mrows * w];
     let (m1, m2) = m.split_at_mut(mrows * w);
     for j in 0..mrows {
@@ -169,11 +176,10 @@ fn band_measure(
             }
             FocusMeasure::Tenengrad => {
                 for x in 0..w {
-                    let gx = up[x + 2] + 2.0 * mid[x + 2] + dn[x + 2]
-                        - up[x]
-                        - 2.0 * mid[x]
-                        - dn[x];
-                    let gy = dn[x] + 2.0 * dn[x + 1] + dn[x + 2] - up[x] - 2.0 * up[x + 1] - up[x + 2];
+                    let gx =
+                        up[x + 2] + 2.0 * mid[x + 2] + dn[x + 2] - up[x] - 2.0 * mid[x] - dn[x];
+                    let gy =
+                        dn[x] + 2.0 * dn[x + 1] + dn[x + 2] - up[x] - 2.0 * up[x + 1] - up[x + 2];
                     row[x] = gx * gx + gy * gy;
                 }
             }
@@ -282,33 +288,35 @@ impl FocusState {
             .zip(self.guide.par_chunks_mut(chunk))
             .enumerate();
         let total: f64 = bands
-            .map(|(b, (((((((best_v, best_i), prev_v), next_v), last_v), sum_v), min_v), guide))| {
-                let y0 = b * BAND_ROWS;
-                let y1 = y0 + best_v.len() / w;
-                let ly0 = y0.saturating_sub(halo);
-                let ly1 = (y1 + halo).min(win.height);
-                let mut luma = vec![0f32; (ly1 - ly0) * w];
-                warp.luma_into(
-                    img,
-                    win.y0 + ly0..win.y0 + ly1,
-                    win.x0..win.x0 + w,
-                    &mut luma,
-                );
-                let mut fm = vec![0f32; (y1 - y0) * w];
-                band_measure(measure, radius, &luma, ly0, win.height, w, y0..y1, &mut fm);
-                let mut band = Band {
-                    best_v,
-                    best_i,
-                    prev_v,
-                    next_v,
-                    last_v,
-                    sum_v,
-                    min_v,
-                    guide,
-                };
-                band.fold(k, &fm, &luma[(y0 - ly0) * w..]);
-                band_gradient(&luma, ly0, y0..y1.min(win.height - 1), w)
-            })
+            .map(
+                |(b, (((((((best_v, best_i), prev_v), next_v), last_v), sum_v), min_v), guide))| {
+                    let y0 = b * BAND_ROWS;
+                    let y1 = y0 + best_v.len() / w;
+                    let ly0 = y0.saturating_sub(halo);
+                    let ly1 = (y1 + halo).min(win.height);
+                    let mut luma = vec![0f32; (ly1 - ly0) * w];
+                    warp.luma_into(
+                        img,
+                        win.y0 + ly0..win.y0 + ly1,
+                        win.x0..win.x0 + w,
+                        &mut luma,
+                    );
+                    let mut fm = vec![0f32; (y1 - y0) * w];
+                    band_measure(measure, radius, &luma, ly0, win.height, w, y0..y1, &mut fm);
+                    let mut band = Band {
+                        best_v,
+                        best_i,
+                        prev_v,
+                        next_v,
+                        last_v,
+                        sum_v,
+                        min_v,
+                        guide,
+                    };
+                    band.fold(k, &fm, &luma[(y0 - ly0) * w..]);
+                    band_gradient(&luma, ly0, y0..y1.min(win.height - 1), w)
+                },
+            )
             .sum();
         let n = (win.width.saturating_sub(1) * win.height.saturating_sub(1)).max(1);
         total / n as f64
@@ -343,33 +351,43 @@ impl FocusState {
             .zip(self.guide.par_chunks_mut(chunk))
             .enumerate();
         let totals: Vec<f64> = bands
-            .map(|(b, (((((((best_v, best_i), prev_v), next_v), last_v), sum_v), min_v), guide))| {
-                let y0 = b * FUSED_BAND_ROWS;
-                let y1 = y0 + best_v.len() / w;
-                let ly0 = y0.saturating_sub(halo);
-                let ly1 = (y1 + halo).min(win.height);
-                let mut luma = vec![0f32; (ly1 - ly0) * w];
-                let mut fm = vec![0f32; (y1 - y0) * w];
-                let mut band = Band {
-                    best_v,
-                    best_i,
-                    prev_v,
-                    next_v,
-                    last_v,
-                    sum_v,
-                    min_v,
-                    guide,
-                };
-                let mut grads = vec![0f64; nf];
-                for (k, (img, warp)) in frames.iter().zip(warps).enumerate() {
-                    warp.luma_into(img, win.y0 + ly0..win.y0 + ly1, win.x0..win.x0 + w, &mut luma);
-                    band_measure(measure, radius, &luma, ly0, win.height, w, y0..y1, &mut fm);
-                    band.fold(k, &fm, &luma[(y0 - ly0) * w..]);
-                    grads[k] = band_gradient(&luma, ly0, y0..y1.min(win.height - 1), w);
-                }
-                grads
-            })
-            .reduce(|| vec![0f64; nf], |a, b| a.iter().zip(&b).map(|(x, y)| x + y).collect());
+            .map(
+                |(b, (((((((best_v, best_i), prev_v), next_v), last_v), sum_v), min_v), guide))| {
+                    let y0 = b * FUSED_BAND_ROWS;
+                    let y1 = y0 + best_v.len() / w;
+                    let ly0 = y0.saturating_sub(halo);
+                    let ly1 = (y1 + halo).min(win.height);
+                    let mut luma = vec![0f32; (ly1 - ly0) * w];
+                    let mut fm = vec![0f32; (y1 - y0) * w];
+                    let mut band = Band {
+                        best_v,
+                        best_i,
+                        prev_v,
+                        next_v,
+                        last_v,
+                        sum_v,
+                        min_v,
+                        guide,
+                    };
+                    let mut grads = vec![0f64; nf];
+                    for (k, (img, warp)) in frames.iter().zip(warps).enumerate() {
+                        warp.luma_into(
+                            img,
+                            win.y0 + ly0..win.y0 + ly1,
+                            win.x0..win.x0 + w,
+                            &mut luma,
+                        );
+                        band_measure(measure, radius, &luma, ly0, win.height, w, y0..y1, &mut fm);
+                        band.fold(k, &fm, &luma[(y0 - ly0) * w..]);
+                        grads[k] = band_gradient(&luma, ly0, y0..y1.min(win.height - 1), w);
+                    }
+                    grads
+                },
+            )
+            .reduce(
+                || vec![0f64; nf],
+                |a, b| a.iter().zip(&b).map(|(x, y)| x + y).collect(),
+            );
         let n = (win.width.saturating_sub(1) * win.height.saturating_sub(1)).max(1) as f64;
         totals.iter().map(|t| t / n).collect()
     }
@@ -428,7 +446,11 @@ impl FocusState {
                     let den = 2.0 * (f1 - f0.min(f2));
                     if den > 0.0 {
                         let t = ((f2 - f0) / den).clamp(-0.5, 0.5);
-                        *o = if t >= 0.0 { x1 + t * (x2 - x1) } else { x1 - t * (x0 - x1) };
+                        *o = if t >= 0.0 {
+                            x1 + t * (x2 - x1)
+                        } else {
+                            x1 - t * (x0 - x1)
+                        };
                     }
                     return;
                 }
@@ -499,7 +521,16 @@ pub fn regularise(
 ) -> (Vec<f32>, Vec<f32>) {
     let mut num: Vec<f32> = values.iter().zip(conf).map(|(v, c)| v * c).collect();
     let mut den: Vec<f32> = conf.to_vec();
-    domain_transform(&mut num, &mut den, guide, w, h, sigma_spatial_px, sigma_range, 3);
+    domain_transform(
+        &mut num,
+        &mut den,
+        guide,
+        w,
+        h,
+        sigma_spatial_px,
+        sigma_range,
+        3,
+    );
     // Coarse level.
     let f = 8usize;
     let (cw, ch) = (w.div_ceil(f), h.div_ceil(f));
@@ -521,7 +552,16 @@ pub fn regularise(
         cnum[j] /= cnt[j];
         cden[j] /= cnt[j];
     }
-    domain_transform(&mut cnum, &mut cden, &cg, cw, ch, sigma_spatial_px, sigma_range, 3);
+    domain_transform(
+        &mut cnum,
+        &mut cden,
+        &cg,
+        cw,
+        ch,
+        sigma_spatial_px,
+        sigma_range,
+        3,
+    );
     let lambda = 0.05f32;
     let mut out = vec![0f32; w * h];
     out.par_chunks_mut(w).enumerate().for_each(|(y, row)| {
@@ -648,7 +688,13 @@ mod tests {
     fn measures_prefer_the_sharper_image_and_vanish_on_flat() {
         let (w, h) = (24, 20);
         let sharp: Vec<f32> = (0..w * h)
-            .map(|i| if (i % w / 2 + i / w / 2) % 2 == 0 { 0.8 } else { 0.2 })
+            .map(|i| {
+                if (i % w / 2 + i / w / 2) % 2 == 0 {
+                    0.8
+                } else {
+                    0.2
+                }
+            })
             .collect();
         // Box-blurred copy.
         let mut blur = sharp.clone();
@@ -663,7 +709,11 @@ mod tests {
                 blur[y * w + x] = s / 9.0;
             }
         }
-        for m in [FocusMeasure::Sml, FocusMeasure::Tenengrad, FocusMeasure::Variance] {
+        for m in [
+            FocusMeasure::Sml,
+            FocusMeasure::Tenengrad,
+            FocusMeasure::Variance,
+        ] {
             let run = |img: &[f32]| {
                 let mut out = vec![0.0; w * h];
                 band_measure(m, 2, img, 0, h, w, 0..h, &mut out);
@@ -687,22 +737,44 @@ mod tests {
         let (g, conf) = st.finish(&d, PeakFit::Gaussian);
         assert!((g[0] - 1.3).abs() < 1e-3, "{}", g[0]);
         let (p, _) = st.finish(&d, PeakFit::Parabola);
-        assert!((p[0] - 1.3).abs() < 0.1 && (p[0] - 1.3).abs() > 1e-3, "{}", p[0]);
+        assert!(
+            (p[0] - 1.3).abs() < 0.1 && (p[0] - 1.3).abs() > 1e-3,
+            "{}",
+            p[0]
+        );
         assert!(conf[0] > 0.0);
     }
 
     #[test]
     fn regularise_fills_low_confidence_and_keeps_edges() {
         let (w, h) = (40, 30);
-        let guide: Vec<f32> = (0..w * h).map(|i| if i % w < 20 { 0.1 } else { 0.9 }).collect();
-        let truth: Vec<f32> = (0..w * h).map(|i| if i % w < 20 { 1.0 } else { 3.0 }).collect();
+        let guide: Vec<f32> = (0..w * h)
+            .map(|i| if i % w < 20 { 0.1 } else { 0.9 })
+            .collect();
+        let truth: Vec<f32> = (0..w * h)
+            .map(|i| if i % w < 20 { 1.0 } else { 3.0 })
+            .collect();
         // Noisy values, confident only on every 7th pixel.
         let vals: Vec<f32> = (0..w * h)
-            .map(|i| truth[i] + if i % 7 == 0 { 0.0 } else { ((i * 37) % 11) as f32 - 5.0 })
+            .map(|i| {
+                truth[i]
+                    + if i % 7 == 0 {
+                        0.0
+                    } else {
+                        ((i * 37) % 11) as f32 - 5.0
+                    }
+            })
             .collect();
-        let conf: Vec<f32> = (0..w * h).map(|i| if i % 7 == 0 { 1.0 } else { 1e-4 }).collect();
+        let conf: Vec<f32> = (0..w * h)
+            .map(|i| if i % 7 == 0 { 1.0 } else { 1e-4 })
+            .collect();
         let (out, _) = regularise(&vals, &conf, &guide, w, h, 6.0, 0.05);
-        let err: f32 = out.iter().zip(&truth).map(|(a, b)| (a - b).abs()).sum::<f32>() / (w * h) as f32;
+        let err: f32 = out
+            .iter()
+            .zip(&truth)
+            .map(|(a, b)| (a - b).abs())
+            .sum::<f32>()
+            / (w * h) as f32;
         assert!(err < 0.1, "mean error {err}");
         // Right next to the edge the values stay on their side.
         assert!((out[15 * w + 19] - 1.0).abs() < 0.2 && (out[15 * w + 20] - 3.0).abs() < 0.2);

@@ -276,14 +276,14 @@ pub fn tv_l2(
         // Primal descent.
         let old = u.clone();
         u.par_chunks_mut(w).enumerate().for_each(|(y, row)| {
-            for x in 0..w {
+            for (x, ux) in row.iter_mut().enumerate() {
                 let i = y * w + x;
                 let dx =
                     (if x + 1 < w { px[i] } else { 0.0 }) - if x > 0 { px[i - 1] } else { 0.0 };
                 let dy =
                     (if y + 1 < h { py[i] } else { 0.0 }) - if y > 0 { py[i - w] } else { 0.0 };
                 let l = lambda[i];
-                row[x] = (row[x] + tau * (dx + dy) + tau * l * f[i]) / (1.0 + tau * l);
+                *ux = (*ux + tau * (dx + dy) + tau * l * f[i]) / (1.0 + tau * l);
             }
         });
         ub.par_iter_mut()

@@ -371,9 +371,9 @@ mod tests {
             })
             .collect();
         let st = refocus_stack(&views, n, w, h, &[1.0, 0.0]);
-        for i in 0..w * h {
+        for (i, v) in st[0].iter().enumerate() {
             let want = tex((i % w) as i64, (i / w) as i64);
-            assert!((st[0][i] - want).abs() < 1e-4, "{i}");
+            assert!((v - want).abs() < 1e-4, "{i}");
         }
         // At d0 = 0 the slice is the plain mean of the views, not the texture.
         let err: f32 = (0..w * h)

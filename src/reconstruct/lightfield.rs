@@ -413,14 +413,14 @@ pub fn run_pipeline(
     let mut spectra = Vec::with_capacity(n);
     let mut grads = Vec::with_capacity(n);
     let mut load_s = 0.0;
-    for k in 0..n {
+    for (k, warp) in warps.iter().enumerate().take(n) {
         progress("project frames", k, n);
         let t = std::time::Instant::now();
         let img = src.load(k)?;
         check_frame(g, k, &img)?;
         load_s += t.elapsed().as_secs_f64();
         let mut luma = vec![0f32; win.len()];
-        warps[k].luma_into(
+        warp.luma_into(
             &img,
             win.y0..win.y0 + win.height,
             win.x0..win.x0 + win.width,

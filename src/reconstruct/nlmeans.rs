@@ -42,7 +42,13 @@ pub fn noise_sigma(map: &[f32], w: usize) -> f32 {
 /// Filter `map` (w×h). Non-finite values pass through and are never used as neighbours.
 pub fn denoise(map: &[f32], w: usize, h: usize, p: &NlMeansParams) -> Vec<f32> {
     let sigma = noise_sigma(map, w);
-    if !(sigma > 0.0) || !(p.h_factor > 0.0) || w == 0 || h == 0 {
+    if sigma.is_nan()
+        || sigma <= 0.0
+        || p.h_factor.is_nan()
+        || p.h_factor <= 0.0
+        || w == 0
+        || h == 0
+    {
         return map.to_vec();
     }
     let hh = (p.h_factor * sigma).powi(2).max(1e-20);

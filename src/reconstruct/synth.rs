@@ -107,7 +107,11 @@ pub fn render(spec: &SynthSpec, depth_m: Vec<f32>) -> Synth {
         }
     }
     // Benchmarks: the centre and first ring are enough to defocus.
-    let disc = if spec.uniform_blur { disc[..7].to_vec() } else { disc };
+    let disc = if spec.uniform_blur {
+        disc[..7].to_vec()
+    } else {
+        disc
+    };
     let mean_depth = depth_m.iter().map(|&d| d as f64).sum::<f64>() / depth_m.len() as f64;
     let frames: Vec<Image> = sensor
         .par_iter()
