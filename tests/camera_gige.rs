@@ -633,3 +633,39 @@ fn free_run_capture_never_returns_a_frame_from_before_the_lens_move() {
     }
     cam.close_blocking();
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn stepping_the_simulated_servo_moves_the_focus_the_camera_sees() {
+    let ip = Ipv4Addr::new(127, 0, 0, 69);
+    if !ensure_address(ip) {
+        return;
+    }
+    let dir = tempfile::tempdir().expect("tempdir");
+    let link = dir.path().join("servo");
+    let link_arg = link.to_string_lossy().into_owned();
+    let _rig = Rig::start(ip, &["--servo-link", &link_arg, "--lens-position", "3000"]);
+    let servo = focusd::servo::ServoHandle::connect(focusd::servo::ServoConfig::new(link_arg))
+        .await
+        .expect("connect to the simulated servo");
+    servo
+        .wait_ready(Duration::from_secs(20))
+        .await
+        .expect("servo ready (homed)");
+    let cam = Camera::open(config(ip)).await.expect("open camera");
+    let mut curve = Vec::new();
+    for steps in (450..=850).step_by(50) {
+        let report = servo.move_to(steps).await.expect("move");
+        assert_eq!(report.lens_position_steps, steps);
+        let f = cam.capture().await.expect("capture");
+        curve.push((steps, sharpness(&f)));
+    }
+    eprintln!("servo sweep (steps, sharpness): {curve:?}");
+    let (peak, _) = *curve
+        .iter()
+        .max_by(|a, b| a.1.total_cmp(&b.1))
+        .expect("non-empty sweep");
+    // The plane at 1.0 m is in focus at 641 steps (f = 25 mm, 1000 steps/mm).
+    assert!((peak - 641).abs() <= 50, "sharpness peaks at {peak} steps");
+    cam.close(Duration::from_secs(5)).await;
+    servo.shutdown();
+}

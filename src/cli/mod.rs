@@ -5,8 +5,11 @@ use std::process::ExitCode;
 use clap::{Parser, Subcommand};
 
 mod camera;
+mod demo;
 mod detect;
+mod http;
 mod reconstruct;
+mod serve;
 mod servo;
 mod stack;
 
@@ -14,9 +17,10 @@ mod stack;
 #[derive(Debug, Parser)]
 #[command(name = "focusd", version, about)]
 struct Cli {
-    /// Log filter (tracing `EnvFilter` syntax), e.g. `info` or `focusd=debug`.
-    #[arg(long, global = true, env = "FOCUSD_LOG", default_value = "info")]
-    log: String,
+    /// Log filter (tracing `EnvFilter` syntax), e.g. `info` or `focusd=debug` (default: `info`;
+    /// for `serve`, the config's `log.level`).
+    #[arg(long, global = true, env = "FOCUSD_LOG")]
+    log: Option<String>,
     /// Log as JSON lines instead of plain text.
     #[arg(long, global = true)]
     log_json: bool,
@@ -38,6 +42,11 @@ enum Command {
     Detect(detect::DetectArgs),
     /// Talk to a GenICam camera (bench tool; prints JSON).
     Camera(camera::CameraArgs),
+    /// Run the daemon: REST API, capture orchestration, storage (systemd service).
+    Serve(serve::ServeArgs),
+    /// The main job on the simulated rig: rig + daemon, one capture over REST, results in
+    /// ./demo-out/.
+    Demo(demo::DemoArgs),
 }
 
 /// Exit status for input the user must fix (bad stack, bad config, bad arguments).
@@ -45,15 +54,38 @@ pub const EXIT_INVALID_INPUT: u8 = 2;
 
 pub fn run() -> ExitCode {
     let cli = Cli::parse();
-    init_logging(&cli.log, cli.log_json);
-    let result = match cli.command {
+    let command = match cli.command {
+        Command::Serve(args) => {
+            let config = match serve::load_config(&args) {
+                Ok(c) => c,
+                Err(code) => return code,
+            };
+            let level = cli.log.clone().unwrap_or_else(|| config.log.level.clone());
+            init_logging(&level, cli.log_json || config.log.format == "json");
+            return finish(serve::run(args, config));
+        }
+        other => other,
+    };
+    init_logging(cli.log.as_deref().unwrap_or("info"), cli.log_json);
+    let result = match command {
         Command::Stack(args) => stack::run(args),
         Command::Reconstruct(args) => reconstruct::run(args),
         Command::Eval(args) => reconstruct::run_eval(args),
         Command::Servo(args) => servo::run(args),
         Command::Detect(args) => detect::run(args),
         Command::Camera(args) => camera::run(args),
+        Command::Demo(args) => demo::run(args),
+        Command::Serve(_) => unreachable_serve(),
     };
+    finish(result)
+}
+
+/// `serve` is dispatched before logging is set up (its config picks the log format).
+fn unreachable_serve() -> anyhow::Result<ExitCode> {
+    anyhow::bail!("internal: serve dispatched twice")
+}
+
+fn finish(result: anyhow::Result<ExitCode>) -> ExitCode {
     match result {
         Ok(code) => code,
         Err(err) => {

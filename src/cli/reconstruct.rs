@@ -78,6 +78,14 @@ pub struct ReconstructArgs {
     /// Also write the reconstructed light-field views (light-field path) to OUT/views/.
     #[arg(long)]
     pub write_views: bool,
+    /// Targets to fuse into per-target point clouds (OUT/targets.json, OUT/targets/N/cloud.ply):
+    /// a `focusd detect --stack DIR --json` file, or `depth` for class-agnostic targets found in
+    /// this reconstruction's depth map.
+    #[arg(long)]
+    pub targets: Option<String>,
+    /// Keep only targets of these classes (comma-separated; default: all).
+    #[arg(long, value_delimiter = ',')]
+    pub target_classes: Vec<String>,
 }
 
 fn parse_roi(s: &str) -> Result<[usize; 4], String> {
@@ -161,11 +169,7 @@ pub fn run(args: ReconstructArgs) -> anyhow::Result<ExitCode> {
             last_stage = stage.to_string();
         }
         let width = 24;
-        let filled = if total == 0 {
-            width
-        } else {
-            done * width / total
-        };
+        let filled = (done * width).checked_div(total).unwrap_or(width);
         eprint!(
             "\r[{:>6.2}s] {stage:<16} [{}{}] {done}/{total}",
             t0.elapsed().as_secs_f64(),
@@ -206,6 +210,17 @@ pub fn run(args: ReconstructArgs) -> anyhow::Result<ExitCode> {
     );
     let t_cloud = t_write.elapsed().as_secs_f64();
     write_outputs(&args.out, &out, &points, args.write_views)?;
+    let target_count = match &args.targets {
+        Some(spec) => match write_targets(&args, spec, &out, &cam) {
+            Ok(n) => Some(n),
+            Err(TargetsError::Input(msg)) => {
+                eprintln!("error: {msg}");
+                return Ok(ExitCode::from(EXIT_INVALID_INPUT));
+            }
+            Err(TargetsError::Other(e)) => return Err(e),
+        },
+        None => None,
+    };
     let wall_write = t_write.elapsed().as_secs_f64() - t_cloud;
     let mut timings = serde_json::to_value(&out.timings)?;
     if let Some(a) = timings.as_array_mut() {
@@ -228,6 +243,7 @@ pub fn run(args: ReconstructArgs) -> anyhow::Result<ExitCode> {
         },
         "residual_registration": "not used: frames are registered from the manifest/thin-lens scale",
         "points": points.len(),
+        "targets": target_count,
         "valid_depth_pixels": valid,
         "log": out.log,
     });
@@ -304,6 +320,139 @@ fn write_outputs(
         }
     }
     Ok(())
+}
+
+enum TargetsError {
+    /// The targets file is unreadable or malformed (exit 2).
+    Input(String),
+    Other(anyhow::Error),
+}
+
+impl From<anyhow::Error> for TargetsError {
+    fn from(e: anyhow::Error) -> Self {
+        Self::Other(e)
+    }
+}
+
+/// Fusion (eqs. 14–15 per target): each target's box of the reference frame, back-projected
+/// with this reconstruction's depth and all-in-focus colour, becomes `targets/N/cloud.ply`;
+/// `targets.json` lists the targets with their depth statistics. Returns the target count.
+fn write_targets(
+    args: &ReconstructArgs,
+    spec: &str,
+    out: &reconstruct::Output,
+    cam: &fuse::Pinhole,
+) -> Result<usize, TargetsError> {
+    use focusd::detect::depth_targets::{depth_targets, DepthTargetParams};
+    let (w, h) = (out.width, out.height);
+    let (source, note, mut targets): (&str, Option<String>, Vec<serde_json::Value>) =
+        if spec == "depth" {
+            let found = depth_targets(&out.depth_m, w, h, &DepthTargetParams::default())
+                .map_err(|e| TargetsError::Other(e.into()))?;
+            let t = found
+                .into_iter()
+                .map(|t| {
+                    serde_json::json!({
+                        "class": "object",
+                        "class_id": null,
+                        "class_agnostic": true,
+                        "box": t.bbox,
+                        "area_px": t.area_px,
+                        "background_depth_m": t.background_depth_m,
+                    })
+                })
+                .collect();
+            let note = "no detector model configured: class-agnostic targets from the depth map";
+            ("depth", Some(note.to_string()), t)
+        } else {
+            let bytes = std::fs::read(spec)
+                .map_err(|e| TargetsError::Input(format!("--targets {spec}: {e}")))?;
+            let v: serde_json::Value = serde_json::from_slice(&bytes)
+                .map_err(|e| TargetsError::Input(format!("--targets {spec}: {e}")))?;
+            let list = match &v {
+                serde_json::Value::Array(a) => a.clone(),
+                serde_json::Value::Object(o) => match o.get("targets") {
+                    Some(serde_json::Value::Array(a)) => a.clone(),
+                    _ => {
+                        return Err(TargetsError::Input(format!(
+                            "--targets {spec}: expected an array or an object with `targets`"
+                        )))
+                    }
+                },
+                _ => {
+                    return Err(TargetsError::Input(format!(
+                        "--targets {spec}: expected an array or an object with `targets`"
+                    )))
+                }
+            };
+            let source = match v.get("source").and_then(|s| s.as_str()) {
+                Some("depth") => "depth",
+                _ => "detector",
+            };
+            let note = v.get("note").and_then(|n| n.as_str()).map(str::to_string);
+            (source, note, list)
+        };
+    if !args.target_classes.is_empty() {
+        targets.retain(|t| {
+            t.get("class")
+                .and_then(|c| c.as_str())
+                .is_some_and(|c| args.target_classes.iter().any(|k| k == c))
+        });
+    }
+    let dir = args.out.join("targets");
+    if dir.exists() {
+        std::fs::remove_dir_all(&dir).with_context(|| format!("clearing {}", dir.display()))?;
+    }
+    for (n, t) in targets.iter_mut().enumerate() {
+        let bbox: [f32; 4] = t
+            .get("box")
+            .and_then(|b| serde_json::from_value(b.clone()).ok())
+            .ok_or_else(|| {
+                TargetsError::Input(format!(
+                    "--targets {spec}: target {n} has no `box` [x0, y0, x1, y1]"
+                ))
+            })?;
+        let region = fuse::pixel_region(bbox, w, h);
+        let points = match region {
+            Some(r) => fuse::point_cloud(
+                &out.depth_m,
+                &out.confidence,
+                &out.allfocus,
+                out.channels,
+                w,
+                h,
+                cam,
+                args.min_confidence,
+                Some(r),
+            ),
+            None => Vec::new(),
+        };
+        let rel = format!("targets/{n}/cloud.ply");
+        let path = args.out.join(&rel);
+        std::fs::create_dir_all(path.parent().unwrap_or(&dir))
+            .with_context(|| format!("creating {}", dir.display()))?;
+        ply::write(&path, &points).with_context(|| format!("writing {}", path.display()))?;
+        let stats = region.and_then(|r| fuse::depth_stats(&out.depth_m, w, r));
+        if let Some(o) = t.as_object_mut() {
+            o.insert("n".into(), n.into());
+            o.insert("points".into(), points.len().into());
+            o.insert("cloud".into(), rel.into());
+            o.insert(
+                "depth_m".into(),
+                serde_json::to_value(stats).map_err(anyhow::Error::from)?,
+            );
+        }
+    }
+    let doc = serde_json::json!({
+        "source": source,
+        "note": note,
+        "class_filter": args.target_classes,
+        "targets": targets,
+    });
+    let text = serde_json::to_string_pretty(&doc).map_err(anyhow::Error::from)?;
+    imageio::write_file_atomic(&args.out.join("targets.json"), text.as_bytes())
+        .context("writing targets.json")?;
+    Ok(targets.len())
 }
 
 /// Colour-mapped depth (near = warm, far = cool; invalid = black), range from the 2nd–98th

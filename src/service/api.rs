@@ -60,6 +60,9 @@ impl AppState {
     pub fn new(inner: Inner) -> Self {
         Self(Arc::new(inner))
     }
+    pub fn inner(&self) -> &Inner {
+        &self.0
+    }
 }
 
 /// One route: method, path (axum syntax), summary.

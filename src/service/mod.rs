@@ -4,5 +4,6 @@ pub mod api;
 pub mod events;
 pub mod metrics;
 pub mod openapi;
+pub mod orchestrator;
 pub mod request;
 pub mod systemd;

@@ -189,6 +189,12 @@ pub fn run(args: RigArgs) -> anyhow::Result<ExitCode> {
         "lens_position_steps": args.lens_position,
         "servo_link": args.servo_link.as_ref().map(|p| p.display().to_string()),
         "focus_distance_m": focus(args.lens_position),
+        // The optics the stack manifest must record (the field of view stays with --sensor).
+        "focal_length_mm": cam.focal_length_mm,
+        "f_number": cam.f_number,
+        "pixel_pitch_um": cam.sensor_width_mm * 1000.0 / sensor_w as f64,
+        "scene_focus_range_m": [scene.file.stack.focus_near_m, scene.file.stack.focus_far_m],
+        "scene_frames": scene.file.stack.frames,
     }));
 
     let stdin = std::io::stdin();

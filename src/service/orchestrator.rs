@@ -1,0 +1,414 @@
+//! Capture orchestration: for each queued capture, move the lens through the planned focus
+//! positions, wait for MoveDone and settle, acquire each frame and store it; then hand the
+//! complete stack to the bounded reconstruction pool, so capture N+1 can start while N is
+//! processed.
+
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use serde_json::json;
+use tokio::sync::{mpsc, Mutex, Semaphore};
+
+use super::api::{AppState, Job};
+use super::events::Event;
+use super::metrics::Metrics;
+use crate::acquire;
+use crate::camera::{Camera, CameraConfig};
+use crate::servo::ServoHandle;
+use crate::stack::{CameraManifest, FrameManifest, Manifest};
+use crate::store::{CaptureId, CaptureState};
+
+/// The hardware, reached only through the drivers' async handles. The camera is `None` until
+/// its first connection (its driver reconnects on its own after that).
+pub struct Devices {
+    pub servo: ServoHandle,
+    pub camera: Mutex<Option<Camera>>,
+    /// The configuration the camera was opened with; captures change exposure and gain.
+    pub camera_config: CameraConfig,
+}
+
+/// Per-capture stage timings (seconds), written as `timings.json`.
+#[derive(Debug, Default, Clone, serde::Serialize)]
+pub struct Timings {
+    pub queued_s: f64,
+    pub move_s: f64,
+    pub exposure_s: f64,
+    pub transfer_s: f64,
+    pub store_s: f64,
+    pub detect_s: f64,
+    pub reconstruct_s: f64,
+    pub total_s: f64,
+}
+
+/// Run captures one at a time until the queue closes.
+pub async fn run(state: AppState, devices: Arc<Devices>, mut queue: mpsc::Receiver<Job>) {
+    let pool = Arc::new(Semaphore::new(state.inner().config.server.workers.max(1)));
+    while let Some(job) = queue.recv().await {
+        let id = job.id;
+        let span = tracing::info_span!("capture", %id);
+        let _enter = span.enter();
+        match acquire_stack(&state, &devices, &job).await {
+            Ok(Some(timings)) => {
+                let st = state.clone();
+                let pool = pool.clone();
+                tokio::spawn(async move { process(st, pool, id, timings).await });
+            }
+            Ok(None) => tracing::info!("capture cancelled during acquisition"),
+            Err(reason) => fail(&state, id, &reason),
+        }
+    }
+}
+
+/// Re-run the reconstruction of captures whose stack was complete when focusd stopped.
+pub fn requeue_processing(state: &AppState, ids: Vec<CaptureId>) {
+    let pool = Arc::new(Semaphore::new(state.inner().config.server.workers.max(1)));
+    for id in ids {
+        let st = state.clone();
+        let pool = pool.clone();
+        tokio::spawn(async move { process(st, pool, id, Timings::default()).await });
+    }
+}
+
+fn publish(
+    state: &AppState,
+    id: CaptureId,
+    s: CaptureState,
+    stage: &str,
+    done: u32,
+    total: u32,
+    error: Option<String>,
+) {
+    state.inner().events.publish(Event {
+        capture: id,
+        state: s,
+        stage: stage.into(),
+        frames_done: done,
+        frames_total: total,
+        error,
+    });
+}
+
+fn fail(state: &AppState, id: CaptureId, reason: &str) {
+    tracing::warn!(%reason, "capture failed");
+    Metrics::inc(&state.inner().metrics.captures_failed);
+    if let Err(e) = state
+        .inner()
+        .store
+        .set_state(id, CaptureState::Failed, Some(reason))
+    {
+        tracing::error!(error = %e, "could not record the failure");
+    }
+    publish(
+        state,
+        id,
+        CaptureState::Failed,
+        "failed",
+        0,
+        0,
+        Some(reason.to_string()),
+    );
+}
+
+fn cancelled(state: &AppState, id: CaptureId) -> bool {
+    matches!(
+        state.inner().store.get(id).map(|r| r.state),
+        Ok(CaptureState::Cancelled) | Err(_)
+    )
+}
+
+/// Acquire the stack of `job` into its capture directory. `Ok(None)`: cancelled.
+async fn acquire_stack(
+    state: &AppState,
+    devices: &Devices,
+    job: &Job,
+) -> Result<Option<Timings>, String> {
+    let inner = state.inner();
+    let store = &inner.store;
+    let id = job.id;
+    let t0 = Instant::now();
+    let mut timings = Timings {
+        queued_s: store
+            .get(id)
+            .map(|r| (now_ms() - r.created_unix_ms).max(0) as f64 / 1000.0)
+            .unwrap_or(0.0),
+        ..Default::default()
+    };
+    if cancelled(state, id) {
+        return Ok(None);
+    }
+    let cal = inner.config.calibration().map_err(|e| e.to_string())?;
+    let frames = acquire::plan(&job.plan.focus, &cal).map_err(|e| e.to_string())?;
+    let total = frames.len() as u32;
+    store
+        .set_state(id, CaptureState::Acquiring, None)
+        .map_err(|e| e.to_string())?;
+    publish(state, id, CaptureState::Acquiring, "homing", 0, total, None);
+    devices
+        .servo
+        .wait_ready(Duration::from_secs(30))
+        .await
+        .map_err(|e| format!("servo not ready: {e}"))?;
+    let mut camera = devices.camera.lock().await;
+    let Some(camera) = camera.as_mut() else {
+        return Err("camera not connected".into());
+    };
+    let settings = camera.opened_settings();
+    if (settings.exposure_us - job.plan.exposure_us).abs() > 0.5
+        || (settings.gain_db - job.plan.gain_db).abs() > 1e-3
+    {
+        let mut cfg = devices.camera_config.clone();
+        cfg.exposure_us = Some(job.plan.exposure_us);
+        cfg.gain_db = Some(job.plan.gain_db);
+        camera
+            .configure(cfg)
+            .await
+            .map_err(|e| format!("camera: setting exposure and gain: {e}"))?;
+    }
+    let mut manifest_frames = Vec::with_capacity(frames.len());
+    let mut size = (0u32, 0u32);
+    for (k, f) in frames.iter().enumerate() {
+        if cancelled(state, id) {
+            return Ok(None);
+        }
+        let t_move = Instant::now();
+        let steps = i32::try_from(f.lens_position_steps)
+            .map_err(|_| format!("lens position {} out of range", f.lens_position_steps))?;
+        devices
+            .servo
+            .move_to(steps)
+            .await
+            .map_err(|e| format!("frame {k}: moving the lens to {steps} steps: {e}"))?;
+        tokio::time::sleep(Duration::from_millis(inner.config.servo.settle_ms)).await;
+        let move_s = t_move.elapsed().as_secs_f64();
+        timings.move_s += move_s;
+        inner.metrics.observe("move", move_s);
+        let t_grab = Instant::now();
+        let frame = camera
+            .capture()
+            .await
+            .map_err(|e| format!("frame {k}: camera: {e}"))?;
+        let grab_s = t_grab.elapsed().as_secs_f64();
+        let exposure_s = frame.meta.exposure_us / 1e6;
+        timings.exposure_s += exposure_s.min(grab_s);
+        timings.transfer_s += (grab_s - exposure_s).max(0.0);
+        inner.metrics.observe("exposure", exposure_s);
+        inner
+            .metrics
+            .observe("transfer", (grab_s - exposure_s).max(0.0));
+        let t_store = Instant::now();
+        let name = format!("frame_{k:02}.png");
+        let png = crate::imageio::encode_png(&frame.image)
+            .map_err(|e| format!("frame {k}: encoding: {e}"))?;
+        store
+            .write_file(id, &name, &png)
+            .map_err(|e| format!("frame {k}: storing: {e}"))?;
+        timings.store_s += t_store.elapsed().as_secs_f64();
+        size = (frame.image.width as u32, frame.image.height as u32);
+        manifest_frames.push(FrameManifest {
+            file: name.into(),
+            focus_distance_m: f.focus_distance_m,
+            scale: None,
+            lens_position_steps: Some(f.lens_position_steps),
+            exposure_us: Some(frame.meta.exposure_us),
+            gain_db: Some(frame.meta.gain_db),
+        });
+        let done = k as u32 + 1;
+        let _ = store.set_progress(id, done, "acquiring");
+        publish(
+            state,
+            id,
+            CaptureState::Acquiring,
+            "acquiring",
+            done,
+            total,
+            None,
+        );
+    }
+    let c = &inner.config.camera;
+    let manifest = Manifest {
+        schema: crate::stack::SCHEMA_VERSION,
+        camera: CameraManifest {
+            width_px: size.0,
+            height_px: size.1,
+            pixel_pitch_um: c.pixel_pitch_um,
+            focal_length_mm: c.focal_length_mm,
+            f_number: c.f_number,
+            principal_point_px: None,
+        },
+        truth: None,
+        frames: manifest_frames,
+    };
+    store
+        .write_file(
+            id,
+            crate::stack::MANIFEST_FILE,
+            manifest.to_toml().as_bytes(),
+        )
+        .map_err(|e| format!("storing stack.toml: {e}"))?;
+    timings.total_s = t0.elapsed().as_secs_f64();
+    store
+        .set_state(id, CaptureState::Processing, None)
+        .map_err(|e| e.to_string())?;
+    let _ = store.set_progress(id, total, "queued for reconstruction");
+    publish(
+        state,
+        id,
+        CaptureState::Processing,
+        "queued for reconstruction",
+        total,
+        total,
+        None,
+    );
+    Ok(Some(timings))
+}
+
+/// Reconstruct a complete stack in the bounded pool. The reconstruction runs as a child
+/// `focusd reconstruct` process: a fault in it cannot take the daemon down, and its memory
+/// goes back to the system when it ends.
+async fn process(state: AppState, pool: Arc<Semaphore>, id: CaptureId, mut timings: Timings) {
+    let Ok(_permit) = pool.acquire_owned().await else {
+        return;
+    };
+    let inner = state.inner();
+    if cancelled(&state, id) {
+        return;
+    }
+    let dir = inner.store.capture_dir(id);
+    let exe = match std::env::current_exe() {
+        Ok(e) => e,
+        Err(e) => return fail(&state, id, &format!("cannot find the focusd binary: {e}")),
+    };
+    let request: serde_json::Value = inner
+        .store
+        .get(id)
+        .ok()
+        .and_then(|r| serde_json::from_str(&r.request).ok())
+        .unwrap_or(serde_json::Value::Null);
+    let method = request["method"]
+        .as_str()
+        .map(str::to_string)
+        .unwrap_or_else(|| inner.config.reconstruct.method.clone());
+    let classes: Vec<String> = request["targets"]
+        .as_array()
+        .map(|a| {
+            a.iter()
+                .filter_map(|c| c.as_str().map(str::to_string))
+                .collect()
+        })
+        .unwrap_or_default();
+    // Uplink: the detector over every frame, merged into targets (a child, like the
+    // reconstruction). Without a model the reconstruction finds class-agnostic targets.
+    let model = inner.config.detect.model_config.trim().to_string();
+    let mut targets_arg = "depth".to_string();
+    if !model.is_empty() {
+        let t = Instant::now();
+        let _ = inner.store.set_progress(id, 0, "detecting");
+        publish(
+            &state,
+            id,
+            CaptureState::Processing,
+            "detecting",
+            0,
+            0,
+            None,
+        );
+        let mut cmd = tokio::process::Command::new(&exe);
+        cmd.arg("detect")
+            .arg("--stack")
+            .arg(&dir)
+            .arg("--json")
+            .arg("--model-config")
+            .arg(&model)
+            .arg("--threads")
+            .arg(inner.config.detect.intra_threads.max(1).to_string())
+            .kill_on_drop(true);
+        if !inner.config.detect.ort_dylib_path.is_empty() {
+            cmd.arg("--ort-library")
+                .arg(&inner.config.detect.ort_dylib_path);
+        }
+        let out = cmd.output().await;
+        timings.detect_s = t.elapsed().as_secs_f64();
+        inner.metrics.observe("detect", timings.detect_s);
+        match out {
+            Ok(o) if o.status.success() => {
+                if let Err(e) = inner.store.write_file(id, "detections.json", &o.stdout) {
+                    return fail(&state, id, &format!("storing detections.json: {e}"));
+                }
+                targets_arg = dir.join("detections.json").to_string_lossy().into_owned();
+            }
+            Ok(o) => return fail(&state, id, &child_failure("detection", &o)),
+            Err(e) => return fail(&state, id, &format!("cannot run the detector: {e}")),
+        }
+    }
+    let _ = inner.store.set_progress(id, 0, "reconstructing");
+    publish(
+        &state,
+        id,
+        CaptureState::Processing,
+        "reconstructing",
+        0,
+        0,
+        None,
+    );
+    let t = Instant::now();
+    let mut cmd = tokio::process::Command::new(&exe);
+    cmd.arg("reconstruct")
+        .arg(&dir)
+        .arg("--out")
+        .arg(&dir)
+        .arg("--method")
+        .arg(&method)
+        .arg("--targets")
+        .arg(&targets_arg)
+        .kill_on_drop(true);
+    if !classes.is_empty() {
+        cmd.arg("--target-classes").arg(classes.join(","));
+    }
+    let out = cmd.output().await;
+    timings.reconstruct_s = t.elapsed().as_secs_f64();
+    inner.metrics.observe("reconstruct", timings.reconstruct_s);
+    match out {
+        Ok(o) if o.status.success() => {
+            timings.total_s += timings.detect_s + timings.reconstruct_s;
+            inner.metrics.observe("total", timings.total_s);
+            let _ =
+                inner
+                    .store
+                    .write_file(id, "timings.json", json!(timings).to_string().as_bytes());
+            let _ = inner.store.update_size(id);
+            if let Err(e) = inner.store.set_state(id, CaptureState::Done, None) {
+                tracing::error!(error = %e, "could not record completion");
+            }
+            Metrics::inc(&inner.metrics.captures_done);
+            publish(&state, id, CaptureState::Done, "done", 0, 0, None);
+            let c = &inner.config.storage;
+            if let Err(e) = inner
+                .store
+                .enforce_retention(c.retention_max_captures, c.retention_max_bytes)
+            {
+                tracing::warn!(error = %e, "retention");
+            }
+        }
+        Ok(o) => fail(&state, id, &child_failure("reconstruction", &o)),
+        Err(e) => fail(&state, id, &format!("cannot run the reconstruction: {e}")),
+    }
+}
+
+/// The reason a child stage failed: its exit status and last line of stderr.
+fn child_failure(stage: &str, o: &std::process::Output) -> String {
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    let last = stderr
+        .lines()
+        .rev()
+        .map(str::trim)
+        .find(|l| !l.is_empty())
+        .unwrap_or("no output");
+    format!("{stage} failed ({}): {last}", o.status)
+}
+
+fn now_ms() -> i64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_millis() as i64)
+        .unwrap_or(0)
+}

@@ -1,0 +1,569 @@
+//! The daemon end to end: the real `focusd serve` binary against `focusd-sim rig` (simulated
+//! servo on a pty, Aravis fake GigE Vision camera on loopback), driven over HTTP. Each test has
+//! its own rig on its own 127.0.0.X address (added to `lo`; needs root, as in CI) and its own
+//! data directory and port.
+
+use std::io::{BufRead, BufReader, Read, Write};
+use std::net::{Ipv4Addr, SocketAddr, TcpStream};
+use std::path::{Path, PathBuf};
+use std::process::{Child, ChildStdin, Command, Stdio};
+use std::sync::mpsc;
+use std::time::{Duration, Instant};
+
+use serde_json::{json, Value};
+
+fn bin(name: &str) -> PathBuf {
+    let p = Path::new(env!("CARGO_BIN_EXE_focusd")).with_file_name(name);
+    assert!(
+        p.exists(),
+        "{} is missing: run `cargo test --workspace`",
+        p.display()
+    );
+    p
+}
+
+fn repo(rel: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join(rel)
+}
+
+fn ensure_address(ip: Ipv4Addr) -> bool {
+    let on_lo = || {
+        Command::new("ip")
+            .args(["-4", "addr", "show", "dev", "lo"])
+            .output()
+            .map(|o| String::from_utf8_lossy(&o.stdout).contains(&format!("inet {ip}/")))
+            .unwrap_or(false)
+    };
+    if on_lo() {
+        return true;
+    }
+    let ok = Command::new("ip")
+        .args(["addr", "add", &format!("{ip}/32"), "dev", "lo"])
+        .output()
+        .map(|o| o.status.success())
+        .unwrap_or(false);
+    if !(ok || on_lo()) {
+        eprintln!("skipping: cannot add {ip} to lo (run as root)");
+        return false;
+    }
+    true
+}
+
+/// A running rig, driven through its stdin control channel.
+struct Rig {
+    child: Child,
+    stdin: ChildStdin,
+    lines: mpsc::Receiver<String>,
+    ready: Value,
+    link: PathBuf,
+}
+
+impl Rig {
+    fn start(ip: Ipv4Addr, dir: &Path, scene: &str, extra: &[&str]) -> Rig {
+        let link = dir.join("servo.pty");
+        let mut child = Command::new(bin("focusd-sim"))
+            .args(["rig", "--scene"])
+            .arg(repo(&format!("sim/scenes/{scene}")))
+            .args([
+                "--camera-ip",
+                &ip.to_string(),
+                "--exit-on-eof",
+                "--servo-link",
+            ])
+            .arg(&link)
+            .args(extra)
+            .stdin(Stdio::piped())
+            .stdout(Stdio::piped())
+            .spawn()
+            .expect("spawn focusd-sim rig");
+        let stdin = child.stdin.take().unwrap();
+        let stdout = child.stdout.take().unwrap();
+        let (tx, lines) = mpsc::channel();
+        std::thread::spawn(move || {
+            for line in BufReader::new(stdout).lines().map_while(Result::ok) {
+                if tx.send(line).is_err() {
+                    break;
+                }
+            }
+        });
+        let mut rig = Rig {
+            child,
+            stdin,
+            lines,
+            ready: Value::Null,
+            link,
+        };
+        rig.ready = rig.read();
+        assert_eq!(rig.ready["event"], "ready", "rig: {}", rig.ready);
+        rig
+    }
+
+    fn read(&mut self) -> Value {
+        let line = self
+            .lines
+            .recv_timeout(Duration::from_secs(60))
+            .expect("rig reply");
+        serde_json::from_str(&line).unwrap_or_else(|e| panic!("rig said {line:?}: {e}"))
+    }
+
+    fn command(&mut self, line: &str) -> Value {
+        writeln!(self.stdin, "{line}").unwrap();
+        self.stdin.flush().unwrap();
+        let r = self.read();
+        assert_eq!(r["ok"], true, "{line}: {r}");
+        r
+    }
+}
+
+impl Drop for Rig {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+/// A running `focusd serve`.
+struct Daemon {
+    child: Option<Child>,
+    addr: SocketAddr,
+    env: Vec<(String, String)>,
+    log: PathBuf,
+}
+
+impl Daemon {
+    fn start(
+        rig: &Rig,
+        ip: Ipv4Addr,
+        data: &Path,
+        port: u16,
+        extra_env: &[(&str, &str)],
+    ) -> Daemon {
+        let addr = SocketAddr::from(([127, 0, 0, 1], port));
+        let r = &rig.ready;
+        let mut env: Vec<(String, String)> = vec![
+            ("FOCUSD__SERVER__LISTEN".into(), addr.to_string()),
+            (
+                "FOCUSD__STORAGE__DATA_DIR".into(),
+                data.display().to_string(),
+            ),
+            ("FOCUSD__SERVO__PORT".into(), rig.link.display().to_string()),
+            ("FOCUSD__CAMERA__DEVICE".into(), ip.to_string()),
+            (
+                "FOCUSD__CAMERA__PIXEL_PITCH_UM".into(),
+                r["pixel_pitch_um"].to_string(),
+            ),
+            (
+                "FOCUSD__CAMERA__FOCAL_LENGTH_MM".into(),
+                r["focal_length_mm"].to_string(),
+            ),
+            ("FOCUSD__CAMERA__F_NUMBER".into(), r["f_number"].to_string()),
+        ];
+        for (k, v) in extra_env {
+            env.push((k.to_string(), v.to_string()));
+        }
+        let mut d = Daemon {
+            child: None,
+            addr,
+            env,
+            log: data.join("serve.log"),
+        };
+        d.spawn();
+        d
+    }
+
+    fn spawn(&mut self) {
+        std::fs::create_dir_all(self.log.parent().unwrap()).unwrap();
+        let log = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(&self.log)
+            .unwrap();
+        let child = Command::new(bin("focusd"))
+            .args(["serve", "--config"])
+            .arg(repo("config/focusd.toml"))
+            .envs(self.env.iter().cloned())
+            .stdout(log.try_clone().unwrap())
+            .stderr(log)
+            .spawn()
+            .expect("spawn focusd serve");
+        self.child = Some(child);
+        let until = Instant::now() + Duration::from_secs(90);
+        loop {
+            if let Ok((200, _, _)) = http(self.addr, "GET", "/readyz", None) {
+                return;
+            }
+            assert!(
+                Instant::now() < until,
+                "not ready in 90 s; log:\n{}",
+                self.log_text()
+            );
+            std::thread::sleep(Duration::from_millis(200));
+        }
+    }
+
+    fn log_text(&self) -> String {
+        std::fs::read_to_string(&self.log).unwrap_or_default()
+    }
+
+    /// SIGTERM (graceful) or SIGKILL (crash); waits for the exit.
+    fn stop(&mut self, signal: &str) -> Option<i32> {
+        let mut c = self.child.take()?;
+        Command::new("kill")
+            .args([signal, &c.id().to_string()])
+            .status()
+            .unwrap();
+        let until = Instant::now() + Duration::from_secs(20);
+        while Instant::now() < until {
+            if let Ok(Some(s)) = c.try_wait() {
+                return s.code();
+            }
+            std::thread::sleep(Duration::from_millis(50));
+        }
+        let _ = c.kill();
+        let _ = c.wait();
+        panic!(
+            "focusd serve ignored {signal} for 20 s; log:\n{}",
+            self.log_text()
+        );
+    }
+
+    fn trigger(&self, body: &Value) -> (u16, Value) {
+        let (status, _, b) = http(self.addr, "POST", "/v1/captures", Some(body)).unwrap();
+        (status, serde_json::from_slice(&b).unwrap_or(Value::Null))
+    }
+
+    fn capture(&self, id: &str) -> Value {
+        let (s, _, b) = http(self.addr, "GET", &format!("/v1/captures/{id}"), None).unwrap();
+        assert_eq!(s, 200, "{}", String::from_utf8_lossy(&b));
+        serde_json::from_slice(&b).unwrap()
+    }
+
+    /// Poll until the capture reaches a final state (or `pred` holds); never longer than `limit`.
+    fn wait(&self, id: &str, limit: Duration, pred: impl Fn(&Value) -> bool) -> Value {
+        let until = Instant::now() + limit;
+        loop {
+            let v = self.capture(id);
+            if pred(&v) {
+                return v;
+            }
+            assert!(
+                Instant::now() < until,
+                "capture {id} stuck: {v}\nlog:\n{}",
+                self.log_text()
+            );
+            std::thread::sleep(Duration::from_millis(200));
+        }
+    }
+}
+
+impl Drop for Daemon {
+    fn drop(&mut self) {
+        if let Some(mut c) = self.child.take() {
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+    }
+}
+
+fn is_final(v: &Value) -> bool {
+    matches!(v["state"].as_str(), Some("done" | "failed" | "cancelled"))
+}
+
+/// One HTTP/1.1 request (Connection: close): status, headers, body.
+fn http(
+    addr: SocketAddr,
+    method: &str,
+    path: &str,
+    body: Option<&Value>,
+) -> std::io::Result<(u16, String, Vec<u8>)> {
+    let mut s = TcpStream::connect_timeout(&addr, Duration::from_secs(2))?;
+    s.set_read_timeout(Some(Duration::from_secs(30)))?;
+    let body = body.map(|b| b.to_string()).unwrap_or_default();
+    write!(
+        s,
+        "{method} {path} HTTP/1.1\r\nHost: x\r\nConnection: close\r\nContent-Type: application/json\r\nContent-Length: {}\r\n\r\n{body}",
+        body.len()
+    )?;
+    let mut raw = Vec::new();
+    s.read_to_end(&mut raw)?;
+    let end = raw
+        .windows(4)
+        .position(|w| w == b"\r\n\r\n")
+        .ok_or_else(|| std::io::Error::other("truncated response"))?;
+    let head = String::from_utf8_lossy(&raw[..end]).into_owned();
+    let status = head
+        .split_whitespace()
+        .nth(1)
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(0);
+    Ok((status, head, raw[end + 4..].to_vec()))
+}
+
+fn get_bytes(d: &Daemon, path: &str) -> Vec<u8> {
+    let (s, _, b) = http(d.addr, "GET", path, None).unwrap();
+    assert_eq!(s, 200, "GET {path}: {}", String::from_utf8_lossy(&b));
+    b
+}
+
+/// Small, fast captures for the robustness tests.
+fn small_rig(ip: Ipv4Addr, dir: &Path, extra: &[&str]) -> Rig {
+    let mut args = vec!["--sensor", "256x192", "--samples", "16"];
+    args.extend_from_slice(extra);
+    Rig::start(ip, dir, "tabletop.toml", &args)
+}
+
+const SMALL: &str = r#"{"frames": 5, "focus_near_m": 0.35, "focus_far_m": 1.5}"#;
+
+#[test]
+fn tabletop_capture_end_to_end_matches_the_scene_depth() {
+    let ip = Ipv4Addr::new(127, 0, 0, 81);
+    if !ensure_address(ip) {
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let (w, h) = (512usize, 384usize);
+    let rig = Rig::start(ip, dir.path(), "tabletop.toml", &["--sensor", "512x384"]);
+    let d = Daemon::start(&rig, ip, &dir.path().join("data"), 18781, &[]);
+    let t0 = Instant::now();
+    let (status, v) = d.trigger(&json!({"frames": 17, "focus_near_m": 0.32, "focus_far_m": 1.6}));
+    assert_eq!(status, 202, "{v}");
+    let id = v["id"].as_str().unwrap().to_string();
+    let done = d.wait(&id, Duration::from_secs(600), is_final);
+    assert_eq!(done["state"], "done", "{done}");
+    eprintln!(
+        "trigger → done {:.1} s; timings {}",
+        t0.elapsed().as_secs_f64(),
+        done["timings"]
+    );
+    for k in [
+        "move_s",
+        "exposure_s",
+        "transfer_s",
+        "reconstruct_s",
+        "total_s",
+    ] {
+        assert!(
+            done["timings"][k].as_f64().is_some(),
+            "timings lack {k}: {done}"
+        );
+    }
+
+    // Every advertised result downloads; the cloud is a binary PLY.
+    let base = format!("/v1/captures/{id}");
+    let ply = get_bytes(&d, &format!("{base}/cloud.ply"));
+    assert!(ply.starts_with(b"ply\nformat binary_little_endian 1.0"));
+    get_bytes(&d, &format!("{base}/allfocus.png"));
+    get_bytes(&d, &format!("{base}/depth.png"));
+    get_bytes(&d, &format!("{base}/frames/0.png"));
+    let manifest = String::from_utf8(get_bytes(&d, &format!("{base}/stack.toml"))).unwrap();
+    let targets: Value =
+        serde_json::from_slice(&get_bytes(&d, &format!("{base}/targets.json"))).unwrap();
+    let list = targets["targets"].as_array().unwrap();
+    assert!(!list.is_empty(), "no targets: {targets}");
+    let t0_cloud = get_bytes(&d, &format!("{base}/targets/0/cloud.ply"));
+    assert!(t0_cloud.starts_with(b"ply\n"));
+
+    // Depth against the scene's exact depth at the reference (farthest-focused) frame.
+    let depth_pfm = get_bytes(&d, &format!("{base}/depth.pfm"));
+    let p = dir.path().join("depth.pfm");
+    std::fs::write(&p, &depth_pfm).unwrap();
+    let depth = focusd::imageio::read_depth_m(&p).unwrap();
+    assert_eq!((depth.width, depth.height), (w, h));
+    let stack: toml::Value = toml::from_str(&manifest).unwrap();
+    let far_steps = stack["frames"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|f| f["lens_position_steps"].as_integer().unwrap())
+        .min()
+        .unwrap();
+    let scene = focusd_sim::scene::Scene::load(&repo("sim/scenes/tabletop.toml")).unwrap();
+    let cam = focusd_sim::render::LensCamera::new(&scene, Some(w as u32), Some(h as u32));
+    let s_ref = cam.focal_length_m + far_steps as f64 / 1000.0 / 1000.0;
+    let (_, truth) = focusd_sim::render::Renderer::new(&scene, cam, 1).render_pinhole(s_ref, 1);
+    let mut rel: Vec<f64> = depth
+        .data
+        .iter()
+        .zip(&truth)
+        .filter(|(z, t)| z.is_finite() && t.is_finite() && **t > 0.0)
+        .map(|(z, t)| ((z - t) / t).abs() as f64)
+        .collect();
+    assert!(rel.len() > w * h / 2, "only {} valid depths", rel.len());
+    rel.sort_by(f64::total_cmp);
+    let median = rel[rel.len() / 2];
+    let mean = rel.iter().sum::<f64>() / rel.len() as f64;
+    eprintln!("tabletop via the daemon: AbsRel median {median:.4}, mean {mean:.4}");
+    assert!(median < 0.05, "median AbsRel {median:.4}");
+}
+
+#[test]
+fn queue_full_gets_429_and_concurrent_triggers_all_finish() {
+    let ip = Ipv4Addr::new(127, 0, 0, 82);
+    if !ensure_address(ip) {
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let rig = small_rig(ip, dir.path(), &[]);
+    let d = Daemon::start(
+        &rig,
+        ip,
+        &dir.path().join("data"),
+        18782,
+        &[("FOCUSD__SERVER__QUEUE_CAPACITY", "1")],
+    );
+    let body: Value = serde_json::from_str(SMALL).unwrap();
+    let (s1, a) = d.trigger(&body);
+    assert_eq!(s1, 202, "{a}");
+    let a = a["id"].as_str().unwrap().to_string();
+    // The first is taken by the orchestrator; then one more fits the queue.
+    d.wait(&a, Duration::from_secs(30), |v| v["state"] != "queued");
+    let (s2, b) = d.trigger(&body);
+    assert_eq!(s2, 202, "{b}");
+    let b = b["id"].as_str().unwrap().to_string();
+    let (s3, e) = d.trigger(&body);
+    assert_eq!(s3, 429, "{e}");
+    assert!(e["error"].as_str().unwrap_or("").contains("queue"), "{e}");
+    for id in [&a, &b] {
+        let v = d.wait(id, Duration::from_secs(180), is_final);
+        assert_eq!(v["state"], "done", "{v}");
+    }
+    let (_, _, list) = http(d.addr, "GET", "/v1/captures", None).unwrap();
+    let list: Value = serde_json::from_slice(&list).unwrap();
+    let ids: Vec<&str> = list["captures"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|c| c["id"].as_str().unwrap())
+        .collect();
+    assert_eq!(ids, vec![b.as_str(), a.as_str()], "newest first");
+    let (_, _, metrics) = http(d.addr, "GET", "/metrics", None).unwrap();
+    let metrics = String::from_utf8_lossy(&metrics);
+    assert!(
+        metrics.contains("focusd_servo_retransmissions_total"),
+        "{metrics}"
+    );
+}
+
+#[test]
+fn restart_mid_capture_marks_the_capture_failed_with_the_reason() {
+    let ip = Ipv4Addr::new(127, 0, 0, 83);
+    if !ensure_address(ip) {
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let rig = small_rig(ip, dir.path(), &[]);
+    let mut d = Daemon::start(&rig, ip, &dir.path().join("data"), 18783, &[]);
+    let body = json!({"frames": 12, "focus_near_m": 0.35, "focus_far_m": 1.5});
+    // A crash (SIGKILL) mid-acquisition: at the next start the capture is failed.
+    let (_, v) = d.trigger(&body);
+    let crashed = v["id"].as_str().unwrap().to_string();
+    d.wait(&crashed, Duration::from_secs(60), |v| {
+        v["progress"]["frame"].as_u64().unwrap_or(0) >= 2 || is_final(v)
+    });
+    d.stop("-KILL");
+    d.spawn();
+    let v = d.capture(&crashed);
+    assert_eq!(v["state"], "failed", "{v}");
+    assert!(v["error"].as_str().unwrap().contains("acquiring"), "{v}");
+    // A graceful stop (SIGTERM) mid-acquisition marks it at once and exits 0.
+    let (_, v) = d.trigger(&body);
+    let stopped = v["id"].as_str().unwrap().to_string();
+    d.wait(&stopped, Duration::from_secs(60), |v| {
+        v["progress"]["frame"].as_u64().unwrap_or(0) >= 2 || is_final(v)
+    });
+    assert_eq!(d.stop("-TERM"), Some(0), "log:\n{}", d.log_text());
+    d.spawn();
+    let v = d.capture(&stopped);
+    assert_eq!(v["state"], "failed", "{v}");
+    assert!(v["error"].as_str().unwrap().contains("stopped"), "{v}");
+    // And the daemon works after the restarts.
+    let (_, v) = d.trigger(&serde_json::from_str(SMALL).unwrap());
+    let ok = v["id"].as_str().unwrap().to_string();
+    assert_eq!(
+        d.wait(&ok, Duration::from_secs(120), is_final)["state"],
+        "done"
+    );
+}
+
+#[test]
+fn servo_unplugged_mid_capture_retries_or_fails_cleanly() {
+    let ip = Ipv4Addr::new(127, 0, 0, 84);
+    if !ensure_address(ip) {
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let mut rig = small_rig(ip, dir.path(), &[]);
+    let d = Daemon::start(&rig, ip, &dir.path().join("data"), 18784, &[]);
+    let (_, v) = d.trigger(&json!({"frames": 9, "focus_near_m": 0.35, "focus_far_m": 1.5}));
+    let id = v["id"].as_str().unwrap().to_string();
+    d.wait(&id, Duration::from_secs(60), |v| {
+        v["progress"]["frame"].as_u64().unwrap_or(0) >= 2 || is_final(v)
+    });
+    rig.command("servo-disconnect 1500");
+    let v = d.wait(&id, Duration::from_secs(120), is_final);
+    match v["state"].as_str() {
+        Some("done") => {}
+        Some("failed") => {
+            let e = v["error"].as_str().unwrap();
+            assert!(e.contains("lens") || e.contains("servo"), "{v}");
+        }
+        _ => panic!("{v}"),
+    }
+    eprintln!(
+        "servo unplugged for 1.5 s mid-capture: {} {}",
+        v["state"], v["error"]
+    );
+    // The driver reconnects (and re-homes): the next capture succeeds.
+    let (_, _, dev) = http(d.addr, "GET", "/v1/device", None).unwrap();
+    eprintln!("device: {}", String::from_utf8_lossy(&dev));
+    let (_, v) = d.trigger(&serde_json::from_str(SMALL).unwrap());
+    let next = v["id"].as_str().unwrap().to_string();
+    assert_eq!(
+        d.wait(&next, Duration::from_secs(120), is_final)["state"],
+        "done"
+    );
+}
+
+#[test]
+fn camera_packet_loss_during_a_capture_is_recovered() {
+    let ip = Ipv4Addr::new(127, 0, 0, 85);
+    if !ensure_address(ip) {
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let rig = small_rig(ip, dir.path(), &["--packet-loss", "0.01"]);
+    let d = Daemon::start(&rig, ip, &dir.path().join("data"), 18785, &[]);
+    let (_, v) = d.trigger(&serde_json::from_str(SMALL).unwrap());
+    let id = v["id"].as_str().unwrap().to_string();
+    let v = d.wait(&id, Duration::from_secs(120), is_final);
+    assert_eq!(v["state"], "done", "{v}");
+    let (_, _, dev) = http(d.addr, "GET", "/v1/device", None).unwrap();
+    let dev: Value = serde_json::from_slice(&dev).unwrap();
+    let stats = &dev["camera"]["stats"];
+    eprintln!("camera under 1% packet loss: {stats}");
+    assert!(stats["frames"].as_u64().unwrap_or(0) >= 5, "{dev}");
+    let recovered = stats["stream_resent_packets"].as_u64().unwrap_or(0)
+        + stats["reacquisitions"].as_u64().unwrap_or(0);
+    assert!(recovered > 0, "no packet was lost and recovered: {dev}");
+}
+
+#[test]
+fn invalid_config_exits_2_naming_the_key() {
+    let out = Command::new(bin("focusd"))
+        .args(["serve", "--config"])
+        .arg(repo("config/focusd.toml"))
+        .env("FOCUSD__SERVER__WORKERS", "0")
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("server.workers"), "{err}");
+    let out = Command::new(bin("focusd"))
+        .args(["serve", "--check-config", "--config"])
+        .arg(repo("config/focusd.toml"))
+        .output()
+        .unwrap();
+    assert!(out.status.success());
+    let v: Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(v["server"]["listen"], "127.0.0.1:8740");
+}
