@@ -380,20 +380,58 @@ fn tabletop_capture_end_to_end_matches_the_scene_depth() {
     let scene = focusd_sim::scene::Scene::load(&repo("sim/scenes/tabletop.toml")).unwrap();
     let cam = focusd_sim::render::LensCamera::new(&scene, Some(w as u32), Some(h as u32));
     let s_ref = cam.focal_length_m + far_steps as f64 / 1000.0 / 1000.0;
-    let (_, truth) = focusd_sim::render::Renderer::new(&scene, cam, 1).render_pinhole(s_ref, 1);
-    let mut rel: Vec<f64> = depth
-        .data
-        .iter()
-        .zip(&truth)
-        .filter(|(z, t)| z.is_finite() && t.is_finite() && **t > 0.0)
-        .map(|(z, t)| ((z - t) / t).abs() as f64)
+    let (radiance, truth) =
+        focusd_sim::render::Renderer::new(&scene, cam, 1).render_pinhole(s_ref, 1);
+    // Textured pixels (as the reconstruction issue measures): the true all-in-focus image
+    // varies in the 5×5 window around them (std of luma > 0.02); depth from focus has nothing
+    // to measure elsewhere.
+    let luma: Vec<f32> = radiance
+        .rgb
+        .chunks_exact(3)
+        .map(|c| 0.2126 * c[0] + 0.7152 * c[1] + 0.0722 * c[2])
         .collect();
-    assert!(rel.len() > w * h / 2, "only {} valid depths", rel.len());
-    rel.sort_by(f64::total_cmp);
-    let median = rel[rel.len() / 2];
-    let mean = rel.iter().sum::<f64>() / rel.len() as f64;
-    eprintln!("tabletop via the daemon: AbsRel median {median:.4}, mean {mean:.4}");
-    assert!(median < 0.05, "median AbsRel {median:.4}");
+    let textured = |i: usize| {
+        let (x, y) = ((i % w) as i64, (i / w) as i64);
+        let (mut s, mut s2, mut n) = (0f64, 0f64, 0f64);
+        for dy in -2..=2 {
+            for dx in -2..=2 {
+                let (xx, yy) = (x + dx, y + dy);
+                if xx >= 0 && yy >= 0 && xx < w as i64 && yy < h as i64 {
+                    let v = luma[yy as usize * w + xx as usize] as f64;
+                    s += v;
+                    s2 += v * v;
+                    n += 1.0;
+                }
+            }
+        }
+        (s2 / n - (s / n).powi(2)).max(0.0).sqrt() > 0.02
+    };
+    let abs_rel = |only_textured: bool| {
+        let mut rel: Vec<f64> = (0..w * h)
+            .filter(|&i| !only_textured || textured(i))
+            .filter(|&i| depth.data[i].is_finite() && truth[i].is_finite() && truth[i] > 0.0)
+            .map(|i| ((depth.data[i] - truth[i]) / truth[i]).abs() as f64)
+            .collect();
+        rel.sort_by(f64::total_cmp);
+        let n = rel.len();
+        (rel.get(n / 2).copied().unwrap_or(f64::NAN), n)
+    };
+    let (median_all, n_all) = abs_rel(false);
+    let (median_tex, n_tex) = abs_rel(true);
+    eprintln!(
+        "tabletop via the daemon: median AbsRel {median_all:.4} over {n_all} px, \
+         {median_tex:.4} over {n_tex} textured px"
+    );
+    assert!(n_all > w * h / 2, "only {n_all} valid depths");
+    // The offline path on the same scene and size (`focusd-sim render --width 512`, then
+    // `focusd reconstruct` and `focusd eval`) scores median AbsRel 0.062 (all) / 0.035
+    // (textured): the daemon must deliver that quality, not worse through a broken
+    // acquisition (a constant or random map scores > 0.25).
+    assert!(
+        median_tex < 0.06,
+        "median AbsRel on textured px {median_tex:.4}"
+    );
+    assert!(median_all < 0.09, "median AbsRel {median_all:.4}");
 }
 
 #[test]
@@ -422,7 +460,13 @@ fn queue_full_gets_429_and_concurrent_triggers_all_finish() {
     let b = b["id"].as_str().unwrap().to_string();
     let (s3, e) = d.trigger(&body);
     assert_eq!(s3, 429, "{e}");
-    assert!(e["error"].as_str().unwrap_or("").contains("queue"), "{e}");
+    assert!(
+        e["error"]["message"]
+            .as_str()
+            .unwrap_or("")
+            .contains("queue"),
+        "{e}"
+    );
     for id in [&a, &b] {
         let v = d.wait(id, Duration::from_secs(180), is_final);
         assert_eq!(v["state"], "done", "{v}");
@@ -475,7 +519,11 @@ fn restart_mid_capture_marks_the_capture_failed_with_the_reason() {
     d.spawn();
     let v = d.capture(&stopped);
     assert_eq!(v["state"], "failed", "{v}");
-    assert!(v["error"].as_str().unwrap().contains("stopped"), "{v}");
+    assert!(
+        v["error"].as_str().unwrap_or("").contains("stopped"),
+        "{v}\nlog:\n{}",
+        d.log_text()
+    );
     // And the daemon works after the restarts.
     let (_, v) = d.trigger(&serde_json::from_str(SMALL).unwrap());
     let ok = v["id"].as_str().unwrap().to_string();

@@ -222,7 +222,7 @@ pub struct DirectParams {
 impl Default for DirectParams {
     fn default() -> Self {
         DirectParams {
-            measure: FocusMeasure::Sml,
+            measure: FocusMeasure::Tenengrad,
             window_radius: 5,
             peak_fit: PeakFit::Lorentzian,
             regularise: true,
