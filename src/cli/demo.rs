@@ -43,6 +43,10 @@ pub struct DemoArgs {
     /// The shipped daemon config the demo starts from.
     #[arg(long, default_value = "config/focusd.toml")]
     pub config: PathBuf,
+    /// Detector model description; used when its model file is there (the shared test data),
+    /// else the targets are class-agnostic, from the depth map. `none`: never.
+    #[arg(long, default_value = "config/detectors/yolox_nano.toml")]
+    pub detector: String,
     /// Give up after this long (seconds).
     #[arg(long, default_value_t = 1800)]
     pub timeout_s: u64,
@@ -163,6 +167,19 @@ pub fn run(args: DemoArgs) -> anyhow::Result<ExitCode> {
     ] {
         if let Some(v) = f(field) {
             serve_cmd.env(key, v);
+        }
+    }
+    if args.detector != "none" {
+        match focusd::detect::config::ModelConfig::load(Path::new(&args.detector)) {
+            Ok(m) if m.path.is_file() => {
+                eprintln!("demo: detector {} ({})", args.detector, m.path.display());
+                serve_cmd.env("FOCUSD__DETECT__MODEL_CONFIG", &args.detector);
+            }
+            Ok(m) => eprintln!(
+                "demo: no detector ({} is absent): class-agnostic targets from depth",
+                m.path.display()
+            ),
+            Err(e) => eprintln!("demo: no detector ({e}): class-agnostic targets from depth"),
         }
     }
     eprintln!(
