@@ -323,7 +323,24 @@ fn tabletop_capture_end_to_end_matches_the_scene_depth() {
     let dir = tempfile::tempdir().unwrap();
     let (w, h) = (512usize, 384usize);
     let rig = Rig::start(ip, dir.path(), "tabletop.toml", &["--sensor", "512x384"]);
-    let d = Daemon::start(&rig, ip, &dir.path().join("data"), 18781, &[]);
+    // With the shared test data, the real detector runs on every frame (its photo cards show
+    // a bicycle and people); without it, targets are class-agnostic, from the depth map.
+    let detector = repo("config/detectors/yolox_nano.toml");
+    let model_there = std::env::var("FOCUSD_SHARED_DATA")
+        .map(PathBuf::from)
+        .unwrap_or_else(|_| repo("../shared/data"))
+        .join("detectors/yolox_nano/yolox_nano.onnx")
+        .is_file();
+    let detector_env = detector.display().to_string();
+    // The simulated camera renders each new lens position on demand (seconds at this size on
+    // a loaded CI machine; a real camera answers in milliseconds).
+    let mut env = vec![("FOCUSD__CAMERA__FRAME_TIMEOUT_MS", "30000")];
+    if model_there {
+        env.push(("FOCUSD__DETECT__MODEL_CONFIG", detector_env.as_str()));
+    } else {
+        eprintln!("no shared data: class-agnostic targets only");
+    }
+    let d = Daemon::start(&rig, ip, &dir.path().join("data"), 18781, &env);
     let t0 = Instant::now();
     let (status, v) = d.trigger(&json!({"frames": 17, "focus_near_m": 0.32, "focus_far_m": 1.6}));
     assert_eq!(status, 202, "{v}");
@@ -360,6 +377,21 @@ fn tabletop_capture_end_to_end_matches_the_scene_depth() {
         serde_json::from_slice(&get_bytes(&d, &format!("{base}/targets.json"))).unwrap();
     let list = targets["targets"].as_array().unwrap();
     assert!(!list.is_empty(), "no targets: {targets}");
+    let classes: Vec<&str> = list.iter().filter_map(|t| t["class"].as_str()).collect();
+    if model_there {
+        assert_eq!(targets["source"], "detector");
+        assert!(
+            classes.contains(&"bicycle") && classes.contains(&"person"),
+            "{classes:?}"
+        );
+        assert!(done["timings"]["detect_busy_s"].as_f64().unwrap() > 0.0);
+    } else {
+        assert_eq!(targets["source"], "depth");
+    }
+    // Each target's cloud holds its points at its depth.
+    for t in list {
+        assert!(t["points"].as_u64().unwrap() > 0, "{t}");
+    }
     let t0_cloud = get_bytes(&d, &format!("{base}/targets/0/cloud.ply"));
     assert!(t0_cloud.starts_with(b"ply\n"));
 
@@ -585,8 +617,16 @@ fn camera_packet_loss_during_a_capture_is_recovered() {
     let id = v["id"].as_str().unwrap().to_string();
     let v = d.wait(&id, Duration::from_secs(120), is_final);
     assert_eq!(v["state"], "done", "{v}");
-    let (_, _, dev) = http(d.addr, "GET", "/v1/device", None).unwrap();
-    let dev: Value = serde_json::from_slice(&dev).unwrap();
+    // The device state is refreshed twice a second.
+    let until = Instant::now() + Duration::from_secs(5);
+    let dev = loop {
+        let (_, _, dev) = http(d.addr, "GET", "/v1/device", None).unwrap();
+        let dev: Value = serde_json::from_slice(&dev).unwrap();
+        if dev["camera"]["stats"]["frames"].as_u64().unwrap_or(0) >= 5 || Instant::now() > until {
+            break dev;
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    };
     let stats = &dev["camera"]["stats"];
     eprintln!("camera under 1% packet loss: {stats}");
     assert!(stats["frames"].as_u64().unwrap_or(0) >= 5, "{dev}");

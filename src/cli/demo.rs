@@ -157,6 +157,8 @@ pub fn run(args: DemoArgs) -> anyhow::Result<ExitCode> {
         .env("FOCUSD__STORAGE__DATA_DIR", &data_dir)
         .env("FOCUSD__SERVO__PORT", &link)
         .env("FOCUSD__CAMERA__DEVICE", args.camera_ip.to_string())
+        // The simulated camera renders each new lens position on demand (seconds per frame).
+        .env("FOCUSD__CAMERA__FRAME_TIMEOUT_MS", "60000")
         .stdin(Stdio::null())
         .stdout(log.try_clone()?)
         .stderr(log);
@@ -316,12 +318,20 @@ pub fn run(args: DemoArgs) -> anyhow::Result<ExitCode> {
         list.len()
     );
     for t in &list {
+        let b: Vec<String> = t["box"]
+            .as_array()
+            .map(|a| {
+                a.iter()
+                    .map(|v| format!("{:.0}", v.as_f64().unwrap_or(0.0)))
+                    .collect()
+            })
+            .unwrap_or_default();
         println!(
-            "  #{} {:<10} box {} depth {} m, {} points",
+            "  #{} {:<10} box [{}]  depth {:.3} m (median), {} points",
             t["n"],
             t["class"].as_str().unwrap_or("?"),
-            t["box"],
-            t["depth_m"]["median"],
+            b.join(", "),
+            t["depth_m"]["median"].as_f64().unwrap_or(f64::NAN),
             t["points"]
         );
     }

@@ -3,7 +3,7 @@
 //! serves the REST API, notifies systemd (READY=1 once the devices are up, WATCHDOG=1 pings)
 //! and shuts down gracefully on SIGTERM / SIGINT.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 use std::sync::Arc;
 use std::time::Duration;
@@ -14,6 +14,8 @@ use tokio::sync::{mpsc, watch, Mutex};
 
 use focusd::camera::{Camera, CameraConfig, DeviceSelector};
 use focusd::config::Config;
+use focusd::detect::config::ModelConfig;
+use focusd::detect::Detector;
 use focusd::service::api::{self, AppState, DeviceState, Inner};
 use focusd::service::events::Bus;
 use focusd::service::metrics::Metrics;
@@ -59,12 +61,21 @@ pub fn run(args: ServeArgs, config: Config) -> anyhow::Result<ExitCode> {
             return Ok(ExitCode::from(EXIT_INVALID_INPUT));
         }
     };
+    // The detector loads once, before anything starts: a missing model or ONNX Runtime
+    // library is a configuration error (exit 2), not a failure of every capture later.
+    let detector = match load_detector(&config) {
+        Ok(d) => d,
+        Err(msg) => {
+            eprintln!("error: invalid configuration: {msg}");
+            return Ok(ExitCode::from(EXIT_INVALID_INPUT));
+        }
+    };
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
         .thread_name("focusd")
         .build()
         .context("starting the async runtime")?;
-    runtime.block_on(serve(config, camera_config))?;
+    runtime.block_on(serve(config, camera_config, detector))?;
     Ok(ExitCode::SUCCESS)
 }
 
@@ -94,7 +105,29 @@ fn camera_config(config: &Config) -> Result<CameraConfig, String> {
     Ok(cam)
 }
 
-async fn serve(config: Config, camera_config: CameraConfig) -> anyhow::Result<()> {
+/// The configured detector (`detect.model_config`), or `None` (class-agnostic targets).
+fn load_detector(config: &Config) -> Result<Option<Detector>, String> {
+    let path = config.detect.model_config.trim();
+    if path.is_empty() {
+        return Ok(None);
+    }
+    let key = "detect.model_config";
+    let mut m = ModelConfig::load(Path::new(path)).map_err(|e| format!("{key}: {e}"))?;
+    if !config.detect.ort_dylib_path.is_empty() {
+        m.runtime.ort_library = Some(PathBuf::from(&config.detect.ort_dylib_path));
+    }
+    m.runtime.intra_op_threads = config.detect.intra_threads.max(1);
+    m.validate().map_err(|e| format!("{key}: {path}: {e}"))?;
+    let d = Detector::new(m).map_err(|e| format!("{key}: {path}: {e}"))?;
+    tracing::info!(model = path, "detector loaded");
+    Ok(Some(d))
+}
+
+async fn serve(
+    config: Config,
+    camera_config: CameraConfig,
+    detector: Option<Detector>,
+) -> anyhow::Result<()> {
     let data_dir = config.storage.data_dir.clone();
     let store = Arc::new(
         Store::open(&data_dir)
@@ -117,6 +150,7 @@ async fn serve(config: Config, camera_config: CameraConfig) -> anyhow::Result<()
         servo,
         camera: Mutex::new(None),
         camera_config: camera_config.clone(),
+        detector: detector.map(|d| Arc::new(std::sync::Mutex::new(d))),
     });
     tokio::spawn(open_camera(devices.clone(), camera_config));
 

@@ -8,12 +8,15 @@ use std::time::{Duration, Instant};
 
 use serde_json::json;
 use tokio::sync::{mpsc, Mutex, Semaphore};
+use tracing::Instrument;
 
 use super::api::{AppState, Job};
 use super::events::Event;
 use super::metrics::Metrics;
 use crate::acquire;
 use crate::camera::{Camera, CameraConfig};
+use crate::detect::merge::{box_sharpness, merge, FrameDetections, MergeParams};
+use crate::detect::{Detection, Detector};
 use crate::servo::ServoHandle;
 use crate::stack::{CameraManifest, FrameManifest, Manifest};
 use crate::store::{CaptureId, CaptureState};
@@ -25,6 +28,134 @@ pub struct Devices {
     pub camera: Mutex<Option<Camera>>,
     /// The configuration the camera was opened with; captures change exposure and gain.
     pub camera_config: CameraConfig,
+    /// The detector (uplink), created once at start when a model is configured; it runs on
+    /// each frame as it arrives, while the lens moves to the next position.
+    pub detector: Option<Arc<std::sync::Mutex<Detector>>>,
+}
+
+/// A stack on disk, ready for the pool.
+struct Acquired {
+    timings: Timings,
+    /// `detections.json` (targets merged from the per-frame detections), when a detector ran.
+    detections: Option<std::path::PathBuf>,
+}
+
+/// One frame's detections, computed beside the acquisition.
+struct FrameResult {
+    file: String,
+    detections: Vec<Detection>,
+    sharpness: Vec<f32>,
+    busy_s: f64,
+}
+
+fn detect_frame(
+    detector: &std::sync::Mutex<Detector>,
+    file: String,
+    img: &crate::imageio::Image,
+) -> Result<FrameResult, String> {
+    let t = Instant::now();
+    let mut d = detector
+        .lock()
+        .map_err(|_| "the detector panicked on an earlier frame".to_string())?;
+    let detections = d.detect(img).map_err(|e| format!("{file}: {e}"))?;
+    let luma = img.to_luma_f32();
+    let sharpness = detections
+        .iter()
+        .map(|x| box_sharpness(&luma, img.width, img.height, x.bbox))
+        .collect();
+    Ok(FrameResult {
+        file,
+        detections,
+        sharpness,
+        busy_s: t.elapsed().as_secs_f64(),
+    })
+}
+
+/// Wait for the per-frame detections and merge them into targets across the stack (the
+/// paper's union of each target's boxes), written as `detections.json` in the format of
+/// `focusd detect --stack DIR --json`.
+async fn merge_detections(
+    state: &AppState,
+    devices: &Devices,
+    id: CaptureId,
+    pending: Vec<tokio::task::JoinHandle<Result<FrameResult, String>>>,
+    timings: &mut Timings,
+) -> Result<Option<std::path::PathBuf>, String> {
+    let Some(detector) = &devices.detector else {
+        return Ok(None);
+    };
+    let t = Instant::now();
+    let mut results = Vec::with_capacity(pending.len());
+    for h in pending {
+        let r = h.await.map_err(|e| format!("detection task: {e}"))??;
+        timings.detect_busy_s += r.busy_s;
+        results.push(r);
+    }
+    let dir = state.inner().store.capture_dir(id);
+    let stack =
+        crate::stack::Stack::open(&dir).map_err(|e| format!("reading the stack back: {e}"))?;
+    let mut per_frame = Vec::with_capacity(results.len());
+    for r in results {
+        let Some(k) = stack
+            .frames
+            .iter()
+            .position(|f| f.path.file_name().is_some_and(|n| n == r.file.as_str()))
+        else {
+            return Err(format!("{} is not in the stack", r.file));
+        };
+        per_frame.push(FrameDetections {
+            frame: k,
+            scale: stack.frames[k].scale,
+            detections: r.detections,
+            sharpness: r.sharpness,
+        });
+    }
+    let d = detector
+        .lock()
+        .map_err(|_| "the detector panicked".to_string())?;
+    let params = MergeParams {
+        principal_point_px: stack.camera.principal_point_px,
+        min_score: d.config().confidence_threshold(),
+        ..MergeParams::default()
+    };
+    let name = |c: usize| d.class_name(c);
+    let targets: Vec<serde_json::Value> = merge(&per_frame, &params)
+        .into_iter()
+        .map(|t| {
+            json!({
+                "class": name(t.class_id),
+                "class_id": t.class_id,
+                "best_score": t.best_score,
+                "box": t.bbox,
+                "frames": t.frames,
+                "sharpest_frame": t.sharpest_frame,
+                "alternatives": t.alternatives.iter().map(|a| json!({
+                    "class": name(a.class_id),
+                    "class_id": a.class_id,
+                    "best_score": a.best_score,
+                    "frames": a.frames,
+                })).collect::<Vec<_>>(),
+            })
+        })
+        .collect();
+    drop(d);
+    let doc = json!({
+        "source": "detector",
+        "reference_frame": stack.reference,
+        "frame_count": stack.frames.len(),
+        "targets": targets,
+    });
+    state
+        .inner()
+        .store
+        .write_file(id, "detections.json", doc.to_string().as_bytes())
+        .map_err(|e| format!("storing detections.json: {e}"))?;
+    timings.detect_s = t.elapsed().as_secs_f64();
+    state
+        .inner()
+        .metrics
+        .observe("detect", timings.detect_busy_s);
+    Ok(Some(dir.join("detections.json")))
 }
 
 /// Per-capture stage timings (seconds), written as `timings.json`.
@@ -35,7 +166,10 @@ pub struct Timings {
     pub exposure_s: f64,
     pub transfer_s: f64,
     pub store_s: f64,
+    /// Detection time not hidden behind the lens moves (waiting for the last frames, merging).
     pub detect_s: f64,
+    /// Inference time over all frames, overlapped with the acquisition.
+    pub detect_busy_s: f64,
     pub reconstruct_s: f64,
     pub total_s: f64,
 }
@@ -46,12 +180,14 @@ pub async fn run(state: AppState, devices: Arc<Devices>, mut queue: mpsc::Receiv
     while let Some(job) = queue.recv().await {
         let id = job.id;
         let span = tracing::info_span!("capture", %id);
-        let _enter = span.enter();
-        match acquire_stack(&state, &devices, &job).await {
-            Ok(Some(timings)) => {
+        match acquire_stack(&state, &devices, &job)
+            .instrument(span.clone())
+            .await
+        {
+            Ok(Some(acquired)) => {
                 let st = state.clone();
                 let pool = pool.clone();
-                tokio::spawn(async move { process(st, pool, id, timings).await });
+                tokio::spawn(async move { process(st, pool, id, acquired).await }.instrument(span));
             }
             Ok(None) => tracing::info!("capture cancelled during acquisition"),
             Err(reason) => fail(&state, id, &reason),
@@ -65,7 +201,12 @@ pub fn requeue_processing(state: &AppState, ids: Vec<CaptureId>) {
     for id in ids {
         let st = state.clone();
         let pool = pool.clone();
-        tokio::spawn(async move { process(st, pool, id, Timings::default()).await });
+        let acquired = Acquired {
+            timings: Timings::default(),
+            detections: None,
+        };
+        let span = tracing::info_span!("capture", %id);
+        tokio::spawn(async move { process(st, pool, id, acquired).await }.instrument(span));
     }
 }
 
@@ -121,7 +262,7 @@ async fn acquire_stack(
     state: &AppState,
     devices: &Devices,
     job: &Job,
-) -> Result<Option<Timings>, String> {
+) -> Result<Option<Acquired>, String> {
     let inner = state.inner();
     let store = &inner.store;
     let id = job.id;
@@ -165,6 +306,7 @@ async fn acquire_stack(
             .map_err(|e| format!("camera: setting exposure and gain: {e}"))?;
     }
     let mut manifest_frames = Vec::with_capacity(frames.len());
+    let mut pending = Vec::new();
     let mut size = (0u32, 0u32);
     for (k, f) in frames.iter().enumerate() {
         if cancelled(state, id) {
@@ -195,8 +337,15 @@ async fn acquire_stack(
         inner
             .metrics
             .observe("transfer", (grab_s - exposure_s).max(0.0));
-        let t_store = Instant::now();
         let name = format!("frame_{k:02}.png");
+        if let Some(det) = &devices.detector {
+            // Uplink on this frame while the lens moves on to the next one.
+            let (det, img, file) = (det.clone(), frame.image.clone(), name.clone());
+            pending.push(tokio::task::spawn_blocking(move || {
+                detect_frame(&det, file, &img)
+            }));
+        }
+        let t_store = Instant::now();
         let png = crate::imageio::encode_png(&frame.image)
             .map_err(|e| format!("frame {k}: encoding: {e}"))?;
         store
@@ -245,6 +394,20 @@ async fn acquire_stack(
             manifest.to_toml().as_bytes(),
         )
         .map_err(|e| format!("storing stack.toml: {e}"))?;
+    if !pending.is_empty() {
+        publish(
+            state,
+            id,
+            CaptureState::Acquiring,
+            "detecting",
+            total,
+            total,
+            None,
+        );
+    }
+    let detections = merge_detections(state, devices, id, pending, &mut timings)
+        .await
+        .map_err(|e| format!("detection failed (the stack is kept): {e}"))?;
     timings.total_s = t0.elapsed().as_secs_f64();
     store
         .set_state(id, CaptureState::Processing, None)
@@ -259,13 +422,20 @@ async fn acquire_stack(
         total,
         None,
     );
-    Ok(Some(timings))
+    Ok(Some(Acquired {
+        timings,
+        detections,
+    }))
 }
 
 /// Reconstruct a complete stack in the bounded pool. The reconstruction runs as a child
 /// `focusd reconstruct` process: a fault in it cannot take the daemon down, and its memory
 /// goes back to the system when it ends.
-async fn process(state: AppState, pool: Arc<Semaphore>, id: CaptureId, mut timings: Timings) {
+async fn process(state: AppState, pool: Arc<Semaphore>, id: CaptureId, acquired: Acquired) {
+    let Acquired {
+        mut timings,
+        detections,
+    } = acquired;
     let Ok(_permit) = pool.acquire_owned().await else {
         return;
     };
@@ -300,7 +470,9 @@ async fn process(state: AppState, pool: Arc<Semaphore>, id: CaptureId, mut timin
     // reconstruction). Without a model the reconstruction finds class-agnostic targets.
     let model = inner.config.detect.model_config.trim().to_string();
     let mut targets_arg = "depth".to_string();
-    if !model.is_empty() {
+    if let Some(path) = detections {
+        targets_arg = path.to_string_lossy().into_owned();
+    } else if !model.is_empty() {
         let t = Instant::now();
         let _ = inner.store.set_progress(id, 0, "detecting");
         publish(
@@ -328,6 +500,7 @@ async fn process(state: AppState, pool: Arc<Semaphore>, id: CaptureId, mut timin
         }
         let out = cmd.output().await;
         timings.detect_s = t.elapsed().as_secs_f64();
+        timings.total_s += timings.detect_s;
         inner.metrics.observe("detect", timings.detect_s);
         match out {
             Ok(o) if o.status.success() => {
@@ -369,7 +542,7 @@ async fn process(state: AppState, pool: Arc<Semaphore>, id: CaptureId, mut timin
     inner.metrics.observe("reconstruct", timings.reconstruct_s);
     match out {
         Ok(o) if o.status.success() => {
-            timings.total_s += timings.detect_s + timings.reconstruct_s;
+            timings.total_s += timings.reconstruct_s;
             inner.metrics.observe("total", timings.total_s);
             let _ =
                 inner
