@@ -456,14 +456,14 @@ fn tabletop_capture_end_to_end_matches_the_scene_depth() {
     );
     assert!(n_all > w * h / 2, "only {n_all} valid depths");
     // The offline path on the same scene and size (`focusd-sim render --width 512`, then
-    // `focusd reconstruct` and `focusd eval`) scores median AbsRel 0.062 (all) / 0.035
-    // (textured): the daemon must deliver that quality, not worse through a broken
-    // acquisition (a constant or random map scores > 0.25).
+    // `focusd reconstruct` and `focusd eval`) scores median AbsRel 0.043 (all) / 0.025
+    // (textured); through the daemon 0.044 / 0.029. A broken acquisition (wrong lens
+    // positions, frames out of order, a constant or random map) scores > 0.25.
     assert!(
-        median_tex < 0.06,
+        median_tex < 0.045,
         "median AbsRel on textured px {median_tex:.4}"
     );
-    assert!(median_all < 0.09, "median AbsRel {median_all:.4}");
+    assert!(median_all < 0.065, "median AbsRel {median_all:.4}");
 }
 
 #[test]
