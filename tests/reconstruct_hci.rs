@@ -79,6 +79,8 @@ fn hci_crop_round_trip_direct_beats_naive_sml() {
         &tmp.path().join("naive"),
         &[
             "--no-regularise",
+            "--focus-measure",
+            "sml",
             "--peak-fit",
             "parabola",
             "--window-radius",
@@ -138,6 +140,8 @@ fn hci_full_measurement() {
             "naive_sml",
             vec![
                 "--no-regularise",
+                "--focus-measure",
+                "sml",
                 "--peak-fit",
                 "parabola",
                 "--window-radius",
