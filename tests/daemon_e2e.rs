@@ -655,3 +655,84 @@ fn invalid_config_exits_2_naming_the_key() {
     let v: Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(v["server"]["listen"], "127.0.0.1:8740");
 }
+
+#[test]
+fn the_binary_answers_bad_requests_with_4xx_json_even_without_devices() {
+    // No rig: the servo port and camera are absent, so the daemon is alive but not ready.
+    let dir = tempfile::tempdir().unwrap();
+    let addr = SocketAddr::from(([127, 0, 0, 1], 18786));
+    let mut child = Command::new(bin("focusd"))
+        .args(["serve", "--config"])
+        .arg(repo("config/focusd.toml"))
+        .env("FOCUSD__SERVER__LISTEN", addr.to_string())
+        .env("FOCUSD__STORAGE__DATA_DIR", dir.path().join("data"))
+        .env("FOCUSD__SERVO__PORT", dir.path().join("no-such-tty"))
+        .env("FOCUSD__CAMERA__DEVICE", "127.0.0.254")
+        .env("FOCUSD__SERVER__MAX_BODY_BYTES", "4096")
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let until = Instant::now() + Duration::from_secs(30);
+    while http(addr, "GET", "/healthz", None).map(|r| r.0).ok() != Some(200) {
+        assert!(Instant::now() < until, "focusd serve did not answer");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    assert_eq!(http(addr, "GET", "/readyz", None).unwrap().0, 503);
+    let raw = |body: &str| {
+        let mut s = TcpStream::connect(addr).unwrap();
+        write!(
+            s,
+            "POST /v1/captures HTTP/1.1\r\nHost: x\r\nConnection: close\r\nContent-Type: application/json\r\nContent-Length: {}\r\n\r\n{body}",
+            body.len()
+        )
+        .unwrap();
+        let mut out = Vec::new();
+        s.read_to_end(&mut out).unwrap();
+        let text = String::from_utf8_lossy(&out).into_owned();
+        let status: u16 = text.split_whitespace().nth(1).unwrap().parse().unwrap();
+        let json: Value = text
+            .split_once("\r\n\r\n")
+            .and_then(|(_, b)| serde_json::from_str(b).ok())
+            .unwrap_or(Value::Null);
+        (status, json)
+    };
+    let cases: &[(&str, u16, &str)] = &[
+        ("{not json", 400, ""),
+        (r#"{"frames": "many"}"#, 400, "frames"),
+        (r#"{"framez": 3}"#, 400, "framez"),
+        (r#"{"frames": 1}"#, 422, "frames"),
+        (r#"{"exposure_us": -1}"#, 422, "exposure_us"),
+        (r#"{"method": "guess"}"#, 422, "method"),
+        (
+            r#"{"focus_near_m": 3, "focus_far_m": 1}"#,
+            422,
+            "focus_far_m",
+        ),
+    ];
+    for (body, status, field) in cases {
+        let (s, v) = raw(body);
+        assert_eq!(s, *status, "{body}: {v}");
+        assert!(v["error"]["message"].is_string(), "{body}: {v}");
+        if !field.is_empty() {
+            assert_eq!(v["error"]["field"], *field, "{body}: {v}");
+        }
+    }
+    let (s, v) = raw(&format!("{{\"targets\": [\"{}\"]}}", "x".repeat(8000)));
+    assert_eq!(s, 413, "{v}");
+    let (s, _, b) = http(addr, "GET", "/v1/captures/..%2F..%2Fetc%2Fpasswd", None).unwrap();
+    assert_eq!(s, 400, "{}", String::from_utf8_lossy(&b));
+    let (s, _, _) = http(
+        addr,
+        "GET",
+        "/v1/captures/0190d1b2-0000-7000-8000-000000000000/depth.pfm",
+        None,
+    )
+    .unwrap();
+    assert_eq!(s, 404);
+    // A valid trigger is accepted and queued while the devices are away.
+    let (s, _, b) = http(addr, "POST", "/v1/captures", Some(&json!({"frames": 3}))).unwrap();
+    assert_eq!(s, 202, "{}", String::from_utf8_lossy(&b));
+    let _ = child.kill();
+    let _ = child.wait();
+}

@@ -37,7 +37,7 @@ pub struct ReconstructArgs {
     #[arg(long)]
     pub view_spacing: Option<f64>,
     /// Focus measure of the direct path.
-    #[arg(long, value_enum, default_value_t = FocusMeasure::Tenengrad)]
+    #[arg(long, value_enum, default_value_t = FocusMeasure::SmlSmoothed)]
     pub focus_measure: FocusMeasure,
     /// Focus-measure window radius (px) of the direct path.
     #[arg(long, default_value_t = 5)]

@@ -13,16 +13,21 @@ use crate::imageio::Image;
 use super::register::Warp;
 
 /// Local sharpness operators compared in the issue (choose by measurement, see the report).
-/// Tenengrad is the default: the Sobel operator smooths across the gradient, so sensor noise
-/// (whose finest-scale energy does not change with focus) moves it far less than the
-/// Laplacian of SML. Measured on the sim slanted plane (1024×768, 17 frames): median AbsRel
-/// 0.8 % with Tenengrad, 205 % with SML (noise-dominated, picks the far frames); tabletop at
-/// 512×384: 4.3 % vs 6.2 %.
+/// `SmlSmoothed` is the default. Plain SML is dominated by sensor noise, whose finest-scale
+/// energy does not change with focus (sim slanted plane, 1024×768, 17 frames: median AbsRel
+/// 205 %, it picks the defocused frames); a 3×3 binomial before the Laplacian removes most of
+/// that and keeps SML's sharp response to texture (slanted plane 1.1 %, tabletop 3.3 %, HCI
+/// antinous disparity MSE×100 34.6 / BadPix(0.07) 33 %), where Tenengrad, robust too, gives
+/// 0.8 %, 4.1 % and 49.3 / 49.7 %.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "snake_case")]
 pub enum FocusMeasure {
     /// Sum-modified-Laplacian (Nayar): Σ_window |2I − I₋ₓ − I₊ₓ| + |2I − I₋ᵧ − I₊ᵧ|.
     Sml,
+    /// SML of the luma smoothed by a 3×3 binomial first: the Laplacian's response to
+    /// pixel-level sensor noise (which does not change with focus) drops by about 4×, the
+    /// response to texture at a few pixels' scale much less.
+    SmlSmoothed,
     /// Tenengrad: Σ_window of the squared Sobel gradient magnitude.
     Tenengrad,
     /// Local grey-level variance over the window.
@@ -128,7 +133,7 @@ impl Band<'_> {
 
 /// Focus measure of a band of `rows` (reference rows, inside `win`) of one registered frame.
 /// `luma` holds registered luma for rows `ly0 .. ly0 + luma.len() / w` (window columns) and
-/// must cover `rows` widened by `radius + 1` (clamped to the window).
+/// must cover `rows` widened by `radius + 2` (clamped to the window).
 #[allow(clippy::too_many_arguments)]
 fn band_measure(
     measure: FocusMeasure,
@@ -147,18 +152,45 @@ fn band_measure(
     let my0 = rows.start.saturating_sub(r);
     let my1 = (rows.end + r).min(win_h);
     let mrows = my1 - my0;
-    // Luma rows my0−1 ..= my1 (clamped), each with one replicated column on either side.
-    let pw = w + 2;
-    let mut pad = vec![0f32; (mrows + 2) * pw];
-    for (j, prow) in pad.chunks_exact_mut(pw).enumerate() {
+    // Luma rows my0−2 ..= my1+1 (clamped), each with two replicated columns on either side.
+    let pw2 = w + 4;
+    let mut pad2 = vec![0f32; (mrows + 4) * pw2];
+    for (j, prow) in pad2.chunks_exact_mut(pw2).enumerate() {
         let y = (my0 + j)
-            .saturating_sub(1)
+            .saturating_sub(2)
             .clamp(ly0, ly1 - 1)
             .min(win_h - 1);
         let src = &luma[(y - ly0) * w..(y - ly0 + 1) * w];
-        prow[1..=w].copy_from_slice(src);
-        prow[0] = src[0];
-        prow[w + 1] = src[w - 1];
+        prow[2..w + 2].copy_from_slice(src);
+        prow[..2].fill(src[0]);
+        prow[w + 2..].fill(src[w - 1]);
+    }
+    // Rows my0−1 ..= my1 with one border column, as the 3×3 operators read them: the luma
+    // itself, or (SmlSmoothed) its 3×3 binomial smoothing.
+    let pw = w + 2;
+    let mut pad = vec![0f32; (mrows + 2) * pw];
+    if measure == FocusMeasure::SmlSmoothed {
+        // Separable: [1 2 1] along each row, then down the columns.
+        let mut hz = vec![0f32; (mrows + 4) * pw];
+        for (hrow, q) in hz.chunks_exact_mut(pw).zip(pad2.chunks_exact(pw2)) {
+            for (x, v) in hrow.iter_mut().enumerate() {
+                *v = q[x] + 2.0 * q[x + 1] + q[x + 2];
+            }
+        }
+        for (j, prow) in pad.chunks_exact_mut(pw).enumerate() {
+            let (a, b, c) = (
+                &hz[j * pw..(j + 1) * pw],
+                &hz[(j + 1) * pw..(j + 2) * pw],
+                &hz[(j + 2) * pw..(j + 3) * pw],
+            );
+            for (x, v) in prow.iter_mut().enumerate() {
+                *v = (a[x] + 2.0 * b[x] + c[x]) * (1.0 / 16.0);
+            }
+        }
+    } else {
+        for (j, prow) in pad.chunks_exact_mut(pw).enumerate() {
+            prow.copy_from_slice(&pad2[(j + 1) * pw2 + 1..(j + 1) * pw2 + 1 + pw]);
+        }
     }
     let planes = if measure == FocusMeasure::Variance {
         2
@@ -173,7 +205,7 @@ fn band_measure(
         let dn = &pad[(j + 2) * pw..(j + 3) * pw];
         let row = &mut m1[j * w..(j + 1) * w];
         match measure {
-            FocusMeasure::Sml => {
+            FocusMeasure::Sml | FocusMeasure::SmlSmoothed => {
                 for x in 0..w {
                     let c2 = 2.0 * mid[x + 1];
                     row[x] = (c2 - mid[x] - mid[x + 2]).abs() + (c2 - up[x + 1] - dn[x + 1]).abs();
@@ -279,7 +311,7 @@ impl FocusState {
         self.frames_seen += 1;
         let win = self.window;
         let w = win.width;
-        let halo = radius + 1;
+        let halo = radius + 2;
         let chunk = BAND_ROWS * w;
         let bands = self
             .best_v
@@ -341,7 +373,7 @@ impl FocusState {
         self.frames_seen = frames.len();
         let win = self.window;
         let w = win.width;
-        let halo = radius + 1;
+        let halo = radius + 2;
         let chunk = FUSED_BAND_ROWS * w;
         let nf = frames.len();
         let bands = self
@@ -716,6 +748,7 @@ mod tests {
         }
         for m in [
             FocusMeasure::Sml,
+            FocusMeasure::SmlSmoothed,
             FocusMeasure::Tenengrad,
             FocusMeasure::Variance,
         ] {

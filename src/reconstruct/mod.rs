@@ -222,7 +222,7 @@ pub struct DirectParams {
 impl Default for DirectParams {
     fn default() -> Self {
         DirectParams {
-            measure: FocusMeasure::Tenengrad,
+            measure: FocusMeasure::SmlSmoothed,
             window_radius: 5,
             peak_fit: PeakFit::Lorentzian,
             regularise: true,
