@@ -173,8 +173,9 @@ fn band_measure(
         // Separable: [1 2 1] along each row, then down the columns.
         let mut hz = vec![0f32; (mrows + 4) * pw];
         for (hrow, q) in hz.chunks_exact_mut(pw).zip(pad2.chunks_exact(pw2)) {
-            for (x, v) in hrow.iter_mut().enumerate() {
-                *v = q[x] + 2.0 * q[x + 1] + q[x + 2];
+            let taps = q[..pw].iter().zip(&q[1..=pw]).zip(&q[2..pw + 2]);
+            for (v, ((&a, &b), &c)) in hrow.iter_mut().zip(taps) {
+                *v = a + 2.0 * b + c;
             }
         }
         for (j, prow) in pad.chunks_exact_mut(pw).enumerate() {
@@ -183,8 +184,8 @@ fn band_measure(
                 &hz[(j + 1) * pw..(j + 2) * pw],
                 &hz[(j + 2) * pw..(j + 3) * pw],
             );
-            for (x, v) in prow.iter_mut().enumerate() {
-                *v = (a[x] + 2.0 * b[x] + c[x]) * (1.0 / 16.0);
+            for (v, ((&a, &b), &c)) in prow.iter_mut().zip(a.iter().zip(b).zip(c)) {
+                *v = (a + 2.0 * b + c) * (1.0 / 16.0);
             }
         }
     } else {
@@ -206,9 +207,12 @@ fn band_measure(
         let row = &mut m1[j * w..(j + 1) * w];
         match measure {
             FocusMeasure::Sml | FocusMeasure::SmlSmoothed => {
-                for x in 0..w {
-                    let c2 = 2.0 * mid[x + 1];
-                    row[x] = (c2 - mid[x] - mid[x + 2]).abs() + (c2 - up[x + 1] - dn[x + 1]).abs();
+                // Zipped equal-length slices: no bounds checks, the loop vectorises.
+                let centre = mid[1..=w].iter().zip(&up[1..=w]).zip(&dn[1..=w]);
+                let sides = mid[..w].iter().zip(&mid[2..w + 2]);
+                for ((o, ((&c, &u), &d)), (&l, &rr)) in row.iter_mut().zip(centre).zip(sides) {
+                    let c2 = 2.0 * c;
+                    *o = (c2 - l - rr).abs() + (c2 - u - d).abs();
                 }
             }
             FocusMeasure::Tenengrad => {
