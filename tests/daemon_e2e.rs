@@ -455,10 +455,10 @@ fn tabletop_capture_end_to_end_matches_the_scene_depth() {
          {median_tex:.4} over {n_tex} textured px"
     );
     assert!(n_all > w * h / 2, "only {n_all} valid depths");
-    // The offline path on the same scene and size (`focusd-sim render --width 512`, then
-    // `focusd reconstruct` and `focusd eval`) scores median AbsRel 0.043 (all) / 0.025
-    // (textured); through the daemon 0.044 / 0.029. A broken acquisition (wrong lens
-    // positions, frames out of order, a constant or random map) scores > 0.25.
+    // Measured through the daemon: median AbsRel 0.042 (all) / 0.028 (textured); the
+    // offline path on a `focusd-sim render --width 512` stack scores alike. A broken
+    // acquisition (wrong lens positions, frames out of order, a constant or random map)
+    // scores > 0.25.
     assert!(
         median_tex < 0.045,
         "median AbsRel on textured px {median_tex:.4}"
