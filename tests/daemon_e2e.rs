@@ -613,10 +613,22 @@ fn camera_packet_loss_during_a_capture_is_recovered() {
     let dir = tempfile::tempdir().unwrap();
     let rig = small_rig(ip, dir.path(), &["--packet-loss", "0.01"]);
     let d = Daemon::start(&rig, ip, &dir.path().join("data"), 18785, &[]);
-    let (_, v) = d.trigger(&serde_json::from_str(SMALL).unwrap());
+    let mut body: Value = serde_json::from_str(SMALL).unwrap();
+    body["outputs"] = json!(["depth", "cloud"]);
+    let (_, v) = d.trigger(&body);
     let id = v["id"].as_str().unwrap().to_string();
     let v = d.wait(&id, Duration::from_secs(120), is_final);
     assert_eq!(v["state"], "done", "{v}");
+    // Only the requested outputs are kept.
+    let status = |f: &str| {
+        http(d.addr, "GET", &format!("/v1/captures/{id}/{f}"), None)
+            .unwrap()
+            .0
+    };
+    assert_eq!(status("depth.pfm"), 200);
+    assert_eq!(status("cloud.ply"), 200);
+    assert_eq!(status("allfocus.png"), 404);
+    assert_eq!(status("targets.json"), 404);
     // The device state is refreshed twice a second.
     let until = Instant::now() + Duration::from_secs(5);
     let dev = loop {

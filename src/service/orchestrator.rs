@@ -13,6 +13,7 @@ use tracing::Instrument;
 use super::api::{AppState, Job};
 use super::events::Event;
 use super::metrics::Metrics;
+use super::request::Output;
 use crate::acquire;
 use crate::camera::{Camera, CameraConfig};
 use crate::detect::merge::{box_sharpness, merge, FrameDetections, MergeParams};
@@ -338,7 +339,8 @@ async fn acquire_stack(
             .metrics
             .observe("transfer", (grab_s - exposure_s).max(0.0));
         let name = format!("frame_{k:02}.png");
-        if let Some(det) = &devices.detector {
+        let want_targets = job.plan.outputs.contains(&Output::Targets);
+        if let (Some(det), true) = (&devices.detector, want_targets) {
             // Uplink on this frame while the lens moves on to the next one.
             let (det, img, file) = (det.clone(), frame.image.clone(), name.clone());
             pending.push(tokio::task::spawn_blocking(move || {
@@ -469,8 +471,16 @@ async fn process(state: AppState, pool: Arc<Semaphore>, id: CaptureId, acquired:
     // Uplink: the detector over every frame, merged into targets (a child, like the
     // reconstruction). Without a model the reconstruction finds class-agnostic targets.
     let model = inner.config.detect.model_config.trim().to_string();
+    // `outputs` (absent: all): what the client asked to keep.
+    let wanted = |o: &str| {
+        request["outputs"]
+            .as_array()
+            .is_none_or(|a| a.iter().any(|v| v.as_str() == Some(o)))
+    };
     let mut targets_arg = "depth".to_string();
-    if let Some(path) = detections {
+    if !wanted("targets") {
+        targets_arg.clear();
+    } else if let Some(path) = detections {
         targets_arg = path.to_string_lossy().into_owned();
     } else if !model.is_empty() {
         let t = Instant::now();
@@ -531,9 +541,10 @@ async fn process(state: AppState, pool: Arc<Semaphore>, id: CaptureId, acquired:
         .arg(&dir)
         .arg("--method")
         .arg(&method)
-        .arg("--targets")
-        .arg(&targets_arg)
         .kill_on_drop(true);
+    if !targets_arg.is_empty() {
+        cmd.arg("--targets").arg(&targets_arg);
+    }
     if !classes.is_empty() {
         cmd.arg("--target-classes").arg(classes.join(","));
     }
@@ -542,6 +553,21 @@ async fn process(state: AppState, pool: Arc<Semaphore>, id: CaptureId, acquired:
     inner.metrics.observe("reconstruct", timings.reconstruct_s);
     match out {
         Ok(o) if o.status.success() => {
+            // The reconstruction writes everything; drop what was not asked for (retention).
+            for (output, files) in [
+                (
+                    "depth",
+                    &["depth_m.pfm", "depth_mm.png", "depth_preview.png"][..],
+                ),
+                ("allfocus", &["allfocus.png"][..]),
+                ("cloud", &["cloud.ply"][..]),
+            ] {
+                if !wanted(output) {
+                    for f in files {
+                        let _ = std::fs::remove_file(dir.join(f));
+                    }
+                }
+            }
             timings.total_s += timings.reconstruct_s;
             inner.metrics.observe("total", timings.total_s);
             let _ =
