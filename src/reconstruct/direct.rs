@@ -63,21 +63,38 @@ impl Window {
 /// Rows per parallel work item.
 const BAND_ROWS: usize = 32;
 /// Rows per work item when all frames are folded band by band (accumulators stay in cache).
-const FUSED_BAND_ROWS: usize = 16;
+const FUSED_BAND_ROWS: usize = 32;
 
 /// Sum over `rows` of the paper's average-gradient term sqrt((gx² + gy²)/2) (0–255 luma,
 /// forward differences); `luma` starts at row `ly0` and must hold the row after each.
 fn band_gradient(luma: &[f32], ly0: usize, rows: std::ops::Range<usize>, w: usize) -> f64 {
     let mut g = 0f64;
+    let n = w - 1;
     for y in rows {
         let r = (y - ly0) * w;
-        let mut acc = 0f32;
-        for x in 0..w - 1 {
-            let gx = (luma[r + x + 1] - luma[r + x]) * 255.0;
-            let gy = (luma[r + x + w] - luma[r + x]) * 255.0;
-            acc += ((gx * gx + gy * gy) * 0.5).sqrt();
+        let (here, right, below) = (
+            &luma[r..r + n],
+            &luma[r + 1..r + 1 + n],
+            &luma[r + w..r + w + n],
+        );
+        // Eight independent partial sums: the loop vectorises (sqrt included).
+        let mut lanes = [0f32; 8];
+        let term = |a: f32, b: f32, c: f32| {
+            let (gx, gy) = ((b - a) * 255.0, (c - a) * 255.0);
+            ((gx * gx + gy * gy) * 0.5).sqrt()
+        };
+        let chunks = here
+            .chunks_exact(8)
+            .zip(right.chunks_exact(8))
+            .zip(below.chunks_exact(8));
+        for ((a, b), c) in chunks {
+            for k in 0..8 {
+                lanes[k] += term(a[k], b[k], c[k]);
+            }
         }
-        g += acc as f64;
+        let tail = n - n % 8;
+        let rest: f32 = (tail..n).map(|x| term(here[x], right[x], below[x])).sum();
+        g += (lanes.iter().sum::<f32>() + rest) as f64;
     }
     g
 }
@@ -276,10 +293,24 @@ fn box_row(src: &[f32], r: usize, dst: &mut [f32]) {
     let w = src.len();
     let at = |i: isize| src[i.clamp(0, w as isize - 1) as usize];
     let mut acc: f32 = (-(r as isize)..=r as isize).map(at).sum();
-    for (x, d) in dst.iter_mut().enumerate() {
-        *d = acc;
+    // Borders clamp; the interior [lo, hi) reads src[x + r + 1] and src[x − r] directly.
+    let lo = r.min(w);
+    let hi = w.saturating_sub(r + 1).max(lo);
+    let step = |x: usize, d: &mut f32, acc: &mut f32| {
+        *d = *acc;
         let x = x as isize;
-        acc += at(x + r as isize + 1) - at(x - r as isize);
+        *acc += at(x + r as isize + 1) - at(x - r as isize);
+    };
+    for (x, d) in dst[..lo].iter_mut().enumerate() {
+        step(x, d, &mut acc);
+    }
+    let (adds, subs) = (&src[(lo + r + 1).min(w)..], &src[lo - lo.min(r)..]);
+    for ((d, &add), &sub) in dst[lo..hi].iter_mut().zip(adds).zip(subs) {
+        *d = acc;
+        acc += add - sub;
+    }
+    for (x, d) in dst[hi..].iter_mut().enumerate() {
+        step(hi + x, d, &mut acc);
     }
 }
 
@@ -723,6 +754,20 @@ mod tests {
         let mut dst = [0.0; 4];
         box_row(&src, 1, &mut dst);
         assert_eq!(dst, [4.0, 6.0, 9.0, 11.0]);
+        // Against the definition, for rows shorter and longer than the box.
+        for w in [1usize, 3, 7, 20] {
+            let src: Vec<f32> = (0..w).map(|i| ((i * 7919) % 13) as f32).collect();
+            for r in 0..6 {
+                let mut dst = vec![0.0; w];
+                box_row(&src, r, &mut dst);
+                for (x, d) in dst.iter().enumerate() {
+                    let want: f32 = (x as isize - r as isize..=x as isize + r as isize)
+                        .map(|i| src[i.clamp(0, w as isize - 1) as usize])
+                        .sum();
+                    assert!((d - want).abs() < 1e-4, "w {w} r {r} x {x}: {d} vs {want}");
+                }
+            }
+        }
     }
 
     #[test]
