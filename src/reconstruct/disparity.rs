@@ -129,14 +129,35 @@ pub fn estimate(lf: &LightField, kmin: f32, kmax: f32, p: &DisparityParams) -> D
                 let y0 = (y as isize + iy).clamp(0, h as isize - 1) as usize;
                 let y1 = (y as isize + iy + 1).clamp(0, h as isize - 1) as usize;
                 let (r0, r1) = (&img[y0 * w..(y0 + 1) * w], &img[y1 * w..(y1 + 1) * w]);
-                for x in 0..w {
+                let sample = |x: usize| {
                     let x0 = (x as isize + ix).clamp(0, w as isize - 1) as usize;
                     let x1 = (x as isize + ix + 1).clamp(0, w as isize - 1) as usize;
                     let t = r0[x0] + fx * (r0[x1] - r0[x0]);
                     let b = r1[x0] + fx * (r1[x1] - r1[x0]);
-                    let val = t + fy * (b - t);
+                    t + fy * (b - t)
+                };
+                // Interior [lo, hi): both taps inside the row, no clamping (vectorises).
+                let lo = (-ix).clamp(0, w as isize) as usize;
+                let hi = (w as isize - 1 - ix).clamp(lo as isize, w as isize) as usize;
+                for x in (0..lo).chain(hi..w) {
+                    let val = sample(x);
                     s1[x] += val;
                     s2[x] += val * val;
+                }
+                if hi > lo {
+                    let (a, b) = ((lo as isize + ix) as usize, (hi as isize + ix) as usize);
+                    let taps = r0[a..b]
+                        .iter()
+                        .zip(&r0[a + 1..b + 1])
+                        .zip(r1[a..b].iter().zip(&r1[a + 1..b + 1]));
+                    let acc = s1[lo..hi].iter_mut().zip(s2[lo..hi].iter_mut());
+                    for ((m1, m2), ((&p00, &p01), (&p10, &p11))) in acc.zip(taps) {
+                        let t = p00 + fx * (p01 - p00);
+                        let bt = p10 + fx * (p11 - p10);
+                        let val = t + fy * (bt - t);
+                        *m1 += val;
+                        *m2 += val * val;
+                    }
                 }
             }
             for x in 0..w {
@@ -145,20 +166,30 @@ pub fn estimate(lf: &LightField, kmin: f32, kmax: f32, p: &DisparityParams) -> D
             }
         });
         let block = box_filter(&cost, w, h, p.block_radius);
-        for i in 0..n {
-            let c = block[i];
-            if j > 0 && best_j[i] as usize == j - 1 {
-                next[i] = c;
-            }
-            if c < best[i] {
-                best[i] = c;
-                best_j[i] = j as u16;
-                prev[i] = last[i];
-                next[i] = f32::NAN;
-            }
-            last[i] = c;
-            sum[i] += c;
-        }
+        // Streaming argmin over the candidates, row-parallel.
+        best.par_chunks_mut(w)
+            .zip(best_j.par_chunks_mut(w))
+            .zip(prev.par_chunks_mut(w))
+            .zip(next.par_chunks_mut(w))
+            .zip(last.par_chunks_mut(w))
+            .zip(sum.par_chunks_mut(w))
+            .zip(block.par_chunks(w))
+            .for_each(|((((((best, best_j), prev), next), last), sum), block)| {
+                for i in 0..block.len() {
+                    let c = block[i];
+                    if j > 0 && best_j[i] as usize == j - 1 {
+                        next[i] = c;
+                    }
+                    if c < best[i] {
+                        best[i] = c;
+                        best_j[i] = j as u16;
+                        prev[i] = last[i];
+                        next[i] = f32::NAN;
+                    }
+                    last[i] = c;
+                    sum[i] += c;
+                }
+            });
     }
     let step = (k1 - k0) / (nc - 1) as f32;
     let mut initial = vec![0f32; n];

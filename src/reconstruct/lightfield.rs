@@ -322,49 +322,65 @@ pub fn solve(
             .par_chunks(v)
             .zip(b.par_chunks(n))
             .enumerate()
-            .map(|(f, (xv, bv))| {
-                let mut e = vec![Complex32::default(); n];
-                op.p_at(f, xv, &mut e);
-                e.iter()
-                    .zip(bv)
-                    .map(|(a, b)| (b - a).norm_sqr() as f64)
-                    .sum::<f64>()
-            })
+            .map_init(
+                || vec![Complex32::default(); n],
+                |e, (f, (xv, bv))| {
+                    op.p_at(f, xv, e);
+                    e.iter()
+                        .zip(bv)
+                        .map(|(a, b)| (b - a).norm_sqr() as f64)
+                        .sum::<f64>()
+                },
+            )
             .sum();
         (r / b_norm).sqrt()
     };
     let mut log = vec![serde_json::json!({
         "iteration": 0,
         "stage": "fbp",
-        "relative_residual": residual(&x),
         "average_gradient_centre_view": centre_gradient(&x),
     })];
     let step = p.relaxation * v as f32 / n as f32;
     for it in 1..=p.iterations {
         progress(it);
-        x.par_chunks_mut(v)
+        // One pass per iteration: the residual B − AX this step computes anyway is the
+        // previous iterate's, logged there (the last one is computed once after the loop).
+        let r: f64 = x
+            .par_chunks_mut(v)
             .zip(b.par_chunks(n))
             .enumerate()
-            .for_each(|(f, (xv, bv))| {
-                let mut e = vec![Complex32::default(); n];
-                op.p_at(f, xv, &mut e);
-                e.iter_mut().zip(bv).for_each(|(e, b)| *e = b - *e);
-                let mut c = vec![Complex32::default(); v];
-                op.pt_at(f, &e, &mut c);
-                let win = if p.sine_window {
-                    (omega(f % w, w) / 2.0).cos() * (omega(f / w, op.h) / 2.0).cos()
-                } else {
-                    1.0
-                };
-                let s = step * win;
-                xv.iter_mut().zip(&c).for_each(|(x, c)| *x += c * s);
-            });
+            .map_init(
+                || (vec![Complex32::default(); n], vec![Complex32::default(); v]),
+                |(e, c), (f, (xv, bv))| {
+                    op.p_at(f, xv, e);
+                    let mut r2 = 0f64;
+                    for (e, b) in e.iter_mut().zip(bv) {
+                        *e = b - *e;
+                        r2 += e.norm_sqr() as f64;
+                    }
+                    op.pt_at(f, e, c);
+                    let win = if p.sine_window {
+                        (omega(f % w, w) / 2.0).cos() * (omega(f / w, op.h) / 2.0).cos()
+                    } else {
+                        1.0
+                    };
+                    let s = step * win;
+                    xv.iter_mut().zip(c.iter()).for_each(|(x, c)| *x += c * s);
+                    r2
+                },
+            )
+            .sum();
+        if let Some(prev) = log.last_mut() {
+            prev["relative_residual"] = serde_json::json!((r / b_norm).sqrt());
+        }
         log.push(serde_json::json!({
             "iteration": it,
             "stage": "landweber",
-            "relative_residual": residual(&x),
             "average_gradient_centre_view": centre_gradient(&x),
         }));
+    }
+    if let Some(last) = log.last_mut() {
+        last["relative_residual"] = serde_json::json!(residual(&x));
     }
     Solution { x, log }
 }
