@@ -430,11 +430,17 @@ pub fn evaluate(out_dir: &Path, stack: &Stack) -> Result<serde_json::Value, Eval
                 let t = imageio::read_image(&stack.dir.join(file))?;
                 let o = imageio::read_image(&ours)?;
                 let (tl, ol) = (t.to_luma_f32(), o.to_luma_f32());
-                if let Some(c) = centre.as_ref().filter(|c| c.len() == tl.len()) {
-                    trivial.push(psnr(c, &tl));
-                }
                 if tl.len() == ol.len() {
-                    per_view.push(json!({"row": r, "col": c, "psnr_db": psnr(&ol, &tl)}));
+                    let ours = psnr(&ol, &tl);
+                    per_view.push(json!({"row": r, "col": c, "psnr_db": ours}));
+                    // The centre view itself is exact for the baseline (infinite PSNR): the
+                    // comparison runs over the other views.
+                    if let Some(c) = centre.as_ref().filter(|c| c.len() == tl.len()) {
+                        let base = psnr(c, &tl);
+                        if base.is_finite() {
+                            trivial.push((ours, base));
+                        }
+                    }
                 }
             }
             if !per_view.is_empty() {
@@ -445,7 +451,13 @@ pub fn evaluate(out_dir: &Path, stack: &Stack) -> Result<serde_json::Value, Eval
                     / per_view.len() as f64;
                 report.insert(
                     "lightfield".into(),
-                    json!({"mean_view_psnr_db": mean, "centre_view_everywhere_mean_psnr_db": trivial.iter().sum::<f64>() / trivial.len().max(1) as f64, "views": per_view, "note": "luma PSNR against the true inner views"}),
+                    json!({
+                        "mean_view_psnr_db": mean,
+                        "mean_view_psnr_db_off_centre": trivial.iter().map(|t| t.0).sum::<f64>() / trivial.len().max(1) as f64,
+                        "centre_view_everywhere_mean_psnr_db": trivial.iter().map(|t| t.1).sum::<f64>() / trivial.len().max(1) as f64,
+                        "views": per_view,
+                        "note": "luma PSNR against the true inner views; off_centre and the centre-view baseline exclude the centre view"
+                    }),
                 );
             }
         }
