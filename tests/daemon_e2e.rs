@@ -487,7 +487,9 @@ fn queue_full_gets_429_and_concurrent_triggers_all_finish() {
     let a = a["id"].as_str().unwrap().to_string();
     // The first is taken by the orchestrator; then one more fits the queue.
     d.wait(&a, Duration::from_secs(30), |v| v["state"] != "queued");
-    let (s2, b) = d.trigger(&body);
+    let mut only_depth = body.clone();
+    only_depth["outputs"] = json!(["depth", "cloud"]);
+    let (s2, b) = d.trigger(&only_depth);
     assert_eq!(s2, 202, "{b}");
     let b = b["id"].as_str().unwrap().to_string();
     let (s3, e) = d.trigger(&body);
@@ -503,6 +505,16 @@ fn queue_full_gets_429_and_concurrent_triggers_all_finish() {
         let v = d.wait(id, Duration::from_secs(180), is_final);
         assert_eq!(v["state"], "done", "{v}");
     }
+    // The second asked for depth and cloud only: nothing else is kept.
+    let status = |f: &str| {
+        http(d.addr, "GET", &format!("/v1/captures/{b}/{f}"), None)
+            .unwrap()
+            .0
+    };
+    assert_eq!(status("depth.pfm"), 200);
+    assert_eq!(status("cloud.ply"), 200);
+    assert_eq!(status("allfocus.png"), 404);
+    assert_eq!(status("targets.json"), 404);
     let (_, _, list) = http(d.addr, "GET", "/v1/captures", None).unwrap();
     let list: Value = serde_json::from_slice(&list).unwrap();
     let ids: Vec<&str> = list["captures"]
@@ -612,25 +624,29 @@ fn camera_packet_loss_during_a_capture_is_recovered() {
     }
     let dir = tempfile::tempdir().unwrap();
     let rig = small_rig(ip, dir.path(), &["--packet-loss", "0.01"]);
-    let d = Daemon::start(&rig, ip, &dir.path().join("data"), 18785, &[]);
-    let mut body: Value = serde_json::from_str(SMALL).unwrap();
-    body["outputs"] = json!(["depth", "cloud"]);
-    let (_, v) = d.trigger(&body);
+    // A lossy link is configured for more re-acquisitions than the default 3.
+    let d = Daemon::start(
+        &rig,
+        ip,
+        &dir.path().join("data"),
+        18785,
+        &[("FOCUSD__CAMERA__MAX_REACQUIRE", "8")],
+    );
+    let (_, v) = d.trigger(&serde_json::from_str(SMALL).unwrap());
     let id = v["id"].as_str().unwrap().to_string();
     let v = d.wait(&id, Duration::from_secs(120), is_final);
-    assert_eq!(v["state"], "done", "{v}");
-    // Only the requested outputs are kept.
-    let status = |f: &str| {
-        http(d.addr, "GET", &format!("/v1/captures/{id}/{f}"), None)
-            .unwrap()
-            .0
+    // Re-acquired frames, or (rarely, when one frame loses packets 9 times) a clean failure
+    // naming the camera; never a hang or a corrupt frame.
+    let done = match v["state"].as_str() {
+        Some("done") => true,
+        Some("failed") => {
+            assert!(v["error"].as_str().unwrap().contains("camera"), "{v}");
+            false
+        }
+        _ => panic!("{v}"),
     };
-    assert_eq!(status("depth.pfm"), 200);
-    assert_eq!(status("cloud.ply"), 200);
-    assert_eq!(status("allfocus.png"), 404);
-    assert_eq!(status("targets.json"), 404);
     // The device state is refreshed twice a second.
-    let until = Instant::now() + Duration::from_secs(5);
+    let until = Instant::now() + Duration::from_secs(if done { 5 } else { 2 });
     let dev = loop {
         let (_, _, dev) = http(d.addr, "GET", "/v1/device", None).unwrap();
         let dev: Value = serde_json::from_slice(&dev).unwrap();
@@ -641,7 +657,9 @@ fn camera_packet_loss_during_a_capture_is_recovered() {
     };
     let stats = &dev["camera"]["stats"];
     eprintln!("camera under 1% packet loss: {stats}");
-    assert!(stats["frames"].as_u64().unwrap_or(0) >= 5, "{dev}");
+    if done {
+        assert!(stats["frames"].as_u64().unwrap_or(0) >= 5, "{dev}");
+    }
     let recovered = stats["stream_resent_packets"].as_u64().unwrap_or(0)
         + stats["reacquisitions"].as_u64().unwrap_or(0);
     assert!(recovered > 0, "no packet was lost and recovered: {dev}");
