@@ -623,7 +623,8 @@ fn camera_packet_loss_during_a_capture_is_recovered() {
         return;
     }
     let dir = tempfile::tempdir().unwrap();
-    let rig = small_rig(ip, dir.path(), &["--packet-loss", "0.01"]);
+    // 1.5 % of ≈ 36 packets per frame: a frame is hit with probability ≈ 0.4 per attempt.
+    let rig = small_rig(ip, dir.path(), &["--packet-loss", "0.015"]);
     // A lossy link is configured for more re-acquisitions than the default 3.
     let d = Daemon::start(
         &rig,
@@ -632,37 +633,41 @@ fn camera_packet_loss_during_a_capture_is_recovered() {
         18785,
         &[("FOCUSD__CAMERA__MAX_REACQUIRE", "8")],
     );
-    let (_, v) = d.trigger(&serde_json::from_str(SMALL).unwrap());
-    let id = v["id"].as_str().unwrap().to_string();
-    let v = d.wait(&id, Duration::from_secs(120), is_final);
-    // Re-acquired frames, or (rarely, when one frame loses packets 9 times) a clean failure
-    // naming the camera; never a hang or a corrupt frame.
-    let done = match v["state"].as_str() {
-        Some("done") => true,
-        Some("failed") => {
-            assert!(v["error"].as_str().unwrap().contains("camera"), "{v}");
-            false
+    let stats = |frames_at_least: u64| {
+        // The device state is refreshed twice a second.
+        let until = Instant::now() + Duration::from_secs(5);
+        loop {
+            let (_, _, dev) = http(d.addr, "GET", "/v1/device", None).unwrap();
+            let dev: Value = serde_json::from_slice(&dev).unwrap();
+            let s = dev["camera"]["stats"].clone();
+            if s["frames"].as_u64().unwrap_or(0) >= frames_at_least || Instant::now() > until {
+                return s;
+            }
+            std::thread::sleep(Duration::from_millis(100));
         }
-        _ => panic!("{v}"),
     };
-    // The device state is refreshed twice a second.
-    let until = Instant::now() + Duration::from_secs(if done { 5 } else { 2 });
-    let dev = loop {
-        let (_, _, dev) = http(d.addr, "GET", "/v1/device", None).unwrap();
-        let dev: Value = serde_json::from_slice(&dev).unwrap();
-        if dev["camera"]["stats"]["frames"].as_u64().unwrap_or(0) >= 5 || Instant::now() > until {
-            break dev;
+    // Capture until the loss has hit at least one frame (losses are random).
+    let mut delivered = 0;
+    for _ in 0..5 {
+        let (_, v) = d.trigger(&json!({"frames": 9, "focus_near_m": 0.35, "focus_far_m": 1.5}));
+        let id = v["id"].as_str().unwrap().to_string();
+        let v = d.wait(&id, Duration::from_secs(120), is_final);
+        // Re-acquired frames, or (rarely: one frame hit 9 times) a clean failure naming the
+        // camera; never a hang, never a corrupt frame.
+        match v["state"].as_str() {
+            Some("done") => delivered += 9,
+            Some("failed") => assert!(v["error"].as_str().unwrap().contains("camera"), "{v}"),
+            _ => panic!("{v}"),
         }
-        std::thread::sleep(Duration::from_millis(100));
-    };
-    let stats = &dev["camera"]["stats"];
-    eprintln!("camera under 1% packet loss: {stats}");
-    if done {
-        assert!(stats["frames"].as_u64().unwrap_or(0) >= 5, "{dev}");
+        let s = stats(delivered);
+        eprintln!("camera under 1.5% packet loss: {} {s}", v["state"]);
+        assert!(s["frames"].as_u64().unwrap_or(0) >= delivered, "{s}");
+        if s["incomplete_buffers"].as_u64().unwrap_or(0) > 0 {
+            assert!(s["reacquisitions"].as_u64().unwrap_or(0) > 0, "{s}");
+            return;
+        }
     }
-    let recovered = stats["stream_resent_packets"].as_u64().unwrap_or(0)
-        + stats["reacquisitions"].as_u64().unwrap_or(0);
-    assert!(recovered > 0, "no packet was lost and recovered: {dev}");
+    panic!("no frame lost a packet in 5 captures at 1.5 % loss");
 }
 
 #[test]
