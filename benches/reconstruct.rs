@@ -7,23 +7,6 @@ use criterion::{criterion_group, criterion_main, Criterion};
 use focusd::fuse::{point_cloud, Pinhole};
 use focusd::reconstruct::{self, synth, Method, Params};
 
-fn stack(w: usize, h: usize, channels: usize) -> synth::Synth {
-    let spec = synth::SynthSpec {
-        width: w,
-        height: h,
-        channels,
-        focal_length_mm: 25.0,
-        f_number: 1.6,
-        pixel_pitch_um: 4.54,
-        focus_distances_m: synth::focus_sweep(1.0, 5.8, 17),
-        seed: 1,
-        // Per-frame uniform blur keeps the set-up fast; the timing does not depend on content.
-        uniform_blur: true,
-        noise: 0.005,
-    };
-    synth::render(&spec, synth::slanted_plane(w, h, 1.2, 5.0))
-}
-
 fn run(s: &synth::Synth, params: &Params) -> usize {
     let out = reconstruct::reconstruct(&s.source, params, &mut |_, _, _| {}).expect("reconstruct");
     let g = &s.source.geometry;
@@ -48,7 +31,7 @@ fn run(s: &synth::Synth, params: &Params) -> usize {
 fn benches(c: &mut Criterion) {
     let mut g = c.benchmark_group("reconstruct");
     g.sample_size(10);
-    let rgb = stack(1024, 768, 3);
+    let rgb = synth::timing_stack(1024, 768, 3);
     g.bench_function("direct_17x1024x768_rgb", |b| {
         b.iter(|| run(&rgb, &Params::default()))
     });
@@ -56,12 +39,12 @@ fn benches(c: &mut Criterion) {
         method: Method::Lightfield,
         ..Params::default()
     };
-    let grey = stack(1024, 768, 1);
+    let grey = synth::timing_stack(1024, 768, 1);
     g.bench_function("lightfield_5x5_8it_17x1024x768", |b| {
         b.iter(|| run(&grey, &lf))
     });
     drop((rgb, grey));
-    let big = stack(2736, 2192, 1);
+    let big = synth::timing_stack(2736, 2192, 1);
     g.bench_function("direct_17x2736x2192_mono8", |b| {
         b.iter(|| run(&big, &Params::default()))
     });

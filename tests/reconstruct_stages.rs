@@ -3,22 +3,6 @@
 
 use focusd::reconstruct::{self, synth, Method, Params};
 
-fn stack(w: usize, h: usize, channels: usize) -> synth::Synth {
-    let spec = synth::SynthSpec {
-        width: w,
-        height: h,
-        channels,
-        focal_length_mm: 25.0,
-        f_number: 1.6,
-        pixel_pitch_um: 4.54,
-        focus_distances_m: synth::focus_sweep(1.0, 5.8, 17),
-        seed: 1,
-        uniform_blur: true,
-        noise: 0.005,
-    };
-    synth::render(&spec, synth::slanted_plane(w, h, 1.2, 5.0))
-}
-
 /// Process CPU time (user + system) in seconds, from /proc/self/stat.
 fn cpu_s() -> f64 {
     let s = std::fs::read_to_string("/proc/self/stat").unwrap_or_default();
@@ -36,9 +20,9 @@ fn cpu_s() -> f64 {
 fn stage_times() {
     let which = std::env::var("FOCUSD_STAGES").unwrap_or_else(|_| "rgb".into());
     let (s, method) = match which.as_str() {
-        "mono" => (stack(2736, 2192, 1), Method::Direct),
-        "lf" => (stack(1024, 768, 1), Method::Lightfield),
-        _ => (stack(1024, 768, 3), Method::Direct),
+        "mono" => (synth::timing_stack(2736, 2192, 1), Method::Direct),
+        "lf" => (synth::timing_stack(1024, 768, 1), Method::Lightfield),
+        _ => (synth::timing_stack(1024, 768, 3), Method::Direct),
     };
     let params = Params {
         method,

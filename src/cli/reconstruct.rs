@@ -369,22 +369,15 @@ fn write_targets(
                 .map_err(|e| TargetsError::Input(format!("--targets {spec}: {e}")))?;
             let v: serde_json::Value = serde_json::from_slice(&bytes)
                 .map_err(|e| TargetsError::Input(format!("--targets {spec}: {e}")))?;
-            let list = match &v {
-                serde_json::Value::Array(a) => a.clone(),
-                serde_json::Value::Object(o) => match o.get("targets") {
-                    Some(serde_json::Value::Array(a)) => a.clone(),
-                    _ => {
-                        return Err(TargetsError::Input(format!(
-                            "--targets {spec}: expected an array or an object with `targets`"
-                        )))
-                    }
-                },
-                _ => {
-                    return Err(TargetsError::Input(format!(
+            let list = v
+                .as_array()
+                .or_else(|| v.get("targets").and_then(|t| t.as_array()))
+                .cloned()
+                .ok_or_else(|| {
+                    TargetsError::Input(format!(
                         "--targets {spec}: expected an array or an object with `targets`"
-                    )))
-                }
-            };
+                    ))
+                })?;
             let source = match v.get("source").and_then(|s| s.as_str()) {
                 Some("depth") => "depth",
                 _ => "detector",

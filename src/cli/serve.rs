@@ -167,8 +167,12 @@ async fn serve(
         queue: queue_tx,
         device: device_rx.clone(),
     });
-    orchestrator::requeue_processing(&state, requeue);
-    let orchestrator = tokio::spawn(orchestrator::run(state.clone(), devices.clone(), queue_rx));
+    let orchestrator = tokio::spawn(orchestrator::run(
+        state.clone(),
+        devices.clone(),
+        queue_rx,
+        requeue,
+    ));
 
     let listener = tokio::net::TcpListener::bind(listen)
         .await

@@ -180,26 +180,40 @@ impl Detector {
         let mut per_frame = Vec::with_capacity(stack.frames.len());
         for (i, frame) in stack.frames.iter().enumerate() {
             let img = stack.load_frame(i)?;
-            let detections = self.detect(&img).map_err(|e| match e {
-                DetectError::Preprocess(m) => {
-                    DetectError::Preprocess(format!("{}: {m}", frame.path.display()))
-                }
-                other => other,
-            })?;
-            let luma = img.to_luma_f32();
-            let sharpness = detections
-                .iter()
-                .map(|d| box_sharpness(&luma, img.width, img.height, d.bbox))
-                .collect();
-            tracing::debug!(frame = %frame.path.display(), detections = detections.len(), "frame done");
-            per_frame.push(FrameDetections {
-                frame: i,
-                scale: frame.scale,
-                detections,
-                sharpness,
-            });
+            let fd = self
+                .frame_detections(i, frame.scale, &img)
+                .map_err(|e| match e {
+                    DetectError::Preprocess(m) => {
+                        DetectError::Preprocess(format!("{}: {m}", frame.path.display()))
+                    }
+                    other => other,
+                })?;
+            tracing::debug!(frame = %frame.path.display(), detections = fd.detections.len(), "frame done");
+            per_frame.push(fd);
         }
         Ok(merge(&per_frame, params))
+    }
+
+    /// Detections of frame `frame` (magnification `scale`) with the focus measure of each box,
+    /// as [`merge`] takes them; a stream of frames can be detected one by one as they arrive.
+    pub fn frame_detections(
+        &mut self,
+        frame: usize,
+        scale: f64,
+        img: &Image,
+    ) -> Result<FrameDetections, DetectError> {
+        let detections = self.detect(img)?;
+        let luma = img.to_luma_f32();
+        let sharpness = detections
+            .iter()
+            .map(|d| box_sharpness(&luma, img.width, img.height, d.bbox))
+            .collect();
+        Ok(FrameDetections {
+            frame,
+            scale,
+            detections,
+            sharpness,
+        })
     }
 
     /// [`Detector::detect`] with the time of each step.

@@ -60,10 +60,8 @@ impl Window {
     }
 }
 
-/// Rows per parallel work item.
+/// Rows per parallel work item (its halo of radius + 2 rows is recomputed: keep bands tall).
 const BAND_ROWS: usize = 32;
-/// Rows per work item when all frames are folded band by band (accumulators stay in cache).
-const FUSED_BAND_ROWS: usize = 32;
 
 /// Sum over `rows` of the paper's average-gradient term sqrt((gx² + gy²)/2) (0–255 luma,
 /// forward differences); `luma` starts at row `ly0` and must hold the row after each.
@@ -331,72 +329,9 @@ impl FocusState {
         }
     }
 
-    /// Fold frame `k` (frames must come in order k = 0, 1, …) into the accumulators.
-    /// Returns the average gradient (paper's sharpness metric) of the registered frame's luma
-    /// over the window.
-    pub fn update(
-        &mut self,
-        k: usize,
-        img: &Image,
-        warp: &Warp,
-        measure: FocusMeasure,
-        radius: usize,
-    ) -> f64 {
-        debug_assert_eq!(k, self.frames_seen);
-        self.frames_seen += 1;
-        let win = self.window;
-        let w = win.width;
-        let halo = radius + 2;
-        let chunk = BAND_ROWS * w;
-        let bands = self
-            .best_v
-            .par_chunks_mut(chunk)
-            .zip(self.best_i.par_chunks_mut(chunk))
-            .zip(self.prev_v.par_chunks_mut(chunk))
-            .zip(self.next_v.par_chunks_mut(chunk))
-            .zip(self.last_v.par_chunks_mut(chunk))
-            .zip(self.sum_v.par_chunks_mut(chunk))
-            .zip(self.min_v.par_chunks_mut(chunk))
-            .zip(self.guide.par_chunks_mut(chunk))
-            .enumerate();
-        let total: f64 = bands
-            .map(
-                |(b, (((((((best_v, best_i), prev_v), next_v), last_v), sum_v), min_v), guide))| {
-                    let y0 = b * BAND_ROWS;
-                    let y1 = y0 + best_v.len() / w;
-                    let ly0 = y0.saturating_sub(halo);
-                    let ly1 = (y1 + halo).min(win.height);
-                    let mut luma = vec![0f32; (ly1 - ly0) * w];
-                    warp.luma_into(
-                        img,
-                        win.y0 + ly0..win.y0 + ly1,
-                        win.x0..win.x0 + w,
-                        &mut luma,
-                    );
-                    let mut fm = vec![0f32; (y1 - y0) * w];
-                    band_measure(measure, radius, &luma, ly0, win.height, w, y0..y1, &mut fm);
-                    let mut band = Band {
-                        best_v,
-                        best_i,
-                        prev_v,
-                        next_v,
-                        last_v,
-                        sum_v,
-                        min_v,
-                        guide,
-                    };
-                    band.fold(k, &fm, &luma[(y0 - ly0) * w..]);
-                    band_gradient(&luma, ly0, y0..y1.min(win.height - 1), w)
-                },
-            )
-            .sum();
-        let n = (win.width.saturating_sub(1) * win.height.saturating_sub(1)).max(1);
-        total / n as f64
-    }
-
     /// Fold all `frames` (near → far) at once, band by band: each band of rows runs through
-    /// every frame while its accumulators stay in cache. Same result as calling
-    /// [`Self::update`] per frame; returns the average gradient of each registered frame.
+    /// every frame while its accumulators stay in cache; returns the average gradient of each
+    /// registered frame.
     pub fn update_all(
         &mut self,
         frames: &[Image],
@@ -409,7 +344,7 @@ impl FocusState {
         let win = self.window;
         let w = win.width;
         let halo = radius + 2;
-        let chunk = FUSED_BAND_ROWS * w;
+        let chunk = BAND_ROWS * w;
         let nf = frames.len();
         let bands = self
             .best_v
@@ -425,7 +360,7 @@ impl FocusState {
         let totals: Vec<f64> = bands
             .map(
                 |(b, (((((((best_v, best_i), prev_v), next_v), last_v), sum_v), min_v), guide))| {
-                    let y0 = b * FUSED_BAND_ROWS;
+                    let y0 = b * BAND_ROWS;
                     let y1 = y0 + best_v.len() / w;
                     let ly0 = y0.saturating_sub(halo);
                     let ly1 = (y1 + halo).min(win.height);

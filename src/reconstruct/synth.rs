@@ -212,3 +212,22 @@ pub fn focus_sweep(near_m: f64, far_m: f64, n: usize) -> Vec<f64> {
         })
         .collect()
 }
+
+/// The timing stack of the speed targets: 17 frames of a slanted plane (1.2–5 m) focused over
+/// 1.0–5.8 m, 25 mm f/1.6, 4.54 µm pixels, per-frame uniform blur (fast to make; the timing
+/// does not depend on content). Shared by the benchmarks and the stage-timing diagnostic.
+pub fn timing_stack(width: usize, height: usize, channels: usize) -> Synth {
+    let spec = SynthSpec {
+        width,
+        height,
+        channels,
+        focal_length_mm: 25.0,
+        f_number: 1.6,
+        pixel_pitch_um: 4.54,
+        focus_distances_m: focus_sweep(1.0, 5.8, 17),
+        seed: 1,
+        uniform_blur: true,
+        noise: 0.005,
+    };
+    render(&spec, slanted_plane(width, height, 1.2, 5.0))
+}

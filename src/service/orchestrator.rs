@@ -16,8 +16,8 @@ use super::metrics::Metrics;
 use super::request::Output;
 use crate::acquire;
 use crate::camera::{Camera, CameraConfig};
-use crate::detect::merge::{box_sharpness, merge, FrameDetections, MergeParams};
-use crate::detect::{Detection, Detector};
+use crate::detect::merge::{merge, FrameDetections, MergeParams, Target};
+use crate::detect::Detector;
 use crate::servo::ServoHandle;
 use crate::stack::{CameraManifest, FrameManifest, Manifest};
 use crate::store::{CaptureId, CaptureState};
@@ -41,11 +41,11 @@ struct Acquired {
     detections: Option<std::path::PathBuf>,
 }
 
-/// One frame's detections, computed beside the acquisition.
+/// One frame's detections, computed beside the acquisition (frame index and scale are set
+/// once the stack is on disk).
 struct FrameResult {
     file: String,
-    detections: Vec<Detection>,
-    sharpness: Vec<f32>,
+    detections: FrameDetections,
     busy_s: f64,
 }
 
@@ -58,16 +58,12 @@ fn detect_frame(
     let mut d = detector
         .lock()
         .map_err(|_| "the detector panicked on an earlier frame".to_string())?;
-    let detections = d.detect(img).map_err(|e| format!("{file}: {e}"))?;
-    let luma = img.to_luma_f32();
-    let sharpness = detections
-        .iter()
-        .map(|x| box_sharpness(&luma, img.width, img.height, x.bbox))
-        .collect();
+    let detections = d
+        .frame_detections(0, 1.0, img)
+        .map_err(|e| format!("{file}: {e}"))?;
     Ok(FrameResult {
         file,
         detections,
-        sharpness,
         busy_s: t.elapsed().as_secs_f64(),
     })
 }
@@ -107,20 +103,44 @@ async fn merge_detections(
         per_frame.push(FrameDetections {
             frame: k,
             scale: stack.frames[k].scale,
-            detections: r.detections,
-            sharpness: r.sharpness,
+            ..r.detections
         });
     }
-    let d = detector
-        .lock()
-        .map_err(|_| "the detector panicked".to_string())?;
-    let params = MergeParams {
+    let path = {
+        let d = detector
+            .lock()
+            .map_err(|_| "the detector panicked".to_string())?;
+        let params = merge_params(&d, &stack);
+        write_detections(state, id, &d, &stack, merge(&per_frame, &params))?
+    };
+    timings.detect_s = t.elapsed().as_secs_f64();
+    state
+        .inner()
+        .metrics
+        .observe("detect", timings.detect_busy_s);
+    Ok(Some(path))
+}
+
+/// The merge of the paper's uplink with the detector's own confidence threshold.
+fn merge_params(d: &Detector, stack: &crate::stack::Stack) -> MergeParams {
+    MergeParams {
         principal_point_px: stack.camera.principal_point_px,
         min_score: d.config().confidence_threshold(),
         ..MergeParams::default()
-    };
+    }
+}
+
+/// Store the merged targets as `detections.json` (the format of `focusd detect --stack DIR
+/// --json`, which `focusd reconstruct --targets` reads); returns its path.
+fn write_detections(
+    state: &AppState,
+    id: CaptureId,
+    d: &Detector,
+    stack: &crate::stack::Stack,
+    targets: Vec<Target>,
+) -> Result<std::path::PathBuf, String> {
     let name = |c: usize| d.class_name(c);
-    let targets: Vec<serde_json::Value> = merge(&per_frame, &params)
+    let targets: Vec<serde_json::Value> = targets
         .into_iter()
         .map(|t| {
             json!({
@@ -139,24 +159,34 @@ async fn merge_detections(
             })
         })
         .collect();
-    drop(d);
     let doc = json!({
         "source": "detector",
         "reference_frame": stack.reference,
         "frame_count": stack.frames.len(),
         "targets": targets,
     });
-    state
-        .inner()
-        .store
+    let store = &state.inner().store;
+    store
         .write_file(id, "detections.json", doc.to_string().as_bytes())
         .map_err(|e| format!("storing detections.json: {e}"))?;
-    timings.detect_s = t.elapsed().as_secs_f64();
-    state
-        .inner()
-        .metrics
-        .observe("detect", timings.detect_busy_s);
-    Ok(Some(dir.join("detections.json")))
+    Ok(store.capture_dir(id).join("detections.json"))
+}
+
+/// Detect on every frame of a stored stack and merge (captures re-run after a restart,
+/// whose frames were not seen as they arrived).
+fn detect_stored_stack(
+    state: &AppState,
+    id: CaptureId,
+    detector: &std::sync::Mutex<Detector>,
+) -> Result<std::path::PathBuf, String> {
+    let stack = crate::stack::Stack::open(&state.inner().store.capture_dir(id))
+        .map_err(|e| format!("reading the stack: {e}"))?;
+    let mut d = detector
+        .lock()
+        .map_err(|_| "the detector panicked".to_string())?;
+    let params = merge_params(&d, &stack);
+    let targets = d.detect_stack(&stack, &params).map_err(|e| e.to_string())?;
+    write_detections(state, id, &d, &stack, targets)
 }
 
 /// Per-capture stage timings (seconds), written as `timings.json`.
@@ -175,9 +205,24 @@ pub struct Timings {
     pub total_s: f64,
 }
 
-/// Run captures one at a time until the queue closes.
-pub async fn run(state: AppState, devices: Arc<Devices>, mut queue: mpsc::Receiver<Job>) {
+/// Run captures one at a time until the queue closes. `requeue`: complete stacks left
+/// `processing` when focusd stopped; they go to the same bounded pool first.
+pub async fn run(
+    state: AppState,
+    devices: Arc<Devices>,
+    mut queue: mpsc::Receiver<Job>,
+    requeue: Vec<CaptureId>,
+) {
     let pool = Arc::new(Semaphore::new(state.inner().config.server.workers.max(1)));
+    for id in requeue {
+        let acquired = Acquired {
+            timings: Timings::default(),
+            detections: None,
+        };
+        let (st, pool, det) = (state.clone(), pool.clone(), devices.detector.clone());
+        let span = tracing::info_span!("capture", %id);
+        tokio::spawn(async move { process(st, pool, id, acquired, det).await }.instrument(span));
+    }
     while let Some(job) = queue.recv().await {
         let id = job.id;
         let span = tracing::info_span!("capture", %id);
@@ -186,28 +231,14 @@ pub async fn run(state: AppState, devices: Arc<Devices>, mut queue: mpsc::Receiv
             .await
         {
             Ok(Some(acquired)) => {
-                let st = state.clone();
-                let pool = pool.clone();
-                tokio::spawn(async move { process(st, pool, id, acquired).await }.instrument(span));
+                let (st, pool, det) = (state.clone(), pool.clone(), devices.detector.clone());
+                tokio::spawn(
+                    async move { process(st, pool, id, acquired, det).await }.instrument(span),
+                );
             }
             Ok(None) => tracing::info!("capture cancelled during acquisition"),
             Err(reason) => fail(&state, id, &reason),
         }
-    }
-}
-
-/// Re-run the reconstruction of captures whose stack was complete when focusd stopped.
-pub fn requeue_processing(state: &AppState, ids: Vec<CaptureId>) {
-    let pool = Arc::new(Semaphore::new(state.inner().config.server.workers.max(1)));
-    for id in ids {
-        let st = state.clone();
-        let pool = pool.clone();
-        let acquired = Acquired {
-            timings: Timings::default(),
-            detections: None,
-        };
-        let span = tracing::info_span!("capture", %id);
-        tokio::spawn(async move { process(st, pool, id, acquired).await }.instrument(span));
     }
 }
 
@@ -433,7 +464,13 @@ async fn acquire_stack(
 /// Reconstruct a complete stack in the bounded pool. The reconstruction runs as a child
 /// `focusd reconstruct` process: a fault in it cannot take the daemon down, and its memory
 /// goes back to the system when it ends.
-async fn process(state: AppState, pool: Arc<Semaphore>, id: CaptureId, acquired: Acquired) {
+async fn process(
+    state: AppState,
+    pool: Arc<Semaphore>,
+    id: CaptureId,
+    acquired: Acquired,
+    detector: Option<Arc<std::sync::Mutex<Detector>>>,
+) {
     let Acquired {
         mut timings,
         detections,
@@ -468,21 +505,20 @@ async fn process(state: AppState, pool: Arc<Semaphore>, id: CaptureId, acquired:
                 .collect()
         })
         .unwrap_or_default();
-    // Uplink: the detector over every frame, merged into targets (a child, like the
-    // reconstruction). Without a model the reconstruction finds class-agnostic targets.
-    let model = inner.config.detect.model_config.trim().to_string();
     // `outputs` (absent: all): what the client asked to keep.
     let wanted = |o: &str| {
         request["outputs"]
             .as_array()
             .is_none_or(|a| a.iter().any(|v| v.as_str() == Some(o)))
     };
+    // Uplink targets: merged while acquiring, or (re-run after a restart) detected here on
+    // the stored frames. Without a model the reconstruction finds class-agnostic targets.
     let mut targets_arg = "depth".to_string();
     if !wanted("targets") {
         targets_arg.clear();
     } else if let Some(path) = detections {
         targets_arg = path.to_string_lossy().into_owned();
-    } else if !model.is_empty() {
+    } else if let Some(det) = detector {
         let t = Instant::now();
         let _ = inner.store.set_progress(id, 0, "detecting");
         publish(
@@ -494,33 +530,15 @@ async fn process(state: AppState, pool: Arc<Semaphore>, id: CaptureId, acquired:
             0,
             None,
         );
-        let mut cmd = tokio::process::Command::new(&exe);
-        cmd.arg("detect")
-            .arg("--stack")
-            .arg(&dir)
-            .arg("--json")
-            .arg("--model-config")
-            .arg(&model)
-            .arg("--threads")
-            .arg(inner.config.detect.intra_threads.max(1).to_string())
-            .kill_on_drop(true);
-        if !inner.config.detect.ort_dylib_path.is_empty() {
-            cmd.arg("--ort-library")
-                .arg(&inner.config.detect.ort_dylib_path);
-        }
-        let out = cmd.output().await;
+        let st = state.clone();
+        let r = tokio::task::spawn_blocking(move || detect_stored_stack(&st, id, &det)).await;
         timings.detect_s = t.elapsed().as_secs_f64();
         timings.total_s += timings.detect_s;
         inner.metrics.observe("detect", timings.detect_s);
-        match out {
-            Ok(o) if o.status.success() => {
-                if let Err(e) = inner.store.write_file(id, "detections.json", &o.stdout) {
-                    return fail(&state, id, &format!("storing detections.json: {e}"));
-                }
-                targets_arg = dir.join("detections.json").to_string_lossy().into_owned();
-            }
-            Ok(o) => return fail(&state, id, &child_failure("detection", &o)),
-            Err(e) => return fail(&state, id, &format!("cannot run the detector: {e}")),
+        match r {
+            Ok(Ok(path)) => targets_arg = path.to_string_lossy().into_owned(),
+            Ok(Err(e)) => return fail(&state, id, &format!("detection failed: {e}")),
+            Err(e) => return fail(&state, id, &format!("detection task: {e}")),
         }
     }
     let _ = inner.store.set_progress(id, 0, "reconstructing");
