@@ -421,9 +421,10 @@ pub fn evaluate(out_dir: &Path, stack: &Stack) -> Result<serde_json::Value, Eval
             // Baseline: every view = the centre view (the all-in-focus truth of an HCI stack).
             let centre = truth_af.as_ref().map(|c| c.to_luma_f32());
             let mut trivial = Vec::new();
+            let ours_at = view_matcher(out_dir, a, lf.views_per_side);
             for (k, file) in lf.truth_views.iter().enumerate() {
                 let (r, c) = (k / a, k % a);
-                let ours = out_dir.join(format!("views/view_{r}_{c}.png"));
+                let Some(ours) = ours_at(r, c) else { continue };
                 if !ours.exists() {
                     continue;
                 }
@@ -463,6 +464,39 @@ pub fn evaluate(out_dir: &Path, stack: &Stack) -> Result<serde_json::Value, Eval
         }
     }
     Ok(serde_json::Value::Object(report))
+}
+
+/// Our view file for the truth's inner view (r, c) of `a` per side on an `n`-view grid. Where
+/// the reconstruction wrote `views/views.json`, views are matched by aperture position (truth
+/// view (r, c) sits at ((c − (a−1)/2)/n, (r − (a−1)/2)/n)), so a 9×9 reconstruction is scored
+/// on its inner 5×5; without it, by grid index.
+fn view_matcher(
+    out_dir: &Path,
+    a: usize,
+    n: usize,
+) -> impl Fn(usize, usize) -> Option<std::path::PathBuf> + '_ {
+    let offsets: Option<Vec<f64>> = std::fs::read(out_dir.join("views/views.json"))
+        .ok()
+        .and_then(|b| serde_json::from_slice::<serde_json::Value>(&b).ok())
+        .and_then(|v| {
+            v["offsets_aperture"]
+                .as_array()
+                .map(|o| o.iter().filter_map(|x| x.as_f64()).collect())
+        });
+    let index = move |k: usize| -> Option<usize> {
+        match &offsets {
+            None => Some(k),
+            Some(o) => {
+                let want = (k as f64 - (a as f64 - 1.0) / 2.0) / n.max(1) as f64;
+                let tol = 0.25 / n.max(1) as f64;
+                o.iter().position(|&x| (x - want).abs() < tol)
+            }
+        }
+    };
+    move |r, c| {
+        let (i, j) = (index(r)?, index(c)?);
+        Some(out_dir.join(format!("views/view_{i}_{j}.png")))
+    }
 }
 
 /// The per-pixel oracle all-in-focus image: each pixel from the registered frame whose focus

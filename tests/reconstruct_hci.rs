@@ -119,6 +119,55 @@ fn hci_crop_round_trip_direct_beats_naive_sml() {
     );
 }
 
+/// The light-field round trip (issue: mean view PSNR ≥ FBP + 2 dB and ≥ the centre view
+/// everywhere + 2 dB), on a crop. The stack averages all 9×9 views, so the model reconstructs
+/// all 81 (the views tile the aperture) and is scored on the truth's inner 5×5.
+#[test]
+fn hci_crop_lightfield_beats_fbp_and_centre_view() {
+    let Some(src) = hci_dir() else { return };
+    let tmp = tempfile::tempdir().unwrap();
+    let stack = tmp.path().join("stack");
+    let opts = HciStackOptions {
+        disparities: hci::linspace(-3.3, 2.8, 10),
+        crop: Some([160, 160, 160, 160]),
+        truth_views_per_side: 5,
+    };
+    hci::build_stack(&src, &stack, &opts).unwrap();
+    let run = |name: &str, iterations: &str| {
+        let v = reconstruct_and_eval(
+            &stack,
+            &tmp.path().join(name),
+            &[
+                "--method",
+                "lightfield",
+                "--views",
+                "9",
+                "--write-views",
+                "--iterations",
+                iterations,
+            ],
+        );
+        v["lightfield"].clone()
+    };
+    let fbp = run("fbp", "0");
+    let lw = run("landweber", "8");
+    eprintln!("fbp: {fbp}\nlandweber: {lw}");
+    let mean = |v: &serde_json::Value| v["mean_view_psnr_db_off_centre"].as_f64().unwrap();
+    let trivial = lw["centre_view_everywhere_mean_psnr_db"].as_f64().unwrap();
+    assert_eq!(lw["views"].as_array().unwrap().len(), 25, "{lw}");
+    assert!(
+        mean(&lw) >= mean(&fbp) + 2.0,
+        "{} vs FBP {}",
+        mean(&lw),
+        mean(&fbp)
+    );
+    assert!(
+        mean(&lw) >= trivial + 2.0,
+        "{} vs centre view {trivial}",
+        mean(&lw)
+    );
+}
+
 #[test]
 #[ignore = "full-size measurement; run in release"]
 fn hci_full_measurement() {
@@ -150,7 +199,7 @@ fn hci_full_measurement() {
         ),
         ("direct", vec![]),
         (
-            "lightfield",
+            "lightfield_5x5_inner",
             vec![
                 "--method",
                 "lightfield",
@@ -162,8 +211,31 @@ fn hci_full_measurement() {
             ],
         ),
     ];
+    let mut runs = runs;
+    // The whole 9×9 aperture (what the stack averages), scored on the inner 5×5: PSNR per
+    // iteration from FBP (0) to the paper's 8.
+    const ITERATIONS: [&str; 9] = ["0", "1", "2", "3", "4", "5", "6", "7", "8"];
+    for it in ITERATIONS {
+        runs.push((
+            it,
+            vec![
+                "--method",
+                "lightfield",
+                "--views",
+                "9",
+                "--write-views",
+                "--iterations",
+                it,
+            ],
+        ));
+    }
     for (name, extra) in runs {
-        let v = reconstruct_and_eval(&stack, &base.join(name), &extra);
-        println!("{name}: {}", serde_json::to_string(&v).unwrap());
+        let dir = if name.len() == 1 {
+            format!("lightfield_9x9_it{name}")
+        } else {
+            name.to_string()
+        };
+        let v = reconstruct_and_eval(&stack, &base.join(&dir), &extra);
+        println!("{dir}: {}", serde_json::to_string(&v).unwrap());
     }
 }

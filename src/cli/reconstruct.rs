@@ -54,8 +54,8 @@ pub struct ReconstructArgs {
     /// Range scale (luma 0–1) of the direct path's edge-aware smoothing.
     #[arg(long, default_value_t = 0.08)]
     pub sigma_range: f32,
-    /// Landweber relaxation α (eq. 8).
-    #[arg(long, default_value_t = 1.0)]
+    /// Landweber relaxation α (eq. 8; the paper uses 2, the edge of the convergent range 0 < α < 2).
+    #[arg(long, default_value_t = 1.9)]
     pub relaxation: f32,
     /// Sinusoidal window on the Landweber corrections.
     #[arg(long)]
@@ -312,6 +312,18 @@ fn write_outputs(
     if write_views {
         if let Some(lf) = &out.lightfield {
             std::fs::create_dir_all(dir.join("views"))?;
+            // Where each view sits on the aperture, so `focusd eval` can match views by position
+            // (a 9×9 reconstruction's inner 5×5 against the truth's inner 5×5).
+            let index = serde_json::json!({
+                "views_per_side": lf.views_per_side,
+                "offsets_aperture": lf.offsets,
+                "weights": lf.weights,
+                "files": "views/view_{row}_{col}.png",
+            });
+            imageio::write_file_atomic(
+                &dir.join("views/views.json"),
+                &serde_json::to_vec_pretty(&index)?,
+            )?;
             for (k, v) in lf.views.iter().enumerate() {
                 let (r, c) = lf.grid_position(k);
                 let im = img(Image::from_f32(lf.width, lf.height, 1, v, 16))?;

@@ -1,8 +1,9 @@
 //! Disparity from the reconstructed light field (eqs. 9–11).
 //!
 //! 1. Matching term E(dis): for each candidate slope κ (px per aperture, fine steps), the
-//!    angular variance of the views re-aligned by κ (view o sampled at x − o·κ), summed over a
-//!    block (3×3 or 5×5). The argmin, refined by a parabola, is the initial disparity.
+//!    angular variance of the views re-aligned by κ (view o sampled at x − o·κ; each view
+//!    weighted by its share of the aperture, so dim edge views count as little as their light),
+//!    summed over a block (3×3 or 5×5). The argmin, refined by a parabola, is the initial disparity.
 //! 2. Confidence and label (eq. 10): a pixel *matches* when its cost minimum stands out
 //!    (1 − min/mean > `match_ratio`); conf = fraction of matching pixels in its neighbourhood.
 //!    Label = 0 (accurate) where conf ≥ τ1; otherwise 1 (smooth mismatch: low cost, i.e. weak
@@ -105,7 +106,6 @@ pub fn estimate(lf: &LightField, kmin: f32, kmax: f32, p: &DisparityParams) -> D
     let mut next = vec![f32::NAN; n];
     let mut last = vec![f32::NAN; n];
     let mut sum = vec![0f32; n];
-    let nv = (a * a) as f32;
     for (j, &k) in cand.iter().enumerate() {
         // Integer and fractional shift of each view (constant over the image).
         let shifts: Vec<(isize, isize, f32, f32)> = (0..a * a)
@@ -125,6 +125,10 @@ pub fn estimate(lf: &LightField, kmin: f32, kmax: f32, p: &DisparityParams) -> D
             let mut s1 = vec![0f32; w];
             let mut s2 = vec![0f32; w];
             for (v, &(ix, iy, fx, fy)) in shifts.iter().enumerate() {
+                let wv = lf.weights[v];
+                if wv <= 0.0 {
+                    continue;
+                }
                 let img = &lf.views[v];
                 let y0 = (y as isize + iy).clamp(0, h as isize - 1) as usize;
                 let y1 = (y as isize + iy + 1).clamp(0, h as isize - 1) as usize;
@@ -141,8 +145,8 @@ pub fn estimate(lf: &LightField, kmin: f32, kmax: f32, p: &DisparityParams) -> D
                 let hi = (w as isize - 1 - ix).clamp(lo as isize, w as isize) as usize;
                 for x in (0..lo).chain(hi..w) {
                     let val = sample(x);
-                    s1[x] += val;
-                    s2[x] += val * val;
+                    s1[x] += wv * val;
+                    s2[x] += wv * val * val;
                 }
                 if hi > lo {
                     let (a, b) = ((lo as isize + ix) as usize, (hi as isize + ix) as usize);
@@ -155,14 +159,14 @@ pub fn estimate(lf: &LightField, kmin: f32, kmax: f32, p: &DisparityParams) -> D
                         let t = p00 + fx * (p01 - p00);
                         let bt = p10 + fx * (p11 - p10);
                         let val = t + fy * (bt - t);
-                        *m1 += val;
-                        *m2 += val * val;
+                        *m1 += wv * val;
+                        *m2 += wv * val * val;
                     }
                 }
             }
             for x in 0..w {
-                let m = s1[x] / nv;
-                row[x] = (s2[x] / nv - m * m).max(0.0);
+                let m = s1[x];
+                row[x] = (s2[x] - m * m).max(0.0);
             }
         });
         let block = box_filter(&cost, w, h, p.block_radius);
@@ -347,6 +351,7 @@ mod tests {
             views_per_side: a,
             width: w,
             height: h,
+            weights: vec![1.0 / (a * a) as f32; a * a],
             offsets,
             views,
         };

@@ -15,7 +15,8 @@
 //!
 //! **Operators.** Shifts are exact sub-pixel FFT-phase shifts on a padded grid of odd size (no
 //! Nyquist bin, so real images stay real), hence P and Pᵀ are diagonal in frequency: at ω,
-//! Ê_i = (1/V) Σ_v e^{−iω·o_v κ_i} L̂_v and (Pᵀ E)^_v = (1/V) Σ_i e^{+iω·o_v κ_i} Ê_i. Everything
+//! Ê_i = Σ_v w_v e^{−iω·o_v κ_i} L̂_v and (Pᵀ E)^_v = w_v Σ_i e^{+iω·o_v κ_i} Ê_i, with w_v the
+//! view's share of the aperture ([`disc_weights`]; 1/V for a shift-and-add stack). Everything
 //! (FBP, Landweber) runs on the half-plane of frequencies, with no FFT per iteration.
 
 use rayon::prelude::*;
@@ -38,6 +39,8 @@ pub struct LightfieldParams {
     /// View spacing as a fraction of the aperture; None = 1/A (views tile the aperture).
     pub view_spacing: Option<f64>,
     /// Relaxation α_n of eq. 8 (paper: 2; convergent for 0 < α < 2 with the weights below).
+    /// 1.9 by default: as fast as the paper's on the weakly determined components that carry
+    /// the parallax, without its undamped oscillation of the strongest (α = 2 reflects them).
     pub relaxation: f32,
     /// Apply the sinusoidal window cos(ωx/2)·cos(ωy/2) to each Landweber correction.
     pub sine_window: bool,
@@ -49,7 +52,7 @@ impl Default for LightfieldParams {
             views_per_side: 5,
             iterations: 8,
             view_spacing: None,
-            relaxation: 1.0,
+            relaxation: 1.9,
             sine_window: false,
         }
     }
@@ -63,6 +66,8 @@ pub struct LightField {
     pub height: usize,
     /// View offsets (fraction of the aperture) along one side.
     pub offsets: Vec<f32>,
+    /// Light share of each view (Σ = 1), see [`Geometry::weights`].
+    pub weights: Vec<f32>,
     pub views: Vec<Vec<f32>>,
 }
 
@@ -72,11 +77,48 @@ impl LightField {
     }
 }
 
-/// View offsets (aperture fractions) and frame slopes κ_i (px per aperture) of a stack.
+/// View offsets (aperture fractions), each view's share of the aperture, and frame slopes κ_i
+/// (px per aperture) of a stack.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct Geometry {
     pub offsets: Vec<f32>,
+    /// Light share w_v of each view (row-major, Σ w_v = 1): the area of the aperture inside the
+    /// view's cell of the grid. A lens has a round aperture (diameter D = f/N), so the corner
+    /// cells of the square grid carry less light and the model's blur is the lens's disc, not
+    /// a square; a shift-and-add stack (HCI) averages its square grid of views, w_v = 1/V.
+    pub weights: Vec<f32>,
     pub slopes: Vec<f32>,
+}
+
+/// Fraction of a disc of diameter 1 (centred at 0) inside each cell of width `spacing` centred
+/// at `offsets` (row-major over the grid), normalised to sum 1; subsampled 32×32 per cell.
+/// With views spanning more than the disc (spacing > 1/A) cells may get weight 0.
+pub fn disc_weights(offsets: &[f32], spacing: f32) -> Vec<f32> {
+    const SUB: usize = 32;
+    let a = offsets.len();
+    let mut w = vec![0f32; a * a];
+    for (b, &oy) in offsets.iter().enumerate() {
+        for (c, &ox) in offsets.iter().enumerate() {
+            let mut inside = 0usize;
+            for sy in 0..SUB {
+                let y = oy + spacing * ((sy as f32 + 0.5) / SUB as f32 - 0.5);
+                for sx in 0..SUB {
+                    let x = ox + spacing * ((sx as f32 + 0.5) / SUB as f32 - 0.5);
+                    if x * x + y * y <= 0.25 {
+                        inside += 1;
+                    }
+                }
+            }
+            w[b * a + c] = inside as f32;
+        }
+    }
+    let total: f32 = w.iter().sum();
+    if total > 0.0 {
+        w.iter_mut().for_each(|v| *v /= total);
+    } else {
+        w.iter_mut().for_each(|v| *v = 1.0 / (a * a) as f32);
+    }
+    w
 }
 
 impl Geometry {
@@ -84,7 +126,9 @@ impl Geometry {
         let a = p.views_per_side.max(1);
         let spacing = p.view_spacing.unwrap_or(1.0 / a as f64);
         let m = (a as f64 - 1.0) / 2.0;
-        let offsets = (0..a).map(|k| ((k as f64 - m) * spacing) as f32).collect();
+        let offsets: Vec<f32> = (0..a).map(|k| ((k as f64 - m) * spacing) as f32).collect();
+        let shift_and_add = g.lightfield_views_per_side.is_some()
+            && g.frames.iter().all(|f| f.disparity_px.is_some());
         let slopes = g
             .frames
             .iter()
@@ -93,7 +137,16 @@ impl Geometry {
                 _ => ((1.0 / f.scale - 1.0) * g.aperture_mm * 1000.0 / g.pixel_pitch_um) as f32,
             })
             .collect();
-        Geometry { offsets, slopes }
+        let weights = if shift_and_add {
+            vec![1.0 / (a * a) as f32; a * a]
+        } else {
+            disc_weights(&offsets, spacing as f32)
+        };
+        Geometry {
+            offsets,
+            weights,
+            slopes,
+        }
     }
 
     pub fn views(&self) -> usize {
@@ -119,6 +172,8 @@ pub struct Operator {
     ax: Vec<Complex32>,
     /// e^{−i ωy o_b κ_i}, index [(i·rows + ky)·a + b_idx].
     ay: Vec<Complex32>,
+    /// Light share w_v of each view (Σ = 1).
+    wv: Vec<f32>,
     fft: Fft2,
 }
 
@@ -151,6 +206,7 @@ impl Operator {
             n,
             ax,
             ay,
+            wv: geo.weights.clone(),
             fft: Fft2::new(w, h),
         }
     }
@@ -164,26 +220,30 @@ impl Operator {
     pub fn freqs(&self) -> usize {
         self.rows * self.w
     }
+    /// Light share of each view.
+    pub fn weights(&self) -> &[f32] {
+        &self.wv
+    }
 
     /// Frames from views at frequency index f (x: V values, out: N values).
     #[inline]
     fn p_at(&self, f: usize, x: &[Complex32], out: &mut [Complex32]) {
         let (kx, ky) = (f % self.w, f / self.w);
         let a = self.a;
-        let inv_v = 1.0 / (a * a) as f32;
         for (i, o) in out.iter_mut().enumerate() {
             let axr = &self.ax[(i * self.w + kx) * a..(i * self.w + kx + 1) * a];
             let ayr = &self.ay[(i * self.rows + ky) * a..(i * self.rows + ky + 1) * a];
             let mut acc = Complex32::default();
             for (b, &py) in ayr.iter().enumerate() {
                 let row = &x[b * a..(b + 1) * a];
+                let wr = &self.wv[b * a..(b + 1) * a];
                 let mut s = Complex32::default();
-                for (&px, &v) in axr.iter().zip(row) {
-                    s += px * v;
+                for ((&px, &v), &wv) in axr.iter().zip(row).zip(wr) {
+                    s += px * v * wv;
                 }
                 acc += py * s;
             }
-            *o = acc * inv_v;
+            *o = acc;
         }
     }
 
@@ -192,12 +252,10 @@ impl Operator {
     fn pt_at(&self, f: usize, e: &[Complex32], out: &mut [Complex32]) {
         let (kx, ky) = (f % self.w, f / self.w);
         let a = self.a;
-        let inv_v = 1.0 / (a * a) as f32;
         out.iter_mut().for_each(|v| *v = Complex32::default());
         for (i, &ei) in e.iter().enumerate() {
             let axr = &self.ax[(i * self.w + kx) * a..(i * self.w + kx + 1) * a];
             let ayr = &self.ay[(i * self.rows + ky) * a..(i * self.rows + ky + 1) * a];
-            let ei = ei * inv_v;
             for (b, &py) in ayr.iter().enumerate() {
                 let t = py.conj() * ei;
                 let row = &mut out[b * a..(b + 1) * a];
@@ -205,6 +263,9 @@ impl Operator {
                     *o += px.conj() * t;
                 }
             }
+        }
+        for (o, &wv) in out.iter_mut().zip(&self.wv) {
+            *o *= wv;
         }
     }
 
@@ -275,13 +336,22 @@ fn deinterleave(x: &[Complex32], k: usize) -> Vec<Vec<Complex32>> {
         .collect()
 }
 
-/// FBP filter (discretised eq. 6): the separable |ω1||ω2| ramp, each factor affine from the
-/// DC gain to √V times it at the band edge, scaled by V/N (the inverse of Pᵀ's DC gain N/V) so
-/// that a constant scene is reproduced exactly.
-fn fbp_gain(wx: f32, wy: f32, v: usize, n: usize) -> f32 {
+/// FBP filter (discretised eq. 6): the separable |ω1||ω2| ramp, each factor affine from 1 at
+/// DC to √V at the band edge. The per-view normalisation 1/(N·w_v) (the inverse of Pᵀ's DC
+/// gain, see [`view_scale`]) comes on top, so that a constant scene is reproduced exactly.
+fn fbp_ramp(wx: f32, wy: f32, v: usize) -> f32 {
     let r = (v as f32).sqrt() - 1.0;
     let pi = std::f32::consts::PI;
-    (v as f32 / n as f32) * (1.0 + r * wx.abs() / pi) * (1.0 + r * wy.abs() / pi)
+    (1.0 + r * wx.abs() / pi) * (1.0 + r * wy.abs() / pi)
+}
+
+/// SIRT column normalisation V⁻¹ of eq. 8: view v's column of P sums to N·w_v at DC (rows sum
+/// to Σ w_v = 1, so W = I). Views with no light (w_v = 0) are not updated.
+fn view_scale(weights: &[f32], n: usize) -> Vec<f32> {
+    weights
+        .iter()
+        .map(|&w| if w > 0.0 { 1.0 / (n as f32 * w) } else { 0.0 })
+        .collect()
 }
 
 /// Result of [`solve`]: half-plane view spectra [f][v] and the per-iteration log.
@@ -291,7 +361,7 @@ pub struct Solution {
 }
 
 /// FBP then `iterations` Landweber steps (eq. 8) X ← X + α·V⁻¹·Aᵀ·W·(B − AX) with the SIRT
-/// weights W = diag(1/row sums) = I and V = diag(column sums) = (N/V)·I, optionally windowed.
+/// weights W = diag(1/row sums) = I and V = diag(column sums) = diag(N·w_v), optionally windowed.
 /// `b` holds the frames' half-plane spectra [f][i]. Logs the relative residual ‖B − AX‖/‖B‖
 /// per iteration and, through `centre_gradient`, the average gradient of the centre view.
 pub fn solve(
@@ -303,14 +373,15 @@ pub fn solve(
 ) -> Solution {
     let (v, n, w) = (op.views(), op.frames(), op.w);
     let mut x = vec![Complex32::default(); op.freqs() * v];
+    let scale = view_scale(op.weights(), n);
     // FBP.
     x.par_chunks_mut(v)
         .zip(b.par_chunks(n))
         .enumerate()
         .for_each(|(f, (xv, bv))| {
             op.pt_at(f, bv, xv);
-            let g = fbp_gain(omega(f % w, w), omega(f / w, op.h), v, n);
-            xv.iter_mut().for_each(|c| *c *= g);
+            let g = fbp_ramp(omega(f % w, w), omega(f / w, op.h), v);
+            xv.iter_mut().zip(&scale).for_each(|(c, s)| *c *= g * s);
         });
     let b_norm: f64 = b
         .par_iter()
@@ -340,7 +411,6 @@ pub fn solve(
         "stage": "fbp",
         "average_gradient_centre_view": centre_gradient(&x),
     })];
-    let step = p.relaxation * v as f32 / n as f32;
     for it in 1..=p.iterations {
         progress(it);
         // One pass per iteration: the residual B − AX this step computes anyway is the
@@ -364,8 +434,11 @@ pub fn solve(
                     } else {
                         1.0
                     };
-                    let s = step * win;
-                    xv.iter_mut().zip(c.iter()).for_each(|(x, c)| *x += c * s);
+                    let s = p.relaxation * win;
+                    xv.iter_mut()
+                        .zip(c.iter())
+                        .zip(&scale)
+                        .for_each(|((x, c), v)| *x += c * (s * v));
                     r2
                 },
             )
@@ -486,6 +559,7 @@ pub fn run_pipeline(
         width: win.width,
         height: win.height,
         offsets: geo.offsets.clone(),
+        weights: geo.weights.clone(),
         views,
     };
     timer.lap("views");
@@ -567,6 +641,7 @@ mod tests {
     fn geo() -> Geometry {
         Geometry {
             offsets: vec![-0.2, 0.0, 0.2],
+            weights: disc_weights(&[-0.2, 0.0, 0.2], 0.4),
             slopes: vec![-7.3, -2.0, 0.0, 3.1],
         }
     }
@@ -623,6 +698,49 @@ mod tests {
         };
         assert!(err(&frames[3]) < 1e-4, "{}", err(&frames[3]));
         assert!(err(&frames[0]) > 0.05);
+    }
+
+    #[test]
+    fn disc_weights_are_the_aperture_area_per_view() {
+        let off: Vec<f32> = (0..5).map(|k| (k as f32 - 2.0) * 0.2).collect();
+        let w = disc_weights(&off, 0.2);
+        assert!((w.iter().sum::<f32>() - 1.0).abs() < 1e-5);
+        // Inner cells lie wholly inside the disc: area 0.04 of π/4.
+        let inner = 0.04 / (std::f32::consts::PI / 4.0);
+        assert!((w[12] - inner).abs() < 0.01 * inner, "{}", w[12]);
+        assert!((w[6] - inner).abs() < 0.01 * inner, "{}", w[6]);
+        // Corner cells [0.3, 0.5]² are mostly outside; the grid is symmetric.
+        assert!(w[0] < 0.2 * w[12], "{}", w[0]);
+        for (i, j) in [(0, 4), (0, 20), (0, 24), (1, 5), (7, 17)] {
+            assert!((w[i] - w[j]).abs() < 1e-6, "{i} {j}");
+        }
+        // Views beyond the disc carry no light.
+        let wide = disc_weights(&[-0.6, 0.0, 0.6], 0.2);
+        assert_eq!(wide[0], 0.0);
+        assert!(wide[4] > 0.0);
+    }
+
+    #[test]
+    fn fbp_reproduces_a_constant_scene_with_disc_weights() {
+        let (w, h) = (15, 11);
+        let g = geo();
+        let op = Operator::new(&g, w, h);
+        let frames: Vec<Vec<f32>> = (0..4).map(|_| vec![0.6; w * h]).collect();
+        let b = interleave(&frames.iter().map(|f| op.spectrum(f)).collect::<Vec<_>>());
+        let p = LightfieldParams {
+            views_per_side: 3,
+            iterations: 0,
+            ..LightfieldParams::default()
+        };
+        let sol = solve(&op, &b, &p, &mut |_| None, &mut |_| {});
+        for view in deinterleave(&sol.x, 9) {
+            let img = op.image(&view);
+            assert!(
+                img.iter().all(|v| (v - 0.6).abs() < 1e-4),
+                "{:?}",
+                &img[..3]
+            );
+        }
     }
 
     #[test]
