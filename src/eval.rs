@@ -143,6 +143,172 @@ pub fn depth_metrics(
     }
 }
 
+/// Depth-edge sharpness (the "no halo wider than the blur"): how far from the true
+/// depth edges the estimate stays wrong, against the defocus blur those edges get in the stack.
+#[derive(Debug, Clone, Serialize)]
+pub struct EdgeMetrics {
+    /// Pixels on a true depth edge (a 4-neighbour more than `EDGE_JUMP` deeper or shallower).
+    pub edge_pixels: usize,
+    /// Halo width (px): the smallest distance d₀ from the edges beyond which every 1-px band
+    /// has a bad-pixel rate (AbsRel > `BAD_ABS_REL`) at most 5 points above the far field's.
+    pub halo_width_px: usize,
+    /// Median over edge pixels of the blur-circle diameter (px) of the near side when the far
+    /// side is in focus: D·s·|1/z_near − 1/z_far| / pitch (thin lens).
+    pub blur_diameter_px: f64,
+    /// Bad-pixel rate far from edges (distance > `FAR_PX`).
+    pub far_field_bad_rate: f64,
+    /// Bad-pixel rate per distance band, bands 0..`FAR_PX`.
+    pub bad_rate_by_distance: Vec<f64>,
+}
+
+/// Relative depth jump between 4-neighbours that makes a depth edge.
+pub const EDGE_JUMP: f64 = 0.05;
+/// AbsRel above which a pixel counts as bad in the halo profile.
+pub const BAD_ABS_REL: f64 = 0.05;
+/// Distance (px) beyond which pixels are far from every edge.
+pub const FAR_PX: usize = 48;
+
+/// Halo width against blur on a depth map with true depth edges; None when the truth has no
+/// edges (a plane) or no pixels far from them. The profile counts only `mask` pixels (the
+/// textured ones: where there is no texture, depth from focus is unknown at any distance
+/// from an edge, which says nothing about halos).
+#[allow(clippy::too_many_arguments)]
+pub fn edge_metrics(
+    pred: &[f32],
+    truth: &[f32],
+    mask: Option<&[bool]>,
+    w: usize,
+    h: usize,
+    aperture_mm: f64,
+    focal_length_mm: f64,
+    pixel_pitch_um: f64,
+) -> Option<EdgeMetrics> {
+    let ok = |i: usize| truth[i].is_finite() && truth[i] > 0.0;
+    let mut edge = vec![false; w * h];
+    let mut blur = Vec::new();
+    let f_m = focal_length_mm / 1000.0;
+    let (d_m, pitch_m) = (aperture_mm / 1000.0, pixel_pitch_um * 1e-6);
+    for y in 0..h {
+        for x in 0..w {
+            let i = y * w + x;
+            if !ok(i) {
+                continue;
+            }
+            let mut nb = Vec::with_capacity(4);
+            if x > 0 {
+                nb.push(i - 1);
+            }
+            if x + 1 < w {
+                nb.push(i + 1);
+            }
+            if y > 0 {
+                nb.push(i - w);
+            }
+            if y + 1 < h {
+                nb.push(i + w);
+            }
+            let zi = truth[i] as f64;
+            let mut jump = None::<(f64, f64)>;
+            for j in nb.into_iter().filter(|&j| ok(j)) {
+                let zj = truth[j] as f64;
+                let (near, far) = (zi.min(zj), zi.max(zj));
+                if far - near > EDGE_JUMP * near && jump.is_none_or(|(n, f)| f / n < far / near) {
+                    jump = Some((near, far));
+                }
+            }
+            if let Some((near, far)) = jump {
+                edge[i] = true;
+                if far > f_m {
+                    let s = f_m * far / (far - f_m);
+                    blur.push(d_m * s * (1.0 / near - 1.0 / far) / pitch_m);
+                }
+            }
+        }
+    }
+    let edge_pixels = edge.iter().filter(|&&e| e).count();
+    if edge_pixels == 0 {
+        return None;
+    }
+    let dist = chamfer_distance(&edge, w, h);
+    let mut bad = vec![0usize; FAR_PX + 1];
+    let mut all = vec![0usize; FAR_PX + 1];
+    for i in 0..w * h {
+        if !ok(i) || mask.is_some_and(|m| !m[i]) {
+            continue;
+        }
+        let b = usize::from(
+            !pred[i].is_finite() || ((pred[i] - truth[i]) / truth[i]).abs() as f64 > BAD_ABS_REL,
+        );
+        let k = (dist[i].round() as usize).min(FAR_PX);
+        bad[k] += b;
+        all[k] += 1;
+    }
+    if all[FAR_PX] == 0 {
+        return None;
+    }
+    let far = bad[FAR_PX] as f64 / all[FAR_PX] as f64;
+    let rate: Vec<f64> = (0..FAR_PX)
+        .map(|k| bad[k] as f64 / all[k].max(1) as f64)
+        .collect();
+    let halo = (0..FAR_PX)
+        .rev()
+        .find(|&k| all[k] > 0 && rate[k] > far + 0.05)
+        .map_or(0, |k| k + 1);
+    Some(EdgeMetrics {
+        edge_pixels,
+        halo_width_px: halo,
+        blur_diameter_px: median(blur),
+        far_field_bad_rate: far,
+        bad_rate_by_distance: rate,
+    })
+}
+
+/// Distance (px, 3-4 chamfer ≈ Euclidean) from every pixel to the nearest `seed` pixel.
+fn chamfer_distance(seed: &[bool], w: usize, h: usize) -> Vec<f32> {
+    let big = 1e9f32;
+    let mut d: Vec<f32> = seed.iter().map(|&s| if s { 0.0 } else { big }).collect();
+    let (a, b) = (1.0f32, 4.0 / 3.0);
+    for y in 0..h {
+        for x in 0..w {
+            let i = y * w + x;
+            let mut v = d[i];
+            if x > 0 {
+                v = v.min(d[i - 1] + a);
+            }
+            if y > 0 {
+                v = v.min(d[i - w] + a);
+                if x > 0 {
+                    v = v.min(d[i - w - 1] + b);
+                }
+                if x + 1 < w {
+                    v = v.min(d[i - w + 1] + b);
+                }
+            }
+            d[i] = v;
+        }
+    }
+    for y in (0..h).rev() {
+        for x in (0..w).rev() {
+            let i = y * w + x;
+            let mut v = d[i];
+            if x + 1 < w {
+                v = v.min(d[i + 1] + a);
+            }
+            if y + 1 < h {
+                v = v.min(d[i + w] + a);
+                if x + 1 < w {
+                    v = v.min(d[i + w + 1] + b);
+                }
+                if x > 0 {
+                    v = v.min(d[i + w - 1] + b);
+                }
+            }
+            d[i] = v;
+        }
+    }
+    d
+}
+
 /// HCI disparity metrics ignoring `border` pixels on each side. Invalid predictions count as
 /// bad pixels with error 0 in the MSE (they are reported through coverage elsewhere).
 pub fn disparity_metrics(
@@ -350,6 +516,22 @@ pub fn evaluate(out_dir: &Path, stack: &Stack) -> Result<serde_json::Value, Eval
             "depth".into(),
             json!(depth_metrics(&pred_depth.data, &td.data, w, h, None)),
         );
+        let c = &stack.camera;
+        let mask = truth_af
+            .as_ref()
+            .map(|af| texture_mask(&af.to_luma_f32(), w, h, 0.02));
+        if let Some(e) = edge_metrics(
+            &pred_depth.data,
+            &td.data,
+            mask.as_deref(),
+            w,
+            h,
+            c.aperture_mm(),
+            c.focal_length_mm,
+            c.pixel_pitch_um,
+        ) {
+            report.insert("depth_edges".into(), json!(e));
+        }
         if let Some(af) = &truth_af {
             let mask = texture_mask(&af.to_luma_f32(), w, h, 0.02);
             report.insert(
@@ -532,6 +714,33 @@ pub fn oracle_allfocus(stack: &Stack, truth_depth_m: &[f32]) -> Result<Vec<f32>,
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn halo_width_is_how_far_the_foreground_bleeds() {
+        // Near half (0.5 m) | far half (1.0 m); the estimate drags the near depth 6 px into
+        // the far side: those columns are at distances 0..5 from the edge pixels.
+        let (w, h) = (120, 40);
+        let truth: Vec<f32> = (0..w * h)
+            .map(|i| if i % w < 60 { 0.5 } else { 1.0 })
+            .collect();
+        for bleed in [0usize, 3, 6] {
+            let pred: Vec<f32> = (0..w * h)
+                .map(|i| if i % w < 60 + bleed { 0.5 } else { 1.0 })
+                .collect();
+            let e = edge_metrics(&pred, &truth, None, w, h, 10.0, 25.0, 10.0).unwrap();
+            assert_eq!(e.edge_pixels, 2 * h);
+            assert_eq!(e.halo_width_px, bleed, "{e:?}");
+            // D·s·(1/0.5 − 1/1)/pitch with s = 25 mm·1 m/(1 m − 25 mm).
+            let s = 0.025 / 0.975;
+            assert!(
+                (e.blur_diameter_px - 0.01 * s / 10e-6).abs() < 1e-6,
+                "{e:?}"
+            );
+        }
+        // A plane has no edges.
+        let plane: Vec<f32> = (0..w * h).map(|i| 0.5 + (i % w) as f32 * 1e-3).collect();
+        assert!(edge_metrics(&plane, &plane, None, w, h, 10.0, 25.0, 10.0).is_none());
+    }
 
     #[test]
     fn depth_metrics_on_known_errors() {
