@@ -22,12 +22,48 @@ pub struct CalibrationPoint {
 }
 
 /// Lens calibration: `lens_position_steps ↔ focus_distance_m`, strictly monotonic, interpolated
-/// linearly in dioptres (for a focusing lens the sensor distance is linear in the steps and the
-/// dioptres nearly so, so few points suffice).
+/// in dioptres by a monotone cubic (Fritsch–Carlson). For a focusing lens the sensor distance
+/// is linear in the steps and the dioptres nearly so (1/z = δ/(f(f + δ)) for a lens moved δ from
+/// infinity), but not enough for straight segments: between the shipped points they are off by
+/// up to 0.5 % of the distance, which goes straight into the depth; the cubic follows the curve
+/// to 0.06 % and, being monotone, never folds back between points.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct Calibration {
     /// Sorted by lens position; dioptres strictly monotonic along it.
     points: Vec<CalibrationPoint>,
+    /// dD/dsteps at each point (Fritsch–Carlson tangents).
+    #[serde(skip)]
+    tangents: Vec<f64>,
+}
+
+/// Monotone cubic tangents (Fritsch–Carlson, with the shape-preserving three-point ends).
+fn pchip_tangents(x: &[f64], y: &[f64]) -> Vec<f64> {
+    let n = x.len();
+    let h: Vec<f64> = x.windows(2).map(|w| w[1] - w[0]).collect();
+    let d: Vec<f64> = (0..n - 1).map(|k| (y[k + 1] - y[k]) / h[k]).collect();
+    if n == 2 {
+        return vec![d[0], d[0]];
+    }
+    let mut m = vec![0f64; n];
+    for k in 1..n - 1 {
+        if d[k - 1] * d[k] > 0.0 {
+            let (w1, w2) = (2.0 * h[k] + h[k - 1], h[k] + 2.0 * h[k - 1]);
+            m[k] = (w1 + w2) / (w1 / d[k - 1] + w2 / d[k]);
+        }
+    }
+    let end = |h0: f64, h1: f64, d0: f64, d1: f64| {
+        let m = ((2.0 * h0 + h1) * d0 - h0 * d1) / (h0 + h1);
+        if m * d0 <= 0.0 {
+            0.0
+        } else if d0 * d1 <= 0.0 && m.abs() > 3.0 * d0.abs() {
+            3.0 * d0
+        } else {
+            m
+        }
+    };
+    m[0] = end(h[0], h[1], d[0], d[1]);
+    m[n - 1] = end(h[n - 2], h[n - 3], d[n - 2], d[n - 3]);
+    m
 }
 
 impl Calibration {
@@ -62,11 +98,31 @@ impl Calibration {
                 )));
             }
         }
-        Ok(Self { points })
+        let x: Vec<f64> = points
+            .iter()
+            .map(|p| p.lens_position_steps as f64)
+            .collect();
+        let y: Vec<f64> = points.iter().map(|p| 1.0 / p.focus_distance_m).collect();
+        let tangents = pchip_tangents(&x, &y);
+        Ok(Self { points, tangents })
     }
 
     pub fn points(&self) -> &[CalibrationPoint] {
         &self.points
+    }
+
+    /// Dioptres at a (fractional) lens position on segment k (cubic Hermite).
+    fn dioptres_on(&self, k: usize, steps: f64) -> f64 {
+        let (p0, p1) = (&self.points[k], &self.points[k + 1]);
+        let (s0, s1) = (p0.lens_position_steps as f64, p1.lens_position_steps as f64);
+        let h = s1 - s0;
+        let t = (steps - s0) / h;
+        let (t2, t3) = (t * t, t * t * t);
+        let (y0, y1) = (1.0 / p0.focus_distance_m, 1.0 / p1.focus_distance_m);
+        (2.0 * t3 - 3.0 * t2 + 1.0) * y0
+            + (t3 - 2.0 * t2 + t) * h * self.tangents[k]
+            + (-2.0 * t3 + 3.0 * t2) * y1
+            + (t3 - t2) * h * self.tangents[k + 1]
     }
 
     /// The focus range covered, (near, far) in metres.
@@ -86,13 +142,23 @@ impl Calibration {
             )));
         }
         let d = 1.0 / focus_distance_m;
-        for w in self.points.windows(2) {
+        for (k, w) in self.points.windows(2).enumerate() {
             let (d0, d1) = (1.0 / w[0].focus_distance_m, 1.0 / w[1].focus_distance_m);
             if (d - d0) * (d - d1) <= 0.0 {
-                let t = if d1 == d0 { 0.0 } else { (d - d0) / (d1 - d0) };
-                let s0 = w[0].lens_position_steps as f64;
-                let s1 = w[1].lens_position_steps as f64;
-                return Ok((s0 + t * (s1 - s0)).round() as i64);
+                // The cubic is monotone on the segment: bisect for the position.
+                let (mut lo, mut hi) = (
+                    w[0].lens_position_steps as f64,
+                    w[1].lens_position_steps as f64,
+                );
+                for _ in 0..64 {
+                    let mid = 0.5 * (lo + hi);
+                    if (self.dioptres_on(k, mid) - d) * (d1 - d0) < 0.0 {
+                        lo = mid;
+                    } else {
+                        hi = mid;
+                    }
+                }
+                return Ok((0.5 * (lo + hi)).round() as i64);
             }
         }
         Err(AcquireError::Plan(format!(
@@ -109,12 +175,10 @@ impl Calibration {
                 "lens position {lens_position_steps} is outside the calibrated {first} … {last} steps"
             )));
         }
-        for w in self.points.windows(2) {
+        for (k, w) in self.points.windows(2).enumerate() {
             let (s0, s1) = (w[0].lens_position_steps, w[1].lens_position_steps);
             if lens_position_steps >= s0 && lens_position_steps <= s1 {
-                let t = (lens_position_steps - s0) as f64 / (s1 - s0) as f64;
-                let (d0, d1) = (1.0 / w[0].focus_distance_m, 1.0 / w[1].focus_distance_m);
-                return Ok(1.0 / (d0 + t * (d1 - d0)));
+                return Ok(1.0 / self.dioptres_on(k, lens_position_steps as f64));
             }
         }
         Err(AcquireError::Plan(format!(
@@ -257,6 +321,12 @@ mod tests {
                 (z - physical(steps)).abs() / physical(steps) < 0.01,
                 "{steps}: {z}"
             );
+        }
+        // Everywhere between the points, to a small fraction of the depth accuracy (1 %).
+        for steps in 150..=2400 {
+            let z = c.focus_for(steps).unwrap();
+            let e = (z - physical(steps)).abs() / physical(steps);
+            assert!(e < 1e-3, "{steps}: {z} vs {} ({e})", physical(steps));
         }
         assert!(c.steps_for(100.0).is_err());
         assert!(c.focus_for(5000).is_err());
