@@ -321,8 +321,9 @@ fn tabletop_capture_end_to_end_matches_the_scene_depth() {
         return;
     }
     let dir = tempfile::tempdir().unwrap();
-    let (w, h) = (512usize, 384usize);
-    let rig = Rig::start(ip, dir.path(), "tabletop.toml", &["--sensor", "512x384"]);
+    // The scene's own sensor (1024×768): the size the reconstruction issue's bounds are for.
+    let (w, h) = (1024usize, 768usize);
+    let rig = Rig::start(ip, dir.path(), "tabletop.toml", &["--sensor", "1024x768"]);
     // With the shared test data, the real detector runs on every frame (its photo cards show
     // a bicycle and people); without it, targets are class-agnostic, from the depth map.
     let detector = repo("config/detectors/yolox_nano.toml");
@@ -411,6 +412,11 @@ fn tabletop_capture_end_to_end_matches_the_scene_depth() {
         .unwrap();
     let scene = focusd_sim::scene::Scene::load(&repo("sim/scenes/tabletop.toml")).unwrap();
     let cam = focusd_sim::render::LensCamera::new(&scene, Some(w as u32), Some(h as u32));
+    let optics = (
+        2000.0 * cam.aperture_radius_m,
+        1000.0 * cam.focal_length_m,
+        1e6 * cam.pixel_pitch_m,
+    );
     let s_ref = cam.focal_length_m + far_steps as f64 / 1000.0 / 1000.0;
     let (radiance, truth) =
         focusd_sim::render::Renderer::new(&scene, cam, 1).render_pinhole(s_ref, 1);
@@ -455,15 +461,39 @@ fn tabletop_capture_end_to_end_matches_the_scene_depth() {
          {median_tex:.4} over {n_tex} textured px"
     );
     assert!(n_all > w * h / 2, "only {n_all} valid depths");
-    // Measured through the daemon: median AbsRel 0.042 (all) / 0.028 (textured); the
-    // offline path on a `focusd-sim render --width 512` stack scores alike. A broken
-    // acquisition (wrong lens positions, frames out of order, a constant or random map)
-    // scores > 0.25.
+    // Measured through the daemon: median AbsRel 0.030 (all) / 0.0082 (textured); offline
+    // (`focusd-sim render` + `focusd reconstruct`) 0.033 / 0.0075. The textured bound is the
+    // reconstruction issue's (≤ 1 %). A broken acquisition (wrong lens positions, frames out of
+    // order, a constant or random map) scores > 0.25; straight-line calibration 0.0097.
     assert!(
-        median_tex < 0.045,
+        median_tex <= 0.01,
         "median AbsRel on textured px {median_tex:.4}"
     );
-    assert!(median_all < 0.065, "median AbsRel {median_all:.4}");
+    assert!(median_all < 0.045, "median AbsRel {median_all:.4}");
+    // Depth edges stay sharp: the foreground does not bleed into the background further than
+    // the blur those edges get in the stack (the reconstruction issue's halo criterion).
+    let mask: Vec<bool> = (0..w * h).map(textured).collect();
+    let edges = focusd::eval::edge_metrics(
+        &depth.data,
+        &truth,
+        Some(&mask),
+        w,
+        h,
+        optics.0,
+        optics.1,
+        optics.2,
+    )
+    .expect("the tabletop has depth edges");
+    eprintln!(
+        "depth edges: halo {} px, blur diameter {:.1} px, far-field bad rate {:.3}",
+        edges.halo_width_px, edges.blur_diameter_px, edges.far_field_bad_rate
+    );
+    assert!(
+        (edges.halo_width_px as f64) <= edges.blur_diameter_px,
+        "halo {} px wider than the blur {:.1} px",
+        edges.halo_width_px,
+        edges.blur_diameter_px
+    );
 }
 
 #[test]
