@@ -63,6 +63,10 @@ pub struct ReconstructArgs {
     /// Block radius of the light-field block matching (1 → 3×3, 2 → 5×5).
     #[arg(long, default_value_t = 2)]
     pub block_radius: usize,
+    /// Light-field block matching compares the views after removing their local mean over
+    /// (2r+1)² px (0 = raw views).
+    #[arg(long, default_value_t = 8)]
+    pub match_highpass_radius: usize,
     /// TV weight β of the disparity regularisation (eq. 9).
     #[arg(long, default_value_t = 0.01)]
     pub tv_beta: f32,
@@ -154,6 +158,7 @@ pub fn run(args: ReconstructArgs) -> anyhow::Result<ExitCode> {
     params.lightfield.relaxation = args.relaxation;
     params.lightfield.sine_window = args.sine_window;
     params.disparity.block_radius = args.block_radius;
+    params.disparity.highpass_radius = args.match_highpass_radius;
     params.disparity.beta = args.tv_beta;
     params.disparity.tv_iterations = args.tv_iterations;
     params.nlmeans.h_factor = args.nlmeans_h;

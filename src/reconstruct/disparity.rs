@@ -3,7 +3,8 @@
 //! 1. Matching term E(dis): for each candidate slope κ (px per aperture, fine steps), the
 //!    angular variance of the views re-aligned by κ (view o sampled at x − o·κ; each view
 //!    weighted by its share of the aperture, so dim edge views count as little as their light),
-//!    summed over a block (3×3 or 5×5). The argmin, refined by a parabola, is the initial disparity.
+//!    summed over a block (3×3 or 5×5). The views are compared after removing their local mean
+//!    (see [`DisparityParams::highpass_radius`]; the paper does not say what is matched). The argmin, refined by a parabola, is the initial disparity.
 //! 2. Confidence and label (eq. 10): a pixel *matches* when its cost minimum stands out
 //!    (1 − min/mean > `match_ratio`); conf = fraction of matching pixels in its neighbourhood.
 //!    Label = 0 (accurate) where conf ≥ τ1; otherwise 1 (smooth mismatch: low cost, i.e. weak
@@ -22,6 +23,12 @@ use super::lightfield::LightField;
 pub struct DisparityParams {
     /// Block radius of the matching term (1 → 3×3, 2 → 5×5).
     pub block_radius: usize,
+    /// Views are matched after removing their local mean over (2r+1)² px (0 = raw views). A
+    /// light field reconstructed from a focus stack is exact where a frame is in focus but
+    /// spreads each frame's out-of-focus light (smooth, low-frequency) with that frame's
+    /// parallax, which pulls a raw match toward the middle of the stack's slopes; the texture
+    /// (high frequencies) carries the scene's own parallax.
+    pub highpass_radius: usize,
     /// Candidate step: largest view shift change between candidates (px).
     pub step_px: f32,
     pub match_ratio: f32,
@@ -40,6 +47,7 @@ impl Default for DisparityParams {
     fn default() -> Self {
         DisparityParams {
             block_radius: 2,
+            highpass_radius: 8,
             step_px: 0.25,
             match_ratio: 0.5,
             tau1: 0.5,
@@ -100,6 +108,20 @@ pub fn estimate(lf: &LightField, kmin: f32, kmax: f32, p: &DisparityParams) -> D
         .map(|j| k0 + (k1 - k0) * j as f32 / (nc - 1) as f32)
         .collect();
     let n = w * h;
+    let hp_r = p.highpass_radius;
+    let hp_views: Vec<Vec<f32>> = if hp_r > 0 {
+        let k = ((2 * hp_r + 1) * (2 * hp_r + 1)) as f32;
+        lf.views
+            .iter()
+            .map(|v| {
+                let b = box_filter(v, w, h, hp_r);
+                v.iter().zip(&b).map(|(a, b)| a - b / k).collect()
+            })
+            .collect()
+    } else {
+        Vec::new()
+    };
+    let views = if hp_r > 0 { &hp_views } else { &lf.views };
     let mut best = vec![f32::INFINITY; n];
     let mut best_j = vec![0u16; n];
     let mut prev = vec![f32::NAN; n];
@@ -129,7 +151,7 @@ pub fn estimate(lf: &LightField, kmin: f32, kmax: f32, p: &DisparityParams) -> D
                 if wv <= 0.0 {
                     continue;
                 }
-                let img = &lf.views[v];
+                let img = &views[v];
                 let y0 = (y as isize + iy).clamp(0, h as isize - 1) as usize;
                 let y1 = (y as isize + iy + 1).clamp(0, h as isize - 1) as usize;
                 let (r0, r1) = (&img[y0 * w..(y0 + 1) * w], &img[y1 * w..(y1 + 1) * w]);
@@ -364,6 +386,51 @@ mod tests {
         );
         assert!((d.slope[i] - k).abs() < 0.3, "{}", d.slope[i]);
         assert!(d.confidence[i] > 0.5);
+    }
+
+    #[test]
+    fn matching_the_texture_ignores_smooth_light_with_another_parallax() {
+        // Views = texture at the scene's slope κ = 6 + a strong smooth component at κ = 0
+        // (what a stack's out-of-focus light becomes in the reconstruction).
+        let (w, h, a) = (96, 64, 5);
+        let offsets: Vec<f32> = (0..a).map(|k| (k as f32 - 2.0) * 0.2).collect();
+        let tex = |x: f32, y: f32| (x * 0.9).sin() * (y * 0.7).cos() + (x * 0.31 + y * 0.53).sin();
+        let smooth = |x: f32, y: f32| 4.0 * (x * 0.05).sin() + 3.0 * (y * 0.06).cos();
+        let views = (0..a * a)
+            .map(|v| {
+                let (oy, ox) = (offsets[v / a], offsets[v % a]);
+                (0..w * h)
+                    .map(|i| {
+                        let (x, y) = ((i % w) as f32, (i / w) as f32);
+                        0.2 * tex(x + ox * 6.0, y + oy * 6.0) + smooth(x, y)
+                    })
+                    .collect()
+            })
+            .collect();
+        let lf = LightField {
+            views_per_side: a,
+            width: w,
+            height: h,
+            weights: vec![1.0 / (a * a) as f32; a * a],
+            offsets,
+            views,
+        };
+        let centre_err = |p: &DisparityParams| {
+            let d = estimate(&lf, -10.0, 10.0, p);
+            let mut e: Vec<f32> = (16..h - 16)
+                .flat_map(|y| (16..w - 16).map(move |x| y * w + x))
+                .map(|i| (d.initial_slope[i] - 6.0).abs())
+                .collect();
+            e.sort_by(f32::total_cmp);
+            e[e.len() / 2]
+        };
+        let raw = centre_err(&DisparityParams {
+            highpass_radius: 0,
+            ..DisparityParams::default()
+        });
+        let hp = centre_err(&DisparityParams::default());
+        assert!(hp < 0.3, "high-passed median error {hp}");
+        assert!(raw > 2.0 * hp, "raw {raw} vs high-passed {hp}");
     }
 
     #[test]
