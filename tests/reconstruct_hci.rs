@@ -60,17 +60,23 @@ fn reconstruct_and_eval(stack: &Path, out: &Path, extra: &[&str]) -> serde_json:
     serde_json::from_str(&json).expect("eval prints JSON")
 }
 
+/// The 10-slice stack (d0 evenly over [−3.3, 2.8]) of a crop, in `tmp/stack`.
+fn crop_stack(src: &Path, tmp: &Path, crop: [usize; 4], truth_views_per_side: usize) -> PathBuf {
+    let stack = tmp.join("stack");
+    let opts = HciStackOptions {
+        disparities: hci::linspace(-3.3, 2.8, 10),
+        crop: Some(crop),
+        truth_views_per_side,
+    };
+    hci::build_stack(src, &stack, &opts).unwrap();
+    stack
+}
+
 #[test]
 fn hci_crop_round_trip_direct_beats_naive_sml() {
     let Some(src) = hci_dir() else { return };
     let tmp = tempfile::tempdir().unwrap();
-    let stack = tmp.path().join("stack");
-    let opts = HciStackOptions {
-        disparities: hci::linspace(-3.3, 2.8, 10),
-        crop: Some([200, 180, 96, 96]),
-        truth_views_per_side: 0,
-    };
-    hci::build_stack(&src, &stack, &opts).unwrap();
+    let stack = crop_stack(&src, tmp.path(), [200, 180, 96, 96], 0);
     let (code, out, err) = focusd(&["stack", "check", stack.to_str().unwrap()]);
     assert_eq!(code, 0, "{out}{err}");
     let ours = reconstruct_and_eval(&stack, &tmp.path().join("direct"), &[]);
@@ -126,13 +132,7 @@ fn hci_crop_round_trip_direct_beats_naive_sml() {
 fn hci_crop_lightfield_beats_fbp_and_centre_view() {
     let Some(src) = hci_dir() else { return };
     let tmp = tempfile::tempdir().unwrap();
-    let stack = tmp.path().join("stack");
-    let opts = HciStackOptions {
-        disparities: hci::linspace(-3.3, 2.8, 10),
-        crop: Some([160, 160, 160, 160]),
-        truth_views_per_side: 5,
-    };
-    hci::build_stack(&src, &stack, &opts).unwrap();
+    let stack = crop_stack(&src, tmp.path(), [160, 160, 160, 160], 5);
     let run = |name: &str, iterations: &str| {
         let v = reconstruct_and_eval(
             &stack,

@@ -354,29 +354,41 @@ pub fn tv_l2(
 mod tests {
     use super::*;
 
-    #[test]
-    fn block_matching_finds_a_fronto_parallel_slope() {
-        let (w, h, a) = (40, 30, 3);
-        let offsets = vec![-0.2f32, 0.0, 0.2];
-        let k = 6.0f32;
-        let tex = |x: f32, y: f32| (x * 0.9).sin() * (y * 0.7).cos() + (x * 0.31 + y * 0.53).sin();
-        // View o shows the centre texture at x + o·κ.
+    /// A light field with uniform view weights whose view at offset (ox, oy) is
+    /// `value(x, y, ox, oy)`.
+    fn light_field(
+        w: usize,
+        h: usize,
+        offsets: Vec<f32>,
+        value: impl Fn(f32, f32, f32, f32) -> f32,
+    ) -> LightField {
+        let a = offsets.len();
         let views = (0..a * a)
             .map(|v| {
                 let (oy, ox) = (offsets[v / a], offsets[v % a]);
                 (0..w * h)
-                    .map(|i| tex((i % w) as f32 + ox * k, (i / w) as f32 + oy * k))
+                    .map(|i| value((i % w) as f32, (i / w) as f32, ox, oy))
                     .collect()
             })
             .collect();
-        let lf = LightField {
+        LightField {
             views_per_side: a,
             width: w,
             height: h,
             weights: vec![1.0 / (a * a) as f32; a * a],
             offsets,
             views,
-        };
+        }
+    }
+
+    #[test]
+    fn block_matching_finds_a_fronto_parallel_slope() {
+        let (w, h) = (40, 30);
+        let offsets = vec![-0.2f32, 0.0, 0.2];
+        let k = 6.0f32;
+        let tex = |x: f32, y: f32| (x * 0.9).sin() * (y * 0.7).cos() + (x * 0.31 + y * 0.53).sin();
+        // View o shows the centre texture at x + o·κ.
+        let lf = light_field(w, h, offsets, |x, y, ox, oy| tex(x + ox * k, y + oy * k));
         let d = estimate(&lf, -10.0, 10.0, &DisparityParams::default());
         let i = 15 * w + 20;
         assert!(
@@ -396,25 +408,9 @@ mod tests {
         let offsets: Vec<f32> = (0..a).map(|k| (k as f32 - 2.0) * 0.2).collect();
         let tex = |x: f32, y: f32| (x * 0.9).sin() * (y * 0.7).cos() + (x * 0.31 + y * 0.53).sin();
         let smooth = |x: f32, y: f32| 4.0 * (x * 0.05).sin() + 3.0 * (y * 0.06).cos();
-        let views = (0..a * a)
-            .map(|v| {
-                let (oy, ox) = (offsets[v / a], offsets[v % a]);
-                (0..w * h)
-                    .map(|i| {
-                        let (x, y) = ((i % w) as f32, (i / w) as f32);
-                        0.2 * tex(x + ox * 6.0, y + oy * 6.0) + smooth(x, y)
-                    })
-                    .collect()
-            })
-            .collect();
-        let lf = LightField {
-            views_per_side: a,
-            width: w,
-            height: h,
-            weights: vec![1.0 / (a * a) as f32; a * a],
-            offsets,
-            views,
-        };
+        let lf = light_field(w, h, offsets, |x, y, ox, oy| {
+            0.2 * tex(x + ox * 6.0, y + oy * 6.0) + smooth(x, y)
+        });
         let centre_err = |p: &DisparityParams| {
             let d = estimate(&lf, -10.0, 10.0, p);
             let mut e: Vec<f32> = (16..h - 16)
