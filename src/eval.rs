@@ -155,10 +155,11 @@ pub struct EdgeMetrics {
     /// Median over edge pixels of the blur-circle diameter (px) of the near side when the far
     /// side is in focus: D·s·|1/z_near − 1/z_far| / pitch (thin lens).
     pub blur_diameter_px: f64,
-    /// Bad-pixel rate far from edges (distance > `FAR_PX`).
+    /// Bad-pixel rate far from edges (distance, rounded, ≥ `FAR_PX`).
     pub far_field_bad_rate: f64,
     /// Bad-pixel rate per distance band, bands 0..`FAR_PX`.
-    pub bad_rate_by_distance: Vec<f64>,
+    /// (null where a band holds no pixels).
+    pub bad_rate_by_distance: Vec<Option<f64>>,
 }
 
 /// Relative depth jump between 4-neighbours that makes a depth edge.
@@ -247,12 +248,12 @@ pub fn edge_metrics(
         return None;
     }
     let far = bad[FAR_PX] as f64 / all[FAR_PX] as f64;
-    let rate: Vec<f64> = (0..FAR_PX)
-        .map(|k| bad[k] as f64 / all[k].max(1) as f64)
+    let rate: Vec<Option<f64>> = (0..FAR_PX)
+        .map(|k| (all[k] > 0).then(|| bad[k] as f64 / all[k] as f64))
         .collect();
     let halo = (0..FAR_PX)
         .rev()
-        .find(|&k| all[k] > 0 && rate[k] > far + 0.05)
+        .find(|&k| rate[k].is_some_and(|r| r > far + 0.05))
         .map_or(0, |k| k + 1);
     Some(EdgeMetrics {
         edge_pixels,
@@ -475,16 +476,6 @@ pub fn texture_mask(luma: &[f32], w: usize, h: usize, threshold: f32) -> Vec<boo
     out
 }
 
-fn luma_of(samples: &[f32], channels: usize) -> Vec<f32> {
-    if channels == 1 {
-        return samples.to_vec();
-    }
-    samples
-        .chunks_exact(3)
-        .map(|p| 0.2126 * p[0] + 0.7152 * p[1] + 0.0722 * p[2])
-        .collect()
-}
-
 /// Evaluate the reconstruction in `out_dir` against the truth of `stack`. JSON-ready.
 pub fn evaluate(out_dir: &Path, stack: &Stack) -> Result<serde_json::Value, EvalError> {
     use serde_json::json;
@@ -502,6 +493,14 @@ pub fn evaluate(out_dir: &Path, stack: &Stack) -> Result<serde_json::Value, Eval
         Some(p) => Some(imageio::read_image(p)?),
         None => None,
     };
+    if let Some(af) = &truth_af {
+        if (af.width, af.height) != (w, h) {
+            return Err(EvalError::Mismatch(format!(
+                "truth all-in-focus image is {}x{}, the stack is {w}x{h}",
+                af.width, af.height
+            )));
+        }
+    }
     let truth_depth = match &truth.depth_m {
         Some(p) => Some(imageio::read_depth_m(p)?),
         None => None,
@@ -532,11 +531,10 @@ pub fn evaluate(out_dir: &Path, stack: &Stack) -> Result<serde_json::Value, Eval
         ) {
             report.insert("depth_edges".into(), json!(e));
         }
-        if let Some(af) = &truth_af {
-            let mask = texture_mask(&af.to_luma_f32(), w, h, 0.02);
+        if let Some(mask) = &mask {
             report.insert(
                 "depth_textured".into(),
-                json!(depth_metrics(&pred_depth.data, &td.data, w, h, Some(&mask))),
+                json!(depth_metrics(&pred_depth.data, &td.data, w, h, Some(mask))),
             );
             report.insert(
                 "textured_fraction".into(),
@@ -595,10 +593,9 @@ pub fn evaluate(out_dir: &Path, stack: &Stack) -> Result<serde_json::Value, Eval
             ));
         }
         report.insert("allfocus".into(), afj);
-        let _ = luma_of(&p, pred.channels);
     }
     if let Some(lf) = LightfieldManifest::load(&stack.dir)? {
-        if let Some(a) = lf.truth_views_per_side {
+        if let Some(a) = lf.truth_views_per_side.filter(|&a| a > 0) {
             let mut per_view = Vec::new();
             // Baseline: every view = the centre view (the all-in-focus truth of an HCI stack).
             let centre = truth_af.as_ref().map(|c| c.to_luma_f32());

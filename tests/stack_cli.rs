@@ -133,3 +133,51 @@ fn corrupt_frame_is_reported_not_panicked() {
         "{stderr}"
     );
 }
+
+#[test]
+fn eval_with_a_truth_of_the_wrong_size_is_a_clear_error() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut m = write_stack(dir.path(), 3);
+    // Truth depth of the right size, all-in-focus truth of another size.
+    imageio::write_pfm(
+        &dir.path().join("truth_depth_m.pfm"),
+        &imageio::FloatMap {
+            width: 8,
+            height: 6,
+            channels: 1,
+            data: vec![1.5; 48],
+        },
+    )
+    .unwrap();
+    let small = Image::from_u16(4, 3, 3, vec![30000; 36]).unwrap();
+    imageio::write_png(&dir.path().join("truth_allfocus.png"), &small).unwrap();
+    m.truth = Some(focusd::stack::TruthManifest {
+        depth_m: Some("truth_depth_m.pfm".into()),
+        allfocus: Some("truth_allfocus.png".into()),
+        disparity_px: None,
+    });
+    m.write(dir.path()).unwrap();
+    let out_dir = dir.path().join("out");
+    let out = focusd()
+        .arg("reconstruct")
+        .arg(dir.path())
+        .arg("--out")
+        .arg(&out_dir)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let out = focusd()
+        .arg("eval")
+        .arg(&out_dir)
+        .arg("--truth")
+        .arg(dir.path())
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{err}");
+    assert!(err.contains("all-in-focus image is 4x3"), "{err}");
+}

@@ -98,12 +98,14 @@ pub fn denoise(map: &[f32], w: usize, h: usize, p: &NlMeansParams) -> Vec<f32> {
                             let d = a - b;
                             *s = d * d;
                         }
+                        // Running sum in f64: an f32 one keeps the rounding of every large
+                        // term it passes (depth steps, holes) in the small sums after it.
                         let row = &mut hs[e * w..(e + 1) * w];
-                        let mut acc: f32 = sq[..2 * r].iter().sum();
+                        let mut acc: f64 = sq[..2 * r].iter().map(|&v| v as f64).sum();
                         for (x, o) in row.iter_mut().enumerate() {
-                            acc += sq[x + 2 * r];
-                            *o = acc;
-                            acc -= sq[x];
+                            acc += sq[x + 2 * r] as f64;
+                            *o = acc as f32;
+                            acc -= sq[x] as f64;
                         }
                     }
                     for yy in 0..rows {
