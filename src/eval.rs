@@ -195,22 +195,15 @@ pub fn edge_metrics(
             if !ok(i) {
                 continue;
             }
-            let mut nb = Vec::with_capacity(4);
-            if x > 0 {
-                nb.push(i - 1);
-            }
-            if x + 1 < w {
-                nb.push(i + 1);
-            }
-            if y > 0 {
-                nb.push(i - w);
-            }
-            if y + 1 < h {
-                nb.push(i + w);
-            }
+            let nb = [
+                (x > 0).then(|| i - 1),
+                (x + 1 < w).then(|| i + 1),
+                (y > 0).then(|| i - w),
+                (y + 1 < h).then(|| i + w),
+            ];
             let zi = truth[i] as f64;
             let mut jump = None::<(f64, f64)>;
-            for j in nb.into_iter().filter(|&j| ok(j)) {
+            for j in nb.into_iter().flatten().filter(|&j| ok(j)) {
                 let zj = truth[j] as f64;
                 let (near, far) = (zi.min(zj), zi.max(zj));
                 if far - near > EDGE_JUMP * near && jump.is_none_or(|(n, f)| f / n < far / near) {

@@ -125,6 +125,19 @@ fn hci_crop_round_trip_direct_beats_naive_sml() {
     );
 }
 
+/// Light-field path over the whole 9×9 aperture (the views the stack averages), views written.
+fn lightfield_9x9(iterations: &str) -> Vec<&str> {
+    vec![
+        "--method",
+        "lightfield",
+        "--views",
+        "9",
+        "--write-views",
+        "--iterations",
+        iterations,
+    ]
+}
+
 /// The light-field round trip (issue: mean view PSNR ≥ FBP + 2 dB and ≥ the centre view
 /// everywhere + 2 dB), on a crop. The stack averages all 9×9 views, so the model reconstructs
 /// all 81 (the views tile the aperture) and is scored on the truth's inner 5×5.
@@ -134,19 +147,7 @@ fn hci_crop_lightfield_beats_fbp_and_centre_view() {
     let tmp = tempfile::tempdir().unwrap();
     let stack = crop_stack(&src, tmp.path(), [160, 160, 160, 160], 5);
     let run = |name: &str, iterations: &str| {
-        let v = reconstruct_and_eval(
-            &stack,
-            &tmp.path().join(name),
-            &[
-                "--method",
-                "lightfield",
-                "--views",
-                "9",
-                "--write-views",
-                "--iterations",
-                iterations,
-            ],
-        );
+        let v = reconstruct_and_eval(&stack, &tmp.path().join(name), &lightfield_9x9(iterations));
         v["lightfield"].clone()
     };
     let fbp = run("fbp", "0");
@@ -216,18 +217,7 @@ fn hci_full_measurement() {
     // iteration from FBP (0) to the paper's 8.
     const ITERATIONS: [&str; 9] = ["0", "1", "2", "3", "4", "5", "6", "7", "8"];
     for it in ITERATIONS {
-        runs.push((
-            it,
-            vec![
-                "--method",
-                "lightfield",
-                "--views",
-                "9",
-                "--write-views",
-                "--iterations",
-                it,
-            ],
-        ));
+        runs.push((it, lightfield_9x9(it)));
     }
     for (name, extra) in runs {
         let dir = if name.len() == 1 {

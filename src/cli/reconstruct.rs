@@ -13,6 +13,12 @@ use focusd::{fuse, ply};
 
 use super::EXIT_INVALID_INPUT;
 
+/// The library's defaults: the options below show and use these, so the CLI, the daemon (which
+/// runs this command) and library callers agree.
+fn defaults() -> Params {
+    Params::default()
+}
+
 /// Arguments of `focusd reconstruct`.
 #[derive(Debug, clap::Args)]
 pub struct ReconstructArgs {
@@ -22,13 +28,13 @@ pub struct ReconstructArgs {
     #[arg(long)]
     pub out: PathBuf,
     /// Reconstruction method.
-    #[arg(long, value_enum, default_value_t = Method::Direct)]
+    #[arg(long, value_enum, default_value_t = defaults().method)]
     pub method: Method,
     /// Light-field views per side (A×A views; 3, 5, 7 or 9).
-    #[arg(long, default_value_t = 5)]
+    #[arg(long, default_value_t = defaults().lightfield.views_per_side)]
     pub views: usize,
     /// Landweber iterations (light-field path).
-    #[arg(long, default_value_t = 8)]
+    #[arg(long, default_value_t = defaults().lightfield.iterations)]
     pub iterations: usize,
     /// Region of interest x0,y0,x1,y1 (reference pixels, end exclusive); computed with a margin.
     #[arg(long, value_parser = parse_roi)]
@@ -37,44 +43,44 @@ pub struct ReconstructArgs {
     #[arg(long)]
     pub view_spacing: Option<f64>,
     /// Focus measure of the direct path.
-    #[arg(long, value_enum, default_value_t = FocusMeasure::SmlSmoothed)]
+    #[arg(long, value_enum, default_value_t = defaults().direct.measure)]
     pub focus_measure: FocusMeasure,
     /// Focus-measure window radius (px) of the direct path.
-    #[arg(long, default_value_t = 5)]
+    #[arg(long, default_value_t = defaults().direct.window_radius)]
     pub window_radius: usize,
     /// Sub-frame peak interpolation of the direct path.
-    #[arg(long, value_enum, default_value_t = PeakFit::Lorentzian)]
+    #[arg(long, value_enum, default_value_t = defaults().direct.peak_fit)]
     pub peak_fit: PeakFit,
     /// Skip the edge-aware regularisation (direct path; for comparisons).
     #[arg(long)]
     pub no_regularise: bool,
     /// Spatial scale (px) of the direct path's edge-aware smoothing.
-    #[arg(long, default_value_t = 8.0)]
+    #[arg(long, default_value_t = defaults().direct.sigma_spatial_px)]
     pub sigma_spatial: f32,
     /// Range scale (luma 0–1) of the direct path's edge-aware smoothing.
-    #[arg(long, default_value_t = 0.08)]
+    #[arg(long, default_value_t = defaults().direct.sigma_range)]
     pub sigma_range: f32,
     /// Landweber relaxation α (eq. 8; the paper uses 2, the edge of the convergent range 0 < α < 2).
-    #[arg(long, default_value_t = 1.9)]
+    #[arg(long, default_value_t = defaults().lightfield.relaxation)]
     pub relaxation: f32,
     /// Sinusoidal window on the Landweber corrections.
     #[arg(long)]
     pub sine_window: bool,
     /// Block radius of the light-field block matching (1 → 3×3, 2 → 5×5).
-    #[arg(long, default_value_t = 2)]
+    #[arg(long, default_value_t = defaults().disparity.block_radius)]
     pub block_radius: usize,
     /// Light-field block matching compares the views after removing their local mean over
     /// (2r+1)² px (0 = raw views).
-    #[arg(long, default_value_t = 8)]
+    #[arg(long, default_value_t = defaults().disparity.highpass_radius)]
     pub match_highpass_radius: usize,
     /// TV weight β of the disparity regularisation (eq. 9).
-    #[arg(long, default_value_t = 0.01)]
+    #[arg(long, default_value_t = defaults().disparity.beta)]
     pub tv_beta: f32,
     /// Primal–dual iterations of the TV step (0 = block matching only).
-    #[arg(long, default_value_t = 150)]
+    #[arg(long, default_value_t = defaults().disparity.tv_iterations)]
     pub tv_iterations: usize,
     /// NL-means strength h in units of the map's noise σ (0 = off).
-    #[arg(long, default_value_t = 1.5)]
+    #[arg(long, default_value_t = defaults().nlmeans.h_factor)]
     pub nlmeans_h: f32,
     /// Points below this confidence are left out of cloud.ply.
     #[arg(long, default_value_t = 0.2)]

@@ -15,7 +15,7 @@ use tokio::sync::{mpsc, watch, Mutex};
 use focusd::camera::{Camera, CameraConfig, DeviceSelector};
 use focusd::config::Config;
 use focusd::detect::config::ModelConfig;
-use focusd::detect::Detector;
+use focusd::detect::{DetectError, Detector};
 use focusd::service::api::{self, AppState, DeviceState, Inner};
 use focusd::service::events::Bus;
 use focusd::service::metrics::Metrics;
@@ -117,8 +117,11 @@ fn load_detector(config: &Config) -> Result<Option<Detector>, String> {
         m.runtime.ort_library = Some(PathBuf::from(&config.detect.ort_dylib_path));
     }
     m.runtime.intra_op_threads = config.detect.intra_threads.max(1);
-    m.validate().map_err(|e| format!("{key}: {path}: {e}"))?;
-    let d = Detector::new(m).map_err(|e| format!("{key}: {path}: {e}"))?;
+    // `Detector::new` validates the configuration; its config errors name the file already.
+    let d = Detector::new(m).map_err(|e| match e {
+        DetectError::Config { .. } => format!("{key}: {e}"),
+        e => format!("{key}: {path}: {e}"),
+    })?;
     tracing::info!(model = path, "detector loaded");
     Ok(Some(d))
 }

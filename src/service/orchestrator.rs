@@ -339,6 +339,7 @@ async fn acquire_stack(
     }
     let mut manifest_frames = Vec::with_capacity(frames.len());
     let mut pending = Vec::new();
+    let want_targets = job.plan.outputs.contains(&Output::Targets);
     let mut size = (0u32, 0u32);
     for (k, f) in frames.iter().enumerate() {
         if cancelled(state, id) {
@@ -370,7 +371,6 @@ async fn acquire_stack(
             .metrics
             .observe("transfer", (grab_s - exposure_s).max(0.0));
         let name = format!("frame_{k:02}.png");
-        let want_targets = job.plan.outputs.contains(&Output::Targets);
         if let (Some(det), true) = (&devices.detector, want_targets) {
             // Uplink on this frame while the lens moves on to the next one.
             let (det, img, file) = (det.clone(), frame.image.clone(), name.clone());
@@ -511,13 +511,13 @@ async fn process(
             .as_array()
             .is_none_or(|a| a.iter().any(|v| v.as_str() == Some(o)))
     };
-    // Uplink targets: merged while acquiring, or (re-run after a restart) detected here on
-    // the stored frames. Without a model the reconstruction finds class-agnostic targets.
-    let mut targets_arg = "depth".to_string();
-    if !wanted("targets") {
-        targets_arg.clear();
+    // `--targets`: none when not asked for; the uplink's targets, merged while acquiring or
+    // (re-run after a restart) detected here on the stored frames; without a model `depth`,
+    // class-agnostic targets from the reconstruction.
+    let targets_arg: Option<std::ffi::OsString> = if !wanted("targets") {
+        None
     } else if let Some(path) = detections {
-        targets_arg = path.to_string_lossy().into_owned();
+        Some(path.into_os_string())
     } else if let Some(det) = detector {
         let t = Instant::now();
         let _ = inner.store.set_progress(id, 0, "detecting");
@@ -536,11 +536,13 @@ async fn process(
         timings.total_s += timings.detect_s;
         inner.metrics.observe("detect", timings.detect_s);
         match r {
-            Ok(Ok(path)) => targets_arg = path.to_string_lossy().into_owned(),
+            Ok(Ok(path)) => Some(path.into_os_string()),
             Ok(Err(e)) => return fail(&state, id, &format!("detection failed: {e}")),
             Err(e) => return fail(&state, id, &format!("detection task: {e}")),
         }
-    }
+    } else {
+        Some("depth".into())
+    };
     let _ = inner.store.set_progress(id, 0, "reconstructing");
     publish(
         &state,
@@ -560,8 +562,8 @@ async fn process(
         .arg("--method")
         .arg(&method)
         .kill_on_drop(true);
-    if !targets_arg.is_empty() {
-        cmd.arg("--targets").arg(&targets_arg);
+    if let Some(targets) = &targets_arg {
+        cmd.arg("--targets").arg(targets);
     }
     if !classes.is_empty() {
         cmd.arg("--target-classes").arg(classes.join(","));
