@@ -10,7 +10,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::imageio::Image;
 
-use super::register::Warp;
+use super::register::{taps, Warp};
 
 /// Local sharpness operators compared in the issue (choose by measurement, see the report).
 /// `SmlSmoothed` is the default. Plain SML is dominated by sensor noise, whose finest-scale
@@ -121,12 +121,11 @@ struct Band<'a> {
     last_v: &'a mut [f32],
     sum_v: &'a mut [f32],
     min_v: &'a mut [f32],
-    guide: &'a mut [f32],
 }
 
 impl Band<'_> {
     /// Argmax with both neighbours kept: the value after the best is filled in by the next frame.
-    fn fold(&mut self, k: usize, fm: &[f32], luma: &[f32]) {
+    fn fold(&mut self, k: usize, fm: &[f32]) {
         let k16 = k as u16;
         for (i, &f) in fm.iter().enumerate() {
             if k > 0 && self.best_i[i] as usize == k - 1 {
@@ -137,13 +136,103 @@ impl Band<'_> {
                 self.best_i[i] = k16;
                 self.prev_v[i] = self.last_v[i];
                 self.next_v[i] = f32::NAN;
-                self.guide[i] = luma[i];
             }
             self.last_v[i] = f;
             self.sum_v[i] += f;
             self.min_v[i] = self.min_v[i].min(f);
         }
     }
+}
+
+/// Reusable buffers of [`measure_on_frame_grid`].
+#[derive(Default)]
+struct MeasureScratch {
+    luma: Vec<f32>,
+    fm: Vec<f32>,
+}
+
+/// Focus measure of one frame at the reference-window rows `rows`: computed on the frame's own
+/// pixel grid (over the part of the frame that the reference window maps to), then sampled
+/// bilinearly at each reference pixel's position in the frame. Writes `rows.len() · win.width`
+/// values into `out`; returns the frame's average-gradient sum over the frame rows this band
+/// owns (bands partition the mapped window's rows) and the number of terms.
+#[allow(clippy::too_many_arguments)]
+fn measure_on_frame_grid(
+    img: &Image,
+    warp: &Warp,
+    measure: FocusMeasure,
+    radius: usize,
+    win: Window,
+    rows: std::ops::Range<usize>,
+    scratch: &mut MeasureScratch,
+    out: &mut [f32],
+) -> (f64, f64) {
+    let (iw, ih) = (img.width, img.height);
+    let [cx, cy] = warp.principal_point_px;
+    let s = warp.scale;
+    // Frame coordinate of reference coordinate p (clamped to the frame).
+    let map = |p: usize, c: f64, len: usize| -> usize {
+        (c + (p as f64 - c) * s)
+            .clamp(0.0, (len - 1) as f64)
+            .floor() as usize
+    };
+    // The frame-grid window: where the reference window lands, plus the bilinear neighbour.
+    let (fx0, fx1) = (
+        map(win.x0, cx, iw),
+        (map(win.x0 + win.width - 1, cx, iw) + 2).min(iw),
+    );
+    let (fy0, fy1) = (
+        map(win.y0, cy, ih),
+        (map(win.y0 + win.height - 1, cy, ih) + 2).min(ih),
+    );
+    let (fw, fh) = (fx1 - fx0, fy1 - fy0);
+    // Frame rows (relative to the frame-grid window) this band samples.
+    let by0 = map(win.y0 + rows.start, cy, ih) - fy0;
+    let by1 = ((map(win.y0 + rows.end - 1, cy, ih) + 2).min(fy1)) - fy0;
+    let halo = radius + 2;
+    let ly0 = by0.saturating_sub(halo);
+    let ly1 = (by1 + halo).min(fh);
+    scratch.luma.resize((ly1 - ly0) * fw, 0.0);
+    Warp::IDENTITY.luma_into(img, fy0 + ly0..fy0 + ly1, fx0..fx1, &mut scratch.luma);
+    scratch.fm.resize((by1 - by0) * fw, 0.0);
+    band_measure(
+        measure,
+        radius,
+        &scratch.luma,
+        ly0,
+        fh,
+        fw,
+        by0..by1,
+        &mut scratch.fm,
+    );
+    // Bilinear from the frame grid to the reference rows.
+    let tx = taps(win.x0..win.x0 + win.width, iw, cx, s);
+    let ty = taps(win.y0 + rows.start..win.y0 + rows.end, ih, cy, s);
+    let fm = &scratch.fm;
+    for (orow, t) in out.chunks_exact_mut(win.width).zip(&ty) {
+        let (r0, r1) = ((t.i0 - fy0 - by0) * fw, (t.i1 - fy0 - by0) * fw);
+        for (o, u) in orow.iter_mut().zip(&tx) {
+            let (c0, c1) = (u.i0 - fx0, u.i1 - fx0);
+            let top = fm[r0 + c0] + u.t * (fm[r0 + c1] - fm[r0 + c0]);
+            let bot = fm[r1 + c0] + u.t * (fm[r1 + c1] - fm[r1 + c0]);
+            *o = top + t.t * (bot - top);
+        }
+    }
+    // Average gradient over the frame rows this band owns.
+    let own0 = by0;
+    let own1 = if rows.end == win.height {
+        fh.saturating_sub(1)
+    } else {
+        map(win.y0 + rows.end, cy, ih) - fy0
+    }
+    .max(own0)
+    .min(ly1.saturating_sub(1));
+    let g = if fw >= 2 {
+        band_gradient(&scratch.luma, ly0, own0..own1, fw)
+    } else {
+        0.0
+    };
+    (g, ((own1 - own0) * fw.saturating_sub(1)) as f64)
 }
 
 /// Focus measure of a band of `rows` (reference rows, inside `win`) of one registered frame.
@@ -331,7 +420,14 @@ impl FocusState {
 
     /// Fold all `frames` (near → far) at once, band by band: each band of rows runs through
     /// every frame while its accumulators stay in cache; returns the average gradient of each
-    /// registered frame.
+    /// frame.
+    ///
+    /// The focus measure is computed on each frame's own pixel grid and only then carried to
+    /// the reference grid (bilinear on the window-summed measure, which is smooth). Resampling
+    /// the image first would low-pass every frame but the reference by a sub-pixel amount that
+    /// grows away from the principal point, and bias the argmax toward the reference (outdoor
+    /// facade at 5 m, 0.3 m steps: 67 % of its pixels picked the reference frame, against 26 %
+    /// when the measure is resampled).
     pub fn update_all(
         &mut self,
         frames: &[Image],
@@ -343,7 +439,6 @@ impl FocusState {
         self.frames_seen = frames.len();
         let win = self.window;
         let w = win.width;
-        let halo = radius + 2;
         let chunk = BAND_ROWS * w;
         let nf = frames.len();
         let bands = self
@@ -362,9 +457,6 @@ impl FocusState {
                 |(b, (((((((best_v, best_i), prev_v), next_v), last_v), sum_v), min_v), guide))| {
                     let y0 = b * BAND_ROWS;
                     let y1 = y0 + best_v.len() / w;
-                    let ly0 = y0.saturating_sub(halo);
-                    let ly1 = (y1 + halo).min(win.height);
-                    let mut luma = vec![0f32; (ly1 - ly0) * w];
                     let mut fm = vec![0f32; (y1 - y0) * w];
                     let mut band = Band {
                         best_v,
@@ -374,29 +466,45 @@ impl FocusState {
                         last_v,
                         sum_v,
                         min_v,
-                        guide,
                     };
-                    let mut grads = vec![0f64; nf];
+                    let mut grads = vec![0f64; 2 * nf];
+                    let mut scratch = MeasureScratch::default();
                     for (k, (img, warp)) in frames.iter().zip(warps).enumerate() {
-                        warp.luma_into(
+                        (grads[2 * k], grads[2 * k + 1]) = measure_on_frame_grid(
                             img,
-                            win.y0 + ly0..win.y0 + ly1,
-                            win.x0..win.x0 + w,
-                            &mut luma,
+                            warp,
+                            measure,
+                            radius,
+                            win,
+                            y0..y1,
+                            &mut scratch,
+                            &mut fm,
                         );
-                        band_measure(measure, radius, &luma, ly0, win.height, w, y0..y1, &mut fm);
-                        band.fold(k, &fm, &luma[(y0 - ly0) * w..]);
-                        grads[k] = band_gradient(&luma, ly0, y0..y1.min(win.height - 1), w);
+                        band.fold(k, &fm);
+                    }
+                    // Guide: registered luma of each pixel's sharpest frame.
+                    let mut px = [0f32; 3];
+                    for (j, g) in guide.iter_mut().enumerate() {
+                        let (x, y) = (win.x0 + j % w, win.y0 + y0 + j / w);
+                        let f = &frames[band.best_i[j] as usize];
+                        warps[band.best_i[j] as usize].sample_into(f, x, y, &mut px);
+                        *g = if f.channels == 1 {
+                            px[0]
+                        } else {
+                            0.2126 * px[0] + 0.7152 * px[1] + 0.0722 * px[2]
+                        };
                     }
                     grads
                 },
             )
             .reduce(
-                || vec![0f64; nf],
+                || vec![0f64; 2 * nf],
                 |a, b| a.iter().zip(&b).map(|(x, y)| x + y).collect(),
             );
-        let n = (win.width.saturating_sub(1) * win.height.saturating_sub(1)).max(1) as f64;
-        totals.iter().map(|t| t / n).collect()
+        totals
+            .chunks_exact(2)
+            .map(|t| t[0] / t[1].max(1.0))
+            .collect()
     }
 
     /// Fold already computed focus-measure values of frame `k` for the whole window.
@@ -411,9 +519,13 @@ impl FocusState {
             last_v: &mut self.last_v,
             sum_v: &mut self.sum_v,
             min_v: &mut self.min_v,
-            guide: &mut self.guide,
         }
-        .fold(k, fm, luma);
+        .fold(k, fm);
+        for ((g, &b), &l) in self.guide.iter_mut().zip(&self.best_i).zip(luma) {
+            if b as usize == k {
+                *g = l;
+            }
+        }
     }
 
     pub fn frames_seen(&self) -> usize {
@@ -499,6 +611,12 @@ pub enum PeakFit {
     Equiangular,
     /// No refinement: the best frame's dioptres.
     None,
+}
+
+/// Hermite step: 0 below `lo`, 1 above `hi`, smooth in between.
+pub fn smoothstep(lo: f32, hi: f32, x: f32) -> f32 {
+    let t = ((x - lo) / (hi - lo).max(1e-6)).clamp(0.0, 1.0);
+    t * t * (3.0 - 2.0 * t)
 }
 
 /// Median of the finite values (0 when there are none).
@@ -744,6 +862,85 @@ mod tests {
             assert!(run(&sharp) > 1.5 * run(&blur), "{m:?}");
             assert!(run(&vec![0.5; w * h]).abs() < 1e-6, "{m:?}");
         }
+    }
+
+    /// A frame magnified by 3 % (a nearer-focused frame's breathing) showing the same, equally
+    /// sharp scene as the reference: measured on its own grid and carried over, its focus
+    /// measure matches the reference's; measured on bilinearly resampled pixels it would lose
+    /// much of it (the bias toward the reference frame that this order avoids).
+    #[test]
+    fn measure_is_taken_on_the_frame_grid_not_on_resampled_pixels() {
+        let (w, h) = (96, 72);
+        let c = [(w as f64 - 1.0) / 2.0, (h as f64 - 1.0) / 2.0];
+        let scene = |x: f64, y: f64| {
+            0.5 + 0.12 * (1.2 * x).sin() * (1.0 * y).cos() + 0.1 * (1.4 * x + 0.6 * y).sin()
+        };
+        let frame = |s: f64| {
+            let data: Vec<u8> = (0..w * h)
+                .map(|i| {
+                    let (x, y) = ((i % w) as f64, (i / w) as f64);
+                    let v = scene(c[0] + (x - c[0]) / s, c[1] + (y - c[1]) / s);
+                    (v * 255.0).round() as u8
+                })
+                .collect();
+            Image::from_u8(w, h, 1, data).unwrap()
+        };
+        let (s, reference) = (
+            1.03,
+            Warp {
+                scale: 1.0,
+                principal_point_px: c,
+            },
+        );
+        let magnified = Warp {
+            scale: s,
+            principal_point_px: c,
+        };
+        let win = Window::full(w, h);
+        let mut scratch = MeasureScratch::default();
+        let mut run = |img: &Image, warp: &Warp| {
+            let mut out = vec![0f32; w * h];
+            measure_on_frame_grid(
+                img,
+                warp,
+                FocusMeasure::SmlSmoothed,
+                3,
+                win,
+                0..h,
+                &mut scratch,
+                &mut out,
+            );
+            out
+        };
+        let m_ref = run(&frame(1.0), &reference);
+        let m_mag = run(&frame(s), &magnified);
+        // Resampled first (the old order): bilinear luma, then the measure.
+        let mut luma = vec![0f32; w * h];
+        magnified.luma_into(&frame(s), 0..h, 0..w, &mut luma);
+        let mut m_resampled = vec![0f32; w * h];
+        band_measure(
+            FocusMeasure::SmlSmoothed,
+            3,
+            &luma,
+            0,
+            h,
+            w,
+            0..h,
+            &mut m_resampled,
+        );
+        let interior = |m: &[f32]| -> f64 {
+            let mut s = 0.0;
+            for y in 12..h - 12 {
+                for x in 12..w - 12 {
+                    s += m[y * w + x] as f64;
+                }
+            }
+            s
+        };
+        let ratio = interior(&m_mag) / interior(&m_ref);
+        let ratio_resampled = interior(&m_resampled) / interior(&m_ref);
+        assert!((ratio - 1.0).abs() < 0.04, "frame-grid ratio {ratio}");
+        assert!(ratio_resampled < 0.9, "resampled ratio {ratio_resampled}");
     }
 
     #[test]

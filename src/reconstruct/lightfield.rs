@@ -592,9 +592,9 @@ pub fn run_pipeline(
     });
     finish_output(
         g,
-        params,
         win,
         &frames,
+        &dio,
         &dio,
         disp.confidence,
         grads,

@@ -217,6 +217,16 @@ pub struct DirectParams {
     pub sigma_spatial_px: f32,
     /// Range scale on the guide luma (0–1) of the edge-aware smoothing.
     pub sigma_range: f32,
+    /// Each pixel weighs confidence^p in the depth smoothing: a pixel whose focus curve is
+    /// noise (confidence ≈ 0.1) gives way to a confident one (≈ 0.6) 1300:1 at p = 4, not 6:1
+    /// (outdoor, 1.2–2 m: 31 % of pixels off by > 5 % at p = 1, 9.6 % at p = 4).
+    pub confidence_power: f32,
+    /// Confidence ramp [lo, hi] of the map the all-in-focus image is read at: below `lo` a
+    /// pixel has no say and takes the depth of confident pixels on its surface (a flat brick
+    /// takes its mortar's), so no flat patch reads a frame where a nearby edge is blurred.
+    /// [0.25, 0.65] by measurement: all-in-focus PSNR outdoor 42.10 dB (36.56 reading the
+    /// depth map itself), slanted plane 40.81, tabletop 34.92 (oracles 42.92, 40.82, 34.48).
+    pub allfocus_confidence: [f32; 2],
 }
 
 impl Default for DirectParams {
@@ -228,6 +238,8 @@ impl Default for DirectParams {
             regularise: true,
             sigma_spatial_px: 8.0,
             sigma_range: 0.08,
+            confidence_power: 4.0,
+            allfocus_confidence: [0.25, 0.65],
         }
     }
 }
@@ -418,28 +430,37 @@ fn run_direct(
     let (raw, conf) = state.finish(&dioptres, p.peak_fit);
     timer.lap("peak_refinement");
     progress("regularise", 0, 1);
-    let dio = if p.regularise {
-        direct::regularise(
-            &raw,
-            &conf,
-            state.guide(),
-            win.width,
-            win.height,
-            p.sigma_spatial_px,
-            p.sigma_range,
-        )
-        .0
+    let (dio, af_dio) = if p.regularise {
+        let smooth = |weights: &[f32]| {
+            direct::regularise(
+                &raw,
+                weights,
+                state.guide(),
+                win.width,
+                win.height,
+                p.sigma_spatial_px,
+                p.sigma_range,
+            )
+            .0
+        };
+        let depth_w: Vec<f32> = conf.iter().map(|c| c.powf(p.confidence_power)).collect();
+        let [lo, hi] = p.allfocus_confidence;
+        let af_w: Vec<f32> = conf
+            .iter()
+            .map(|&c| direct::smoothstep(lo, hi, c).max(1e-6))
+            .collect();
+        (smooth(&depth_w), Some(smooth(&af_w)))
     } else {
-        raw
+        (raw, None)
     };
     drop(state);
     timer.lap("regularise");
     finish_output(
         g,
-        params,
         win,
         &frames,
         &dio,
+        af_dio.as_deref().unwrap_or(&dio),
         conf,
         grads,
         timer,
@@ -450,14 +471,15 @@ fn run_direct(
     )
 }
 
-/// Shared tail of both paths: all-in-focus (eq. 13), full-size maps, gradients, timings.
+/// Shared tail of both paths: all-in-focus (eq. 13) read at `af_dio`, full-size maps,
+/// gradients, timings.
 #[allow(clippy::too_many_arguments)]
 fn finish_output(
     g: &StackGeometry,
-    _params: &Params,
     win: Window,
     frames: &[Image],
     dio: &[f32],
+    af_dio: &[f32],
     conf: Vec<f32>,
     grads: Vec<f64>,
     mut timer: Timer,
@@ -469,7 +491,7 @@ fn finish_output(
     progress("all-in-focus", 0, 1);
     let warps = g.warps();
     let dioptres = g.dioptres();
-    let af_win = allfocus::compose(frames, &warps, &dioptres, dio, win, g.reference);
+    let af_win = allfocus::compose(frames, &warps, &dioptres, af_dio, win, g.reference);
     timer.lap("allfocus");
     let c = g.channels;
     let full = win == Window::full(g.width, g.height);
