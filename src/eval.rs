@@ -32,9 +32,59 @@ pub struct DepthMetrics {
     pub delta_1_25: f64,
     /// Mean Frobenius norm of the Hessian of (pred − truth), clipped at 0.05, ×100 (metres).
     pub bumpiness: f64,
+    /// Fraction of compared pixels whose AbsRel exceeds 5 % (the outliers that float in a
+    /// point cloud) and 25 %.
+    pub bad_5pct: f64,
+    pub bad_25pct: f64,
     /// Fraction of truth-valid pixels with a valid prediction.
     pub coverage: f64,
     pub pixels: usize,
+}
+
+/// Default edges (m) of the distance bands `focusd eval` reports depth in: the bands the
+/// paper's outdoor setup is judged on (1.2–2, 2–3.5, 3.5–5.5 m), closed by 0 and infinity.
+pub const DEFAULT_BANDS_M: [f64; 6] = [0.0, 1.2, 2.0, 3.5, 5.5, f64::INFINITY];
+
+/// Depth metrics of one band of true distance [lo_m, hi_m), over all and textured pixels.
+#[derive(Debug, Clone, Serialize, PartialEq)]
+pub struct BandMetrics {
+    pub lo_m: f64,
+    /// `null` for an open band (infinity).
+    pub hi_m: Option<f64>,
+    pub all: DepthMetrics,
+    /// Textured pixels only (absent where the truth has no all-in-focus image).
+    pub textured: Option<DepthMetrics>,
+}
+
+/// Depth metrics per band of true distance; `edges_m` increasing (n edges → n − 1 bands).
+pub fn depth_by_distance(
+    pred: &[f32],
+    truth: &[f32],
+    w: usize,
+    h: usize,
+    textured: Option<&[bool]>,
+    edges_m: &[f64],
+) -> Vec<BandMetrics> {
+    edges_m
+        .windows(2)
+        .map(|e| {
+            let (lo, hi) = (e[0], e[1]);
+            let band: Vec<bool> = truth
+                .iter()
+                .map(|&t| (t as f64) >= lo && (t as f64) < hi)
+                .collect();
+            let tex = textured.map(|m| {
+                let both: Vec<bool> = band.iter().zip(m).map(|(&b, &t)| b && t).collect();
+                depth_metrics(pred, truth, w, h, Some(&both))
+            });
+            BandMetrics {
+                lo_m: lo,
+                hi_m: hi.is_finite().then_some(hi),
+                all: depth_metrics(pred, truth, w, h, Some(&band)),
+                textured: tex,
+            }
+        })
+        .collect()
 }
 
 /// HCI-benchmark disparity metrics on the interior (border excluded).
@@ -111,6 +161,7 @@ pub fn depth_metrics(
     let idx: Vec<usize> = (0..w * h).filter(|&i| both[i]).collect();
     let n = idx.len().max(1) as f64;
     let (mut se, mut ae, mut rel, mut d125) = (0.0, 0.0, 0.0, 0usize);
+    let (mut bad5, mut bad25) = (0usize, 0usize);
     let mut rels = Vec::with_capacity(idx.len());
     for &i in &idx {
         let (p, t) = (pred[i] as f64, truth[i] as f64);
@@ -118,6 +169,8 @@ pub fn depth_metrics(
         ae += (p - t).abs();
         rel += (p - t).abs() / t;
         rels.push((p - t).abs() / t);
+        bad5 += usize::from((p - t).abs() / t > 0.05);
+        bad25 += usize::from((p - t).abs() / t > 0.25);
         if (p / t).max(t / p) < 1.25 {
             d125 += 1;
         }
@@ -138,6 +191,8 @@ pub fn depth_metrics(
         mae_m: ae / n,
         delta_1_25: d125 as f64 / n,
         bumpiness: bumpiness(&e, &both, w, h, 0.05),
+        bad_5pct: bad5 as f64 / n,
+        bad_25pct: bad25 as f64 / n,
         coverage: idx.len() as f64 / nt.max(1) as f64,
         pixels: idx.len(),
     }
@@ -469,8 +524,13 @@ pub fn texture_mask(luma: &[f32], w: usize, h: usize, threshold: f32) -> Vec<boo
     out
 }
 
-/// Evaluate the reconstruction in `out_dir` against the truth of `stack`. JSON-ready.
-pub fn evaluate(out_dir: &Path, stack: &Stack) -> Result<serde_json::Value, EvalError> {
+/// Evaluate the reconstruction in `out_dir` against the truth of `stack`, with depth also
+/// reported per band of true distance between `bands_m` (increasing edges). JSON-ready.
+pub fn evaluate(
+    out_dir: &Path,
+    stack: &Stack,
+    bands_m: &[f64],
+) -> Result<serde_json::Value, EvalError> {
     use serde_json::json;
     let (w, h) = (stack.camera.width_px, stack.camera.height_px);
     let truth = stack.truth.clone().unwrap_or_default();
@@ -534,6 +594,17 @@ pub fn evaluate(out_dir: &Path, stack: &Stack) -> Result<serde_json::Value, Eval
                 json!(mask.iter().filter(|&&m| m).count() as f64 / (w * h) as f64),
             );
         }
+        report.insert(
+            "depth_by_distance".into(),
+            json!(depth_by_distance(
+                &pred_depth.data,
+                &td.data,
+                w,
+                h,
+                mask.as_deref(),
+                bands_m
+            )),
+        );
     }
     if let Some(p) = &truth.disparity_px {
         let gt = imageio::read_pfm(p)?;
@@ -742,6 +813,27 @@ mod tests {
         assert!((m.abs_rel - 0.1 / 3.0).abs() < 1e-6);
         assert!((m.rmse_m - (0.01f64 / 3.0).sqrt()).abs() < 1e-6);
         assert_eq!(m.delta_1_25, 1.0);
+        // 0.1 m at 1 m is 10 %: one pixel in three beyond 5 %, none beyond 25 %.
+        assert!((m.bad_5pct - 1.0 / 3.0).abs() < 1e-9 && m.bad_25pct == 0.0);
+    }
+
+    #[test]
+    fn depth_by_distance_splits_by_true_distance() {
+        // Near pixels (1 m) exact, far pixels (4 m) 30 % off; only the far ones textured.
+        let truth = [1.0f32, 1.0, 4.0, 4.0];
+        let pred = [1.0f32, 1.0, 5.2, 2.8];
+        let tex = [false, false, true, true];
+        let bands = depth_by_distance(&pred, &truth, 4, 1, Some(&tex), &[0.0, 2.0, f64::INFINITY]);
+        assert_eq!(bands.len(), 2);
+        assert_eq!((bands[0].lo_m, bands[0].hi_m), (0.0, Some(2.0)));
+        assert_eq!(bands[1].hi_m, None);
+        assert_eq!(bands[0].all.pixels, 2);
+        assert_eq!(bands[0].all.abs_rel_median, 0.0);
+        assert_eq!(bands[0].textured.as_ref().map(|m| m.pixels), Some(0));
+        let far = bands[1].textured.as_ref().unwrap();
+        assert_eq!(far.pixels, 2);
+        assert!((far.abs_rel_median - 0.3).abs() < 1e-6);
+        assert_eq!((far.bad_5pct, far.bad_25pct), (1.0, 1.0));
     }
 
     #[test]

@@ -60,6 +60,13 @@ pub struct ReconstructArgs {
     /// Range scale (luma 0–1) of the direct path's edge-aware smoothing.
     #[arg(long, default_value_t = defaults().direct.sigma_range)]
     pub sigma_range: f32,
+    /// Exponent p of the confidence weight (confidence^p) in the direct path's depth smoothing.
+    #[arg(long, default_value_t = defaults().direct.confidence_power)]
+    pub confidence_power: f32,
+    /// Confidence ramp LO,HI of the map the direct path reads the all-in-focus image at (below
+    /// LO a pixel takes the depth of confident pixels on its surface).
+    #[arg(long, value_delimiter = ',', default_values_t = defaults().direct.allfocus_confidence)]
+    pub allfocus_confidence: Vec<f32>,
     /// Landweber relaxation α (eq. 8; the paper uses 2, the edge of the convergent range 0 < α < 2).
     #[arg(long, default_value_t = defaults().lightfield.relaxation)]
     pub relaxation: f32,
@@ -117,6 +124,10 @@ pub struct EvalArgs {
     /// The stack directory whose `[truth]` to compare against.
     #[arg(long)]
     pub truth: PathBuf,
+    /// Edges (m, increasing) of the true-distance bands that depth is also reported in
+    /// (`depth_by_distance`); `inf` closes the last band.
+    #[arg(long, value_delimiter = ',', default_values_t = focusd::eval::DEFAULT_BANDS_M)]
+    pub bands: Vec<f64>,
 }
 
 /// Peak resident set size (VmHWM) in bytes, where /proc is available.
@@ -161,6 +172,22 @@ pub fn run(args: ReconstructArgs) -> anyhow::Result<ExitCode> {
     params.lightfield.view_spacing = args.view_spacing;
     params.direct.sigma_spatial_px = args.sigma_spatial;
     params.direct.sigma_range = args.sigma_range;
+    params.direct.confidence_power = args.confidence_power;
+    match args.allfocus_confidence[..] {
+        [lo, hi] if lo.is_finite() && hi.is_finite() && lo < hi => {
+            params.direct.allfocus_confidence = [lo, hi]
+        }
+        _ => anyhow::bail!(
+            "--allfocus-confidence needs LO,HI with LO < HI, got {:?}",
+            args.allfocus_confidence
+        ),
+    }
+    if !(args.confidence_power.is_finite() && args.confidence_power > 0.0) {
+        anyhow::bail!(
+            "--confidence-power must be a positive number, got {}",
+            args.confidence_power
+        );
+    }
     params.lightfield.relaxation = args.relaxation;
     params.lightfield.sine_window = args.sine_window;
     params.disparity.block_radius = args.block_radius;
@@ -514,7 +541,17 @@ pub fn run_eval(args: EvalArgs) -> anyhow::Result<ExitCode> {
         eprintln!("error: {} has no [truth] table", args.truth.display());
         return Ok(ExitCode::from(EXIT_INVALID_INPUT));
     }
-    match focusd::eval::evaluate(&args.out, &stack) {
+    if args.bands.len() < 2
+        || args.bands.windows(2).any(|e| e[0] >= e[1])
+        || args.bands.iter().any(|b| b.is_nan() || *b < 0.0)
+    {
+        eprintln!(
+            "error: --bands needs at least two increasing non-negative edges (m), got {:?}",
+            args.bands
+        );
+        return Ok(ExitCode::from(EXIT_INVALID_INPUT));
+    }
+    match focusd::eval::evaluate(&args.out, &stack, &args.bands) {
         Ok(v) => {
             println!("{}", serde_json::to_string_pretty(&v)?);
             Ok(ExitCode::SUCCESS)
