@@ -13,7 +13,10 @@ use crate::imageio::Image;
 use super::register::{taps, Warp};
 
 /// Local sharpness operators compared in the issue (choose by measurement, see the report).
-/// `SmlSmoothed` is the default. Plain SML is dominated by sensor noise, whose finest-scale
+/// `SmlNoiseCorrected` is the default: on the sim's outdoor scene it cuts the pixels off by
+/// more than 25 % from 16.4 % (`SmlSmoothed`) to 6.0 % and lifts the all-in-focus image above
+/// the oracle (43.05 against 42.10 dB); on HCI antinous, which has no noise to correct, it
+/// costs BadPix(0.07) 32.4 → 36.0 % and MSE×100 37.2 → 37.8. Plain SML is dominated by sensor noise, whose finest-scale
 /// energy does not change with focus (sim slanted plane, 1024×768, 17 frames: median AbsRel
 /// 205 %, it picks the defocused frames); a 3×3 binomial before the Laplacian removes most of
 /// that and keeps SML's sharp response to texture (slanted plane 1.1 %, tabletop 3.3 %, HCI
@@ -28,6 +31,12 @@ pub enum FocusMeasure {
     /// pixel-level sensor noise (which does not change with focus) drops by about 4×, the
     /// response to texture at a few pixels' scale much less.
     SmlSmoothed,
+    /// SML of the smoothed luma minus half its response to white noise, estimated from the
+    /// raw luma's SML (κ = √((6/16)²/6) = 0.153 is the ratio of the two responses to white
+    /// noise): frames whose noise is stronger (a renderer's or a sensor's, JPEG's) no longer
+    /// win where there is no texture, while texture of a few pixels' period keeps most of its
+    /// score. Clamped at zero. The default.
+    SmlNoiseCorrected,
     /// Tenengrad: Σ_window of the squared Sobel gradient magnitude.
     Tenengrad,
     /// Local grey-level variance over the window.
@@ -59,6 +68,16 @@ impl Window {
         self.len() == 0
     }
 }
+
+/// E|SML| of the 3×3-binomial-smoothed luma over E|SML| of the raw luma, for white noise: each
+/// second difference of the smoothed field has (6/16)² of the variance factor 6 of the raw one.
+const WHITE_NOISE_SML_RATIO: f32 = 0.153_093_11;
+
+/// Share of the white-noise response that [`FocusMeasure::SmlNoiseCorrected`] removes. Half,
+/// by measurement: the whole of it removes noise's score on average but leaves many pixels at
+/// the clamp (zero), where the sub-frame fit has nothing to fit (outdoor median AbsRel 2.50 %
+/// at 1, 1.94 % at 0.5, 2.00 % at 0.35; pixels off by > 25 %: 2.2 %, 6.0 %, 9.5 %).
+const NOISE_CORRECTION: f32 = 0.5 * WHITE_NOISE_SML_RATIO;
 
 /// Rows per parallel work item (its halo of radius + 2 rows is recomputed: keep bands tall).
 const BAND_ROWS: usize = 32;
@@ -273,7 +292,10 @@ fn band_measure(
     // itself, or (SmlSmoothed) its 3×3 binomial smoothing.
     let pw = w + 2;
     let mut pad = vec![0f32; (mrows + 2) * pw];
-    if measure == FocusMeasure::SmlSmoothed {
+    if matches!(
+        measure,
+        FocusMeasure::SmlSmoothed | FocusMeasure::SmlNoiseCorrected
+    ) {
         // Separable: [1 2 1] along each row, then down the columns.
         let mut hz = vec![0f32; (mrows + 4) * pw];
         for (hrow, q) in hz.chunks_exact_mut(pw).zip(pad2.chunks_exact(pw2)) {
@@ -319,6 +341,18 @@ fn band_measure(
                     *o = (c2 - l - rr).abs() + (c2 - u - d).abs();
                 }
             }
+            FocusMeasure::SmlNoiseCorrected => {
+                // The raw luma rows that the smoothed rows up / mid / dn are centred on.
+                let raw = |k: usize| &pad2[(j + k) * pw2 + 1..(j + k) * pw2 + 1 + pw];
+                let (ru, rm, rd) = (raw(1), raw(2), raw(3));
+                for x in 0..w {
+                    let c2 = 2.0 * mid[x + 1];
+                    let sm = (c2 - mid[x] - mid[x + 2]).abs() + (c2 - up[x + 1] - dn[x + 1]).abs();
+                    let r2 = 2.0 * rm[x + 1];
+                    let rw = (r2 - rm[x] - rm[x + 2]).abs() + (r2 - ru[x + 1] - rd[x + 1]).abs();
+                    row[x] = sm - NOISE_CORRECTION * rw;
+                }
+            }
             FocusMeasure::Tenengrad => {
                 for x in 0..w {
                     let gx =
@@ -357,7 +391,11 @@ fn band_measure(
         }
         for (oy, y) in rows.clone().enumerate() {
             let o = &mut out[oy * w..(oy + 1) * w];
-            if p == 0 {
+            if measure == FocusMeasure::SmlNoiseCorrected {
+                for (v, a) in o.iter_mut().zip(&acc) {
+                    *v = a.max(0.0);
+                }
+            } else if p == 0 {
                 o.copy_from_slice(&acc);
             } else {
                 // Variance = E[I²] − E[I]² (plane 0 already holds Σ I).
@@ -543,7 +581,11 @@ impl FocusState {
     /// minimum (what a featureless pixel scores), so low-texture pixels get low confidence.
     pub fn finish(&self, dioptres: &[f64], fit: PeakFit) -> (Vec<f32>, Vec<f32>) {
         let n = self.frames_seen.max(1) as f32;
-        let floor = median(&self.min_v).max(1e-12);
+        // What a featureless pixel scores; a tenth of the typical peak at least, for measures
+        // whose noise scores zero (a noise-corrected measure's minimum is mostly 0).
+        let floor = median(&self.min_v)
+            .max(0.1 * median(&self.best_v))
+            .max(1e-12);
         let d: Vec<f32> = dioptres.iter().map(|&v| v as f32).collect();
         let last = d.len().saturating_sub(1);
         let mut dio = vec![0f32; self.best_v.len()];
@@ -644,77 +686,128 @@ pub fn regularise(
     sigma_spatial_px: f32,
     sigma_range: f32,
 ) -> (Vec<f32>, Vec<f32>) {
-    let mut num: Vec<f32> = values.iter().zip(conf).map(|(v, c)| v * c).collect();
-    let mut den: Vec<f32> = conf.to_vec();
-    domain_transform(
-        &mut num,
-        &mut den,
+    let mut r = regularise_many(
+        values,
+        &[Weighting {
+            conf,
+            coarse_only: false,
+        }],
         guide,
         w,
         h,
         sigma_spatial_px,
         sigma_range,
-        3,
     );
+    r.pop().unwrap_or_default()
+}
+
+/// One weighting of [`regularise_many`]: per-pixel weights, and whether the fine level is
+/// skipped.
+pub struct Weighting<'a> {
+    pub conf: &'a [f32],
+    pub coarse_only: bool,
+}
+
+/// [`regularise`] of one map under several weightings at once: the filter's edge weights are
+/// computed once and every plane rides the same passes. Where `coarse_only`, a weighting
+/// gets the coarse level alone (an edge-aware fill at 8× coarser scale, bilinearly upsampled:
+/// a sixty-fourth of the cost). Returns (map, fine support) per weighting; the support is
+/// empty for coarse-only ones.
+pub fn regularise_many(
+    values: &[f32],
+    weights: &[Weighting],
+    guide: &[f32],
+    w: usize,
+    h: usize,
+    sigma_spatial_px: f32,
+    sigma_range: f32,
+) -> Vec<(Vec<f32>, Vec<f32>)> {
+    // Planes: (Σ c·d, Σ c) per weighting.
+    let mut fine: Vec<Vec<f32>> = Vec::with_capacity(2 * weights.len());
+    for wt in weights {
+        if wt.coarse_only {
+            fine.push(Vec::new());
+            fine.push(Vec::new());
+        } else {
+            fine.push(values.iter().zip(wt.conf).map(|(v, c)| v * c).collect());
+            fine.push(wt.conf.to_vec());
+        }
+    }
+    {
+        let mut planes: Vec<&mut [f32]> = fine
+            .iter_mut()
+            .filter(|p| !p.is_empty())
+            .map(|p| p.as_mut_slice())
+            .collect();
+        domain_transform(&mut planes, guide, w, h, sigma_spatial_px, sigma_range, 3);
+    }
     // Coarse level.
     let f = 8usize;
     let (cw, ch) = (w.div_ceil(f), h.div_ceil(f));
-    let mut cnum = vec![0f32; cw * ch];
-    let mut cden = vec![0f32; cw * ch];
+    let mut coarse = vec![vec![0f32; cw * ch]; 2 * weights.len()];
     let mut cg = vec![0f32; cw * ch];
     let mut cnt = vec![0f32; cw * ch];
     for y in 0..h {
         for x in 0..w {
             let (i, j) = (y * w + x, (y / f) * cw + x / f);
-            cnum[j] += values[i] * conf[i];
-            cden[j] += conf[i];
+            for (k, wt) in weights.iter().enumerate() {
+                coarse[2 * k][j] += values[i] * wt.conf[i];
+                coarse[2 * k + 1][j] += wt.conf[i];
+            }
             cg[j] += guide[i];
             cnt[j] += 1.0;
         }
     }
     for j in 0..cw * ch {
         cg[j] /= cnt[j];
-        cnum[j] /= cnt[j];
-        cden[j] /= cnt[j];
-    }
-    domain_transform(
-        &mut cnum,
-        &mut cden,
-        &cg,
-        cw,
-        ch,
-        sigma_spatial_px,
-        sigma_range,
-        3,
-    );
-    let lambda = 0.05f32;
-    let mut out = vec![0f32; w * h];
-    out.par_chunks_mut(w).enumerate().for_each(|(y, row)| {
-        let fy = ((y as f32 + 0.5) / f as f32 - 0.5).clamp(0.0, (ch - 1) as f32);
-        let (y0, ty) = (fy.floor() as usize, fy.fract());
-        let y1 = (y0 + 1).min(ch - 1);
-        for (x, o) in row.iter_mut().enumerate() {
-            let fx = ((x as f32 + 0.5) / f as f32 - 0.5).clamp(0.0, (cw - 1) as f32);
-            let (x0, tx) = (fx.floor() as usize, fx.fract());
-            let x1 = (x0 + 1).min(cw - 1);
-            let bil = |a: &[f32]| {
-                let t = a[y0 * cw + x0] + tx * (a[y0 * cw + x1] - a[y0 * cw + x0]);
-                let b = a[y1 * cw + x0] + tx * (a[y1 * cw + x1] - a[y1 * cw + x0]);
-                t + ty * (b - t)
-            };
-            let i = y * w + x;
-            let (n, d) = (num[i] + lambda * bil(&cnum), den[i] + lambda * bil(&cden));
-            *o = if d > 1e-12 { n / d } else { values[i] };
+        for p in coarse.iter_mut() {
+            p[j] /= cnt[j];
         }
-    });
-    (out, den)
+    }
+    {
+        let mut planes: Vec<&mut [f32]> = coarse.iter_mut().map(|p| p.as_mut_slice()).collect();
+        domain_transform(&mut planes, &cg, cw, ch, sigma_spatial_px, sigma_range, 3);
+    }
+    let lambda = 0.05f32;
+    let mut results = Vec::with_capacity(weights.len());
+    let mut fine = fine.into_iter();
+    for k in 0..weights.len() {
+        let (num, den) = match (fine.next(), fine.next()) {
+            (Some(n), Some(d)) => (n, d),
+            _ => break,
+        };
+        let (cnum, cden) = (&coarse[2 * k], &coarse[2 * k + 1]);
+        let mut out = vec![0f32; w * h];
+        out.par_chunks_mut(w).enumerate().for_each(|(y, row)| {
+            let fy = ((y as f32 + 0.5) / f as f32 - 0.5).clamp(0.0, (ch - 1) as f32);
+            let (y0, ty) = (fy.floor() as usize, fy.fract());
+            let y1 = (y0 + 1).min(ch - 1);
+            for (x, o) in row.iter_mut().enumerate() {
+                let fx = ((x as f32 + 0.5) / f as f32 - 0.5).clamp(0.0, (cw - 1) as f32);
+                let (x0, tx) = (fx.floor() as usize, fx.fract());
+                let x1 = (x0 + 1).min(cw - 1);
+                let bil = |a: &[f32]| {
+                    let t = a[y0 * cw + x0] + tx * (a[y0 * cw + x1] - a[y0 * cw + x0]);
+                    let b = a[y1 * cw + x0] + tx * (a[y1 * cw + x1] - a[y1 * cw + x0]);
+                    t + ty * (b - t)
+                };
+                let i = y * w + x;
+                let (n, d) = if num.is_empty() {
+                    (bil(cnum), bil(cden))
+                } else {
+                    (num[i] + lambda * bil(cnum), den[i] + lambda * bil(cden))
+                };
+                *o = if d > 1e-12 { n / d } else { values[i] };
+            }
+        });
+        results.push((out, den));
+    }
+    results
 }
 
-/// In-place recursive domain-transform filtering of two planes with shared edge weights.
-#[allow(clippy::too_many_arguments)]
+/// In-place recursive domain-transform filtering of `planes`, all with the same edge weights.
 pub fn domain_transform(
-    a: &mut [f32],
-    b: &mut [f32],
+    planes: &mut [&mut [f32]],
     guide: &[f32],
     w: usize,
     h: usize,
@@ -755,45 +848,77 @@ pub fn domain_transform(
             .map(|q| (ln_a * (1.0 + k * q as f32 / Q as f32)).exp())
             .collect();
         let weight = |g: f32| lut[((g * Q as f32) as usize).min(Q)];
-        // Horizontal pass, rows in parallel.
-        a.par_chunks_mut(w)
-            .zip(b.par_chunks_mut(w))
-            .zip(dh.par_chunks(w))
-            .for_each(|((ra, rb), d)| {
-                let wt: Vec<f32> = d.iter().map(|&g| weight(g)).collect();
-                for x in 1..w {
-                    ra[x] += wt[x] * (ra[x - 1] - ra[x]);
-                    rb[x] += wt[x] * (rb[x - 1] - rb[x]);
+        let wh: Vec<f32> = dh.par_iter().map(|&g| weight(g)).collect();
+        let wv: Vec<f32> = dv.par_iter().map(|&g| weight(g)).collect();
+        // Planes two by two (one read of the weights serves both), pairs in parallel.
+        planes.par_chunks_mut(2).for_each(|pair| {
+            let (first, rest) = pair.split_at_mut(1);
+            let a: &mut [f32] = first[0];
+            let mut none: [f32; 0] = [];
+            let b: &mut [f32] = match rest.first_mut() {
+                Some(p) => p,
+                None => &mut none,
+            };
+            let two = !b.is_empty();
+            // Horizontal pass, rows in parallel.
+            let rows_b: Vec<&mut [f32]> = if two {
+                b.chunks_mut(w).collect()
+            } else {
+                Vec::new()
+            };
+            let mut rows_b = rows_b;
+            rows_b.resize_with(h, || &mut []);
+            a.par_chunks_mut(w)
+                .zip(rows_b.par_iter_mut())
+                .zip(wh.par_chunks(w))
+                .for_each(|((ra, rb), wt)| {
+                    for x in 1..w {
+                        ra[x] += wt[x] * (ra[x - 1] - ra[x]);
+                    }
+                    for x in (0..w - 1).rev() {
+                        ra[x] += wt[x + 1] * (ra[x + 1] - ra[x]);
+                    }
+                    if !rb.is_empty() {
+                        for x in 1..w {
+                            rb[x] += wt[x] * (rb[x - 1] - rb[x]);
+                        }
+                        for x in (0..w - 1).rev() {
+                            rb[x] += wt[x + 1] * (rb[x + 1] - rb[x]);
+                        }
+                    }
+                });
+            // Vertical pass: rows in sequence, vectorised across columns.
+            for y in 1..h {
+                let wr = &wv[y * w..(y + 1) * w];
+                let (top, cur) = a.split_at_mut(y * w);
+                let prev = &top[(y - 1) * w..];
+                for ((c, &p), &wt) in cur[..w].iter_mut().zip(prev).zip(wr) {
+                    *c += wt * (p - *c);
                 }
-                for x in (0..w - 1).rev() {
-                    ra[x] += wt[x + 1] * (ra[x + 1] - ra[x]);
-                    rb[x] += wt[x + 1] * (rb[x + 1] - rb[x]);
+                if two {
+                    let (top, cur) = b.split_at_mut(y * w);
+                    let prev = &top[(y - 1) * w..];
+                    for ((c, &p), &wt) in cur[..w].iter_mut().zip(prev).zip(wr) {
+                        *c += wt * (p - *c);
+                    }
                 }
-            });
-        // Vertical pass: rows in sequence, vectorised across columns.
-        let wt: Vec<f32> = dv.par_iter().map(|&g| weight(g)).collect();
-        for y in 1..h {
-            let (top, cur) = a.split_at_mut(y * w);
-            let (tb, cb) = b.split_at_mut(y * w);
-            let prev = &top[(y - 1) * w..];
-            let prevb = &tb[(y - 1) * w..];
-            let wr = &wt[y * w..(y + 1) * w];
-            for x in 0..w {
-                cur[x] += wr[x] * (prev[x] - cur[x]);
-                cb[x] += wr[x] * (prevb[x] - cb[x]);
             }
-        }
-        for y in (0..h - 1).rev() {
-            let (cur, bot) = a.split_at_mut((y + 1) * w);
-            let (cb, bb) = b.split_at_mut((y + 1) * w);
-            let cur = &mut cur[y * w..];
-            let cb = &mut cb[y * w..];
-            let wr = &wt[(y + 1) * w..(y + 2) * w];
-            for x in 0..w {
-                cur[x] += wr[x] * (bot[x] - cur[x]);
-                cb[x] += wr[x] * (bb[x] - cb[x]);
+            for y in (0..h - 1).rev() {
+                let wr = &wv[(y + 1) * w..(y + 2) * w];
+                let (cur, bot) = a.split_at_mut((y + 1) * w);
+                let cur = &mut cur[y * w..];
+                for ((c, &bb), &wt) in cur.iter_mut().zip(&bot[..w]).zip(wr) {
+                    *c += wt * (bb - *c);
+                }
+                if two {
+                    let (cur, bot) = b.split_at_mut((y + 1) * w);
+                    let cur = &mut cur[y * w..];
+                    for ((c, &bb), &wt) in cur.iter_mut().zip(&bot[..w]).zip(wr) {
+                        *c += wt * (bb - *c);
+                    }
+                }
             }
-        }
+        });
     }
 }
 
@@ -851,6 +976,7 @@ mod tests {
         for m in [
             FocusMeasure::Sml,
             FocusMeasure::SmlSmoothed,
+            FocusMeasure::SmlNoiseCorrected,
             FocusMeasure::Tenengrad,
             FocusMeasure::Variance,
         ] {
@@ -862,6 +988,32 @@ mod tests {
             assert!(run(&sharp) > 1.5 * run(&blur), "{m:?}");
             assert!(run(&vec![0.5; w * h]).abs() < 1e-6, "{m:?}");
         }
+    }
+
+    /// White noise keeps half of its smoothed-SML score (the correction removes the other
+    /// half); texture of a 6-pixel period keeps nearly all of it.
+    #[test]
+    fn noise_corrected_sml_discounts_white_noise_not_texture() {
+        use rand::{Rng, SeedableRng};
+        let (w, h) = (64, 64);
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        let noise: Vec<f32> = (0..w * h)
+            .map(|_| 0.5 + 0.05 * (rng.gen::<f32>() - 0.5))
+            .collect();
+        let texture: Vec<f32> = (0..w * h)
+            .map(|i| 0.5 + 0.2 * ((i % w) as f32 * 1.05).sin() * ((i / w) as f32 * 0.9).cos())
+            .collect();
+        let score = |m: FocusMeasure, img: &[f32]| -> f64 {
+            let mut out = vec![0.0; w * h];
+            band_measure(m, 4, img, 0, h, w, 0..h, &mut out);
+            out.iter().map(|&v| v as f64).sum()
+        };
+        let on_noise = score(FocusMeasure::SmlNoiseCorrected, &noise)
+            / score(FocusMeasure::SmlSmoothed, &noise);
+        let on_texture = score(FocusMeasure::SmlNoiseCorrected, &texture)
+            / score(FocusMeasure::SmlSmoothed, &texture);
+        assert!((on_noise - 0.5).abs() < 0.06, "noise keeps {on_noise}");
+        assert!(on_texture > 0.85, "texture keeps {on_texture}");
     }
 
     /// A frame magnified by 3 % (a nearer-focused frame's breathing) showing the same, equally

@@ -221,18 +221,19 @@ pub struct DirectParams {
     /// noise (confidence ≈ 0.1) gives way to a confident one (≈ 0.6) 1300:1 at p = 4, not 6:1
     /// (outdoor, 1.2–2 m: 31 % of pixels off by > 5 % at p = 1, 9.6 % at p = 4).
     pub confidence_power: f32,
-    /// Confidence ramp [lo, hi] of the map the all-in-focus image is read at: below `lo` a
-    /// pixel has no say and takes the depth of confident pixels on its surface (a flat brick
-    /// takes its mortar's), so no flat patch reads a frame where a nearby edge is blurred.
-    /// [0.25, 0.65] by measurement: all-in-focus PSNR outdoor 42.10 dB (36.56 reading the
-    /// depth map itself), slanted plane 40.81, tabletop 34.92 (oracles 42.92, 40.82, 34.48).
+    /// Confidence ramp [lo, hi] of the map the all-in-focus image is read at: the depth map
+    /// above `hi`; below `lo` an edge-aware fill at 8× coarser scale in which such pixels have
+    /// no say, so that they take the depth of confident pixels on their surface (a flat brick
+    /// takes its mortar's) and no flat patch reads a frame where a nearby edge is blurred.
+    /// [0.25, 0.65] by measurement: all-in-focus PSNR outdoor 43.01 dB, slanted plane 40.86,
+    /// tabletop 35.03 (per-pixel oracles 42.92, 40.82, 34.48).
     pub allfocus_confidence: [f32; 2],
 }
 
 impl Default for DirectParams {
     fn default() -> Self {
         DirectParams {
-            measure: FocusMeasure::SmlSmoothed,
+            measure: FocusMeasure::SmlNoiseCorrected,
             window_radius: 5,
             peak_fit: PeakFit::Lorentzian,
             regularise: true,
@@ -431,25 +432,47 @@ fn run_direct(
     timer.lap("peak_refinement");
     progress("regularise", 0, 1);
     let (dio, af_dio) = if p.regularise {
-        let smooth = |weights: &[f32]| {
-            direct::regularise(
-                &raw,
-                weights,
-                state.guide(),
-                win.width,
-                win.height,
-                p.sigma_spatial_px,
-                p.sigma_range,
-            )
-            .0
-        };
         let depth_w: Vec<f32> = conf.iter().map(|c| c.powf(p.confidence_power)).collect();
         let [lo, hi] = p.allfocus_confidence;
-        let af_w: Vec<f32> = conf
+        let ramp: Vec<f32> = conf
             .iter()
-            .map(|&c| direct::smoothstep(lo, hi, c).max(1e-6))
+            .map(|&c| direct::smoothstep(lo, hi, c))
             .collect();
-        (smooth(&depth_w), Some(smooth(&af_w)))
+        let af_w: Vec<f32> = ramp.iter().map(|&r| r.max(1e-6)).collect();
+        let mut maps = direct::regularise_many(
+            &raw,
+            &[
+                direct::Weighting {
+                    conf: &depth_w,
+                    coarse_only: false,
+                },
+                direct::Weighting {
+                    conf: &af_w,
+                    coarse_only: true,
+                },
+            ],
+            state.guide(),
+            win.width,
+            win.height,
+            p.sigma_spatial_px,
+            p.sigma_range,
+        )
+        .into_iter()
+        .map(|r| r.0);
+        match (maps.next(), maps.next()) {
+            (Some(d), Some(fill)) => {
+                // The all-in-focus map: the depth where confident, the coarse fill where not.
+                let af: Vec<f32> = d
+                    .iter()
+                    .zip(&fill)
+                    .zip(&ramp)
+                    .map(|((&d, &f), &r)| r * d + (1.0 - r) * f)
+                    .collect();
+                (d, Some(af))
+            }
+            (Some(d), None) => (d, None),
+            _ => (raw, None),
+        }
     } else {
         (raw, None)
     };
