@@ -752,24 +752,30 @@ pub fn oracle_allfocus(stack: &Stack, truth_depth_m: &[f32]) -> Result<Vec<f32>,
         .map(|i| stack.load_frame(i))
         .collect::<Result<_, _>>()
         .map_err(ReconstructError::from)?;
-    let c = g.channels;
-    let mut out = vec![0f32; g.width * g.height * c];
-    for y in 0..g.height {
-        for x in 0..g.width {
-            let i = y * g.width + x;
-            let z = truth_depth_m[i];
-            let k = if z.is_finite() && z > 0.0 {
+    // Each pixel reads the frame focused nearest (in dioptres) to its true depth, through the
+    // same registration and interpolation as the reconstruction's composition.
+    let nearest: Vec<f32> = truth_depth_m
+        .iter()
+        .map(|&z| {
+            if z.is_finite() && z > 0.0 {
                 let dz = 1.0 / z as f64;
-                (0..d.len())
-                    .min_by(|&a, &b| (d[a] - dz).abs().total_cmp(&(d[b] - dz).abs()))
-                    .unwrap_or(g.reference)
+                d.iter()
+                    .copied()
+                    .min_by(|a, b| (a - dz).abs().total_cmp(&(b - dz).abs()))
+                    .unwrap_or(f64::NAN) as f32
             } else {
-                g.reference
-            };
-            warps[k].sample_into(&frames[k], x, y, &mut out[i * c..(i + 1) * c]);
-        }
-    }
-    Ok(out)
+                f32::NAN
+            }
+        })
+        .collect();
+    Ok(crate::reconstruct::allfocus::compose(
+        &frames,
+        &warps,
+        &d,
+        &nearest,
+        crate::reconstruct::Window::full(g.width, g.height),
+        g.reference,
+    ))
 }
 
 #[cfg(test)]

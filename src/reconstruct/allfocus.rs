@@ -7,7 +7,7 @@ use rayon::prelude::*;
 use crate::imageio::{Image, PixelData};
 
 use super::direct::Window;
-use super::register::{taps, Tap, Warp};
+use super::register::{cubic_taps, Tap4, Warp};
 
 /// Bracketing frame `k` and weight `t` of frame `k + 1` for a depth of `d` dioptres, with frame
 /// dioptres `dioptres` decreasing (frames near → far). Outside the stack's range: the end frame.
@@ -105,10 +105,10 @@ fn compose_typed<T: Copy + Into<f32> + Sync>(
         return Vec::new();
     };
     let (iw, ih, c) = (first.width, first.height, first.channels);
-    let tx: Vec<Vec<Tap>> = warps
+    let tx: Vec<Vec<Tap4>> = warps
         .iter()
         .map(|w| {
-            taps(
+            cubic_taps(
                 win.x0..win.x0 + win.width,
                 iw,
                 w.principal_point_px[0],
@@ -116,10 +116,10 @@ fn compose_typed<T: Copy + Into<f32> + Sync>(
             )
         })
         .collect();
-    let ty: Vec<Vec<Tap>> = warps
+    let ty: Vec<Vec<Tap4>> = warps
         .iter()
         .map(|w| {
-            taps(
+            cubic_taps(
                 win.y0..win.y0 + win.height,
                 ih,
                 w.principal_point_px[1],
@@ -127,17 +127,29 @@ fn compose_typed<T: Copy + Into<f32> + Sync>(
             )
         })
         .collect();
+    let identity: Vec<bool> = warps.iter().map(|w| w.scale == 1.0).collect();
     let mut out = vec![0f32; win.len() * c];
     out.par_chunks_mut(win.width * c)
         .enumerate()
         .for_each(|(y, row)| {
             let sample = |k: usize, x: usize, ch: usize| -> f32 {
-                let (sx, sy) = (tx[k][x], ty[k][y]);
                 let d = data[k];
-                let at = |xx: usize, yy: usize| -> f32 { d[(yy * iw + xx) * c + ch].into() };
-                let top = at(sx.i0, sy.i0) + sx.t * (at(sx.i1, sy.i0) - at(sx.i0, sy.i0));
-                let bot = at(sx.i0, sy.i1) + sx.t * (at(sx.i1, sy.i1) - at(sx.i0, sy.i1));
-                (top + sy.t * (bot - top)) * norm
+                if identity[k] {
+                    let i = ((win.y0 + y) * iw + win.x0 + x) * c + ch;
+                    return d[i].into() * norm;
+                }
+                let (sx, sy) = (&tx[k][x], &ty[k][y]);
+                let mut acc = 0f32;
+                for (&yy, &wy) in sy.i.iter().zip(&sy.w) {
+                    let base = yy * iw;
+                    let mut r = 0f32;
+                    for (&xx, &wx) in sx.i.iter().zip(&sx.w) {
+                        r += wx * d[(base + xx) * c + ch].into();
+                    }
+                    acc += wy * r;
+                }
+                // Catmull-Rom overshoots a little at steps: keep the normalised range.
+                (acc * norm).clamp(0.0, 1.0)
             };
             for x in 0..win.width {
                 let d = dioptre_map[y * win.width + x];

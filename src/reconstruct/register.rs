@@ -41,6 +41,38 @@ pub fn taps(range: std::ops::Range<usize>, len: usize, centre: f64, scale: f64) 
         .collect()
 }
 
+/// Cubic (Catmull-Rom, Keys a = −½) tap along one axis: samples `i` with weights `w`.
+#[derive(Debug, Clone, Copy)]
+pub struct Tap4 {
+    pub i: [usize; 4],
+    pub w: [f32; 4],
+}
+
+/// Cubic taps of reference coordinates `range` on an axis of `len` samples, magnified by
+/// `scale` about `centre` (indices clamped to the axis). Unlike bilinear interpolation, whose
+/// response at half a pixel's offset halves the finest detail, Catmull-Rom keeps a frame that
+/// is only shifted or magnified a little as sharp as it was.
+pub fn cubic_taps(range: std::ops::Range<usize>, len: usize, centre: f64, scale: f64) -> Vec<Tap4> {
+    let max = len.saturating_sub(1) as f64;
+    let last = len.saturating_sub(1) as isize;
+    range
+        .map(|p| {
+            let s = (centre + (p as f64 - centre) * scale).clamp(0.0, max);
+            let i0 = s.floor() as isize;
+            let t = (s - i0 as f64) as f32;
+            let (t2, t3) = (t * t, t * t * t);
+            let w = [
+                -0.5 * t3 + t2 - 0.5 * t,
+                1.5 * t3 - 2.5 * t2 + 1.0,
+                -1.5 * t3 + 2.0 * t2 + 0.5 * t,
+                0.5 * t3 - 0.5 * t2,
+            ];
+            let i = [-1isize, 0, 1, 2].map(|d| (i0 + d).clamp(0, last) as usize);
+            Tap4 { i, w }
+        })
+        .collect()
+}
+
 impl Warp {
     pub const IDENTITY: Warp = Warp {
         scale: 1.0,
