@@ -89,8 +89,11 @@ pub struct ReconstructArgs {
     /// NL-means strength h in units of the map's noise σ (0 = off).
     #[arg(long, default_value_t = defaults().nlmeans.h_factor)]
     pub nlmeans_h: f32,
-    /// Points below this confidence are left out of cloud.ply.
-    #[arg(long, default_value_t = 0.2)]
+    /// Points below this confidence are left out of cloud.ply (report.json says how many).
+    /// 0.3 by measurement: of the pixels kept, those off by more than 25 % drop from 6.0 % to
+    /// 1.7 % (outdoor, 76 % kept), 0.7 % to 0 (slanted plane, 69 % kept), 16.9 % to 7.9 %
+    /// (tabletop, 58 % kept); 0.2 keeps 5.2 %, 0.2 % and 12.8 %.
+    #[arg(long, default_value_t = 0.3)]
     pub min_confidence: f32,
     /// Also write the reconstructed light-field views (light-field path) to OUT/views/.
     #[arg(long)]
@@ -266,6 +269,12 @@ pub fn run(args: ReconstructArgs) -> anyhow::Result<ExitCode> {
         a.push(serde_json::json!({"stage": "write_outputs", "wall_s": wall_write}));
     }
     let valid = out.depth_m.iter().filter(|d| d.is_finite()).count();
+    let confident = out
+        .depth_m
+        .iter()
+        .zip(&out.confidence)
+        .filter(|(d, &c)| d.is_finite() && c >= args.min_confidence)
+        .count();
     let report = serde_json::json!({
         "stack": stack,
         "geometry": src.geometry,
@@ -283,6 +292,13 @@ pub fn run(args: ReconstructArgs) -> anyhow::Result<ExitCode> {
         "points": points.len(),
         "targets": target_count,
         "valid_depth_pixels": valid,
+        "cloud": {
+            "points": points.len(),
+            "min_confidence": (args.min_confidence as f64 * 1e6).round() / 1e6,
+            "left_out_low_confidence": valid - confident,
+            "left_out_fraction": (valid - confident) as f64 / valid.max(1) as f64,
+            "note": "depth_m.pfm stays dense; cloud.ply leaves out the pixels whose confidence is below min_confidence (and, with an ROI, those outside it)",
+        },
         "log": out.log,
     });
     let path = args.out.join("report.json");

@@ -225,8 +225,8 @@ pub struct DirectParams {
     /// above `hi`; below `lo` an edge-aware fill at 8× coarser scale in which such pixels have
     /// no say, so that they take the depth of confident pixels on their surface (a flat brick
     /// takes its mortar's) and no flat patch reads a frame where a nearby edge is blurred.
-    /// [0.25, 0.65] by measurement: all-in-focus PSNR outdoor 43.01 dB, slanted plane 40.86,
-    /// tabletop 35.03 (per-pixel oracles 42.92, 40.82, 34.48).
+    /// [0.25, 0.65] by measurement: all-in-focus PSNR outdoor 43.28 dB, slanted plane 40.95,
+    /// tabletop 35.54 (per-pixel oracles 42.89, 40.76, 34.86).
     pub allfocus_confidence: [f32; 2],
 }
 
