@@ -744,24 +744,37 @@ pub fn regularise_many(
     // Coarse level.
     let f = 8usize;
     let (cw, ch) = (w.div_ceil(f), h.div_ceil(f));
-    let mut coarse = vec![vec![0f32; cw * ch]; 2 * weights.len()];
-    let mut cg = vec![0f32; cw * ch];
-    let mut cnt = vec![0f32; cw * ch];
-    for y in 0..h {
-        for x in 0..w {
-            let (i, j) = (y * w + x, (y / f) * cw + x / f);
-            for (k, wt) in weights.iter().enumerate() {
-                coarse[2 * k][j] += values[i] * wt.conf[i];
-                coarse[2 * k + 1][j] += wt.conf[i];
+    // Block means of the guide and of every (Σ c·d, Σ c) plane, a row of blocks per task.
+    let np = 2 * weights.len();
+    let rows: Vec<Vec<f32>> = (0..ch)
+        .into_par_iter()
+        .map(|cy| {
+            // [guide | plane 0 | plane 1 | …], each cw long, then divided by the counts.
+            let mut acc = vec![0f32; (np + 1) * cw];
+            let mut cnt = vec![0f32; cw];
+            for y in cy * f..((cy + 1) * f).min(h) {
+                for x in 0..w {
+                    let (i, j) = (y * w + x, x / f);
+                    acc[j] += guide[i];
+                    for (k, wt) in weights.iter().enumerate() {
+                        acc[(2 * k + 1) * cw + j] += values[i] * wt.conf[i];
+                        acc[(2 * k + 2) * cw + j] += wt.conf[i];
+                    }
+                    cnt[j] += 1.0;
+                }
             }
-            cg[j] += guide[i];
-            cnt[j] += 1.0;
-        }
-    }
-    for j in 0..cw * ch {
-        cg[j] /= cnt[j];
-        for p in coarse.iter_mut() {
-            p[j] /= cnt[j];
+            for (j, v) in acc.iter_mut().enumerate() {
+                *v /= cnt[j % cw].max(1.0);
+            }
+            acc
+        })
+        .collect();
+    let mut cg = vec![0f32; cw * ch];
+    let mut coarse = vec![vec![0f32; cw * ch]; np];
+    for (cy, acc) in rows.iter().enumerate() {
+        cg[cy * cw..(cy + 1) * cw].copy_from_slice(&acc[..cw]);
+        for (p, plane) in coarse.iter_mut().enumerate() {
+            plane[cy * cw..(cy + 1) * cw].copy_from_slice(&acc[(p + 1) * cw..(p + 2) * cw]);
         }
     }
     {
@@ -850,41 +863,18 @@ pub fn domain_transform(
         let weight = |g: f32| lut[((g * Q as f32) as usize).min(Q)];
         let wh: Vec<f32> = dh.par_iter().map(|&g| weight(g)).collect();
         let wv: Vec<f32> = dv.par_iter().map(|&g| weight(g)).collect();
-        // Planes two by two (one read of the weights serves both), pairs in parallel.
-        planes.par_chunks_mut(2).for_each(|pair| {
-            let (first, rest) = pair.split_at_mut(1);
-            let a: &mut [f32] = first[0];
-            let mut none: [f32; 0] = [];
-            let b: &mut [f32] = match rest.first_mut() {
-                Some(p) => p,
-                None => &mut none,
-            };
-            let two = !b.is_empty();
+        // Planes in parallel: each plane's vertical pass runs down its rows in sequence, so
+        // this is what spreads that pass over the cores.
+        planes.par_iter_mut().for_each(|a| {
             // Horizontal pass, rows in parallel.
-            let rows_b: Vec<&mut [f32]> = if two {
-                b.chunks_mut(w).collect()
-            } else {
-                Vec::new()
-            };
-            let mut rows_b = rows_b;
-            rows_b.resize_with(h, || &mut []);
             a.par_chunks_mut(w)
-                .zip(rows_b.par_iter_mut())
                 .zip(wh.par_chunks(w))
-                .for_each(|((ra, rb), wt)| {
+                .for_each(|(ra, wt)| {
                     for x in 1..w {
                         ra[x] += wt[x] * (ra[x - 1] - ra[x]);
                     }
                     for x in (0..w - 1).rev() {
                         ra[x] += wt[x + 1] * (ra[x + 1] - ra[x]);
-                    }
-                    if !rb.is_empty() {
-                        for x in 1..w {
-                            rb[x] += wt[x] * (rb[x - 1] - rb[x]);
-                        }
-                        for x in (0..w - 1).rev() {
-                            rb[x] += wt[x + 1] * (rb[x + 1] - rb[x]);
-                        }
                     }
                 });
             // Vertical pass: rows in sequence, vectorised across columns.
@@ -895,13 +885,6 @@ pub fn domain_transform(
                 for ((c, &p), &wt) in cur[..w].iter_mut().zip(prev).zip(wr) {
                     *c += wt * (p - *c);
                 }
-                if two {
-                    let (top, cur) = b.split_at_mut(y * w);
-                    let prev = &top[(y - 1) * w..];
-                    for ((c, &p), &wt) in cur[..w].iter_mut().zip(prev).zip(wr) {
-                        *c += wt * (p - *c);
-                    }
-                }
             }
             for y in (0..h - 1).rev() {
                 let wr = &wv[(y + 1) * w..(y + 2) * w];
@@ -909,13 +892,6 @@ pub fn domain_transform(
                 let cur = &mut cur[y * w..];
                 for ((c, &bb), &wt) in cur.iter_mut().zip(&bot[..w]).zip(wr) {
                     *c += wt * (bb - *c);
-                }
-                if two {
-                    let (cur, bot) = b.split_at_mut((y + 1) * w);
-                    let cur = &mut cur[y * w..];
-                    for ((c, &bb), &wt) in cur.iter_mut().zip(&bot[..w]).zip(wr) {
-                        *c += wt * (bb - *c);
-                    }
                 }
             }
         });
