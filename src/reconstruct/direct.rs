@@ -966,6 +966,40 @@ mod tests {
         }
     }
 
+    proptest::proptest! {
+        #![proptest_config(proptest::prelude::ProptestConfig::with_cases(64))]
+        /// Any frame size, magnification (also below 1, as a manifest may give), principal
+        /// point and window: the frame-grid measure stays in bounds and finite.
+        #[test]
+        fn frame_grid_measure_never_leaves_the_frame(
+            w in 4usize..40,
+            h in 4usize..40,
+            scale in 0.3f64..3.0,
+            cx in -20.0f64..60.0,
+            cy in -20.0f64..60.0,
+            x0 in 0usize..8,
+            y0 in 0usize..8,
+            measure in proptest::sample::select(vec![
+                FocusMeasure::Sml,
+                FocusMeasure::SmlSmoothed,
+                FocusMeasure::SmlNoiseCorrected,
+                FocusMeasure::Tenengrad,
+                FocusMeasure::Variance,
+            ]),
+        ) {
+            let data: Vec<u8> = (0..w * h).map(|i| ((i * 7919) % 251) as u8).collect();
+            let img = Image::from_u8(w, h, 1, data).unwrap();
+            let warp = Warp { scale, principal_point_px: [cx, cy] };
+            let (x0, y0) = (x0.min(w - 2), y0.min(h - 2));
+            let win = Window { x0, y0, width: w - x0, height: h - y0 };
+            let mut state = FocusState::new(win);
+            let grads = state.update_all(&[img.clone(), img], &[warp, Warp::IDENTITY], measure, 2);
+            proptest::prop_assert!(grads.iter().all(|g| g.is_finite()));
+            proptest::prop_assert!(state.best_v.iter().all(|v| v.is_finite()));
+            proptest::prop_assert!(state.guide().iter().all(|v| v.is_finite()));
+        }
+    }
+
     /// White noise keeps half of its smoothed-SML score (the correction removes the other
     /// half); texture of a 6-pixel period keeps nearly all of it.
     #[test]
