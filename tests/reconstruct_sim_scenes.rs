@@ -74,8 +74,7 @@ fn render_reconstruct_eval(scene: &str, tmp: &Path) -> serde_json::Value {
 }
 
 fn f(v: &serde_json::Value) -> f64 {
-    v.as_f64()
-        .unwrap_or_else(|| panic!("not a number: {v}"))
+    v.as_f64().unwrap_or_else(|| panic!("not a number: {v}"))
 }
 
 /// The band of `depth_by_distance` that starts at `lo_m`.
