@@ -88,8 +88,8 @@ fn band(report: &serde_json::Value, lo_m: f64) -> &serde_json::Value {
 }
 
 /// The paper's outdoor setup (facade, tree, crate, pillar, ground at 1.2–5 m; 0.3 m steps).
-/// Measured: median AbsRel 1.94 %, 31.2 % of pixels beyond 5 %, 6.0 % beyond 25 %; textured
-/// 1.2–2 m 0.89 %, 2–3.5 m 1.02 %; all-in-focus 43.28 dB against the oracle's 42.89 dB. Before
+/// Measured: median AbsRel 1.92 %, 27.8 % of pixels beyond 5 %, 3.2 % beyond 25 %; textured
+/// 1.2–2 m 0.92 %, 2–3.5 m 1.04 %; all-in-focus 43.27 dB against the oracle's 42.89 dB. Before
 /// the frame-grid measure, the noise correction and the cubic composition: 4.20 %, 44.7 %,
 /// 19.3 %, 1.30 %, 1.81 %, 40.99 dB.
 #[test]
@@ -104,8 +104,8 @@ fn outdoor_depth_by_band_and_allfocus_above_the_oracle() {
         f(&all["bad_25pct"])
     );
     assert!(f(&all["abs_rel_median"]) <= 0.021, "{all}");
-    assert!(f(&all["bad_25pct"]) <= 0.08, "{all}");
-    assert!(f(&all["bad_5pct"]) <= 0.34, "{all}");
+    assert!(f(&all["bad_25pct"]) <= 0.05, "{all}");
+    assert!(f(&all["bad_5pct"]) <= 0.31, "{all}");
     let near = &band(&r, 1.2)["textured"];
     let mid = &band(&r, 2.0)["textured"];
     eprintln!(
@@ -121,8 +121,8 @@ fn outdoor_depth_by_band_and_allfocus_above_the_oracle() {
     assert!(f(&af["psnr_db"]) >= f(&af["oracle_psnr_db"]), "{af}");
 }
 
-/// One textured plane slanted over 0.6–3 m. Measured: median 0.60 %, 7.1 % beyond 5 %,
-/// all-in-focus 40.95 dB against the oracle's 40.76 dB (before: 1.10 %, 20.6 %).
+/// One textured plane slanted over 0.6–3 m. Measured: median 0.60 %, 6.6 % beyond 5 %,
+/// all-in-focus 40.98 dB against the oracle's 40.76 dB (before: 1.10 %, 20.6 %).
 #[test]
 fn slanted_plane_few_outliers_and_allfocus_above_the_oracle() {
     let tmp = tempfile::tempdir().unwrap();
@@ -130,7 +130,7 @@ fn slanted_plane_few_outliers_and_allfocus_above_the_oracle() {
     let all = &r["depth"];
     eprintln!("slanted plane: {all}");
     assert!(f(&all["abs_rel_median"]) <= 0.008, "{all}");
-    assert!(f(&all["bad_5pct"]) <= 0.09, "{all}");
+    assert!(f(&all["bad_5pct"]) <= 0.08, "{all}");
     let af = &r["allfocus"];
     assert!(f(&af["psnr_db"]) >= f(&af["oracle_psnr_db"]), "{af}");
 }

@@ -90,9 +90,9 @@ pub struct ReconstructArgs {
     #[arg(long, default_value_t = defaults().nlmeans.h_factor)]
     pub nlmeans_h: f32,
     /// Points below this confidence are left out of cloud.ply (report.json says how many).
-    /// 0.3 by measurement: of the pixels kept, those off by more than 25 % drop from 6.0 % to
-    /// 1.7 % (outdoor, 76 % kept), 0.7 % to 0 (slanted plane, 69 % kept), 16.9 % to 7.9 %
-    /// (tabletop, 58 % kept); 0.2 keeps 5.2 %, 0.2 % and 12.8 %.
+    /// 0.3 by measurement: of the pixels kept, those off by more than 25 % drop from 3.2 % to
+    /// 0.9 % (outdoor, 75 % kept), 0.6 % to 0 (slanted plane, 67 % kept), 15.1 % to 5.5 %
+    /// (tabletop, 52 % kept); 0.2 keeps 86 %, 77 %, 60 % with 2.1 %, 0.1 %, 7.3 %.
     #[arg(long, default_value_t = 0.3)]
     pub min_confidence: f32,
     /// Also write the reconstructed light-field views (light-field path) to OUT/views/.

@@ -13,10 +13,10 @@ use crate::imageio::Image;
 use super::register::{taps, Warp};
 
 /// Local sharpness operators compared in the issue (choose by measurement, see the report).
-/// `SmlNoiseCorrected` is the default: on the sim's outdoor scene it cuts the pixels off by
-/// more than 25 % from 16.4 % (`SmlSmoothed`) to 6.0 % and lifts the all-in-focus image above
-/// the oracle (43.05 against 42.10 dB); on HCI antinous, which has no noise to correct, it
-/// costs BadPix(0.07) 32.4 → 36.0 % and MSE×100 37.2 → 37.8. Plain SML is dominated by sensor noise, whose finest-scale
+/// `SmlNoiseCorrected` is the default: on the sim's outdoor scene it cut the pixels off by
+/// more than 25 % from 16.4 % (`SmlSmoothed`) to 6.0 % and lifted the all-in-focus image above
+/// the oracle (43.05 against 42.10 dB, bilinear composition, confidence⁴ smoothing); on HCI
+/// antinous, which has no noise to correct, it cost BadPix(0.07) 32.4 → 36.0 %. Plain SML is dominated by sensor noise, whose finest-scale
 /// energy does not change with focus (sim slanted plane, 1024×768, 17 frames: median AbsRel
 /// 205 %, it picks the defocused frames); a 3×3 binomial before the Laplacian removes most of
 /// that and keeps SML's sharp response to texture (slanted plane 1.1 %, tabletop 3.3 %, HCI
@@ -79,6 +79,13 @@ const WHITE_NOISE_SML_RATIO: f32 = 0.153_093_11;
 /// at 1, 1.94 % at 0.5, 2.00 % at 0.35; pixels off by > 25 %: 2.2 %, 6.0 %, 9.5 %).
 const NOISE_CORRECTION: f32 = 0.5 * WHITE_NOISE_SML_RATIO;
 
+/// Confidence ramp on the share of a pixel's peak score that survives the noise correction
+/// (½ for white noise, ≈ 1 for texture): a peak made of noise gets no confidence whatever its
+/// contrast. [0.5, 0.75] by measurement (with confidence² smoothing): outdoor pixels off by
+/// more than 25 % 6.0 → 3.2 %, tabletop 16.9 → 15.1 %, slanted plane beyond 5 % 7.1 → 6.6 %,
+/// HCI antinous MSE×100 37.8 → 36.2 (BadPix 36.0 → 36.4 %).
+const NOISE_SHARE_RAMP: [f32; 2] = [0.5, 0.75];
+
 /// Rows per parallel work item (its halo of radius + 2 rows is recomputed: keep bands tall).
 const BAND_ROWS: usize = 32;
 
@@ -129,6 +136,9 @@ pub struct FocusState {
     min_v: Vec<f32>,
     /// Registered luma of the sharpest frame so far: a cheap all-in-focus guide image.
     guide: Vec<f32>,
+    /// At the best frame, the uncorrected smoothed SML (noise-corrected measure only; NaN
+    /// otherwise): the corrected-to-uncorrected ratio tells texture (≈ 1) from noise (≈ ½).
+    best_aux: Vec<f32>,
 }
 
 /// Mutable view of the accumulators of a band of rows.
@@ -168,6 +178,7 @@ impl Band<'_> {
 struct MeasureScratch {
     luma: Vec<f32>,
     fm: Vec<f32>,
+    aux: Vec<f32>,
 }
 
 /// Focus measure of one frame at the reference-window rows `rows`: computed on the frame's own
@@ -185,6 +196,7 @@ fn measure_on_frame_grid(
     rows: std::ops::Range<usize>,
     scratch: &mut MeasureScratch,
     out: &mut [f32],
+    out_aux: Option<&mut [f32]>,
 ) -> (f64, f64) {
     let (iw, ih) = (img.width, img.height);
     let [cx, cy] = warp.principal_point_px;
@@ -214,7 +226,11 @@ fn measure_on_frame_grid(
     scratch.luma.resize((ly1 - ly0) * fw, 0.0);
     Warp::IDENTITY.luma_into(img, fy0 + ly0..fy0 + ly1, fx0..fx1, &mut scratch.luma);
     scratch.fm.resize((by1 - by0) * fw, 0.0);
-    band_measure(
+    let with_aux = out_aux.is_some();
+    if with_aux {
+        scratch.aux.resize((by1 - by0) * fw, 0.0);
+    }
+    band_measure_aux(
         measure,
         radius,
         &scratch.luma,
@@ -223,19 +239,25 @@ fn measure_on_frame_grid(
         fw,
         by0..by1,
         &mut scratch.fm,
+        with_aux.then_some(scratch.aux.as_mut_slice()),
     );
     // Bilinear from the frame grid to the reference rows.
     let tx = taps(win.x0..win.x0 + win.width, iw, cx, s);
     let ty = taps(win.y0 + rows.start..win.y0 + rows.end, ih, cy, s);
-    let fm = &scratch.fm;
-    for (orow, t) in out.chunks_exact_mut(win.width).zip(&ty) {
-        let (r0, r1) = ((t.i0 - fy0 - by0) * fw, (t.i1 - fy0 - by0) * fw);
-        for (o, u) in orow.iter_mut().zip(&tx) {
-            let (c0, c1) = (u.i0 - fx0, u.i1 - fx0);
-            let top = fm[r0 + c0] + u.t * (fm[r0 + c1] - fm[r0 + c0]);
-            let bot = fm[r1 + c0] + u.t * (fm[r1 + c1] - fm[r1 + c0]);
-            *o = top + t.t * (bot - top);
+    let resample = |src: &[f32], dst: &mut [f32]| {
+        for (orow, t) in dst.chunks_exact_mut(win.width).zip(&ty) {
+            let (r0, r1) = ((t.i0 - fy0 - by0) * fw, (t.i1 - fy0 - by0) * fw);
+            for (o, u) in orow.iter_mut().zip(&tx) {
+                let (c0, c1) = (u.i0 - fx0, u.i1 - fx0);
+                let top = src[r0 + c0] + u.t * (src[r0 + c1] - src[r0 + c0]);
+                let bot = src[r1 + c0] + u.t * (src[r1 + c1] - src[r1 + c0]);
+                *o = top + t.t * (bot - top);
+            }
         }
+    };
+    resample(&scratch.fm, out);
+    if let Some(a) = out_aux {
+        resample(&scratch.aux, a);
     }
     // Average gradient over the frame rows this band owns.
     let own0 = by0;
@@ -257,6 +279,7 @@ fn measure_on_frame_grid(
 /// Focus measure of a band of `rows` (reference rows, inside `win`) of one registered frame.
 /// `luma` holds registered luma for rows `ly0 .. ly0 + luma.len() / w` (window columns) and
 /// must cover `rows` widened by `radius + 2` (clamped to the window).
+#[cfg(test)]
 #[allow(clippy::too_many_arguments)]
 fn band_measure(
     measure: FocusMeasure,
@@ -267,6 +290,23 @@ fn band_measure(
     w: usize,
     rows: std::ops::Range<usize>,
     out: &mut [f32],
+) {
+    band_measure_aux(measure, radius, luma, ly0, win_h, w, rows, out, None);
+}
+
+/// The focus measure of a band of rows as `band_measure` describes it, also writing into `aux` (for [`FocusMeasure::SmlNoiseCorrected`]) the
+/// uncorrected window sum of the smoothed SML.
+#[allow(clippy::too_many_arguments)]
+fn band_measure_aux(
+    measure: FocusMeasure,
+    radius: usize,
+    luma: &[f32],
+    ly0: usize,
+    win_h: usize,
+    w: usize,
+    rows: std::ops::Range<usize>,
+    out: &mut [f32],
+    mut aux: Option<&mut [f32]>,
 ) {
     let lrows = luma.len() / w;
     let ly1 = ly0 + lrows;
@@ -319,7 +359,10 @@ fn band_measure(
             prow.copy_from_slice(&pad2[(j + 1) * pw2 + 1..(j + 1) * pw2 + 1 + pw]);
         }
     }
-    let planes = if measure == FocusMeasure::Variance {
+    let planes = if matches!(
+        measure,
+        FocusMeasure::Variance | FocusMeasure::SmlNoiseCorrected
+    ) {
         2
     } else {
         1
@@ -345,12 +388,14 @@ fn band_measure(
                 // The raw luma rows that the smoothed rows up / mid / dn are centred on.
                 let raw = |k: usize| &pad2[(j + k) * pw2 + 1..(j + k) * pw2 + 1 + pw];
                 let (ru, rm, rd) = (raw(1), raw(2), raw(3));
+                let row2 = &mut m2[j * w..(j + 1) * w];
                 for x in 0..w {
                     let c2 = 2.0 * mid[x + 1];
                     let sm = (c2 - mid[x] - mid[x + 2]).abs() + (c2 - up[x + 1] - dn[x + 1]).abs();
                     let r2 = 2.0 * rm[x + 1];
                     let rw = (r2 - rm[x] - rm[x + 2]).abs() + (r2 - ru[x + 1] - rd[x + 1]).abs();
                     row[x] = sm - NOISE_CORRECTION * rw;
+                    row2[x] = sm;
                 }
             }
             FocusMeasure::Tenengrad => {
@@ -392,8 +437,12 @@ fn band_measure(
         for (oy, y) in rows.clone().enumerate() {
             let o = &mut out[oy * w..(oy + 1) * w];
             if measure == FocusMeasure::SmlNoiseCorrected {
-                for (v, a) in o.iter_mut().zip(&acc) {
-                    *v = a.max(0.0);
+                if p == 0 {
+                    for (v, a) in o.iter_mut().zip(&acc) {
+                        *v = a.max(0.0);
+                    }
+                } else if let Some(aux) = aux.as_deref_mut() {
+                    aux[oy * w..(oy + 1) * w].copy_from_slice(&acc);
                 }
             } else if p == 0 {
                 o.copy_from_slice(&acc);
@@ -453,6 +502,7 @@ impl FocusState {
             sum_v: vec![0.0; n],
             min_v: vec![f32::INFINITY; n],
             guide: vec![0.0; n],
+            best_aux: vec![f32::NAN; n],
         }
     }
 
@@ -489,13 +539,22 @@ impl FocusState {
             .zip(self.sum_v.par_chunks_mut(chunk))
             .zip(self.min_v.par_chunks_mut(chunk))
             .zip(self.guide.par_chunks_mut(chunk))
+            .zip(self.best_aux.par_chunks_mut(chunk))
             .enumerate();
+        let with_aux = measure == FocusMeasure::SmlNoiseCorrected;
         let totals: Vec<f64> = bands
             .map(
-                |(b, (((((((best_v, best_i), prev_v), next_v), last_v), sum_v), min_v), guide))| {
+                |(
+                    b,
+                    (
+                        (((((((best_v, best_i), prev_v), next_v), last_v), sum_v), min_v), guide),
+                        best_aux,
+                    ),
+                )| {
                     let y0 = b * BAND_ROWS;
                     let y1 = y0 + best_v.len() / w;
                     let mut fm = vec![0f32; (y1 - y0) * w];
+                    let mut aux = vec![0f32; if with_aux { (y1 - y0) * w } else { 0 }];
                     let mut band = Band {
                         best_v,
                         best_i,
@@ -517,8 +576,18 @@ impl FocusState {
                             y0..y1,
                             &mut scratch,
                             &mut fm,
+                            with_aux.then_some(aux.as_mut_slice()),
                         );
                         band.fold(k, &fm);
+                        // The uncorrected score where frame k just became the best.
+                        if with_aux {
+                            let new_best = best_aux.iter_mut().zip(band.best_i.iter()).zip(&aux);
+                            for ((ba, &bi), &a) in new_best {
+                                if bi as usize == k {
+                                    *ba = a;
+                                }
+                            }
+                        }
                     }
                     // Guide: registered luma of each pixel's sharpest frame.
                     let mut px = [0f32; 3];
@@ -597,6 +666,13 @@ impl FocusState {
                 let k = self.best_i[i] as usize;
                 let (f1, f0, f2) = (self.best_v[i], self.prev_v[i], self.next_v[i]);
                 *c = ((f1 - self.sum_v[i] / n) / (f1 + floor)).clamp(0.0, 1.0);
+                // Noise-corrected measure: how much of the peak survived the correction. White
+                // noise keeps 1 − ½ = ½ of its score, texture nearly all of it.
+                let a = self.best_aux[i];
+                if a.is_finite() && a > 0.0 {
+                    let [lo, hi] = NOISE_SHARE_RAMP;
+                    *c *= smoothstep(lo, hi, f1 / a);
+                }
                 *o = d[k.min(last)];
                 if k == 0 || k >= last || !f0.is_finite() || !f2.is_finite() {
                     return;
@@ -1024,6 +1100,35 @@ mod tests {
             / score(FocusMeasure::SmlSmoothed, &texture);
         assert!((on_noise - 0.5).abs() < 0.06, "noise keeps {on_noise}");
         assert!(on_texture > 0.85, "texture keeps {on_texture}");
+        // The auxiliary plane (what the confidence compares with) is the uncorrected score.
+        let mut out = vec![0.0; w * h];
+        let mut aux = vec![0.0; w * h];
+        let mut plain = vec![0.0; w * h];
+        band_measure_aux(
+            FocusMeasure::SmlNoiseCorrected,
+            4,
+            &noise,
+            0,
+            h,
+            w,
+            0..h,
+            &mut out,
+            Some(&mut aux),
+        );
+        band_measure(
+            FocusMeasure::SmlSmoothed,
+            4,
+            &noise,
+            0,
+            h,
+            w,
+            0..h,
+            &mut plain,
+        );
+        assert!(aux
+            .iter()
+            .zip(&plain)
+            .all(|(a, p)| (a - p).abs() <= 1e-4 * p.abs().max(1.0)));
     }
 
     /// A frame magnified by 3 % (a nearer-focused frame's breathing) showing the same, equally
@@ -1071,6 +1176,7 @@ mod tests {
                 0..h,
                 &mut scratch,
                 &mut out,
+                None,
             );
             out
         };

@@ -218,8 +218,9 @@ pub struct DirectParams {
     /// Range scale on the guide luma (0–1) of the edge-aware smoothing.
     pub sigma_range: f32,
     /// Each pixel weighs confidence^p in the depth smoothing: a pixel whose focus curve is
-    /// noise (confidence ≈ 0.1) gives way to a confident one (≈ 0.6) 1300:1 at p = 4, not 6:1
-    /// (outdoor, 1.2–2 m: 31 % of pixels off by > 5 % at p = 1, 9.6 % at p = 4).
+    /// noise gives way to a confident one (0.1 against 0.6: 36:1 at p = 2, not 6:1). p = 2 by
+    /// measurement with the noise-corrected measure's confidence (p = 3 or 4 cost the tabletop
+    /// and HCI more than they give the outdoor scene).
     pub confidence_power: f32,
     /// Confidence ramp [lo, hi] of the map the all-in-focus image is read at: the depth map
     /// above `hi`; below `lo` an edge-aware fill at 8× coarser scale in which such pixels have
@@ -239,7 +240,7 @@ impl Default for DirectParams {
             regularise: true,
             sigma_spatial_px: 8.0,
             sigma_range: 0.08,
-            confidence_power: 4.0,
+            confidence_power: 2.0,
             allfocus_confidence: [0.25, 0.65],
         }
     }
