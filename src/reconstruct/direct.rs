@@ -10,16 +10,17 @@ use serde::{Deserialize, Serialize};
 
 use crate::imageio::Image;
 
-use super::register::{taps, Warp};
+use super::register::{taps, Tap, Warp};
 
 /// Local sharpness operators compared in the issue (choose by measurement, see the report).
 /// `SmlNoiseCorrected` is the default: on the sim's outdoor scene it cut the pixels off by
 /// more than 25 % from 16.4 % (`SmlSmoothed`) to 6.0 % and lifted the all-in-focus image above
 /// the oracle (43.05 against 42.10 dB, bilinear composition, confidence⁴ smoothing); on HCI
-/// antinous, which has no noise to correct, it cost BadPix(0.07) 32.4 → 36.0 %. Plain SML is dominated by sensor noise, whose finest-scale
-/// energy does not change with focus (sim slanted plane, 1024×768, 17 frames: median AbsRel
-/// 205 %, it picks the defocused frames); a 3×3 binomial before the Laplacian removes most of
-/// that and keeps SML's sharp response to texture (slanted plane 1.1 %, tabletop 3.3 %, HCI
+/// antinous, which has no noise to correct, it cost BadPix(0.07) 32.4 → 36.0 %. Plain SML is
+/// dominated by sensor noise, whose finest-scale energy does not change with focus (sim
+/// slanted plane, 1024×768, 17 frames: median AbsRel 205 %, it picks the defocused frames); a
+/// 3×3 binomial before the Laplacian removes most of that and keeps SML's sharp response to
+/// texture (slanted plane 1.1 %, tabletop 3.3 %, HCI
 /// antinous disparity MSE×100 34.6 / BadPix(0.07) 33 %), where Tenengrad, robust too, gives
 /// 0.8 %, 4.1 % and 49.3 / 49.7 %.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
@@ -183,7 +184,8 @@ struct MeasureScratch {
 
 /// Focus measure of one frame at the reference-window rows `rows`: computed on the frame's own
 /// pixel grid (over the part of the frame that the reference window maps to), then sampled
-/// bilinearly at each reference pixel's position in the frame. Writes `rows.len() · win.width`
+/// bilinearly at each reference pixel's position in the frame (`tx`: the window's column taps
+/// in this frame, the same for every band). Writes `rows.len() · win.width`
 /// values into `out`; returns the frame's average-gradient sum over the frame rows this band
 /// owns (bands partition the mapped window's rows) and the number of terms.
 #[allow(clippy::too_many_arguments)]
@@ -194,6 +196,7 @@ fn measure_on_frame_grid(
     radius: usize,
     win: Window,
     rows: std::ops::Range<usize>,
+    tx: &[Tap],
     scratch: &mut MeasureScratch,
     out: &mut [f32],
     out_aux: Option<&mut [f32]>,
@@ -230,7 +233,7 @@ fn measure_on_frame_grid(
     if with_aux {
         scratch.aux.resize((by1 - by0) * fw, 0.0);
     }
-    band_measure_aux(
+    band_measure(
         measure,
         radius,
         &scratch.luma,
@@ -242,12 +245,11 @@ fn measure_on_frame_grid(
         with_aux.then_some(scratch.aux.as_mut_slice()),
     );
     // Bilinear from the frame grid to the reference rows.
-    let tx = taps(win.x0..win.x0 + win.width, iw, cx, s);
     let ty = taps(win.y0 + rows.start..win.y0 + rows.end, ih, cy, s);
     let resample = |src: &[f32], dst: &mut [f32]| {
         for (orow, t) in dst.chunks_exact_mut(win.width).zip(&ty) {
             let (r0, r1) = ((t.i0 - fy0 - by0) * fw, (t.i1 - fy0 - by0) * fw);
-            for (o, u) in orow.iter_mut().zip(&tx) {
+            for (o, u) in orow.iter_mut().zip(tx) {
                 let (c0, c1) = (u.i0 - fx0, u.i1 - fx0);
                 let top = src[r0 + c0] + u.t * (src[r0 + c1] - src[r0 + c0]);
                 let bot = src[r1 + c0] + u.t * (src[r1 + c1] - src[r1 + c0]);
@@ -278,26 +280,10 @@ fn measure_on_frame_grid(
 
 /// Focus measure of a band of `rows` (reference rows, inside `win`) of one registered frame.
 /// `luma` holds registered luma for rows `ly0 .. ly0 + luma.len() / w` (window columns) and
-/// must cover `rows` widened by `radius + 2` (clamped to the window).
-#[cfg(test)]
+/// must cover `rows` widened by `radius + 2` (clamped to the window). With `aux`, a
+/// [`FocusMeasure::SmlNoiseCorrected`] band also gets the uncorrected window sums there.
 #[allow(clippy::too_many_arguments)]
 fn band_measure(
-    measure: FocusMeasure,
-    radius: usize,
-    luma: &[f32],
-    ly0: usize,
-    win_h: usize,
-    w: usize,
-    rows: std::ops::Range<usize>,
-    out: &mut [f32],
-) {
-    band_measure_aux(measure, radius, luma, ly0, win_h, w, rows, out, None);
-}
-
-/// The focus measure of a band of rows as `band_measure` describes it, also writing into `aux` (for [`FocusMeasure::SmlNoiseCorrected`]) the
-/// uncorrected window sum of the smoothed SML.
-#[allow(clippy::too_many_arguments)]
-fn band_measure_aux(
     measure: FocusMeasure,
     radius: usize,
     luma: &[f32],
@@ -542,6 +528,14 @@ impl FocusState {
             .zip(self.best_aux.par_chunks_mut(chunk))
             .enumerate();
         let with_aux = measure == FocusMeasure::SmlNoiseCorrected;
+        let col_taps: Vec<Vec<Tap>> = frames
+            .iter()
+            .zip(warps)
+            .map(|(f, wp)| {
+                let cols = win.x0..win.x0 + w;
+                taps(cols, f.width, wp.principal_point_px[0], wp.scale)
+            })
+            .collect();
         let totals: Vec<f64> = bands
             .map(
                 |(
@@ -574,6 +568,7 @@ impl FocusState {
                             radius,
                             win,
                             y0..y1,
+                            &col_taps[k],
                             &mut scratch,
                             &mut fm,
                             with_aux.then_some(aux.as_mut_slice()),
@@ -1034,7 +1029,7 @@ mod tests {
         ] {
             let run = |img: &[f32]| {
                 let mut out = vec![0.0; w * h];
-                band_measure(m, 2, img, 0, h, w, 0..h, &mut out);
+                band_measure(m, 2, img, 0, h, w, 0..h, &mut out, None);
                 out[10 * w + 12]
             };
             assert!(run(&sharp) > 1.5 * run(&blur), "{m:?}");
@@ -1091,7 +1086,7 @@ mod tests {
             .collect();
         let score = |m: FocusMeasure, img: &[f32]| -> f64 {
             let mut out = vec![0.0; w * h];
-            band_measure(m, 4, img, 0, h, w, 0..h, &mut out);
+            band_measure(m, 4, img, 0, h, w, 0..h, &mut out, None);
             out.iter().map(|&v| v as f64).sum()
         };
         let on_noise = score(FocusMeasure::SmlNoiseCorrected, &noise)
@@ -1104,7 +1099,7 @@ mod tests {
         let mut out = vec![0.0; w * h];
         let mut aux = vec![0.0; w * h];
         let mut plain = vec![0.0; w * h];
-        band_measure_aux(
+        band_measure(
             FocusMeasure::SmlNoiseCorrected,
             4,
             &noise,
@@ -1124,6 +1119,7 @@ mod tests {
             w,
             0..h,
             &mut plain,
+            None,
         );
         assert!(aux
             .iter()
@@ -1174,6 +1170,7 @@ mod tests {
                 3,
                 win,
                 0..h,
+                &taps(0..w, w, c[0], warp.scale),
                 &mut scratch,
                 &mut out,
                 None,
@@ -1195,6 +1192,7 @@ mod tests {
             w,
             0..h,
             &mut m_resampled,
+            None,
         );
         let interior = |m: &[f32]| -> f64 {
             let mut s = 0.0;
