@@ -77,6 +77,15 @@ impl Connection {
         }
     }
 
+    /// Stop and restart acquisition after a frame timeout on a camera that still answers: a
+    /// camera that stopped streaming (a stale stream destination, an acquisition another
+    /// controller left running) latches the current stream channel again on AcquisitionStart.
+    fn restart_acquisition(&self) -> Result<(), aravis::glib::Error> {
+        let _ = self.camera.stop_acquisition();
+        self.flush();
+        self.camera.start_acquisition()
+    }
+
     /// Stop the stream; on a lost camera skip the commands (they would only time out).
     fn stop(&mut self) {
         if self.acquiring && !self.lost.load(Ordering::Relaxed) {
@@ -414,7 +423,11 @@ impl Worker {
                         losses += 1;
                         continue;
                     }
-                    format!("no frame within {} ms", self.config.frame_timeout_ms)
+                    let why = format!("no frame within {} ms", self.config.frame_timeout_ms);
+                    match self.conn.as_ref().map(Connection::restart_acquisition) {
+                        Some(Err(e)) => format!("{why}; restarting acquisition failed: {e}"),
+                        _ => why,
+                    }
                 }
                 Miss::Lost(why) => {
                     self.disconnected(why);
