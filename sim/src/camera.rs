@@ -19,7 +19,7 @@ use focusd::imageio::{Image, PixelData};
 use serde::Serialize;
 use thiserror::Error;
 
-use crate::render::{expose, Exposure, LensCamera, Radiance, Renderer};
+use crate::render::{expose, Exposure, LensCamera, Radiance, Renderer, SensorWarp};
 use crate::scene::{Scene, SensorSpec};
 
 /// Where the camera reads the lens position (motor steps from the infinity stop) for each frame.
@@ -85,6 +85,11 @@ pub struct SimCameraConfig {
     pub gvsp_lost_ratio: f64,
     /// Renders kept (one per lens position and ROI).
     pub cache_capacity: usize,
+    /// Lens breathing relative to the thin lens (1 = thin lens), about the infinity position.
+    pub breathing_factor: f64,
+    /// Mount jitter σ (px per axis), seeded by the lens position (the same position, the same
+    /// shift, so renders stay cacheable).
+    pub jitter_px: f64,
 }
 
 /// Counters of the simulated camera (updated on the fake camera's thread).
@@ -320,11 +325,22 @@ fn render_roi(
     )
     .min(1.0e6);
     let renderer = Renderer::new(scene, camera, config.samples.max(1));
+    let s = sensor_distance_m(
+        lens_position_steps,
+        camera.focal_length_m,
+        config.steps_per_mm,
+    );
+    let shift = SensorWarp::jitter(
+        config.jitter_px,
+        &[config.seed, 0x6a17_7e12, lens_position_steps as u64],
+    );
+    let (warp, _) = SensorWarp::breathing(s, camera.focal_length_m, config.breathing_factor, shift);
     renderer.render_defocus(
         focus_m,
         config.seed,
         lens_position_steps as u64,
         scene.file.sensor.vignetting,
+        warp,
     )
 }
 

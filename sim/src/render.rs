@@ -75,6 +75,52 @@ impl LensCamera {
     }
 }
 
+/// Where a frame's image lands on the sensor beyond the thin lens: a real lens "breathes"
+/// (changes magnification with focus) by other than the thin lens' s/s₀, and a mount that does
+/// not hold still shifts the image. Pixel p sees the sensor point (p − pp − shift)·pitch·gain,
+/// so a scene point moves to pp + (p − pp)·m + shift with m = (thin-lens scale)/gain.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct SensorWarp {
+    pub gain: f64,
+    pub shift_px: [f64; 2],
+}
+
+impl SensorWarp {
+    pub const IDENTITY: SensorWarp = SensorWarp {
+        gain: 1.0,
+        shift_px: [0.0, 0.0],
+    };
+
+    /// A lens at sensor distance `s` whose magnification relative to sensor distance `s_base`
+    /// changes by `breathing_factor` times the thin lens' (1 = thin lens, 0 = none), shifted
+    /// by `shift_px`. Returns the warp and the true scale relative to `s_base`.
+    pub fn breathing(
+        s: f64,
+        s_base: f64,
+        breathing_factor: f64,
+        shift_px: [f64; 2],
+    ) -> (Self, f64) {
+        let thin = s / s_base;
+        let m = 1.0 + breathing_factor * (thin - 1.0);
+        (
+            SensorWarp {
+                gain: thin / m,
+                shift_px,
+            },
+            m,
+        )
+    }
+
+    /// A seeded mount jitter of σ = `sigma_px` in each axis.
+    pub fn jitter(sigma_px: f64, keys: &[u64]) -> [f64; 2] {
+        if sigma_px <= 0.0 {
+            return [0.0, 0.0];
+        }
+        let mut rng = PixelRng::new(keys);
+        [sigma_px * rng.normal(), sigma_px * rng.normal()]
+    }
+}
+
 /// A linear radiance image (RGB, interleaved, row-major).
 #[derive(Debug, Clone, PartialEq)]
 pub struct Radiance {
@@ -268,22 +314,38 @@ impl<'a> Renderer<'a> {
     /// Image-plane coordinates (m, upright image) of a point inside pixel (px, py).
     #[inline]
     fn image_xy(&self, px: usize, py: usize, jx: f64, jy: f64) -> (f64, f64) {
+        self.image_xy_warped(px, py, jx, jy, &SensorWarp::IDENTITY)
+    }
+
+    /// [`Self::image_xy`] through a frame's [`SensorWarp`].
+    #[inline]
+    fn image_xy_warped(
+        &self,
+        px: usize,
+        py: usize,
+        jx: f64,
+        jy: f64,
+        w: &SensorWarp,
+    ) -> (f64, f64) {
         let c = &self.camera;
+        let k = c.pixel_pitch_m * w.gain;
         (
-            (px as f64 - 0.5 + jx - c.principal_point_px[0]) * c.pixel_pitch_m,
-            (py as f64 - 0.5 + jy - c.principal_point_px[1]) * c.pixel_pitch_m,
+            (px as f64 - 0.5 + jx - c.principal_point_px[0] - w.shift_px[0]) * k,
+            (py as f64 - 0.5 + jy - c.principal_point_px[1] - w.shift_px[1]) * k,
         )
     }
 
     /// Render the frame focused at `focus_m`: per pixel, `side²` rays stratified over the
     /// aperture disc, each aimed at the pixel's conjugate point on the plane z = `focus_m`.
-    /// `vignetting` multiplies by cos⁴ of the chief-ray angle.
+    /// `vignetting` multiplies by cos⁴ of the chief-ray angle; `warp` moves the image on the
+    /// sensor (breathing other than the thin lens', mount jitter).
     pub fn render_defocus(
         &self,
         focus_m: f64,
         seed: u64,
         frame_key: u64,
         vignetting: bool,
+        warp: SensorWarp,
     ) -> Radiance {
         let c = self.camera;
         let s = c.sensor_distance_m(focus_m);
@@ -311,7 +373,8 @@ impl<'a> Renderer<'a> {
                     for pass in points.chunks(per_pass) {
                         for &(dx, dy) in pass {
                             let lens = Vec3::new(dx * rc - dy * rs, dx * rs + dy * rc, 0.0);
-                            let (xi, yi) = self.image_xy(px, py, rng.uniform(), rng.uniform());
+                            let (xi, yi) =
+                                self.image_xy_warped(px, py, rng.uniform(), rng.uniform(), &warp);
                             let focus = Vec3::new(xi * zf_over_s, yi * zf_over_s, focus_m);
                             let ray = Ray {
                                 origin: lens,
@@ -335,7 +398,7 @@ impl<'a> Renderer<'a> {
                     let inv = 1.0 / cast as f32;
                     let mut k = inv;
                     if vignetting {
-                        let (xi, yi) = self.image_xy(px, py, 0.5, 0.5);
+                        let (xi, yi) = self.image_xy_warped(px, py, 0.5, 0.5, &warp);
                         let cos2 = (s * s / (xi * xi + yi * yi + s * s)) as f32;
                         k *= cos2 * cos2;
                     }
@@ -463,7 +526,7 @@ pub fn expose(
 }
 
 /// Options of one stack render (command-line overrides of the scene file).
-#[derive(Debug, Clone, Default)]
+#[derive(Debug, Clone)]
 pub struct StackOptions {
     pub width_px: Option<u32>,
     pub height_px: Option<u32>,
@@ -472,6 +535,34 @@ pub struct StackOptions {
     pub seed: Option<u64>,
     pub bit_depth: Option<u8>,
     pub noise: Option<bool>,
+    /// Lens breathing relative to the thin lens (1 = thin lens; the manifest keeps the thin
+    /// lens' scale, as a real lens' nominal optics would).
+    pub breathing_factor: f64,
+    /// Mount jitter σ (px per axis) of every frame but the reference, seeded by `seed`.
+    pub jitter_px: f64,
+}
+
+impl Default for StackOptions {
+    fn default() -> Self {
+        StackOptions {
+            width_px: None,
+            height_px: None,
+            frames: None,
+            samples: None,
+            seed: None,
+            bit_depth: None,
+            noise: None,
+            breathing_factor: 1.0,
+            jitter_px: 0.0,
+        }
+    }
+}
+
+/// The true warp of one rendered frame to the reference (what registration should find).
+#[derive(Debug, Clone, Copy, Serialize)]
+pub struct TrueWarp {
+    pub scale: f64,
+    pub shift_px: [f64; 2],
 }
 
 /// What a stack render did: every parameter and the timings (written as `render.json`).
@@ -486,6 +577,10 @@ pub struct RenderReport {
     pub focus_distances_m: Vec<f64>,
     pub sensor_distances_mm: Vec<f64>,
     pub scales: Vec<f64>,
+    pub breathing_factor: f64,
+    pub jitter_px: f64,
+    /// Reference pixel p lands at pp + (p − pp)·scale + shift_px in each frame.
+    pub true_warps: Vec<TrueWarp>,
     pub reference_frame: usize,
     pub fallback_textures: Vec<String>,
     pub seconds_frames: f64,
@@ -540,9 +635,21 @@ pub fn render_stack(
         gain_db: file.sensor.gain_db,
     };
     let mut frames = Vec::with_capacity(focus.len());
+    let mut true_warps = Vec::with_capacity(focus.len());
     for (i, &z) in focus.iter().enumerate() {
         progress(i, focus.len() + 1);
-        let radiance = renderer.render_defocus(z, seed, i as u64, file.sensor.vignetting);
+        // The reference frame defines the truth's grid: no jitter there.
+        let shift = if i == reference {
+            [0.0, 0.0]
+        } else {
+            SensorWarp::jitter(opts.jitter_px, &[seed, 0x6a17_7e12, i as u64])
+        };
+        let (warp, scale) = SensorWarp::breathing(sensor_m[i], s_ref, opts.breathing_factor, shift);
+        true_warps.push(TrueWarp {
+            scale,
+            shift_px: shift,
+        });
+        let radiance = renderer.render_defocus(z, seed, i as u64, file.sensor.vignetting, warp);
         let img = expose(
             &radiance,
             &file.sensor,
@@ -606,6 +713,9 @@ pub fn render_stack(
         light: file.light.clone(),
         sensor_distances_mm: sensor_m.iter().map(|s| s * 1000.0).collect(),
         scales: sensor_m.iter().map(|s| s / s_ref).collect(),
+        breathing_factor: opts.breathing_factor,
+        jitter_px: opts.jitter_px,
+        true_warps,
         focus_distances_m: focus,
         reference_frame: reference,
         fallback_textures: scene.fallbacks_used.clone(),

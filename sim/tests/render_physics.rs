@@ -2,7 +2,9 @@
 
 use std::path::Path;
 
-use focusd_sim::render::{expose, render_stack, Exposure, LensCamera, Renderer, StackOptions};
+use focusd_sim::render::{
+    expose, render_stack, Exposure, LensCamera, Renderer, SensorWarp, StackOptions,
+};
 use focusd_sim::scene::{Scene, SceneFile};
 
 /// A scene with one fronto-parallel quad at `z_m` carrying `texture` (TOML inline table).
@@ -96,7 +98,7 @@ fn edge_blur_matches_thin_lens_circle_of_confusion() {
     let camera = LensCamera::new(&scene, None, None);
     let renderer = Renderer::new(&scene, camera, 1600);
     for focus_m in [0.8, 1.3] {
-        let img = renderer.render_defocus(focus_m, 7, 0, false);
+        let img = renderer.render_defocus(focus_m, 7, 0, false, SensorWarp::IDENTITY);
         let (_, var) = lsf_moments(&row_profile(&img.rgb, w, h));
         // Disc PSF of diameter c: the LSF is a semicircle of variance (c/2)²/4; the pixel's box
         // filter adds 1/12 px².
@@ -131,7 +133,7 @@ fn magnification_follows_the_sensor_distance() {
     let pp = camera.principal_point_px[0];
     let mut offsets = Vec::new();
     for focus_m in [0.3, 5.0] {
-        let img = renderer.render_defocus(focus_m, 3, 0, false);
+        let img = renderer.render_defocus(focus_m, 3, 0, false, SensorWarp::IDENTITY);
         let (edge, _) = lsf_moments(&row_profile(&img.rgb, w, h));
         offsets.push(edge - pp);
     }
@@ -248,7 +250,8 @@ fn sensor_noise_follows_photon_statistics() {
         12.42,
     );
     let camera = LensCamera::new(&scene, None, None);
-    let radiance = Renderer::new(&scene, camera, 1).render_defocus(1.0, 1, 0, false);
+    let radiance =
+        Renderer::new(&scene, camera, 1).render_defocus(1.0, 1, 0, false, SensorWarp::IDENTITY);
     let mut sensor = scene.file.sensor.clone();
     sensor.bit_depth = 16;
     let exposure = Exposure {

@@ -35,6 +35,13 @@ pub struct RenderArgs {
     /// Render without shot and read noise.
     #[arg(long)]
     no_noise: bool,
+    /// Lens breathing relative to the thin lens: 1 = thin lens, 0.5 = half its magnification
+    /// change. The manifest keeps the thin lens' scale; render.json has the true warps.
+    #[arg(long, default_value_t = 1.0)]
+    breathing_factor: f64,
+    /// Mount jitter σ (px per axis) of every frame but the reference, seeded by --seed.
+    #[arg(long, default_value_t = 0.0)]
+    jitter_px: f64,
     /// Print nothing but errors.
     #[arg(long, short)]
     quiet: bool,
@@ -59,7 +66,13 @@ pub fn run(args: RenderArgs) -> anyhow::Result<ExitCode> {
         seed: args.seed,
         bit_depth: args.bit_depth,
         noise: args.no_noise.then_some(false),
+        breathing_factor: args.breathing_factor,
+        jitter_px: args.jitter_px,
     };
+    if !(args.breathing_factor.is_finite() && args.jitter_px.is_finite() && args.jitter_px >= 0.0) {
+        eprintln!("error: --breathing-factor must be finite and --jitter-px finite and ≥ 0");
+        return Ok(ExitCode::from(2));
+    }
     let quiet = args.quiet;
     let report = render_stack(&scene, &opts, &args.out, |i, n| {
         if !quiet {

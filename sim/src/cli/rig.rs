@@ -60,6 +60,13 @@ pub struct RigArgs {
     /// Renders kept in the cache (one per lens position and ROI).
     #[arg(long, default_value_t = 64)]
     cache: usize,
+    /// Lens breathing relative to the thin lens (1 = thin lens, 0.5 = half its magnification
+    /// change with focus).
+    #[arg(long, default_value_t = 1.0)]
+    breathing_factor: f64,
+    /// Mount jitter σ (px per axis), one seeded shift per lens position.
+    #[arg(long, default_value_t = 0.0)]
+    jitter_px: f64,
     /// Device serial number.
     #[arg(long, default_value = "FOCUSD-SIM")]
     serial: String,
@@ -145,6 +152,8 @@ pub fn run(args: RigArgs) -> anyhow::Result<ExitCode> {
         noise: !args.no_noise && scene.file.sensor.noise,
         gvsp_lost_ratio: args.packet_loss,
         cache_capacity: args.cache.max(1),
+        breathing_factor: args.breathing_factor,
+        jitter_px: args.jitter_px.max(0.0),
     };
     let position = Arc::new(AtomicI64::new(args.lens_position));
     // With a simulated servo, the lens is where the servo's motion model has it.
