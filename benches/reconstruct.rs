@@ -1,10 +1,14 @@
 //! Speed targets of issue 3 on synthetic stacks generated in memory (no decoding):
 //! direct path on 17 × 1024×768 RGB (target ≤ 0.35 s: depth + all-in-focus + cloud), on
 //! 17 × 2736×2192 Mono8 (≤ 1.5 s), light-field path 5×5 views × 8 iterations on 17 × 1024×768
-//! (≤ 10 s). Run: `cargo bench --bench reconstruct` (`-- direct` etc. to filter).
+//! (≤ 10 s). The direct benches run the default registration (`auto`: by image, then the
+//! optics where they agree); `direct_17x1024x768_rgb_optics` skips it, so the pair gives the
+//! cost of registration by image (issue 11: at most 30 % on top).
+//! Run: `cargo bench --bench reconstruct` (`-- direct` etc. to filter).
 
 use criterion::{criterion_group, criterion_main, Criterion};
 use focusd::fuse::{point_cloud, Pinhole};
+use focusd::reconstruct::register::Registration;
 use focusd::reconstruct::{self, synth, Method, Params};
 
 fn run(s: &synth::Synth, params: &Params) -> usize {
@@ -34,6 +38,11 @@ fn benches(c: &mut Criterion) {
     let rgb = synth::timing_stack(1024, 768, 3);
     g.bench_function("direct_17x1024x768_rgb", |b| {
         b.iter(|| run(&rgb, &Params::default()))
+    });
+    let mut optics = Params::default();
+    optics.registration.mode = Registration::Optics;
+    g.bench_function("direct_17x1024x768_rgb_optics", |b| {
+        b.iter(|| run(&rgb, &optics))
     });
     let lf = Params {
         method: Method::Lightfield,

@@ -9,6 +9,7 @@ use thiserror::Error;
 
 use crate::imageio::{self, Image, ImageIoError};
 use crate::reconstruct::hci::LightfieldManifest;
+use crate::reconstruct::register::Warp;
 use crate::reconstruct::{ReconstructError, StackGeometry};
 use crate::stack::Stack;
 
@@ -645,7 +646,7 @@ pub fn evaluate(
             "ssim": ssim(&p, &t, w, h, af.channels),
         });
         if let Some(td) = &truth_depth {
-            let oracle = oracle_allfocus(stack, &td.data)?;
+            let oracle = oracle_allfocus(stack, &td.data, registered_warps(out_dir).as_deref())?;
             afj["oracle_psnr_db"] = json!(psnr(&oracle, &t));
             afj["oracle_ssim"] = json!(ssim(&oracle, &t, w, h, af.channels));
             afj["reference_frame_psnr_db"] = json!(psnr(
@@ -742,11 +743,40 @@ fn view_matcher(
     }
 }
 
+/// The warps a reconstruction registered its frames with (its report.json), if it measured
+/// them.
+fn registered_warps(out_dir: &Path) -> Option<Vec<Warp>> {
+    let text = std::fs::read_to_string(out_dir.join("report.json")).ok()?;
+    let v: serde_json::Value = serde_json::from_str(&text).ok()?;
+    let pp = v["geometry"]["principal_point_px"].as_array()?;
+    let pp = [pp.first()?.as_f64()?, pp.get(1)?.as_f64()?];
+    v["registration"]["frames"]
+        .as_array()?
+        .iter()
+        .map(|f| {
+            let s = f["shift_px"].as_array()?;
+            Some(Warp {
+                scale: f["scale"].as_f64()?,
+                principal_point_px: pp,
+                shift_px: [s.first()?.as_f64()?, s.get(1)?.as_f64()?],
+            })
+        })
+        .collect()
+}
+
 /// The per-pixel oracle all-in-focus image: each pixel from the registered frame whose focus
-/// (in dioptres) is nearest to the true depth.
-pub fn oracle_allfocus(stack: &Stack, truth_depth_m: &[f32]) -> Result<Vec<f32>, EvalError> {
+/// (in dioptres) is nearest to the true depth, registered as the reconstruction did (`warps`,
+/// else the manifest's optics).
+pub fn oracle_allfocus(
+    stack: &Stack,
+    truth_depth_m: &[f32],
+    warps: Option<&[Warp]>,
+) -> Result<Vec<f32>, EvalError> {
     let g = StackGeometry::from_stack(stack)?;
-    let warps = g.warps();
+    let warps = match warps {
+        Some(w) if w.len() == g.frames.len() => w.to_vec(),
+        _ => g.warps(),
+    };
     let d = g.dioptres();
     let frames: Vec<Image> = (0..g.frames.len())
         .map(|i| stack.load_frame(i))

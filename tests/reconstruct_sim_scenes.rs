@@ -35,22 +35,26 @@ fn run(cmd: &Path, args: &[&str]) -> String {
     String::from_utf8_lossy(&out.stdout).into_owned()
 }
 
-/// Render `scene`, reconstruct with the defaults, and return `focusd eval`'s JSON.
+/// Render `scene` (with extra `focusd-sim render` flags), reconstruct with the defaults, and
+/// return `focusd eval`'s JSON.
 fn render_reconstruct_eval(scene: &str, tmp: &Path) -> serde_json::Value {
+    render_reconstruct_eval_with(scene, tmp, &[])
+}
+
+fn render_reconstruct_eval_with(scene: &str, tmp: &Path, flags: &[&str]) -> serde_json::Value {
     let stack = tmp.join("stack");
     let out = tmp.join("out");
     let scene = repo(&format!("sim/scenes/{scene}.toml"));
-    run(
-        &bin("focusd-sim"),
-        &[
-            "render",
-            "--scene",
-            scene.to_str().unwrap(),
-            "--out",
-            stack.to_str().unwrap(),
-            "-q",
-        ],
-    );
+    let mut args = vec![
+        "render",
+        "--scene",
+        scene.to_str().unwrap(),
+        "--out",
+        stack.to_str().unwrap(),
+        "-q",
+    ];
+    args.extend_from_slice(flags);
+    run(&bin("focusd-sim"), &args);
     let focusd = bin("focusd");
     run(
         &focusd,
@@ -88,10 +92,11 @@ fn band(report: &serde_json::Value, lo_m: f64) -> &serde_json::Value {
 }
 
 /// The paper's outdoor setup (facade, tree, crate, pillar, ground at 1.2–5 m; 0.3 m steps).
-/// Measured: median AbsRel 1.92 %, 27.8 % of pixels beyond 5 %, 3.2 % beyond 25 %; textured
-/// 1.2–2 m 0.92 %, 2–3.5 m 1.04 %; all-in-focus 43.27 dB against the oracle's 42.89 dB. Before
+/// Measured: median AbsRel 1.89 %, 26.9 % of pixels beyond 5 %, 2.5 % beyond 25 %; textured
+/// 1.2–2 m 0.95 %, 2–3.5 m 1.01 %; all-in-focus 43.72 dB against the oracle's 43.55 dB. Before
 /// the frame-grid measure, the noise correction and the cubic composition: 4.20 %, 44.7 %,
-/// 19.3 %, 1.30 %, 1.81 %, 40.99 dB.
+/// 19.3 %, 1.30 %, 1.81 %, 40.99 dB (the all-in-focus figures then clamped the border strip
+/// that magnified frames do not see).
 #[test]
 fn outdoor_depth_by_band_and_allfocus_above_the_oracle() {
     let tmp = tempfile::tempdir().unwrap();
@@ -121,16 +126,77 @@ fn outdoor_depth_by_band_and_allfocus_above_the_oracle() {
     assert!(f(&af["psnr_db"]) >= f(&af["oracle_psnr_db"]), "{af}");
 }
 
-/// One textured plane slanted over 0.6–3 m. Measured: median 0.60 %, 6.6 % beyond 5 %,
-/// all-in-focus 40.98 dB against the oracle's 40.76 dB (before: 1.10 %, 20.6 %).
+/// One textured plane slanted over 0.6–3 m. Measured: median 0.59 %, 5.7 % beyond 5 %,
+/// all-in-focus 43.88 dB against the oracle's 43.55 dB (before: 1.10 %, 20.6 %; 7.4 % beyond
+/// 5 % when the border strip that only far frames see kept its full confidence).
+///
+/// The same stack through a lens that breathes half as much as the thin lens predicts (the
+/// manifest keeps the thin lens' scale) with 1.5 px of mount jitter: registration by image
+/// recovers each frame's warp (scale within 2.5e-4, shift within 0.03 px measured) and the
+/// reconstruction matches the clean stack's (median 0.60 %, all-in-focus 44.42 dB); with the
+/// optics' warp alone it falls to 1.11 % and 29.9 dB.
 #[test]
-fn slanted_plane_few_outliers_and_allfocus_above_the_oracle() {
+fn slanted_plane_few_outliers_and_breathing_and_jitter_registered_away() {
     let tmp = tempfile::tempdir().unwrap();
-    let r = render_reconstruct_eval("slanted_plane", tmp.path());
-    let all = &r["depth"];
+    let clean = render_reconstruct_eval("slanted_plane", &tmp.path().join("clean"));
+    let all = &clean["depth"];
     eprintln!("slanted plane: {all}");
-    assert!(f(&all["abs_rel_median"]) <= 0.008, "{all}");
-    assert!(f(&all["bad_5pct"]) <= 0.08, "{all}");
-    let af = &r["allfocus"];
+    assert!(f(&all["abs_rel_median"]) <= 0.0065, "{all}");
+    assert!(f(&all["bad_5pct"]) <= 0.065, "{all}");
+    let af = &clean["allfocus"];
     assert!(f(&af["psnr_db"]) >= f(&af["oracle_psnr_db"]), "{af}");
+    // The optics are exact here: auto registration keeps them.
+    let report = |dir: &str| -> serde_json::Value {
+        let p = tmp.path().join(dir).join("out/report.json");
+        serde_json::from_slice(&std::fs::read(p).unwrap()).unwrap()
+    };
+    let sources = |r: &serde_json::Value| -> Vec<String> {
+        r["registration"]["frames"]
+            .as_array()
+            .expect("registration frames")
+            .iter()
+            .map(|f| f["source"].as_str().unwrap().to_string())
+            .collect()
+    };
+    let clean_sources = sources(&report("clean"));
+    assert!(
+        clean_sources[..16].iter().all(|s| s == "optics_agrees"),
+        "{clean_sources:?}"
+    );
+
+    let moved = render_reconstruct_eval_with(
+        "slanted_plane",
+        &tmp.path().join("moved"),
+        &["--breathing-factor", "0.5", "--jitter-px", "1.5"],
+    );
+    let r = report("moved");
+    assert!(sources(&r)[..16].iter().all(|s| s == "image"), "{r}");
+    let render: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(tmp.path().join("moved/stack/render.json")).unwrap())
+            .unwrap();
+    let truth = render["true_warps"].as_array().unwrap();
+    let got = r["registration"]["frames"].as_array().unwrap();
+    let mut max_jitter = 0f64;
+    for (i, (g, t)) in got.iter().zip(truth).enumerate() {
+        let ds = f(&g["scale"]) - f(&t["scale"]);
+        assert!(ds.abs() < 5e-4, "frame {i}: scale {g} vs {t}");
+        for a in 0..2 {
+            let (sg, st) = (f(&g["shift_px"][a]), f(&t["shift_px"][a]));
+            max_jitter = max_jitter.max(st.abs());
+            assert!((sg - st).abs() < 0.1, "frame {i}: shift {g} vs {t}");
+        }
+    }
+    assert!(max_jitter > 1.0, "the render jittered: {truth:?}");
+    let (d0, d1) = (&clean["depth"], &moved["depth"]);
+    eprintln!("breathing 0.5, jitter 1.5 px: {d1} {}", moved["allfocus"]);
+    assert!(
+        f(&d1["abs_rel_median"]) <= f(&d0["abs_rel_median"]) + 0.002,
+        "{d1} vs {d0}"
+    );
+    assert!(
+        f(&moved["allfocus"]["psnr_db"]) >= f(&clean["allfocus"]["psnr_db"]) - 0.5,
+        "{} vs {}",
+        moved["allfocus"],
+        clean["allfocus"]
+    );
 }

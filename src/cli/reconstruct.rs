@@ -7,6 +7,7 @@ use std::time::Instant;
 
 use anyhow::Context;
 use focusd::imageio::{self, FloatMap, Image};
+use focusd::reconstruct::register::Registration;
 use focusd::reconstruct::{self, FocusMeasure, Method, Params, PeakFit, StackSource};
 use focusd::stack::Stack;
 use focusd::{fuse, ply};
@@ -89,6 +90,12 @@ pub struct ReconstructArgs {
     /// NL-means strength h in units of the map's noise σ (0 = off).
     #[arg(long, default_value_t = defaults().nlmeans.h_factor)]
     pub nlmeans_h: f32,
+    /// How frames are brought to the reference grid: `optics` (the manifest's scale, else the
+    /// thin lens), `image` (each frame's scale and shift measured from the frames, neighbour to
+    /// neighbour), `auto` (the image estimate where it is trustworthy, else the optics, saying
+    /// so in report.json and here).
+    #[arg(long, value_enum, default_value_t = Registration::Auto)]
+    pub registration: Registration,
     /// Points below this confidence are left out of cloud.ply (report.json says how many).
     /// 0.3 by measurement: of the pixels kept, those off by more than 25 % drop from 3.2 % to
     /// 0.9 % (outdoor, 75 % kept), 0.6 % to 0 (slanted plane, 67 % kept), 15.1 % to 5.5 %
@@ -131,6 +138,34 @@ pub struct EvalArgs {
     /// (`depth_by_distance`); `inf` closes the last band.
     #[arg(long, value_delimiter = ',', default_values_t = focusd::eval::DEFAULT_BANDS_M)]
     pub bands: Vec<f64>,
+}
+
+/// A line on the registration, and a warning for each step that fell back to the optics.
+fn print_registration(r: &reconstruct::register::StackRegistration) {
+    let count = |src: &str| r.frames.iter().filter(|f| f.source == src).count();
+    let worst = r
+        .frames
+        .iter()
+        .map(|f| f.scale / f.optics_scale - 1.0)
+        .fold(0f64, |a, b| if b.abs() > a.abs() { b } else { a });
+    let max_shift = r
+        .frames
+        .iter()
+        .map(|f| f.shift_px[0].hypot(f.shift_px[1]))
+        .fold(0f64, f64::max);
+    eprintln!(
+        "registration: {} frames by image, {} agree with the optics (kept), {} fell back to \
+         the optics; scale off the optics' by up to {:+.3} %, shifts up to {max_shift:.2} px",
+        count("image"),
+        count("optics_agrees"),
+        count("optics"),
+        100.0 * worst,
+    );
+    for (i, f) in r.frames.iter().enumerate() {
+        if let (Some(note), "optics") = (&f.note, f.source) {
+            eprintln!("warning: frame {i}: registration by image not used ({note}); the optics' scale is used");
+        }
+    }
 }
 
 /// Peak resident set size (VmHWM) in bytes, where /proc is available.
@@ -198,6 +233,7 @@ pub fn run(args: ReconstructArgs) -> anyhow::Result<ExitCode> {
     params.disparity.beta = args.tv_beta;
     params.disparity.tv_iterations = args.tv_iterations;
     params.nlmeans.h_factor = args.nlmeans_h;
+    params.registration.mode = args.registration;
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("creating {}", args.out.display()))?;
 
@@ -232,6 +268,9 @@ pub fn run(args: ReconstructArgs) -> anyhow::Result<ExitCode> {
         Err(e) => return Err(e).context("reconstruction failed"),
     };
     eprintln!();
+    if let Some(r) = &out.registration {
+        print_registration(r);
+    }
     let t_write = Instant::now();
     let cam = fuse::Pinhole {
         focal_length_px: src.geometry.focal_length_px(),
@@ -288,7 +327,7 @@ pub fn run(args: ReconstructArgs) -> anyhow::Result<ExitCode> {
             "frames": out.average_gradient_frames,
             "allfocus": out.average_gradient_allfocus,
         },
-        "residual_registration": "not used: frames are registered from the manifest/thin-lens scale",
+        "registration": out.registration,
         "points": points.len(),
         "targets": target_count,
         "valid_depth_pixels": valid,

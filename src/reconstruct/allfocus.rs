@@ -107,27 +107,22 @@ fn compose_typed<T: Copy + Into<f32> + Sync>(
     let (iw, ih, c) = (first.width, first.height, first.channels);
     let tx: Vec<Vec<Tap4>> = warps
         .iter()
-        .map(|w| {
-            cubic_taps(
-                win.x0..win.x0 + win.width,
-                iw,
-                w.principal_point_px[0],
-                w.scale,
-            )
-        })
+        .map(|w| cubic_taps(win.x0..win.x0 + win.width, iw, w.axis(0)))
         .collect();
     let ty: Vec<Vec<Tap4>> = warps
         .iter()
-        .map(|w| {
-            cubic_taps(
-                win.y0..win.y0 + win.height,
-                ih,
-                w.principal_point_px[1],
-                w.scale,
-            )
-        })
+        .map(|w| cubic_taps(win.y0..win.y0 + win.height, ih, w.axis(1)))
         .collect();
-    let identity: Vec<bool> = warps.iter().map(|w| w.scale == 1.0).collect();
+    let identity: Vec<bool> = warps.iter().map(Warp::is_identity).collect();
+    // Coverage is separable: a frame covers (x, y) when it covers column x and row y.
+    let cover = |a: usize, len: usize, range: std::ops::Range<usize>| -> Vec<Vec<bool>> {
+        warps
+            .iter()
+            .map(|w| range.clone().map(|p| w.axis(a).covers(p, len)).collect())
+            .collect()
+    };
+    let cover_x = cover(0, iw, win.x0..win.x0 + win.width);
+    let cover_y = cover(1, ih, win.y0..win.y0 + win.height);
     let mut out = vec![0f32; win.len() * c];
     out.par_chunks_mut(win.width * c)
         .enumerate()
@@ -154,11 +149,18 @@ fn compose_typed<T: Copy + Into<f32> + Sync>(
             for x in 0..win.width {
                 let d = dioptre_map[y * win.width + x];
                 let o = &mut row[x * c..(x + 1) * c];
-                let (k, t) = if d.is_finite() {
+                let (mut k, mut t) = if d.is_finite() {
                     bracket(dioptres, d)
                 } else {
                     (reference, 0.0)
                 };
+                let covers = |k: usize| cover_x[k][x] && cover_y[k][y];
+                if !(covers(k) && (t == 0.0 || covers(k + 1))) {
+                    // A frame that does not see this pixel has no say: the nearest frame in
+                    // focus order that does (the reference always does).
+                    k = nearest_covering(k, t, warps.len(), reference, covers);
+                    t = 0.0;
+                }
                 for (ch, v) in o.iter_mut().enumerate() {
                     let a = sample(k, x, ch);
                     *v = if t > 0.0 {
@@ -170,6 +172,24 @@ fn compose_typed<T: Copy + Into<f32> + Sync>(
             }
         });
     out
+}
+
+/// The frame nearest to bracket (k, t) in focus order that covers the pixel; `reference`
+/// when none does.
+fn nearest_covering(
+    k: usize,
+    t: f32,
+    n: usize,
+    reference: usize,
+    covers: impl Fn(usize) -> bool,
+) -> usize {
+    let start = if t > 0.5 { k + 1 } else { k };
+    (0..n)
+        .flat_map(|d| [start.checked_add(d), start.checked_sub(d)])
+        .flatten()
+        .filter(|&j| j < n)
+        .find(|&j| covers(j))
+        .unwrap_or(reference)
 }
 
 /// General path (mixed sample types).
@@ -196,7 +216,15 @@ fn compose_any(
                     warps[reference].sample_into(&frames[reference], gx, gy, o);
                     continue;
                 }
-                let (k, t) = bracket(dioptres, d);
+                let (mut k, mut t) = bracket(dioptres, d);
+                let covers = |k: usize| {
+                    let f = &frames[k];
+                    warps[k].covers(gx, gy, f.width, f.height)
+                };
+                if !(covers(k) && (t == 0.0 || covers(k + 1))) {
+                    k = nearest_covering(k, t, warps.len(), reference, covers);
+                    t = 0.0;
+                }
                 warps[k].sample_into(&frames[k], gx, gy, &mut a[..c]);
                 if t > 0.0 {
                     warps[k + 1].sample_into(&frames[k + 1], gx, gy, &mut b[..c]);

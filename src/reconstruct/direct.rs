@@ -10,7 +10,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::imageio::Image;
 
-use super::register::{taps, Tap, Warp};
+use super::register::{taps, AxisMap, Tap, Warp};
 
 /// Local sharpness operators compared in the issue (choose by measurement, see the report).
 /// `SmlNoiseCorrected` is the default: on the sim's outdoor scene it cut the pixels off by
@@ -124,6 +124,11 @@ fn band_gradient(luma: &[f32], ly0: usize, rows: std::ops::Range<usize>, w: usiz
     g
 }
 
+/// Confidence of a pixel that only part of the stack sees is scaled by (seen / frames)^p. By
+/// measurement on the slanted plane (whose near edge is the strip the magnified near frames
+/// miss): p = 2 brings the pixels beyond 5 % from 7.4 % to 5.7 %; 4 and 8 give 5.6 % and 5.8 %.
+const COVERAGE_POWER: f32 = 2.0;
+
 /// Per-pixel running accumulators of the focus measure over the frames seen so far.
 pub struct FocusState {
     pub window: Window,
@@ -140,6 +145,9 @@ pub struct FocusState {
     /// At the best frame, the uncorrected smoothed SML (noise-corrected measure only; NaN
     /// otherwise): the corrected-to-uncorrected ratio tells texture (≈ 1) from noise (≈ ½).
     best_aux: Vec<f32>,
+    /// Frames that cover each pixel, where some frame does not (a magnified or shifted frame
+    /// sees less than the reference); None when every frame covers every pixel.
+    covered: Option<Vec<u16>>,
 }
 
 /// Mutable view of the accumulators of a band of rows.
@@ -168,7 +176,10 @@ impl Band<'_> {
                 self.next_v[i] = f32::NAN;
             }
             self.last_v[i] = f;
-            self.sum_v[i] += f;
+            // NaN: the frame does not cover the pixel (no evidence either way).
+            if !f.is_nan() {
+                self.sum_v[i] += f;
+            }
             self.min_v[i] = self.min_v[i].min(f);
         }
     }
@@ -186,8 +197,9 @@ struct MeasureScratch {
 /// pixel grid (over the part of the frame that the reference window maps to), then sampled
 /// bilinearly at each reference pixel's position in the frame (`tx`: the window's column taps
 /// in this frame, the same for every band). Writes `rows.len() · win.width`
-/// values into `out`; returns the frame's average-gradient sum over the frame rows this band
-/// owns (bands partition the mapped window's rows) and the number of terms.
+/// values into `out` (NaN where the frame does not cover the reference pixel: `cover_x` per
+/// window column, rows checked here); returns the frame's average-gradient sum over the frame
+/// rows this band owns (bands partition the mapped window's rows) and the number of terms.
 #[allow(clippy::too_many_arguments)]
 fn measure_on_frame_grid(
     img: &Image,
@@ -197,32 +209,30 @@ fn measure_on_frame_grid(
     win: Window,
     rows: std::ops::Range<usize>,
     tx: &[Tap],
+    cover_x: &[bool],
     scratch: &mut MeasureScratch,
     out: &mut [f32],
     out_aux: Option<&mut [f32]>,
 ) -> (f64, f64) {
     let (iw, ih) = (img.width, img.height);
-    let [cx, cy] = warp.principal_point_px;
-    let s = warp.scale;
+    let (ax, ay) = (warp.axis(0), warp.axis(1));
     // Frame coordinate of reference coordinate p (clamped to the frame).
-    let map = |p: usize, c: f64, len: usize| -> usize {
-        (c + (p as f64 - c) * s)
-            .clamp(0.0, (len - 1) as f64)
-            .floor() as usize
+    let map = |p: usize, a: AxisMap, len: usize| -> usize {
+        a.at(p as f64).clamp(0.0, (len - 1) as f64).floor() as usize
     };
     // The frame-grid window: where the reference window lands, plus the bilinear neighbour.
     let (fx0, fx1) = (
-        map(win.x0, cx, iw),
-        (map(win.x0 + win.width - 1, cx, iw) + 2).min(iw),
+        map(win.x0, ax, iw),
+        (map(win.x0 + win.width - 1, ax, iw) + 2).min(iw),
     );
     let (fy0, fy1) = (
-        map(win.y0, cy, ih),
-        (map(win.y0 + win.height - 1, cy, ih) + 2).min(ih),
+        map(win.y0, ay, ih),
+        (map(win.y0 + win.height - 1, ay, ih) + 2).min(ih),
     );
     let (fw, fh) = (fx1 - fx0, fy1 - fy0);
     // Frame rows (relative to the frame-grid window) this band samples.
-    let by0 = map(win.y0 + rows.start, cy, ih) - fy0;
-    let by1 = ((map(win.y0 + rows.end - 1, cy, ih) + 2).min(fy1)) - fy0;
+    let by0 = map(win.y0 + rows.start, ay, ih) - fy0;
+    let by1 = ((map(win.y0 + rows.end - 1, ay, ih) + 2).min(fy1)) - fy0;
     let halo = radius + 2;
     let ly0 = by0.saturating_sub(halo);
     let ly1 = (by1 + halo).min(fh);
@@ -245,7 +255,7 @@ fn measure_on_frame_grid(
         with_aux.then_some(scratch.aux.as_mut_slice()),
     );
     // Bilinear from the frame grid to the reference rows.
-    let ty = taps(win.y0 + rows.start..win.y0 + rows.end, ih, cy, s);
+    let ty = taps(win.y0 + rows.start..win.y0 + rows.end, ih, ay);
     let resample = |src: &[f32], dst: &mut [f32]| {
         for (orow, t) in dst.chunks_exact_mut(win.width).zip(&ty) {
             let (r0, r1) = ((t.i0 - fy0 - by0) * fw, (t.i1 - fy0 - by0) * fw);
@@ -261,12 +271,24 @@ fn measure_on_frame_grid(
     if let Some(a) = out_aux {
         resample(&scratch.aux, a);
     }
+    let all_x = cover_x.iter().all(|&c| c);
+    for (orow, y) in out.chunks_exact_mut(win.width).zip(win.y0 + rows.start..) {
+        if !ay.covers(y, ih) {
+            orow.fill(f32::NAN);
+        } else if !all_x {
+            for (o, &c) in orow.iter_mut().zip(cover_x) {
+                if !c {
+                    *o = f32::NAN;
+                }
+            }
+        }
+    }
     // Average gradient over the frame rows this band owns.
     let own0 = by0;
     let own1 = if rows.end == win.height {
         fh.saturating_sub(1)
     } else {
-        map(win.y0 + rows.end, cy, ih) - fy0
+        map(win.y0 + rows.end, ay, ih) - fy0
     }
     .max(own0)
     .min(ly1.saturating_sub(1));
@@ -489,6 +511,7 @@ impl FocusState {
             min_v: vec![f32::INFINITY; n],
             guide: vec![0.0; n],
             best_aux: vec![f32::NAN; n],
+            covered: None,
         }
     }
 
@@ -533,9 +556,44 @@ impl FocusState {
             .zip(warps)
             .map(|(f, wp)| {
                 let cols = win.x0..win.x0 + w;
-                taps(cols, f.width, wp.principal_point_px[0], wp.scale)
+                taps(cols, f.width, wp.axis(0))
             })
             .collect();
+        let cover_x: Vec<Vec<bool>> = frames
+            .iter()
+            .zip(warps)
+            .map(|(f, wp)| {
+                (win.x0..win.x0 + w)
+                    .map(|x| wp.axis(0).covers(x, f.width))
+                    .collect()
+            })
+            .collect();
+        let cover_y: Vec<Vec<bool>> = frames
+            .iter()
+            .zip(warps)
+            .map(|(f, wp)| {
+                (win.y0..win.y0 + win.height)
+                    .map(|y| wp.axis(1).covers(y, f.height))
+                    .collect()
+            })
+            .collect();
+        let partial = cover_x
+            .iter()
+            .chain(&cover_y)
+            .any(|c| c.iter().any(|&v| !v));
+        self.covered = partial.then(|| {
+            let mut count = vec![0u16; win.len()];
+            for (cx, cy) in cover_x.iter().zip(&cover_y) {
+                for (row, &oy) in count.chunks_exact_mut(w).zip(cy) {
+                    if oy {
+                        for (c, &ox) in row.iter_mut().zip(cx) {
+                            *c += ox as u16;
+                        }
+                    }
+                }
+            }
+            count
+        });
         let totals: Vec<f64> = bands
             .map(
                 |(
@@ -569,6 +627,7 @@ impl FocusState {
                             win,
                             y0..y1,
                             &col_taps[k],
+                            &cover_x[k],
                             &mut scratch,
                             &mut fm,
                             with_aux.then_some(aux.as_mut_slice()),
@@ -660,7 +719,14 @@ impl FocusState {
             .for_each(|(i, (o, c))| {
                 let k = self.best_i[i] as usize;
                 let (f1, f0, f2) = (self.best_v[i], self.prev_v[i], self.next_v[i]);
-                *c = ((f1 - self.sum_v[i] / n) / (f1 + floor)).clamp(0.0, 1.0);
+                let seen = self.covered.as_ref().map_or(n, |c| (c[i] as f32).max(1.0));
+                *c = ((f1 - self.sum_v[i] / seen) / (f1 + floor)).clamp(0.0, 1.0);
+                // Only part of the focus curve is known where only part of the stack sees the
+                // pixel (the border strip that magnified frames miss): a peak there may be
+                // noise on a curve that rises into the missing frames.
+                if seen < n {
+                    *c *= (seen / n).powf(COVERAGE_POWER);
+                }
                 // Noise-corrected measure: how much of the peak survived the correction. White
                 // noise keeps 1 − ½ = ½ of its score, texture nearly all of it.
                 let a = self.best_aux[i];
@@ -669,6 +735,12 @@ impl FocusState {
                     *c *= smoothstep(lo, hi, f1 / a);
                 }
                 *o = d[k.min(last)];
+                // A peak against a neighbour that does not see the pixel is not bracketed: the
+                // focus may lie in the frames that miss it. No confidence; the edge-aware fill
+                // gives such pixels the depth of their surface.
+                if (k > 0 && f0.is_nan()) || (k < last && f2.is_nan()) {
+                    *c = 0.0;
+                }
                 if k == 0 || k >= last || !f0.is_finite() || !f2.is_finite() {
                     return;
                 }
@@ -1060,7 +1132,7 @@ mod tests {
         ) {
             let data: Vec<u8> = (0..w * h).map(|i| ((i * 7919) % 251) as u8).collect();
             let img = Image::from_u8(w, h, 1, data).unwrap();
-            let warp = Warp { scale, principal_point_px: [cx, cy] };
+            let warp = Warp::scaling(scale, [cx, cy]);
             let (x0, y0) = (x0.min(w - 2), y0.min(h - 2));
             let win = Window { x0, y0, width: w - x0, height: h - y0 };
             let mut state = FocusState::new(win);
@@ -1148,17 +1220,8 @@ mod tests {
                 .collect();
             Image::from_u8(w, h, 1, data).unwrap()
         };
-        let (s, reference) = (
-            1.03,
-            Warp {
-                scale: 1.0,
-                principal_point_px: c,
-            },
-        );
-        let magnified = Warp {
-            scale: s,
-            principal_point_px: c,
-        };
+        let (s, reference) = (1.03, Warp::scaling(1.0, c));
+        let magnified = Warp::scaling(s, c);
         let win = Window::full(w, h);
         let mut scratch = MeasureScratch::default();
         let mut run = |img: &Image, warp: &Warp| {
@@ -1170,7 +1233,10 @@ mod tests {
                 3,
                 win,
                 0..h,
-                &taps(0..w, w, c[0], warp.scale),
+                &taps(0..w, w, warp.axis(0)),
+                &(0..w)
+                    .map(|x| warp.axis(0).covers(x, w))
+                    .collect::<Vec<_>>(),
                 &mut scratch,
                 &mut out,
                 None,

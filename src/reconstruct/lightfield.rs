@@ -489,7 +489,6 @@ pub fn run_pipeline(
     }
     let geo = Geometry::from_stack(g, p);
     let n = g.frames.len();
-    let warps = g.warps();
     let mut timer = Timer::new();
     let margin = geo.max_shift_px().ceil() as usize + 4;
     let (pw, ph) = (
@@ -502,15 +501,24 @@ pub fn run_pipeline(
     let mut spectra = Vec::with_capacity(n);
     let mut grads = Vec::with_capacity(n);
     let mut load_s = 0.0;
-    for (k, warp) in warps.iter().enumerate().take(n) {
-        progress("project frames", k, n);
+    for k in 0..n {
+        progress("load frames", k, n);
         let t = std::time::Instant::now();
         let img = src.load(k)?;
         check_frame(g, k, &img)?;
         load_s += t.elapsed().as_secs_f64();
+        frames.push(img);
+    }
+    // The views' disparities stay the optics' (eq. 8 is about defocus, not magnification);
+    // only the resampling to the reference grid uses the measured warps.
+    let (registered, registration) = super::register_frames(g, &frames, &params.registration);
+    let warps = registered.warps();
+    timer.lap("register");
+    for (k, (warp, img)) in warps.iter().zip(&frames).enumerate() {
+        progress("project frames", k, n);
         let mut luma = vec![0f32; win.len()];
         warp.luma_into(
-            &img,
+            img,
             win.y0..win.y0 + win.height,
             win.x0..win.x0 + win.width,
             &mut luma,
@@ -519,7 +527,6 @@ pub fn run_pipeline(
             &luma, win.width, win.height,
         ));
         spectra.push(op.spectrum(&pad(&luma, win.width, win.height, pw, ph, margin)));
-        frames.push(img);
     }
     let b = interleave(&spectra);
     drop(spectra);
@@ -590,8 +597,8 @@ pub fn run_pipeline(
         "disparity": disp.log,
         "dioptres_from_slope": [a0, a1],
     });
-    finish_output(
-        g,
+    let mut out = finish_output(
+        &registered,
         win,
         &frames,
         &dio,
@@ -603,7 +610,9 @@ pub fn run_pipeline(
         log,
         Some(lf),
         progress,
-    )
+    )?;
+    out.registration = registration;
+    Ok(out)
 }
 
 /// Least-squares y = a + b·x.

@@ -62,6 +62,9 @@ pub struct FrameGeometry {
     pub sensor_distance_mm: f64,
     /// Magnification relative to the reference frame.
     pub scale: f64,
+    /// Translation (px) relative to the reference frame, after the magnification (zero unless
+    /// registration by image measured one).
+    pub shift_px: [f64; 2],
     /// Refocus disparity of a shift-and-add (light-field) stack, px per view step, when known.
     pub disparity_px: Option<f64>,
 }
@@ -93,6 +96,7 @@ impl StackGeometry {
                 focus_distance_m: f.focus_distance_m,
                 sensor_distance_mm: f.sensor_distance_mm,
                 scale: f.scale,
+                shift_px: [0.0, 0.0],
                 disparity_px: lf
                     .as_ref()
                     .and_then(|m| m.disparity_of(&f.path, &stack.dir)),
@@ -135,6 +139,7 @@ impl StackGeometry {
             .map(|f| Warp {
                 scale: f.scale,
                 principal_point_px: self.principal_point_px,
+                shift_px: f.shift_px,
             })
             .collect()
     }
@@ -258,6 +263,8 @@ pub struct Params {
     pub roi: Option<[usize; 4]>,
     /// Margin added around the ROI (px), so that windows near its edge see real data.
     pub roi_margin_px: usize,
+    /// How frames are registered to the reference (optics, image, auto).
+    pub registration: register::RegisterParams,
 }
 
 impl Default for Params {
@@ -270,6 +277,7 @@ impl Default for Params {
             nlmeans: nlmeans::NlMeansParams::default(),
             roi: None,
             roi_margin_px: 16,
+            registration: register::RegisterParams::default(),
         }
     }
 }
@@ -303,6 +311,8 @@ pub struct Output {
     pub log: serde_json::Value,
     /// The reconstructed light field (light-field path only).
     pub lightfield: Option<lightfield::LightField>,
+    /// Each frame's registration (None when the optics' warp was used as it is).
+    pub registration: Option<register::StackRegistration>,
 }
 
 /// Progress callback: (stage, done, total).
@@ -407,7 +417,6 @@ fn run_direct(
     let g = src.geometry();
     let p = &params.direct;
     let n = g.frames.len();
-    let warps = g.warps();
     let dioptres = g.dioptres();
     let mut timer = Timer::new();
     let mut state = direct::FocusState::new(win);
@@ -425,6 +434,11 @@ fn run_direct(
         frames.push(img);
     }
     timer.lap("load_frames");
+    progress("register", 0, 1);
+    let (registered, registration) = register_frames(g, &frames, &params.registration);
+    let g = &registered;
+    let warps = g.warps();
+    timer.lap("register");
     progress("focus measure", 0, 1);
     grads.extend(state.update_all(&frames, &warps, p.measure, p.window_radius));
     timer.lap("focus_measure");
@@ -479,7 +493,7 @@ fn run_direct(
     };
     drop(state);
     timer.lap("regularise");
-    finish_output(
+    let mut out = finish_output(
         g,
         win,
         &frames,
@@ -492,7 +506,9 @@ fn run_direct(
         serde_json::json!({}),
         None,
         progress,
-    )
+    )?;
+    out.registration = registration;
+    Ok(out)
 }
 
 /// Shared tail of both paths: all-in-focus (eq. 13) read at `af_dio`, full-size maps,
@@ -572,7 +588,36 @@ fn finish_output(
         average_gradient_allfocus,
         log,
         lightfield,
+        registration: None,
     })
+}
+
+/// Register frames already in memory (module [`register`]): the geometry with each frame's
+/// measured scale and shift, and the report; the geometry as it is in `Optics` mode.
+pub fn register_frames(
+    g: &StackGeometry,
+    frames: &[Image],
+    p: &register::RegisterParams,
+) -> (StackGeometry, Option<register::StackRegistration>) {
+    use rayon::prelude::*;
+    if p.mode == register::Registration::Optics || frames.len() < 2 {
+        return (g.clone(), None);
+    }
+    let luma: Vec<Vec<f32>> = frames
+        .par_iter()
+        .map(|f| {
+            let mut l = vec![0f32; f.width * f.height];
+            Warp::IDENTITY.luma_into(f, 0..f.height, 0..f.width, &mut l);
+            l
+        })
+        .collect();
+    let reg = register::estimate(luma, g.width, g.height, &g.warps(), g.reference, p);
+    let mut out = g.clone();
+    for (f, r) in out.frames.iter_mut().zip(&reg.frames) {
+        f.scale = r.scale;
+        f.shift_px = r.shift_px;
+    }
+    (out, Some(reg))
 }
 
 #[cfg(test)]

@@ -1,8 +1,12 @@
-//! Registration (focus breathing): bring a frame to the reference magnification.
+//! Registration (focus breathing, mount jitter): bring a frame to the reference grid.
 //!
-//! A frame focused with sensor distance s_i is magnified by `scale` = s_i / s_0 about the
-//! principal point relative to the reference frame (sensor distance s_0). Reference pixel p is
-//! found in the frame at pp + (p − pp)·scale; we sample there bilinearly (clamped at the border).
+//! A frame focused with sensor distance s_i is magnified by `scale` ≈ s_i / s_0 about the
+//! principal point relative to the reference frame (sensor distance s_0), and a robot that does
+//! not hold still shifts it by `shift_px`. Reference pixel p is found in the frame at
+//! pp + (p − pp)·scale + shift; we sample there (clamped at the border: callers that must not
+//! use clamped samples ask [`Warp::covers`]). The paper assumes the thin lens' scale (its
+//! registration step before eq. 8); real lenses breathe otherwise, so [`estimate`] measures the
+//! warp from the images. Scale and shift act on each axis alone, so every warp is separable.
 
 use crate::imageio::{Image, PixelData};
 
@@ -13,6 +17,8 @@ pub struct Warp {
     pub scale: f64,
     /// Principal point (px) about which the magnification acts.
     pub principal_point_px: [f64; 2],
+    /// Translation (px, frame grid) after the magnification.
+    pub shift_px: [f64; 2],
 }
 
 /// Bilinear tap along one axis: samples `i0`, `i1` with weight `t` of `i1`.
@@ -23,13 +29,34 @@ pub struct Tap {
     pub t: f32,
 }
 
-/// Taps of reference coordinates `range` on an axis of `len` samples, magnified by `scale`
-/// about `centre`.
-pub fn taps(range: std::ops::Range<usize>, len: usize, centre: f64, scale: f64) -> Vec<Tap> {
+/// One axis of a [`Warp`]: frame coordinate = centre + (p − centre)·scale + shift.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct AxisMap {
+    pub centre: f64,
+    pub scale: f64,
+    pub shift: f64,
+}
+
+impl AxisMap {
+    #[inline]
+    pub fn at(&self, p: f64) -> f64 {
+        self.centre + (p - self.centre) * self.scale + self.shift
+    }
+
+    /// Whether reference coordinate `p` lands inside an axis of `len` samples.
+    #[inline]
+    pub fn covers(&self, p: usize, len: usize) -> bool {
+        let s = self.at(p as f64);
+        s >= -1e-9 && s <= len.saturating_sub(1) as f64 + 1e-9
+    }
+}
+
+/// Taps of reference coordinates `range` on an axis of `len` samples, mapped by `map`.
+pub fn taps(range: std::ops::Range<usize>, len: usize, map: AxisMap) -> Vec<Tap> {
     let max = len.saturating_sub(1) as f64;
     range
         .map(|p| {
-            let s = (centre + (p as f64 - centre) * scale).clamp(0.0, max);
+            let s = map.at(p as f64).clamp(0.0, max);
             let i0 = s.floor() as usize;
             let i1 = (i0 + 1).min(len.saturating_sub(1));
             Tap {
@@ -48,16 +75,16 @@ pub struct Tap4 {
     pub w: [f32; 4],
 }
 
-/// Cubic taps of reference coordinates `range` on an axis of `len` samples, magnified by
-/// `scale` about `centre` (indices clamped to the axis). Unlike bilinear interpolation, whose
+/// Cubic taps of reference coordinates `range` on an axis of `len` samples, mapped by `map`
+/// (indices clamped to the axis). Unlike bilinear interpolation, whose
 /// response at half a pixel's offset halves the finest detail, Catmull-Rom keeps a frame that
 /// is only shifted or magnified a little as sharp as it was.
-pub fn cubic_taps(range: std::ops::Range<usize>, len: usize, centre: f64, scale: f64) -> Vec<Tap4> {
+pub fn cubic_taps(range: std::ops::Range<usize>, len: usize, map: AxisMap) -> Vec<Tap4> {
     let max = len.saturating_sub(1) as f64;
     let last = len.saturating_sub(1) as isize;
     range
         .map(|p| {
-            let s = (centre + (p as f64 - centre) * scale).clamp(0.0, max);
+            let s = map.at(p as f64).clamp(0.0, max);
             let i0 = s.floor() as isize;
             let t = (s - i0 as f64) as f32;
             let (t2, t3) = (t * t, t * t * t);
@@ -77,10 +104,48 @@ impl Warp {
     pub const IDENTITY: Warp = Warp {
         scale: 1.0,
         principal_point_px: [0.0, 0.0],
+        shift_px: [0.0, 0.0],
     };
 
-    fn is_identity(&self) -> bool {
-        self.scale == 1.0
+    /// A magnification about `principal_point_px`, no shift.
+    pub fn scaling(scale: f64, principal_point_px: [f64; 2]) -> Warp {
+        Warp {
+            scale,
+            principal_point_px,
+            shift_px: [0.0, 0.0],
+        }
+    }
+
+    pub fn is_identity(&self) -> bool {
+        self.scale == 1.0 && self.shift_px == [0.0, 0.0]
+    }
+
+    /// The map along axis 0 (x) or 1 (y).
+    #[inline]
+    pub fn axis(&self, a: usize) -> AxisMap {
+        AxisMap {
+            centre: self.principal_point_px[a],
+            scale: self.scale,
+            shift: self.shift_px[a],
+        }
+    }
+
+    /// Whether reference pixel (x, y) lands inside a `width`×`height` frame.
+    pub fn covers(&self, x: usize, y: usize, width: usize, height: usize) -> bool {
+        self.axis(0).covers(x, width) && self.axis(1).covers(y, height)
+    }
+
+    /// This warp followed by `then` (reference → this frame → `then`'s frame), both about the
+    /// same principal point.
+    pub fn then(&self, then: &Warp) -> Warp {
+        Warp {
+            scale: self.scale * then.scale,
+            principal_point_px: self.principal_point_px,
+            shift_px: [
+                self.shift_px[0] * then.scale + then.shift_px[0],
+                self.shift_px[1] * then.scale + then.shift_px[1],
+            ],
+        }
     }
 
     /// Registered luma (normalised to [0, 1]) of `img` for reference rows `rows` and columns
@@ -129,9 +194,8 @@ impl Warp {
             }
             return;
         }
-        let [cx, cy] = self.principal_point_px;
-        let tx = taps(cols, iw, cx, self.scale);
-        let ty = taps(rows, img.height, cy, self.scale);
+        let tx = taps(cols, iw, self.axis(0));
+        let ty = taps(rows, img.height, self.axis(1));
         for (row, t) in out.chunks_exact_mut(w).zip(ty) {
             let (b0, b1) = (t.i0 * iw, t.i1 * iw);
             for (o, s) in row.iter_mut().zip(&tx) {
@@ -149,10 +213,11 @@ impl Warp {
         let (fx, fy) = if self.is_identity() {
             (x as f64, y as f64)
         } else {
-            let [cx, cy] = self.principal_point_px;
             (
-                (cx + (x as f64 - cx) * self.scale).clamp(0.0, (img.width - 1) as f64),
-                (cy + (y as f64 - cy) * self.scale).clamp(0.0, (img.height - 1) as f64),
+                self.axis(0).at(x as f64).clamp(0.0, (img.width - 1) as f64),
+                self.axis(1)
+                    .at(y as f64)
+                    .clamp(0.0, (img.height - 1) as f64),
             )
         };
         let (x0, y0) = (fx.floor() as usize, fy.floor() as usize);
@@ -171,6 +236,671 @@ impl Warp {
     }
 }
 
+/// How frames are brought to the reference grid.
+#[derive(
+    Debug,
+    Clone,
+    Copy,
+    PartialEq,
+    Eq,
+    Default,
+    serde::Serialize,
+    serde::Deserialize,
+    clap::ValueEnum,
+)]
+#[serde(rename_all = "snake_case")]
+pub enum Registration {
+    /// The optics' prediction only: the manifest's `scale`, else the thin lens; no shift.
+    Optics,
+    /// Each frame's scale and shift measured from the images, neighbour to neighbour.
+    Image,
+    /// The image estimate where it is trustworthy, the optics' prediction elsewhere.
+    #[default]
+    Auto,
+}
+
+/// Parameters of [`estimate`].
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct RegisterParams {
+    pub mode: Registration,
+    /// The finest pyramid level used is the coarsest that keeps at least this many pixels
+    /// (full resolution for smaller frames): 1024×768 frames end at half resolution, where
+    /// the estimate is as good (scale within 3e-4 on the sim's slanted plane either way) at a
+    /// quarter of the cost.
+    pub finest_level_px: usize,
+    /// Coarsest level: the largest whose shorter side keeps at least this many pixels.
+    pub coarsest_side_px: usize,
+    /// Gauss-Newton iterations per level at most.
+    pub iterations: usize,
+    /// A pair is trusted when the standard error of its displacement at the image corner is at
+    /// most this (px, full resolution), its scale within `max_scale_step` of the optics'
+    /// prediction and its shift below `max_shift_fraction` of the image width.
+    pub max_uncertainty_px: f64,
+    pub max_scale_step: f64,
+    pub max_shift_fraction: f64,
+    /// `Auto` keeps the optics' warp for a frame whose image estimate agrees with it to within
+    /// this many px everywhere in the frame: the optics are then the better determined of the
+    /// two (the estimate's bias from defocus reaches 0.2–0.4 px at the corner of the sim's
+    /// 1024×768 frames over a 17-frame chain, where the optics are exact).
+    pub agree_px: f64,
+    /// `Auto` also keeps the optics' step where the image step lowers the pair's residual by
+    /// less than this factor: a refocused light-field stack shares one grid by construction,
+    /// yet its strongly defocused slices bias the estimate to 0.6 % of scale while the residual
+    /// moves by 1 %; real breathing halves it (the photographed stacks: 0.42–0.53).
+    pub min_improvement: f64,
+}
+
+impl Default for RegisterParams {
+    fn default() -> Self {
+        RegisterParams {
+            mode: Registration::Auto,
+            finest_level_px: 150_000,
+            coarsest_side_px: 48,
+            iterations: 12,
+            max_uncertainty_px: 0.25,
+            max_scale_step: 0.05,
+            max_shift_fraction: 0.05,
+            agree_px: 0.5,
+            min_improvement: 0.95,
+        }
+    }
+}
+
+/// One frame's registration, as reported.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct FrameRegistration {
+    /// Scale relative to the reference, as used.
+    pub scale: f64,
+    /// Shift (px), as used.
+    pub shift_px: [f64; 2],
+    /// The optics' prediction of the scale.
+    pub optics_scale: f64,
+    /// Where this frame's warp came from: `image`, `optics` (the step to its neighbour toward
+    /// the reference was not trusted: see `note`), `optics_agrees` (the image estimate agrees
+    /// with the optics, which are kept), or `reference`.
+    pub source: &'static str,
+    /// RMS intensity residual (0–1 luma) of the neighbour step after alignment, and before it
+    /// (with the optics' warp): alignment that helps lowers it.
+    pub residual: f64,
+    pub residual_optics: f64,
+    /// Standard error of the neighbour step's displacement at the image corner (px).
+    pub uncertainty_px: f64,
+    /// Why the image estimate was not used, if it was not.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub note: Option<String>,
+}
+
+/// The registration of a whole stack.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct StackRegistration {
+    pub mode: Registration,
+    pub frames: Vec<FrameRegistration>,
+}
+
+impl StackRegistration {
+    pub fn warps(&self, principal_point_px: [f64; 2]) -> Vec<Warp> {
+        self.frames
+            .iter()
+            .map(|f| Warp {
+                scale: f.scale,
+                principal_point_px,
+                shift_px: f.shift_px,
+            })
+            .collect()
+    }
+}
+
+/// One pyramid level of a frame's luma, with its central-difference gradients.
+struct Level {
+    w: usize,
+    h: usize,
+    img: Vec<f32>,
+    gx: Vec<f32>,
+    gy: Vec<f32>,
+    /// 5-point Laplacian: a Gaussian blur of variance v changes the image by ≈ (v/2)·Δ.
+    lap: Vec<f32>,
+}
+
+/// Luma pyramid: level 0 is the frame, each next level a [1 3 3 1]/8 decimation by 2 (level-l
+/// pixel i sits at level-0 coordinate (i + ½)·2^l − ½).
+fn pyramid(luma: Vec<f32>, w: usize, h: usize, finest: usize, levels: usize) -> Vec<Level> {
+    let mut out: Vec<Level> = Vec::with_capacity(levels + 1);
+    let mut cur = (luma, w, h);
+    for l in 0..=levels {
+        let (img, w, h) = cur;
+        if l < levels {
+            cur = decimate(&img, w, h);
+        } else {
+            cur = (Vec::new(), 0, 0);
+        }
+        // Levels finer than the finest one used are only a step on the way down.
+        let (img, (gx, gy, lap)) = if l < finest {
+            (Vec::new(), (Vec::new(), Vec::new(), Vec::new()))
+        } else {
+            let g = gradients(&img, w, h);
+            (img, g)
+        };
+        out.push(Level {
+            w,
+            h,
+            img,
+            gx,
+            gy,
+            lap,
+        });
+    }
+    out
+}
+
+fn decimate(img: &[f32], w: usize, h: usize) -> (Vec<f32>, usize, usize) {
+    let (nw, nh) = ((w / 2).max(1), (h / 2).max(1));
+    let k = [1.0f32, 3.0, 3.0, 1.0];
+    let at = |i: isize, n: usize| i.clamp(0, n as isize - 1) as usize;
+    let mut rows = vec![0f32; nw * h];
+    for y in 0..h {
+        let src = &img[y * w..(y + 1) * w];
+        for x in 0..nw {
+            let c = 2 * x as isize;
+            let mut a = 0.0;
+            for (d, &kk) in (-1..3).zip(&k) {
+                a += kk * src[at(c + d, w)];
+            }
+            rows[y * nw + x] = a / 8.0;
+        }
+    }
+    let mut out = vec![0f32; nw * nh];
+    for y in 0..nh {
+        let c = 2 * y as isize;
+        for (d, &kk) in (-1..3).zip(&k) {
+            let r = &rows[at(c + d, h) * nw..(at(c + d, h) + 1) * nw];
+            for (o, &v) in out[y * nw..(y + 1) * nw].iter_mut().zip(r) {
+                *o += kk * v / 8.0;
+            }
+        }
+    }
+    (out, nw, nh)
+}
+
+fn gradients(img: &[f32], w: usize, h: usize) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+    let mut gx = vec![0f32; w * h];
+    let mut gy = vec![0f32; w * h];
+    let mut lap = vec![0f32; w * h];
+    if w < 3 || h < 3 {
+        return (gx, gy, lap);
+    }
+    for y in 1..h - 1 {
+        for x in 1..w - 1 {
+            let i = y * w + x;
+            gx[i] = 0.5 * (img[i + 1] - img[i - 1]);
+            gy[i] = 0.5 * (img[i + w] - img[i - w]);
+            lap[i] = img[i + 1] + img[i - 1] + img[i + w] + img[i - w] - 4.0 * img[i];
+        }
+    }
+    (gx, gy, lap)
+}
+
+#[inline]
+fn bilinear(v: &[f32], w: usize, x: f64, y: f64) -> f32 {
+    let (x0, y0) = (x.floor() as usize, y.floor() as usize);
+    let (tx, ty) = ((x - x0 as f64) as f32, (y - y0 as f64) as f32);
+    let i = y0 * w + x0;
+    let top = v[i] + tx * (v[i + 1] - v[i]);
+    let bot = v[i + w] + tx * (v[i + w + 1] - v[i + w]);
+    top + ty * (bot - top)
+}
+
+/// Result of aligning one frame pair.
+struct PairFit {
+    /// Scale and shift (full-resolution px) taking template coordinates to moving coordinates.
+    warp: Warp,
+    residual: f64,
+    residual_start: f64,
+    uncertainty_px: f64,
+    pixels: usize,
+    /// The last Gauss-Newton step at the finest level (px at the corner).
+    last_step_px: f64,
+}
+
+/// Solve the n×n system `a·x = b` (Gaussian elimination, partial pivoting); None if singular.
+fn solve<const N: usize>(mut a: [[f64; N]; N], mut b: [f64; N]) -> Option<[f64; N]> {
+    for c in 0..N {
+        let p = (c..N).max_by(|&i, &j| a[i][c].abs().total_cmp(&a[j][c].abs()))?;
+        if a[p][c].abs() < 1e-300 {
+            return None;
+        }
+        a.swap(c, p);
+        b.swap(c, p);
+        let (pivot_row, pivot_b) = (a[c], b[c]);
+        for (row, br) in a.iter_mut().zip(b.iter_mut()).skip(c + 1) {
+            let f = row[c] / pivot_row[c];
+            for (v, &pv) in row.iter_mut().zip(&pivot_row).skip(c) {
+                *v -= f * pv;
+            }
+            *br -= f * pivot_b;
+        }
+    }
+    let mut x = [0f64; N];
+    for c in (0..N).rev() {
+        let mut s = b[c];
+        for k in c + 1..N {
+            s -= a[c][k] * x[k];
+        }
+        x[c] = s / a[c][c];
+    }
+    Some(x)
+}
+
+/// Parameters of [`align_pair`]: scale, shift x, shift y, gain, offset, blur (constant, along
+/// x, along y).
+const NP: usize = 8;
+
+/// The pair model at one level: moving(c + (x − c)·s + t) ≈ a·template(x) + b + β(x)·Δtemplate(x).
+#[derive(Debug, Clone, Copy)]
+struct Model {
+    scale: f64,
+    /// Shift in this level's pixels.
+    shift: [f64; 2],
+    gain: f64,
+    offset: f64,
+    blur: [f64; 3],
+}
+
+/// Normal equations of one Gauss-Newton step, with the weighted residual statistics.
+struct Normal {
+    h: [[f64; NP]; NP],
+    g: [f64; NP],
+    r2: f64,
+    wsum: f64,
+    n: usize,
+    abs_r: Vec<f32>,
+}
+
+/// Accumulate the Huber-weighted normal equations of `m` over the template pixels (every
+/// `stride`-th row and column) whose warped position lies inside the moving level.
+#[allow(clippy::too_many_arguments)]
+fn accumulate(
+    tl: &Level,
+    ml: &Level,
+    cl: [f64; 2],
+    corner: f64,
+    m: &Model,
+    huber: f64,
+    stride: usize,
+    keep_residuals: bool,
+) -> Normal {
+    let mut o = Normal {
+        h: [[0f64; NP]; NP],
+        g: [0f64; NP],
+        r2: 0.0,
+        wsum: 0.0,
+        n: 0,
+        abs_r: Vec::new(),
+    };
+    let (xmax, ymax) = (ml.w as f64 - 1.001, ml.h as f64 - 1.001);
+    for y in (1..tl.h.saturating_sub(1)).step_by(stride) {
+        let my = cl[1] + (y as f64 - cl[1]) * m.scale + m.shift[1];
+        if my < 0.0 || my >= ymax {
+            continue;
+        }
+        let dy = y as f64 - cl[1];
+        for x in (1..tl.w.saturating_sub(1)).step_by(stride) {
+            let mx = cl[0] + (x as f64 - cl[0]) * m.scale + m.shift[0];
+            if mx < 0.0 || mx >= xmax {
+                continue;
+            }
+            let a = tl.img[y * tl.w + x] as f64;
+            let la = tl.lap[y * tl.w + x] as f64;
+            let mv = bilinear(&ml.img, ml.w, mx, my) as f64;
+            let bx = bilinear(&ml.gx, ml.w, mx, my) as f64;
+            let by = bilinear(&ml.gy, ml.w, mx, my) as f64;
+            let dx = x as f64 - cl[0];
+            let (ux, uy) = (dx / corner, dy / corner);
+            let blur = m.blur[0] + m.blur[1] * ux + m.blur[2] * uy;
+            let r = mv - m.gain * a - m.offset - blur * la;
+            let j = [bx * dx + by * dy, bx, by, -a, -1.0, -la, -la * ux, -la * uy];
+            let wgt = if r.abs() <= huber {
+                1.0
+            } else {
+                huber / r.abs()
+            };
+            for i in 0..NP {
+                o.g[i] += wgt * j[i] * r;
+                for k in i..NP {
+                    o.h[i][k] += wgt * j[i] * j[k];
+                }
+            }
+            o.r2 += wgt * r * r;
+            o.wsum += wgt;
+            o.n += 1;
+            if keep_residuals {
+                o.abs_r.push(r.abs() as f32);
+            }
+        }
+    }
+    for i in 0..NP {
+        for k in 0..i {
+            o.h[i][k] = o.h[k][i];
+        }
+    }
+    o
+}
+
+/// Align `moving` to `template` (pyramids of two neighbouring frames): find scale s about `c`,
+/// shift t, gain a, offset b and blur β with
+/// moving(c + (x − c)·s + t) ≈ a·template(x) + b + β(x)·Δtemplate(x), by Gauss-Newton with Huber
+/// weights, coarse to fine (levels `coarsest` down to `finest`), starting from `scale0`. Both
+/// frames carry their own defocus. A defocus blur is symmetric and moves no edge, but a blur
+/// difference left unmodelled is partly explained as a magnification (both lower the texture's
+/// frequencies): 1.3e-5 of scale per px² of blur-variance difference on a random texture. The
+/// linearised blur term β (heat equation: blurring by variance v adds (v/2)·Δ), linear across
+/// the frame, takes most of it up; the gain absorbs contrast, exposure and vignetting drift.
+fn align_pair(
+    template: &[Level],
+    moving: &[Level],
+    c: [f64; 2],
+    scale0: f64,
+    p: &RegisterParams,
+    finest: usize,
+    coarsest: usize,
+) -> PairFit {
+    let finest = finest.min(coarsest);
+    let mut m = Model {
+        scale: scale0,
+        shift: [0.0, 0.0],
+        gain: 1.0,
+        offset: 0.0,
+        blur: [0.0; 3],
+    };
+    let mut fit = PairFit {
+        warp: Warp::scaling(scale0, c),
+        residual: f64::NAN,
+        residual_start: f64::NAN,
+        uncertainty_px: f64::INFINITY,
+        pixels: 0,
+        last_step_px: f64::INFINITY,
+    };
+    let mut huber = f64::INFINITY;
+    for l in (finest..=coarsest).rev() {
+        let (tl, ml) = (&template[l], &moving[l]);
+        let f = (1u64 << l) as f64;
+        // Level maps conjugate exactly (x₀ = (x_l + ½)·2^l − ½): the centre moves, the scale
+        // stays, a shift divides by 2^l.
+        let cl = [(c[0] + 0.5) / f - 0.5, (c[1] + 0.5) / f - 0.5];
+        let corner = (cl[0].max(tl.w as f64 - 1.0 - cl[0]).powi(2)
+            + cl[1].max(tl.h as f64 - 1.0 - cl[1]).powi(2))
+        .sqrt()
+        .max(1.0);
+        // Every other row and column on large levels: a quarter of the work, and the
+        // estimate's standard error (reported) grows by about two.
+        let stride = if tl.w * tl.h > 40_000 { 2 } else { 1 };
+        // Coarse levels only need to land in the next level's basin.
+        let last_level = l == finest;
+        let tol = if last_level { 2e-3 } else { 0.02 * f };
+        for it in 0..p.iterations {
+            let ne = accumulate(tl, ml, cl, corner, &m, huber, stride, it == 0);
+            if ne.n < 64 {
+                break;
+            }
+            // Huber threshold from the residuals' MAD (robust σ), refreshed each level.
+            let mut abs_r = ne.abs_r;
+            if !abs_r.is_empty() {
+                let mid = abs_r.len() / 2;
+                let (_, med, _) = abs_r.select_nth_unstable_by(mid, f32::total_cmp);
+                huber = (1.345 * 1.4826 * *med as f64).max(1e-6);
+            }
+            let Some(d) = solve(ne.h, ne.g.map(|v| -v)) else {
+                break;
+            };
+            m.scale += d[0];
+            m.shift[0] += d[1];
+            m.shift[1] += d[2];
+            m.gain += d[3];
+            m.offset += d[4];
+            for (b, dd) in m.blur.iter_mut().zip(&d[5..]) {
+                *b += dd;
+            }
+            let step = (d[0].abs() * corner + d[1].abs() + d[2].abs()) * f;
+            if last_level {
+                // Standard errors from the Gauss-Newton covariance σ²·H⁻¹. Neighbouring
+                // residuals are correlated (blur), so this is optimistic; counting one
+                // effective sample per 2×2 block makes it honest to a factor of about two.
+                let sigma2 = ne.r2 / (ne.wsum - NP as f64).max(1.0) * 4.0;
+                let mut var = [f64::INFINITY; 3];
+                for (i, v) in var.iter_mut().enumerate() {
+                    let mut e = [0f64; NP];
+                    e[i] = 1.0;
+                    if let Some(col) = solve(ne.h, e) {
+                        *v = sigma2 * col[i];
+                    }
+                }
+                fit.uncertainty_px = (var[0] * corner * corner + var[1] + var[2]).sqrt() * f;
+                fit.pixels = ne.n;
+            }
+            if last_level {
+                fit.last_step_px = step;
+            }
+            if step < tol {
+                break;
+            }
+        }
+        if last_level {
+            // The residual after alignment, and with the optics' warp (same photometry).
+            let rms = |mm: &Model| {
+                let ne = accumulate(tl, ml, cl, corner, mm, f64::INFINITY, stride, false);
+                (ne.r2 / ne.wsum.max(1.0)).sqrt()
+            };
+            fit.residual = rms(&m);
+            fit.residual_start = rms(&Model {
+                scale: scale0,
+                shift: [0.0, 0.0],
+                ..m
+            });
+        }
+        // To the next level's pixels, or to full resolution after the finest.
+        let k = if l == finest { f } else { 2.0 };
+        m.shift = [m.shift[0] * k, m.shift[1] * k];
+    }
+    fit.warp = Warp {
+        scale: m.scale,
+        principal_point_px: c,
+        shift_px: m.shift,
+    };
+    fit
+}
+
+/// Measure every frame's warp to the reference frame from the images: each frame is aligned
+/// to its neighbour toward the reference (adjacent frames differ little in blur, the way
+/// focus-stack chains them), and the steps are chained. `optics` holds the optics' prediction
+/// (the starting point, and the fallback for a step that is not trustworthy in `Auto` mode).
+pub fn estimate(
+    luma: Vec<Vec<f32>>,
+    width: usize,
+    height: usize,
+    optics: &[Warp],
+    reference: usize,
+    params: &RegisterParams,
+) -> StackRegistration {
+    use rayon::prelude::*;
+    let n = luma.len();
+    let c = optics
+        .get(reference)
+        .map(|w| w.principal_point_px)
+        .unwrap_or([0.0, 0.0]);
+    let mut coarsest = 0;
+    while (width.min(height) >> (coarsest + 1)) >= params.coarsest_side_px.max(8) {
+        coarsest += 1;
+    }
+    let mut finest = 0;
+    while finest < coarsest
+        && (width >> (finest + 1)) * (height >> (finest + 1)) >= params.finest_level_px
+    {
+        finest += 1;
+    }
+    let pyramids: Vec<Vec<Level>> = luma
+        .into_par_iter()
+        .map(|l| pyramid(l, width, height, finest, coarsest))
+        .collect();
+    // Step i: frame i's neighbour toward the reference → frame i.
+    let parent = |i: usize| if i < reference { i + 1 } else { i - 1 };
+    let steps: Vec<Option<PairFit>> = (0..n)
+        .into_par_iter()
+        .map(|i| {
+            (i != reference && params.mode != Registration::Optics).then(|| {
+                let q = parent(i);
+                align_pair(
+                    &pyramids[q],
+                    &pyramids[i],
+                    c,
+                    optics[i].scale / optics[q].scale,
+                    params,
+                    finest,
+                    coarsest,
+                )
+            })
+        })
+        .collect();
+    let mut frames: Vec<Option<FrameRegistration>> = vec![None; n];
+    let mut warps: Vec<Warp> = vec![Warp::scaling(1.0, c); n];
+    // Outward from the reference, so that each parent is done before its child.
+    let order = (reference..n).chain((0..reference).rev());
+    for i in order {
+        let optics_scale = optics[i].scale;
+        if i == reference {
+            warps[i] = Warp {
+                scale: optics_scale,
+                principal_point_px: c,
+                shift_px: optics[i].shift_px,
+            };
+            frames[i] = Some(FrameRegistration {
+                scale: optics_scale,
+                shift_px: optics[i].shift_px,
+                optics_scale,
+                source: "reference",
+                residual: 0.0,
+                residual_optics: 0.0,
+                uncertainty_px: 0.0,
+                note: None,
+            });
+            continue;
+        }
+        let q = parent(i);
+        let optics_step = Warp::scaling(optics_scale / optics[q].scale, c);
+        let (step, source, fit_info, note) = match &steps[i] {
+            None => (optics_step, "optics", None, None),
+            Some(f) => {
+                let why = trust(f, &optics_step, width, params);
+                let better = f.residual <= params.min_improvement * f.residual_start;
+                match (params.mode, why) {
+                    (Registration::Image, _) => (f.warp, "image", Some(f), None),
+                    (_, None) if better => (f.warp, "image", Some(f), None),
+                    (_, None) => (
+                        optics_step,
+                        "optics_agrees",
+                        Some(f),
+                        Some(format!(
+                            "the image warp explains the frames no better than the optics' \
+                             (residual {:.4} against {:.4})",
+                            f.residual, f.residual_start
+                        )),
+                    ),
+                    (_, Some(why)) => (optics_step, "optics", Some(f), Some(why)),
+                }
+            }
+        };
+        warps[i] = warps[q].then(&step);
+        let mut used = warps[i];
+        let (mut source, mut note) = (source, note);
+        let gap = max_displacement(&warps[i], &optics[i], width, height);
+        if params.mode == Registration::Auto && source == "image" && gap <= params.agree_px {
+            used = optics[i];
+            source = "optics_agrees";
+            note = Some(format!(
+                "the image estimate agrees with the optics within {gap:.2} px"
+            ));
+        }
+        frames[i] = Some(FrameRegistration {
+            scale: used.scale,
+            shift_px: used.shift_px,
+            optics_scale,
+            source,
+            residual: fit_info.map_or(f64::NAN, |f| f.residual),
+            residual_optics: fit_info.map_or(f64::NAN, |f| f.residual_start),
+            uncertainty_px: fit_info.map_or(f64::NAN, |f| f.uncertainty_px),
+            note,
+        });
+    }
+    StackRegistration {
+        mode: params.mode,
+        frames: frames
+            .into_iter()
+            .zip(optics)
+            .map(|(f, o)| {
+                f.unwrap_or(FrameRegistration {
+                    scale: o.scale,
+                    shift_px: o.shift_px,
+                    optics_scale: o.scale,
+                    source: "optics",
+                    residual: f64::NAN,
+                    residual_optics: f64::NAN,
+                    uncertainty_px: f64::NAN,
+                    note: None,
+                })
+            })
+            .collect(),
+    }
+}
+
+/// Largest distance (px) between where two warps put a reference pixel, over the frame (at
+/// its corners: the difference of two similarities is affine).
+pub fn max_displacement(a: &Warp, b: &Warp, width: usize, height: usize) -> f64 {
+    let corners = [
+        (0.0, 0.0),
+        (width as f64 - 1.0, 0.0),
+        (0.0, height as f64 - 1.0),
+        (width as f64 - 1.0, height as f64 - 1.0),
+    ];
+    corners
+        .iter()
+        .map(|&(x, y)| {
+            let dx = a.axis(0).at(x) - b.axis(0).at(x);
+            let dy = a.axis(1).at(y) - b.axis(1).at(y);
+            dx.hypot(dy)
+        })
+        .fold(0.0, f64::max)
+}
+
+/// Why a pair's image estimate is not trustworthy (None: it is).
+fn trust(f: &PairFit, optics: &Warp, width: usize, p: &RegisterParams) -> Option<String> {
+    let w = &f.warp;
+    // NaN-safe: a step or error that is not a number is not trusted.
+    if f.last_step_px.is_nan() || f.last_step_px > 0.05 {
+        return Some(format!(
+            "did not converge (last step {:.3} px)",
+            f.last_step_px
+        ));
+    }
+    if f.pixels < 1000 {
+        return Some(format!("only {} pixels overlap", f.pixels));
+    }
+    if f.uncertainty_px.is_nan() || f.uncertainty_px > p.max_uncertainty_px {
+        return Some(format!(
+            "uncertain: ±{:.3} px at the corner (too little texture)",
+            f.uncertainty_px
+        ));
+    }
+    if (w.scale / optics.scale - 1.0).abs() > p.max_scale_step {
+        return Some(format!(
+            "scale step {:.5} far from the optics' {:.5}",
+            w.scale, optics.scale
+        ));
+    }
+    let shift = w.shift_px[0].hypot(w.shift_px[1]);
+    if shift > p.max_shift_fraction * width as f64 {
+        return Some(format!("shift {shift:.1} px is implausible"));
+    }
+    None
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -184,10 +914,7 @@ mod tests {
         Warp::IDENTITY.luma_into(&img, 0..h, 0..w, &mut out);
         assert_eq!(out[3 * w + 4], img.sample(3 * w + 4));
         // Scale 2 about the centre (4, 3): reference pixel (5, 3) reads frame pixel (6, 3).
-        let warp = Warp {
-            scale: 2.0,
-            principal_point_px: [4.0, 3.0],
-        };
+        let warp = Warp::scaling(2.0, [4.0, 3.0]);
         let mut one = [0.0; 1];
         warp.sample_into(&img, 5, 3, &mut one);
         assert!((one[0] - img.sample(3 * w + 6)).abs() < 1e-6);
@@ -195,12 +922,192 @@ mod tests {
         warp.luma_into(&img, 3..4, 4..7, &mut band);
         assert!((band[1] - img.sample(3 * w + 6)).abs() < 1e-6);
         // Half-pixel positions interpolate linearly along a linear ramp.
-        let warp = Warp {
-            scale: 1.5,
-            principal_point_px: [4.0, 3.0],
-        };
+        let warp = Warp::scaling(1.5, [4.0, 3.0]);
         warp.sample_into(&img, 5, 3, &mut one); // frame x = 5.5
         let expect = 0.5 * (img.sample(3 * w + 5) + img.sample(3 * w + 6));
         assert!((one[0] - expect).abs() < 1e-6);
+    }
+    /// A band-limited texture (random sinusoids) seen through `warp` with a Gaussian blur of
+    /// `sigma_px` (exact: each sinusoid is attenuated by exp(−σ²|ω|²/2)).
+    fn textured_frame(w: usize, h: usize, warp: &Warp, sigma_px: f64, seed: u64) -> Image {
+        let mut state = seed.wrapping_mul(0x9e37_79b9_7f4a_7c15) | 1;
+        let mut rnd = || {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            (state >> 11) as f64 / (1u64 << 53) as f64
+        };
+        let waves: Vec<[f64; 4]> = (0..48)
+            .map(|_| {
+                let (r, a) = (0.05 + 0.9 * rnd(), std::f64::consts::TAU * rnd());
+                let amp = 0.5 / (1.0 + 4.0 * r);
+                [r * a.cos(), r * a.sin(), std::f64::consts::TAU * rnd(), amp]
+            })
+            .collect();
+        let norm: f64 = waves.iter().map(|v| v[3]).sum();
+        let [cx, cy] = warp.principal_point_px;
+        let data: Vec<u16> = (0..w * h)
+            .map(|i| {
+                // Frame pixel q shows reference point p = c + (q − shift − c)/scale.
+                let (qx, qy) = ((i % w) as f64, (i / w) as f64);
+                let px = cx + (qx - warp.shift_px[0] - cx) / warp.scale;
+                let py = cy + (qy - warp.shift_px[1] - cy) / warp.scale;
+                let mut v = 0.0;
+                for [wx, wy, ph, amp] in &waves {
+                    // A blur of σ px in the frame is σ/scale in reference coordinates.
+                    let s2 = (sigma_px / warp.scale).powi(2);
+                    let att = (-0.5 * s2 * (wx * wx + wy * wy)).exp();
+                    v += amp * att * (wx * px + wy * py + ph).sin();
+                }
+                ((0.5 + 0.45 * v / norm) * 65535.0).round() as u16
+            })
+            .collect();
+        Image::from_u16(w, h, 1, data).unwrap()
+    }
+
+    fn luma(img: &Image) -> Vec<f32> {
+        let mut l = vec![0f32; img.width * img.height];
+        Warp::IDENTITY.luma_into(img, 0..img.height, 0..img.width, &mut l);
+        l
+    }
+
+    #[test]
+    fn warps_compose_and_know_what_they_cover() {
+        let c = [50.0, 40.0];
+        let a = Warp {
+            scale: 1.02,
+            principal_point_px: c,
+            shift_px: [1.5, -0.5],
+        };
+        let b = Warp {
+            scale: 0.99,
+            principal_point_px: c,
+            shift_px: [-0.25, 2.0],
+        };
+        let ab = a.then(&b);
+        for p in [0.0, 17.0, 99.0] {
+            let direct = ab.axis(0).at(p);
+            let chained = b.axis(0).at(a.axis(0).at(p));
+            assert!((direct - chained).abs() < 1e-12);
+            let direct = ab.axis(1).at(p);
+            let chained = b.axis(1).at(a.axis(1).at(p));
+            assert!((direct - chained).abs() < 1e-12);
+        }
+        // Magnified 2 % about x = 50 and shifted 1.5 px: column 0 maps to -1 + 1.5 = 0.5.
+        assert!(a.covers(0, 40, 101, 81));
+        // Column 100 maps to 50 + 51 + 1.5 = 102.5 > 100.
+        assert!(!a.covers(100, 40, 101, 81));
+        assert!(Warp::IDENTITY.covers(100, 80, 101, 81));
+    }
+
+    #[test]
+    fn image_registration_recovers_scale_and_shift_through_defocus() {
+        let (w, h) = (320, 240);
+        let c = [(w as f64 - 1.0) / 2.0, (h as f64 - 1.0) / 2.0];
+        // Near → far; the last frame is the reference. Scales stray from the thin lens'
+        // prediction (breathing), shifts are jitter; blur changes from frame to frame.
+        let truth = [
+            (1.012, [0.8, -1.3], 2.5),
+            (1.008, [-1.6, 0.4], 1.0),
+            (1.005, [1.1, 1.9], 0.5),
+            (1.001, [-0.3, -0.7], 1.5),
+            (1.0, [0.0, 0.0], 3.0),
+        ];
+        let frames: Vec<Image> = truth
+            .iter()
+            .map(|&(s, t, sigma)| {
+                let warp = Warp {
+                    scale: s,
+                    principal_point_px: c,
+                    shift_px: t,
+                };
+                textured_frame(w, h, &warp, sigma, 11)
+            })
+            .collect();
+        // The optics predict twice the breathing and no shifts.
+        let optics: Vec<Warp> = truth
+            .iter()
+            .map(|&(s, _, _)| Warp::scaling(1.0 + 2.0 * (s - 1.0), c))
+            .collect();
+        let params = RegisterParams::default();
+        let reg = estimate(frames.iter().map(luma).collect(), w, h, &optics, 4, &params);
+        for (i, (f, &(s, t, _))) in reg.frames.iter().zip(&truth).enumerate() {
+            assert!(
+                (f.scale - s).abs() < 1e-4,
+                "frame {i}: scale {} vs {s}",
+                f.scale
+            );
+            for a in 0..2 {
+                assert!(
+                    (f.shift_px[a] - t[a]).abs() < 0.05,
+                    "frame {i}: shift {:?} vs {t:?}",
+                    f.shift_px
+                );
+            }
+            if i < 4 {
+                assert_eq!(f.source, "image", "frame {i}: {:?}", f.note);
+                assert!(f.residual < f.residual_optics, "frame {i}: {f:?}");
+                assert!(f.uncertainty_px < params.max_uncertainty_px, "{f:?}");
+            }
+        }
+        // Optics mode leaves the prediction as it is.
+        let optics_only = estimate(
+            frames.iter().map(luma).collect(),
+            w,
+            h,
+            &optics,
+            4,
+            &RegisterParams {
+                mode: Registration::Optics,
+                ..params
+            },
+        );
+        assert!(optics_only
+            .frames
+            .iter()
+            .zip(&optics)
+            .all(|(f, o)| f.scale == o.scale && f.shift_px == [0.0, 0.0]));
+    }
+
+    #[test]
+    fn auto_registration_falls_back_to_the_optics_without_texture() {
+        let (w, h) = (160, 120);
+        let c = [(w as f64 - 1.0) / 2.0, (h as f64 - 1.0) / 2.0];
+        // Flat grey with faint noise: nothing to register on.
+        let frame = |seed: u64| {
+            let data: Vec<u8> = (0..w * h)
+                .map(|i| {
+                    // splitmix64 of (pixel, frame): independent from frame to frame.
+                    let mut z = (i as u64) ^ (seed << 40);
+                    z = z.wrapping_add(0x9e37_79b9_7f4a_7c15);
+                    z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+                    z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+                    z ^= z >> 31;
+                    127 + (z % 3) as u8
+                })
+                .collect();
+            Image::from_u8(w, h, 1, data).unwrap()
+        };
+        let frames = [frame(1), frame(2), frame(3)];
+        let optics = [
+            Warp::scaling(1.01, c),
+            Warp::scaling(1.005, c),
+            Warp::scaling(1.0, c),
+        ];
+        let reg = estimate(
+            frames.iter().map(luma).collect(),
+            w,
+            h,
+            &optics,
+            2,
+            &RegisterParams::default(),
+        );
+        // Noise may look precise (pixel-sized grain) but explains nothing: either way the
+        // optics' warp is used, and the note says why.
+        for (f, o) in reg.frames.iter().zip(&optics).take(2) {
+            assert!(matches!(f.source, "optics" | "optics_agrees"), "{f:?}");
+            assert!(f.note.is_some());
+            assert!((f.scale - o.scale).abs() < 1e-12 && f.shift_px == [0.0, 0.0]);
+        }
     }
 }

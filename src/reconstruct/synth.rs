@@ -171,6 +171,7 @@ pub fn render(spec: &SynthSpec, depth_m: Vec<f32>) -> Synth {
                 focus_distance_m: z,
                 sensor_distance_mm: s,
                 scale: s / s_ref,
+                shift_px: [0.0, 0.0],
                 disparity_px: None,
             })
             .collect(),
