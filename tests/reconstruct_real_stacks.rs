@@ -113,6 +113,29 @@ fn keyboard_registers_and_its_depth_grows_from_the_bottom_rows_up() {
         0.5,
         "width_px = 640\nheight_px = 360\npixel_pitch_um = 1.5\nfocal_length_mm = 4.0\nf_number = 2.0",
     );
+    // `stack check --registration` measures the same warps without reconstructing.
+    let o = Command::new(env!("CARGO_BIN_EXE_focusd"))
+        .args([
+            "stack",
+            "check",
+            stack.to_str().unwrap(),
+            "--registration",
+            "auto",
+            "--json",
+        ])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let checked: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let frames = checked["registration"]["frames"]
+        .as_array()
+        .expect("registration");
+    assert_eq!(frames.len(), 32);
+    assert!(
+        f(&frames[0]["scale"]) > 1.03,
+        "the nearest frame is magnified: {}",
+        frames[0]
+    );
     let out = tmp.path().join("out");
     let report = reconstruct(&stack, &out);
     let ratio = check_registration(&report, (0.9, 1.1), 0.05);

@@ -1,8 +1,12 @@
-//! `focusd stack check DIR`.
+//! `focusd stack check DIR [--registration MODE]`.
 
 use std::path::PathBuf;
 use std::process::ExitCode;
 
+use focusd::reconstruct::register::{
+    FrameRegistration, RegisterParams, Registration, StackRegistration,
+};
+use focusd::reconstruct::{register_frames, StackGeometry};
 use focusd::stack::{FrameCheck, Stack, StackError};
 
 use super::EXIT_INVALID_INPUT;
@@ -23,17 +27,36 @@ enum StackCommand {
         /// Print the validated stack as JSON instead of the summary.
         #[arg(long)]
         json: bool,
+        /// Also register the frames by image (as `focusd reconstruct --registration MODE`
+        /// would) and print each frame's measured scale, shift and residual.
+        #[arg(long, value_enum)]
+        registration: Option<Registration>,
     },
 }
 
 pub fn run(args: StackArgs) -> anyhow::Result<ExitCode> {
     match args.command {
-        StackCommand::Check { dir, json } => match Stack::open_with(&dir, FrameCheck::Decode) {
+        StackCommand::Check {
+            dir,
+            json,
+            registration,
+        } => match Stack::open_with(&dir, FrameCheck::Decode) {
             Ok(stack) => {
+                let reg = match registration {
+                    Some(mode) => Some(register(&stack, mode)?),
+                    None => None,
+                };
                 if json {
-                    println!("{}", serde_json::to_string_pretty(&stack)?);
+                    let mut v = serde_json::to_value(&stack)?;
+                    if let (Some(r), Some(o)) = (&reg, v.as_object_mut()) {
+                        o.insert("registration".into(), serde_json::to_value(r)?);
+                    }
+                    println!("{}", serde_json::to_string_pretty(&v)?);
                 } else {
                     print!("{}", stack.summary());
+                    if let Some(r) = &reg {
+                        print_registration(&stack, r);
+                    }
                     println!("ok");
                 }
                 Ok(ExitCode::SUCCESS)
@@ -43,6 +66,60 @@ pub fn run(args: StackArgs) -> anyhow::Result<ExitCode> {
                 Ok(ExitCode::from(EXIT_INVALID_INPUT))
             }
         },
+    }
+}
+
+/// Register a validated stack's frames by image.
+fn register(stack: &Stack, mode: Registration) -> anyhow::Result<StackRegistration> {
+    let g = StackGeometry::from_stack(stack)?;
+    let frames = (0..stack.frames.len())
+        .map(|i| stack.load_frame(i))
+        .collect::<Result<Vec<_>, _>>()?;
+    let params = RegisterParams {
+        mode,
+        ..RegisterParams::default()
+    };
+    let (_, reg) = register_frames(&g, &frames, &params);
+    Ok(reg.unwrap_or_else(|| StackRegistration {
+        mode,
+        frames: g
+            .frames
+            .iter()
+            .map(|f| FrameRegistration {
+                scale: f.scale,
+                shift_px: f.shift_px,
+                optics_scale: f.scale,
+                source: "optics",
+                residual: f64::NAN,
+                residual_optics: f64::NAN,
+                uncertainty_px: f64::NAN,
+                note: None,
+            })
+            .collect(),
+    }))
+}
+
+/// One line per frame: the optics' scale against the measured one, the shift, the residual.
+fn print_registration(stack: &Stack, r: &StackRegistration) {
+    println!("registration ({:?}):", r.mode);
+    println!("  frame  optics scale  scale     shift px          residual (optics)  ±px    source");
+    for (i, (f, fr)) in r.frames.iter().zip(&stack.frames).enumerate() {
+        println!(
+            "  {i:>5}  {:>12.5}  {:>8.5}  {:>+7.2} {:>+7.2}  {:>8.4} ({:>6.4})  {:>5.3}  {}{}  {}",
+            f.optics_scale,
+            f.scale,
+            f.shift_px[0],
+            f.shift_px[1],
+            f.residual,
+            f.residual_optics,
+            f.uncertainty_px,
+            f.source,
+            f.note
+                .as_deref()
+                .map(|n| format!(": {n}"))
+                .unwrap_or_default(),
+            fr.path.file_name().and_then(|n| n.to_str()).unwrap_or(""),
+        );
     }
 }
 
