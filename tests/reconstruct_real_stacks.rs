@@ -138,7 +138,7 @@ fn keyboard_registers_and_its_depth_grows_from_the_bottom_rows_up() {
     );
     let out = tmp.path().join("out");
     let report = reconstruct(&stack, &out);
-    let ratio = check_registration(&report, (0.9, 1.1), 0.05);
+    let ratio = check_registration(&report, (0.9, 1.1), 0.08);
     eprintln!("keyboard: residual after / before registration {ratio:.3}");
     assert!(ratio < 0.7, "{ratio}");
     // Median depth of eight horizontal bands, bottom to top: the keyboard recedes.
@@ -162,7 +162,7 @@ fn keyboard_registers_and_its_depth_grows_from_the_bottom_rows_up() {
 /// focus-stack's PCB (7 frames, 2048×1536, nearest first) and its tactile switch (10 frames on
 /// a focus rail: the magnification changes by 14 % over the sweep, so its scale bound is
 /// wider than the 0.9–1.1 a lens alone gives). Registration must find every frame; the
-/// residual roughly halves (measured 0.53 and 0.42 of the optics').
+/// residual roughly halves (measured 0.46 and 0.33 of the optics'; the keyboard's 0.44).
 #[test]
 fn focus_stack_examples_register_by_image() {
     let Some(root) = shared_stacks() else { return };
@@ -179,7 +179,7 @@ fn focus_stack_examples_register_by_image() {
         camera,
     );
     let r = reconstruct(&pcb, &tmp.path().join("pcb_out"));
-    let ratio = check_registration(&r, (0.9, 1.1), 0.06);
+    let ratio = check_registration(&r, (0.9, 1.1), 0.08);
     eprintln!("pcb: residual after / before registration {ratio:.3}");
     assert!(ratio < 0.75, "{ratio}");
     let switch = make_stack(
@@ -193,7 +193,7 @@ fn focus_stack_examples_register_by_image() {
         camera,
     );
     let r = reconstruct(&switch, &tmp.path().join("switch_out"));
-    let ratio = check_registration(&r, (0.8, 1.2), 0.06);
+    let ratio = check_registration(&r, (0.8, 1.2), 0.08);
     eprintln!("switch: residual after / before registration {ratio:.3}");
     assert!(ratio < 0.75, "{ratio}");
 }

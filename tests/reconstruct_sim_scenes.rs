@@ -132,7 +132,7 @@ fn outdoor_depth_by_band_and_allfocus_above_the_oracle() {
 ///
 /// The same stack through a lens that breathes half as much as the thin lens predicts (the
 /// manifest keeps the thin lens' scale) with 1.5 px of mount jitter: registration by image
-/// recovers each frame's warp (scale within 2.5e-4, shift within 0.03 px measured) and the
+/// recovers each frame's warp (scale within 1.1e-4, shift within 0.07 px measured) and the
 /// reconstruction matches the clean stack's (median 0.60 %, all-in-focus 44.42 dB); with the
 /// optics' warp alone it falls to 1.11 % and 29.9 dB.
 #[test]

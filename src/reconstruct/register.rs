@@ -265,8 +265,8 @@ pub struct RegisterParams {
     pub mode: Registration,
     /// The finest pyramid level used is the coarsest that keeps at least this many pixels
     /// (full resolution for smaller frames): 1024×768 frames end at half resolution, where
-    /// the estimate is as good (scale within 3e-4 on the sim's slanted plane either way) at a
-    /// quarter of the cost.
+    /// the estimate is as good as at full resolution (on the sim's slanted plane) at a quarter
+    /// of the cost.
     pub finest_level_px: usize,
     /// Coarsest level: the largest whose shorter side keeps at least this many pixels.
     pub coarsest_side_px: usize,
@@ -319,8 +319,9 @@ pub struct FrameRegistration {
     /// the reference was not trusted: see `note`), `optics_agrees` (the image estimate agrees
     /// with the optics, which are kept), or `reference`.
     pub source: &'static str,
-    /// RMS intensity residual (0–1 luma) of the neighbour step after alignment, and before it
-    /// (with the optics' warp): alignment that helps lowers it.
+    /// RMS intensity residual (0–1 luma, over the strongest-gradient pixels of the finest
+    /// level used) of the neighbour step after alignment, and with the optics' warp (same
+    /// photometric fit): alignment that helps lowers it.
     pub residual: f64,
     pub residual_optics: f64,
     /// Standard error of the neighbour step's displacement at the image corner (px).
@@ -354,11 +355,14 @@ impl StackRegistration {
 struct Level {
     w: usize,
     h: usize,
-    img: Vec<f32>,
-    gx: Vec<f32>,
-    gy: Vec<f32>,
-    /// 5-point Laplacian: a Gaussian blur of variance v changes the image by ≈ (v/2)·Δ.
-    lap: Vec<f32>,
+    /// Per pixel: luma, its x and y gradients, and its 5-point Laplacian (a Gaussian blur of
+    /// variance v changes the image by ≈ (v/2)·Δ), interleaved so that one bilinear read
+    /// fetches all of them.
+    px: Vec<[f32; 4]>,
+    /// The pixels (x, y, off the border) this level contributes as a template: all on small
+    /// levels; on large ones the quarter with the strongest gradient (they carry the geometry;
+    /// flat pixels only add noise and time).
+    sel: Vec<[u32; 2]>,
 }
 
 /// Luma pyramid: level 0 is the frame, each next level a [1 3 3 1]/8 decimation by 2 (level-l
@@ -374,22 +378,39 @@ fn pyramid(luma: Vec<f32>, w: usize, h: usize, finest: usize, levels: usize) -> 
             cur = (Vec::new(), 0, 0);
         }
         // Levels finer than the finest one used are only a step on the way down.
-        let (img, (gx, gy, lap)) = if l < finest {
-            (Vec::new(), (Vec::new(), Vec::new(), Vec::new()))
+        let (px, sel) = if l < finest {
+            (Vec::new(), Vec::new())
         } else {
-            let g = gradients(&img, w, h);
-            (img, g)
+            let (gx, gy, lap) = gradients(&img, w, h);
+            let px: Vec<[f32; 4]> = (0..w * h).map(|i| [img[i], gx[i], gy[i], lap[i]]).collect();
+            let sel = select_pixels(&gx, &gy, w, h);
+            (px, sel)
         };
-        out.push(Level {
-            w,
-            h,
-            img,
-            gx,
-            gy,
-            lap,
-        });
+        out.push(Level { w, h, px, sel });
     }
     out
+}
+
+/// Template pixels off the border: all of them on levels up to `SELECT_ABOVE_PX`, else those
+/// whose squared gradient reaches the 75th percentile.
+fn select_pixels(gx: &[f32], gy: &[f32], w: usize, h: usize) -> Vec<[u32; 2]> {
+    const SELECT_ABOVE_PX: usize = 40_000;
+    let inner = (1..h.saturating_sub(1))
+        .flat_map(move |y| (1..w.saturating_sub(1)).map(move |x| [x as u32, y as u32]));
+    if w * h <= SELECT_ABOVE_PX {
+        return inner.collect();
+    }
+    let g2 = |[x, y]: [u32; 2]| {
+        let i = y as usize * w + x as usize;
+        gx[i].powi(2) + gy[i].powi(2)
+    };
+    let mut sample: Vec<f32> = inner.clone().step_by(7).map(g2).collect();
+    if sample.is_empty() {
+        return Vec::new();
+    }
+    let q = sample.len() * 3 / 4;
+    let (_, &mut t, _) = sample.select_nth_unstable_by(q, f32::total_cmp);
+    inner.filter(|&i| g2(i) >= t).collect()
 }
 
 fn decimate(img: &[f32], w: usize, h: usize) -> (Vec<f32>, usize, usize) {
@@ -397,15 +418,25 @@ fn decimate(img: &[f32], w: usize, h: usize) -> (Vec<f32>, usize, usize) {
     let k = [1.0f32, 3.0, 3.0, 1.0];
     let at = |i: isize, n: usize| i.clamp(0, n as isize - 1) as usize;
     let mut rows = vec![0f32; nw * h];
-    for y in 0..h {
+    for (y, row) in rows.chunks_exact_mut(nw).enumerate() {
         let src = &img[y * w..(y + 1) * w];
-        for x in 0..nw {
+        let edge = |x: usize| {
             let c = 2 * x as isize;
-            let mut a = 0.0;
-            for (d, &kk) in (-1..3).zip(&k) {
-                a += kk * src[at(c + d, w)];
-            }
-            rows[y * nw + x] = a / 8.0;
+            (-1..3)
+                .zip(&k)
+                .map(|(d, &kk)| kk * src[at(c + d, w)])
+                .sum::<f32>()
+                / 8.0
+        };
+        // Interior columns read 2x − 1 ..= 2x + 2 without clamping.
+        let last = if 2 * nw + 1 < w { nw } else { nw - 1 };
+        for (x, o) in row.iter_mut().enumerate().take(last).skip(1) {
+            let s = &src[2 * x - 1..2 * x + 3];
+            *o = (s[0] + 3.0 * (s[1] + s[2]) + s[3]) / 8.0;
+        }
+        row[0] = edge(0);
+        for (x, o) in row.iter_mut().enumerate().skip(last.max(1)) {
+            *o = edge(x);
         }
     }
     let mut out = vec![0f32; nw * nh];
@@ -439,14 +470,20 @@ fn gradients(img: &[f32], w: usize, h: usize) -> (Vec<f32>, Vec<f32>, Vec<f32>) 
     (gx, gy, lap)
 }
 
+/// Bilinear read of luma and gradients at (x, y), inside [0, w − 1) × [0, h − 1).
 #[inline]
-fn bilinear(v: &[f32], w: usize, x: f64, y: f64) -> f32 {
+fn bilinear3(v: &[[f32; 4]], w: usize, x: f64, y: f64) -> [f32; 3] {
     let (x0, y0) = (x.floor() as usize, y.floor() as usize);
     let (tx, ty) = ((x - x0 as f64) as f32, (y - y0 as f64) as f32);
     let i = y0 * w + x0;
-    let top = v[i] + tx * (v[i + 1] - v[i]);
-    let bot = v[i + w] + tx * (v[i + w + 1] - v[i + w]);
-    top + ty * (bot - top)
+    let (a, b, c, d) = (v[i], v[i + 1], v[i + w], v[i + w + 1]);
+    let mut o = [0f32; 3];
+    for (k, o) in o.iter_mut().enumerate() {
+        let top = a[k] + tx * (b[k] - a[k]);
+        let bot = c[k] + tx * (d[k] - c[k]);
+        *o = top + ty * (bot - top);
+    }
+    o
 }
 
 /// Result of aligning one frame pair.
@@ -515,9 +552,31 @@ struct Normal {
     abs_r: Vec<f32>,
 }
 
-/// Accumulate the Huber-weighted normal equations of `m` over the template pixels (every
-/// `stride`-th row and column) whose warped position lies inside the moving level.
-#[allow(clippy::too_many_arguments)]
+/// Pixels per block of [`accumulate`]: the Jacobian rows of a block are kept column-wise so
+/// that the normal equations are sums of contiguous f32 products (vectorised), added into f64
+/// once per block.
+const BLOCK: usize = 256;
+
+/// Σ a·b in eight independent lanes (so that the compiler may vectorise the sum).
+fn dot(a: &[f32], b: &[f32]) -> f32 {
+    let mut acc = [0f32; 8];
+    let (ca, cb) = (a.chunks_exact(8), b.chunks_exact(8));
+    let tail: f32 = ca
+        .remainder()
+        .iter()
+        .zip(cb.remainder())
+        .map(|(x, y)| x * y)
+        .sum();
+    for (x, y) in ca.zip(cb) {
+        for l in 0..8 {
+            acc[l] += x[l] * y[l];
+        }
+    }
+    acc.iter().sum::<f32>() + tail
+}
+
+/// Accumulate the Huber-weighted normal equations of `m` over the template's selected pixels
+/// whose warped position lies inside the moving level.
 fn accumulate(
     tl: &Level,
     ml: &Level,
@@ -525,7 +584,6 @@ fn accumulate(
     corner: f64,
     m: &Model,
     huber: f64,
-    stride: usize,
     keep_residuals: bool,
 ) -> Normal {
     let mut o = Normal {
@@ -537,46 +595,76 @@ fn accumulate(
         abs_r: Vec::new(),
     };
     let (xmax, ymax) = (ml.w as f64 - 1.001, ml.h as f64 - 1.001);
-    for y in (1..tl.h.saturating_sub(1)).step_by(stride) {
-        let my = cl[1] + (y as f64 - cl[1]) * m.scale + m.shift[1];
-        if my < 0.0 || my >= ymax {
+    // Column-wise Jacobian of the block, the weights and the weighted residuals.
+    let mut jc = [[0f32; BLOCK]; NP];
+    let mut wv = [0f32; BLOCK];
+    let mut wr = [0f32; BLOCK];
+    let mut fill = 0usize;
+    let flush = |o: &mut Normal,
+                 jc: &[[f32; BLOCK]; NP],
+                 wv: &[f32; BLOCK],
+                 wr: &[f32; BLOCK],
+                 n: usize| {
+        let mut wj = [0f32; BLOCK];
+        for i in 0..NP {
+            let ji = &jc[i][..n];
+            o.g[i] += dot(ji, &wr[..n]) as f64;
+            for ((o, &a), &w) in wj.iter_mut().zip(ji).zip(&wv[..n]) {
+                *o = a * w;
+            }
+            for (hk, jk) in o.h[i].iter_mut().zip(jc).skip(i) {
+                *hk += dot(&wj[..n], &jk[..n]) as f64;
+            }
+        }
+    };
+    for &[xi, yi] in &tl.sel {
+        let (x, y) = (xi as f64, yi as f64);
+        let (dx, dy) = (x - cl[0], y - cl[1]);
+        let (mx, my) = (
+            cl[0] + dx * m.scale + m.shift[0],
+            cl[1] + dy * m.scale + m.shift[1],
+        );
+        if mx < 0.0 || mx >= xmax || my < 0.0 || my >= ymax {
             continue;
         }
-        let dy = y as f64 - cl[1];
-        for x in (1..tl.w.saturating_sub(1)).step_by(stride) {
-            let mx = cl[0] + (x as f64 - cl[0]) * m.scale + m.shift[0];
-            if mx < 0.0 || mx >= xmax {
-                continue;
-            }
-            let a = tl.img[y * tl.w + x] as f64;
-            let la = tl.lap[y * tl.w + x] as f64;
-            let mv = bilinear(&ml.img, ml.w, mx, my) as f64;
-            let bx = bilinear(&ml.gx, ml.w, mx, my) as f64;
-            let by = bilinear(&ml.gy, ml.w, mx, my) as f64;
-            let dx = x as f64 - cl[0];
-            let (ux, uy) = (dx / corner, dy / corner);
-            let blur = m.blur[0] + m.blur[1] * ux + m.blur[2] * uy;
-            let r = mv - m.gain * a - m.offset - blur * la;
-            let j = [bx * dx + by * dy, bx, by, -a, -1.0, -la, -la * ux, -la * uy];
-            let wgt = if r.abs() <= huber {
-                1.0
-            } else {
-                huber / r.abs()
-            };
-            for i in 0..NP {
-                o.g[i] += wgt * j[i] * r;
-                for k in i..NP {
-                    o.h[i][k] += wgt * j[i] * j[k];
-                }
-            }
-            o.r2 += wgt * r * r;
-            o.wsum += wgt;
-            o.n += 1;
-            if keep_residuals {
-                o.abs_r.push(r.abs() as f32);
-            }
+        let [a, _, _, la] = tl.px[yi as usize * tl.w + xi as usize];
+        let [mv, bx, by] = bilinear3(&ml.px, ml.w, mx, my);
+        let (ux, uy) = ((dx / corner) as f32, (dy / corner) as f32);
+        let blur = (m.blur[0] + m.blur[1] * ux as f64 + m.blur[2] * uy as f64) as f32;
+        let r = mv - m.gain as f32 * a - m.offset as f32 - blur * la;
+        let j = [
+            bx * dx as f32 + by * dy as f32,
+            bx,
+            by,
+            -a,
+            -1.0,
+            -la,
+            -la * ux,
+            -la * uy,
+        ];
+        let wgt = if (r.abs() as f64) <= huber {
+            1.0
+        } else {
+            (huber / r.abs() as f64) as f32
+        };
+        for (col, &v) in jc.iter_mut().zip(&j) {
+            col[fill] = v;
+        }
+        wv[fill] = wgt;
+        wr[fill] = wgt * r;
+        fill += 1;
+        o.r2 += (wgt * r * r) as f64;
+        o.wsum += wgt as f64;
+        o.n += 1;
+        if keep_residuals {
+            o.abs_r.push(r.abs());
+        }
+        if fill == BLOCK {
+            flush(&mut o, &jc, &wv, &wr, fill);
+            fill = 0;
         }
     }
+    flush(&mut o, &jc, &wv, &wr, fill);
     for i in 0..NP {
         for k in 0..i {
             o.h[i][k] = o.h[k][i];
@@ -630,14 +718,11 @@ fn align_pair(
             + cl[1].max(tl.h as f64 - 1.0 - cl[1]).powi(2))
         .sqrt()
         .max(1.0);
-        // Every other row and column on large levels: a quarter of the work, and the
-        // estimate's standard error (reported) grows by about two.
-        let stride = if tl.w * tl.h > 40_000 { 2 } else { 1 };
         // Coarse levels only need to land in the next level's basin.
         let last_level = l == finest;
         let tol = if last_level { 2e-3 } else { 0.02 * f };
         for it in 0..p.iterations {
-            let ne = accumulate(tl, ml, cl, corner, &m, huber, stride, it == 0);
+            let ne = accumulate(tl, ml, cl, corner, &m, huber, it == 0);
             if ne.n < 64 {
                 break;
             }
@@ -686,7 +771,7 @@ fn align_pair(
         if last_level {
             // The residual after alignment, and with the optics' warp (same photometry).
             let rms = |mm: &Model| {
-                let ne = accumulate(tl, ml, cl, corner, mm, f64::INFINITY, stride, false);
+                let ne = accumulate(tl, ml, cl, corner, mm, f64::INFINITY, false);
                 (ne.r2 / ne.wsum.max(1.0)).sqrt()
             };
             fit.residual = rms(&m);
