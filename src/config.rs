@@ -113,6 +113,8 @@ pub struct CalibrationConfig {
 pub struct ReconstructConfig {
     /// `direct` (fast depth from focus) or `lightfield` (the paper's path).
     pub method: String,
+    /// `auto`, `image` or `optics` (`focusd reconstruct --registration`).
+    pub registration: String,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -222,6 +224,18 @@ impl Config {
                 format!(
                     "{:?}: use \"direct\" or \"lightfield\"",
                     self.reconstruct.method
+                ),
+            );
+        }
+        if !matches!(
+            self.reconstruct.registration.as_str(),
+            "auto" | "image" | "optics"
+        ) {
+            return bad(
+                "reconstruct.registration",
+                format!(
+                    "{:?}: use \"auto\", \"image\" or \"optics\"",
+                    self.reconstruct.registration
                 ),
             );
         }

@@ -561,6 +561,8 @@ async fn process(
         .arg(&dir)
         .arg("--method")
         .arg(&method)
+        .arg("--registration")
+        .arg(&inner.config.reconstruct.registration)
         .kill_on_drop(true);
     if let Some(targets) = &targets_arg {
         cmd.arg("--targets").arg(targets);
