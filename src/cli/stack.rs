@@ -82,20 +82,7 @@ fn register(stack: &Stack, mode: Registration) -> anyhow::Result<StackRegistrati
     let (_, reg) = register_frames(&g, &frames, &params);
     Ok(reg.unwrap_or_else(|| StackRegistration {
         mode,
-        frames: g
-            .frames
-            .iter()
-            .map(|f| FrameRegistration {
-                scale: f.scale,
-                shift_px: f.shift_px,
-                optics_scale: f.scale,
-                source: "optics",
-                residual: f64::NAN,
-                residual_optics: f64::NAN,
-                uncertainty_px: f64::NAN,
-                note: None,
-            })
-            .collect(),
+        frames: g.warps().iter().map(FrameRegistration::optics).collect(),
     }))
 }
 

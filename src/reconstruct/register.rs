@@ -338,16 +338,19 @@ pub struct StackRegistration {
     pub frames: Vec<FrameRegistration>,
 }
 
-impl StackRegistration {
-    pub fn warps(&self, principal_point_px: [f64; 2]) -> Vec<Warp> {
-        self.frames
-            .iter()
-            .map(|f| Warp {
-                scale: f.scale,
-                principal_point_px,
-                shift_px: f.shift_px,
-            })
-            .collect()
+impl FrameRegistration {
+    /// A frame left at the optics' warp, with nothing measured.
+    pub fn optics(warp: &Warp) -> Self {
+        FrameRegistration {
+            scale: warp.scale,
+            shift_px: warp.shift_px,
+            optics_scale: warp.scale,
+            source: "optics",
+            residual: f64::NAN,
+            residual_optics: f64::NAN,
+            uncertainty_px: f64::NAN,
+            note: None,
+        }
     }
 }
 
@@ -919,18 +922,7 @@ pub fn estimate(
         frames: frames
             .into_iter()
             .zip(optics)
-            .map(|(f, o)| {
-                f.unwrap_or(FrameRegistration {
-                    scale: o.scale,
-                    shift_px: o.shift_px,
-                    optics_scale: o.scale,
-                    source: "optics",
-                    residual: f64::NAN,
-                    residual_optics: f64::NAN,
-                    uncertainty_px: f64::NAN,
-                    note: None,
-                })
-            })
+            .map(|(f, o)| f.unwrap_or_else(|| FrameRegistration::optics(o)))
             .collect(),
     }
 }
