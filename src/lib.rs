@@ -14,6 +14,7 @@ pub mod fuse;
 pub mod imageio;
 pub mod optics;
 pub mod ply;
+pub mod preview;
 pub mod reconstruct;
 pub mod service;
 pub mod servo;

@@ -98,8 +98,12 @@ fn finish(result: anyhow::Result<ExitCode>) -> ExitCode {
 fn init_logging(filter: &str, json: bool) {
     use tracing_subscriber::EnvFilter;
     let filter = EnvFilter::try_new(filter).unwrap_or_else(|_| EnvFilter::new("info"));
+    // Colour only on a terminal: a file or the journal gets plain text (and `NO_COLOR` wins).
+    let ansi = std::io::IsTerminal::is_terminal(&std::io::stderr())
+        && std::env::var_os("NO_COLOR").is_none_or(|v| v.is_empty());
     let builder = tracing_subscriber::fmt()
         .with_env_filter(filter)
+        .with_ansi(ansi)
         .with_writer(std::io::stderr);
     // A second initialisation (never expected in the binary) is harmless: keep the first.
     let _ = if json {

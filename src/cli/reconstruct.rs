@@ -237,24 +237,8 @@ pub fn run(args: ReconstructArgs) -> anyhow::Result<ExitCode> {
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("creating {}", args.out.display()))?;
 
-    let mut last_stage = String::new();
-    let mut progress = |stage: &str, done: usize, total: usize| {
-        if stage != last_stage {
-            if !last_stage.is_empty() {
-                eprintln!();
-            }
-            last_stage = stage.to_string();
-        }
-        let width = 24;
-        let filled = (done * width).checked_div(total).unwrap_or(width);
-        eprint!(
-            "\r[{:>6.2}s] {stage:<16} [{}{}] {done}/{total}",
-            t0.elapsed().as_secs_f64(),
-            "#".repeat(filled),
-            "-".repeat(width - filled)
-        );
-        let _ = std::io::stderr().flush();
-    };
+    let mut bar = ProgressBar::new(t0, std::io::IsTerminal::is_terminal(&std::io::stderr()));
+    let mut progress = |stage: &str, done: usize, total: usize| bar.update(stage, done, total);
     let out = match reconstruct::reconstruct(&src, &params, &mut progress) {
         Ok(o) => o,
         Err(
@@ -267,7 +251,7 @@ pub fn run(args: ReconstructArgs) -> anyhow::Result<ExitCode> {
         }
         Err(e) => return Err(e).context("reconstruction failed"),
     };
-    eprintln!();
+    bar.finish();
     if let Some(r) = &out.registration {
         print_registration(r);
     }
@@ -394,7 +378,10 @@ fn write_outputs(
     )?;
     imageio::write_png(
         &dir.join("depth_preview.png"),
-        &img(preview(&out.depth_m, w, h))?,
+        &img({
+            let (pw, ph, rgb) = focusd::preview::depth_preview(&out.depth_m, w, h);
+            Image::from_u8(pw, ph, 3, rgb)
+        })?,
     )?;
     let bits = if out.bit_depth == 16 { 16 } else { 8 };
     imageio::write_png(
@@ -553,35 +540,72 @@ fn write_targets(
     Ok(targets.len())
 }
 
-/// Colour-mapped depth (near = warm, far = cool; invalid = black), range from the 2nd–98th
-/// percentile of the valid depths.
-fn preview(depth: &[f32], w: usize, h: usize) -> Option<Image> {
-    let mut v: Vec<f32> = depth.iter().copied().filter(|d| d.is_finite()).collect();
-    let (lo, hi) = if v.is_empty() {
-        (0.0, 1.0)
-    } else {
-        v.sort_by(f32::total_cmp);
-        let q = |p: f64| v[((v.len() - 1) as f64 * p) as usize];
-        (q(0.02), q(0.98).max(q(0.02) + 1e-6))
-    };
-    let mut rgb = Vec::with_capacity(w * h * 3);
-    for &d in depth {
-        if !d.is_finite() {
-            rgb.extend_from_slice(&[0, 0, 0]);
-            continue;
+/// Reconstruct's progress on stderr: on a terminal a bar per stage, redrawn in place (`\r`) and
+/// completed at its total when the next stage starts; elsewhere (a file, the journal, a pipe)
+/// one plain line per stage, written when it ends.
+struct ProgressBar {
+    t0: Instant,
+    terminal: bool,
+    stage: String,
+    total: usize,
+}
+
+impl ProgressBar {
+    fn new(t0: Instant, terminal: bool) -> Self {
+        ProgressBar {
+            t0,
+            terminal,
+            stage: String::new(),
+            total: 0,
         }
-        let t = ((d - lo) / (hi - lo)).clamp(0.0, 1.0);
-        // A compact turbo-like ramp: red → yellow → green → cyan → blue.
-        let (r, g, b) = (
-            (1.5 - (4.0 * t - 0.5).abs())
-                .clamp(0.0, 1.0)
-                .max(if t < 0.25 { 1.0 } else { 0.0 }),
-            (1.5 - (4.0 * t - 2.0).abs()).clamp(0.0, 1.0),
-            (1.5 - (4.0 * t - 3.5).abs()).clamp(0.0, 1.0),
-        );
-        rgb.extend_from_slice(&[(r * 255.0) as u8, (g * 255.0) as u8, (b * 255.0) as u8]);
     }
-    Image::from_u8(w, h, 3, rgb)
+
+    fn update(&mut self, stage: &str, done: usize, total: usize) {
+        if stage != self.stage {
+            self.finish();
+            self.stage = stage.to_string();
+        }
+        self.total = total;
+        if self.terminal {
+            self.draw(done);
+        }
+    }
+
+    /// End the current stage: its bar drawn full, or its plain line.
+    fn finish(&mut self) {
+        if self.stage.is_empty() {
+            return;
+        }
+        if self.terminal {
+            self.draw(self.total);
+            eprintln!();
+        } else {
+            eprintln!(
+                "[{:>6.2}s] {} {}/{}",
+                self.t0.elapsed().as_secs_f64(),
+                self.stage,
+                self.total,
+                self.total
+            );
+        }
+        self.stage.clear();
+    }
+
+    fn draw(&self, done: usize) {
+        let width = 24;
+        let filled = (done.min(self.total) * width)
+            .checked_div(self.total)
+            .unwrap_or(width);
+        eprint!(
+            "\r[{:>6.2}s] {:<16} [{}{}] {done}/{}",
+            self.t0.elapsed().as_secs_f64(),
+            self.stage,
+            "#".repeat(filled),
+            "-".repeat(width - filled),
+            self.total
+        );
+        let _ = std::io::stderr().flush();
+    }
 }
 
 pub fn run_eval(args: EvalArgs) -> anyhow::Result<ExitCode> {

@@ -1,0 +1,188 @@
+//! Pictures for a person: the depth map colour-mapped, with a colour bar under it that carries
+//! its range in metres (a 16-bit depth PNG is near-black in any viewer). Pure buffers in and out.
+
+/// Height of the strip under the image that holds the colour bar and its labels.
+fn strip_height(width: usize) -> usize {
+    (width / 16).clamp(28, 64)
+}
+
+/// The colour of `t` in [0, 1] (near = warm, far = cool): red → yellow → green → cyan → blue.
+pub fn ramp(t: f32) -> [u8; 3] {
+    let t = t.clamp(0.0, 1.0);
+    let r = (1.5 - (4.0 * t - 0.5).abs())
+        .clamp(0.0, 1.0)
+        .max(if t < 0.25 { 1.0 } else { 0.0 });
+    let g = (1.5 - (4.0 * t - 2.0).abs()).clamp(0.0, 1.0);
+    let b = (1.5 - (4.0 * t - 3.5).abs()).clamp(0.0, 1.0);
+    [(r * 255.0) as u8, (g * 255.0) as u8, (b * 255.0) as u8]
+}
+
+/// The 2nd–98th percentile of the finite, positive depths (the preview's range), or None.
+pub fn depth_range_m(depth_m: &[f32]) -> Option<(f32, f32)> {
+    let mut v: Vec<f32> = depth_m
+        .iter()
+        .copied()
+        .filter(|d| d.is_finite() && *d > 0.0)
+        .collect();
+    if v.is_empty() {
+        return None;
+    }
+    v.sort_by(f32::total_cmp);
+    let q = |p: f64| v[((v.len() - 1) as f64 * p) as usize];
+    Some((q(0.02), q(0.98).max(q(0.02) + 1e-6)))
+}
+
+/// Colour-mapped depth (invalid = black) over a strip with the colour bar and the range's
+/// ends and middle in metres. Returns (width, height, RGB8).
+pub fn depth_preview(depth_m: &[f32], width: usize, height: usize) -> (usize, usize, Vec<u8>) {
+    let (lo, hi) = depth_range_m(depth_m).unwrap_or((0.0, 1.0));
+    let strip = strip_height(width);
+    let out_h = height + strip;
+    let mut rgb = vec![0u8; width * out_h * 3];
+    for (px, &d) in rgb
+        .chunks_exact_mut(3)
+        .zip(depth_m.iter().take(width * height))
+    {
+        if d.is_finite() && d > 0.0 {
+            px.copy_from_slice(&ramp((d - lo) / (hi - lo)));
+        }
+    }
+    // The strip: dark grey, the bar across the middle 80 %, labels under its ends and middle.
+    let strip_rgb = &mut rgb[width * height * 3..];
+    strip_rgb.fill(32);
+    let scale = (strip / 14).max(1);
+    let (bar_y0, bar_y1) = (strip / 8, strip / 8 + strip / 3);
+    let (bar_x0, bar_x1) = (width / 10, width - width / 10);
+    if bar_x1 > bar_x0 + 1 {
+        for y in bar_y0..bar_y1 {
+            for x in bar_x0..bar_x1 {
+                let t = (x - bar_x0) as f32 / (bar_x1 - bar_x0 - 1) as f32;
+                let i = (y * width + x) * 3;
+                strip_rgb[i..i + 3].copy_from_slice(&ramp(t));
+            }
+        }
+    }
+    let label_y = bar_y1 + strip / 10;
+    let labels = [
+        (bar_x0, format!("{lo:.2} m")),
+        ((bar_x0 + bar_x1) / 2, format!("{:.2} m", 0.5 * (lo + hi))),
+        (bar_x1, format!("{hi:.2} m")),
+    ];
+    for (x_centre, text) in &labels {
+        let text_w = text.len() * 6 * scale;
+        let x0 = x_centre.saturating_sub(text_w / 2);
+        draw_text(strip_rgb, width, strip, x0, label_y, scale, text);
+    }
+    (width, out_h, rgb)
+}
+
+/// 5×7 glyphs (rows top to bottom, bit 4 = leftmost column) for what the labels use.
+fn glyph(c: char) -> Option<[u8; 7]> {
+    Some(match c {
+        '0' => [0x0e, 0x11, 0x13, 0x15, 0x19, 0x11, 0x0e],
+        '1' => [0x04, 0x0c, 0x04, 0x04, 0x04, 0x04, 0x0e],
+        '2' => [0x0e, 0x11, 0x01, 0x02, 0x04, 0x08, 0x1f],
+        '3' => [0x1f, 0x02, 0x04, 0x02, 0x01, 0x11, 0x0e],
+        '4' => [0x02, 0x06, 0x0a, 0x12, 0x1f, 0x02, 0x02],
+        '5' => [0x1f, 0x10, 0x1e, 0x01, 0x01, 0x11, 0x0e],
+        '6' => [0x06, 0x08, 0x10, 0x1e, 0x11, 0x11, 0x0e],
+        '7' => [0x1f, 0x01, 0x02, 0x04, 0x08, 0x08, 0x08],
+        '8' => [0x0e, 0x11, 0x11, 0x0e, 0x11, 0x11, 0x0e],
+        '9' => [0x0e, 0x11, 0x11, 0x0f, 0x01, 0x02, 0x0c],
+        '.' => [0x00, 0x00, 0x00, 0x00, 0x00, 0x0c, 0x0c],
+        '-' => [0x00, 0x00, 0x00, 0x1f, 0x00, 0x00, 0x00],
+        'm' => [0x00, 0x00, 0x1a, 0x15, 0x15, 0x11, 0x11],
+        ' ' => [0; 7],
+        _ => return None,
+    })
+}
+
+/// Draw `text` in white at (x0, y0), each glyph pixel `scale`² pixels; clipped to the buffer.
+fn draw_text(
+    rgb: &mut [u8],
+    width: usize,
+    height: usize,
+    x0: usize,
+    y0: usize,
+    scale: usize,
+    text: &str,
+) {
+    for (n, c) in text.chars().enumerate() {
+        let Some(rows) = glyph(c) else { continue };
+        let gx = x0 + n * 6 * scale;
+        for (r, bits) in rows.iter().enumerate() {
+            for col in 0..5 {
+                if bits & (0x10 >> col) == 0 {
+                    continue;
+                }
+                for dy in 0..scale {
+                    for dx in 0..scale {
+                        let (x, y) = (gx + col * scale + dx, y0 + r * scale + dy);
+                        if x < width && y < height {
+                            let i = (y * width + x) * 3;
+                            rgb[i..i + 3].copy_from_slice(&[255, 255, 255]);
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn ramp_runs_warm_to_cool() {
+        let near = ramp(0.0);
+        let far = ramp(1.0);
+        assert!(near[0] > 200 && near[2] < 50, "{near:?}");
+        assert!(far[2] > 200 && far[0] < 50, "{far:?}");
+    }
+
+    #[test]
+    fn preview_maps_depth_and_draws_a_labelled_bar() {
+        let (w, h) = (320, 120);
+        // Depth from 1 m (left) to 3 m (right); one invalid pixel.
+        let mut depth: Vec<f32> = (0..w * h)
+            .map(|i| 1.0 + 2.0 * (i % w) as f32 / (w - 1) as f32)
+            .collect();
+        depth[5 * w + 5] = f32::NAN;
+        let (ow, oh, rgb) = depth_preview(&depth, w, h);
+        assert_eq!(ow, w);
+        let strip = oh - h;
+        assert!(strip >= 28);
+        let px = |x: usize, y: usize| {
+            let i = (y * ow + x) * 3;
+            [rgb[i], rgb[i + 1], rgb[i + 2]]
+        };
+        assert_eq!(px(5, 5), [0, 0, 0], "invalid depth is black");
+        // Near is warm, far is cool, in the image and along the bar.
+        assert!(px(10, 60)[0] > px(w - 10, 60)[0]);
+        assert!(px(10, 60)[2] < px(w - 10, 60)[2]);
+        let bar_y = h + strip / 8 + 1;
+        assert_eq!(px(w / 10, bar_y), ramp(0.0));
+        assert_eq!(px(w - w / 10 - 1, bar_y), ramp(1.0));
+        // Labels: white pixels under the bar, and none where no label is.
+        let white = (h + strip / 2..oh)
+            .flat_map(|y| (0..ow).map(move |x| (x, y)))
+            .filter(|&(x, y)| px(x, y) == [255, 255, 255])
+            .count();
+        assert!(white > 50, "{white} label pixels");
+    }
+
+    #[test]
+    fn range_ignores_invalid_depths_and_none_when_empty() {
+        assert_eq!(depth_range_m(&[f32::NAN, 0.0, -1.0]), None);
+        let (lo, hi) = depth_range_m(&[1.0, 2.0, f32::INFINITY, 3.0]).unwrap();
+        assert!((1.0..=3.0).contains(&lo) && hi > lo);
+    }
+
+    #[test]
+    fn every_label_character_has_a_glyph() {
+        for c in "0123456789.- m".chars() {
+            assert!(glyph(c).is_some(), "{c}");
+        }
+    }
+}
