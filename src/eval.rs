@@ -216,6 +216,9 @@ pub struct EdgeMetrics {
     /// Bad-pixel rate per distance band, bands 0..`FAR_PX`.
     /// (null where a band holds no pixels).
     pub bad_rate_by_distance: Vec<Option<f64>>,
+    /// The bands of `bad_rate_by_distance`: band k holds the pixels whose distance from the
+    /// nearest depth edge rounds to `bad_rate_distance_px[k]` px (i.e. lies in [k − ½, k + ½)).
+    pub bad_rate_distance_px: Vec<usize>,
 }
 
 /// Relative depth jump between 4-neighbours that makes a depth edge.
@@ -310,6 +313,7 @@ pub fn edge_metrics(
         blur_diameter_px: median(blur),
         far_field_bad_rate: far,
         bad_rate_by_distance: rate,
+        bad_rate_distance_px: (0..FAR_PX).collect(),
     })
 }
 
@@ -707,6 +711,19 @@ pub fn evaluate(
             }
         }
     }
+    report.insert(
+        "units".into(),
+        json!({
+            "rmse_m, mae_m": "metres",
+            "abs_rel, abs_rel_median, bad_5pct, bad_25pct, delta_1_25, coverage": "fractions (0–1)",
+            "depth bumpiness": "mean Frobenius norm of the Hessian of the depth error (m per px², central differences), each clipped at 0.05, ×100",
+            "disparity bumpiness": "the same on the disparity error (px per px²)",
+            "mse_x100": "mean squared disparity error (px²) ×100",
+            "badpix_*": "fraction of pixels whose disparity error exceeds the threshold (px)",
+            "depth_edges": "halo_width_px and blur_diameter_px in pixels; bad_rate_by_distance[k] is the bad-pixel rate at bad_rate_distance_px[k] px from the nearest depth edge",
+            "psnr_db": "decibels (peak 1)",
+        }),
+    );
     Ok(serde_json::Value::Object(report))
 }
 

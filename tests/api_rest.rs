@@ -242,6 +242,13 @@ fn triggers_queue_and_idempotency() {
     let s = start("", 1);
     let a = post(&s, r#"{"frames": 5}"#);
     assert_eq!(a.status, 202, "{}", a.body);
+    // No devices here: the 202 says the capture cannot run yet, and why.
+    let warning = a.json()["warning"].as_str().unwrap_or("").to_string();
+    assert!(
+        warning.contains("not ready") && warning.contains("/readyz"),
+        "{}",
+        a.body
+    );
     let id = a.json()["id"].as_str().unwrap().to_string();
     assert!(
         a.headers.contains(&format!("/v1/captures/{id}")),

@@ -72,6 +72,7 @@ fn check_prints_a_summary_for_a_good_stack() {
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(v["frames"].as_array().unwrap().len(), 3);
     assert_eq!(v["reference"], 2);
+    assert_eq!(v["ok"], true);
 }
 
 #[test]
@@ -113,6 +114,18 @@ fn check_exits_2_and_names_every_problem() {
         .unwrap();
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("/nonexistent/stack"));
+    // With --json the answer is JSON on stdout, also when there is no stack.
+    let out = focusd()
+        .args(["stack", "check", "--json", "/nonexistent/stack"])
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(v["ok"], false);
+    assert!(
+        v["error"].as_str().unwrap().contains("/nonexistent/stack"),
+        "{v}"
+    );
 }
 
 #[test]

@@ -48,8 +48,11 @@ pub fn run(args: StackArgs) -> anyhow::Result<ExitCode> {
                 };
                 if json {
                     let mut v = serde_json::to_value(&stack)?;
-                    if let (Some(r), Some(o)) = (&reg, v.as_object_mut()) {
-                        o.insert("registration".into(), serde_json::to_value(r)?);
+                    if let Some(o) = v.as_object_mut() {
+                        o.insert("ok".into(), true.into());
+                        if let Some(r) = &reg {
+                            o.insert("registration".into(), serde_json::to_value(r)?);
+                        }
                     }
                     println!("{}", serde_json::to_string_pretty(&v)?);
                 } else {
@@ -60,6 +63,16 @@ pub fn run(args: StackArgs) -> anyhow::Result<ExitCode> {
                     println!("ok");
                 }
                 Ok(ExitCode::SUCCESS)
+            }
+            Err(err) if json => {
+                // `--json` promises JSON on stdout, also for a stack that is not valid.
+                let v = serde_json::json!({
+                    "ok": false,
+                    "dir": dir,
+                    "error": err.to_string(),
+                });
+                println!("{}", serde_json::to_string_pretty(&v)?);
+                Ok(ExitCode::from(EXIT_INVALID_INPUT))
             }
             Err(err) => {
                 report_invalid(&err);

@@ -120,7 +120,9 @@ pub const ROUTES: &[Route] = &[
     r(
         "get",
         "/v1/captures/{id}/{file}",
-        "A result: depth.pfm, depth.png, allfocus.png, cloud.ply, targets.json, stack.toml",
+        "A result, under the names `focusd reconstruct` writes: depth_m.pfm, depth_mm.png, \
+         depth_preview.png, confidence.png, allfocus.png, cloud.ply, targets.json, report.json, \
+         stack.toml (depth.pfm and depth.png: aliases of depth_m.pfm and depth_mm.png)",
     ),
     r(
         "get",
@@ -315,6 +317,9 @@ struct CaptureView {
     request: serde_json::Value,
     timings: serde_json::Value,
     links: serde_json::Value,
+    /// Only in the answer to a trigger taken while the devices are not ready.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    warning: Option<String>,
 }
 
 fn view(st: &AppState, rec: CaptureRecord) -> CaptureView {
@@ -332,10 +337,14 @@ fn view(st: &AppState, rec: CaptureRecord) -> CaptureView {
         error: rec.error,
         request: serde_json::from_str(&rec.request).unwrap_or(serde_json::Value::Null),
         timings,
+        warning: None,
         links: json!({
             "self": base,
             "depth_pfm": format!("{base}/depth.pfm"),
             "depth_png": format!("{base}/depth.png"),
+            "depth_preview": format!("{base}/depth_preview.png"),
+            "confidence": format!("{base}/confidence.png"),
+            "report": format!("{base}/report.json"),
             "allfocus": format!("{base}/allfocus.png"),
             "cloud": format!("{base}/cloud.ply"),
             "targets": format!("{base}/targets.json"),
@@ -413,9 +422,41 @@ async fn create_capture(
     Ok(accepted(&st, rec, StatusCode::ACCEPTED))
 }
 
+/// Why a capture taken now may not run (devices not ready), for the 202's `warning`.
+fn readiness_warning(st: &AppState) -> Option<String> {
+    let d = st.0.device.borrow().clone();
+    if d.ready {
+        return None;
+    }
+    let brief = |v: &serde_json::Value| match v {
+        serde_json::Value::Null => "absent".to_string(),
+        serde_json::Value::String(s) => s.clone(),
+        v => match v.get("connected").and_then(|c| c.as_bool()) {
+            Some(true) => "connected".into(),
+            Some(false) => "not connected".into(),
+            None => v
+                .get("state")
+                .and_then(|s| s.as_str())
+                .map(str::to_string)
+                .unwrap_or_else(|| v.to_string()),
+        },
+    };
+    Some(format!(
+        "queued, but the devices are not ready (servo: {}; camera: {}): the capture waits up to \
+         30 s for the servo and fails if the camera is still not connected; GET /readyz says \
+         when they are",
+        brief(&d.servo),
+        brief(&d.camera)
+    ))
+}
+
 fn accepted(st: &AppState, rec: CaptureRecord, status: StatusCode) -> Response {
     let location = format!("/v1/captures/{}", rec.id);
-    let mut resp = (status, Json(view(st, rec))).into_response();
+    let mut v = view(st, rec);
+    if status == StatusCode::ACCEPTED {
+        v.warning = readiness_warning(st);
+    }
+    let mut resp = (status, Json(v)).into_response();
     if let Ok(v) = HeaderValue::from_str(&location) {
         resp.headers_mut().insert(header::LOCATION, v);
     }
@@ -491,8 +532,11 @@ async fn delete_capture(
 /// Public result names → files in the capture directory, with content types.
 fn result_file(name: &str) -> Option<(&'static str, &'static str)> {
     Some(match name {
-        "depth.pfm" => ("depth_m.pfm", "image/x-portable-floatmap"),
-        "depth.png" => ("depth_mm.png", "image/png"),
+        "depth_m.pfm" | "depth.pfm" => ("depth_m.pfm", "image/x-portable-floatmap"),
+        "depth_mm.png" | "depth.png" => ("depth_mm.png", "image/png"),
+        "depth_preview.png" => ("depth_preview.png", "image/png"),
+        "confidence.png" => ("confidence.png", "image/png"),
+        "report.json" => ("report.json", "application/json"),
         "allfocus.png" => ("allfocus.png", "image/png"),
         "cloud.ply" => ("cloud.ply", "application/octet-stream"),
         "targets.json" => ("targets.json", "application/json"),
@@ -533,7 +577,11 @@ async fn get_result(
         ApiError::field(
             StatusCode::NOT_FOUND,
             "file",
-            format!("no result named {file:?}"),
+            format!(
+                "no result named {file:?}; results: depth_m.pfm, depth_mm.png, \
+                 depth_preview.png, confidence.png, allfocus.png, cloud.ply, targets.json, \
+                 report.json, stack.toml"
+            ),
         )
     })?;
     send_file(&st, id, name, ty).await

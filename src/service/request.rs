@@ -61,24 +61,125 @@ fn err(field: &str, message: impl Into<String>) -> FieldError {
     }
 }
 
-/// Parse JSON, naming the field at fault (`serde_path_to_error`).
+/// Parse JSON, naming the field at fault (`serde_path_to_error`), in words a user reads: what
+/// was expected where, not the parser's token names.
 pub fn parse(body: &[u8]) -> Result<CaptureRequest, FieldError> {
     if body.iter().all(u8::is_ascii_whitespace) {
         return Ok(CaptureRequest::default());
+    }
+    const EXAMPLE: &str = r#"{"frames": 17, "focus_near_m": 0.5, "focus_far_m": 2.0}"#;
+    let first = body.iter().find(|b| !b.is_ascii_whitespace());
+    if first != Some(&b'{') {
+        if let Ok(v) = serde_json::from_slice::<serde_json::Value>(body) {
+            let kind = match v {
+                serde_json::Value::Array(_) => "a list",
+                serde_json::Value::String(_) => "a string",
+                serde_json::Value::Number(_) => "a number",
+                serde_json::Value::Bool(_) => "a boolean",
+                _ => "null",
+            };
+            return Err(err(
+                "body",
+                format!("must be a JSON object, e.g. {EXAMPLE}; got {kind}"),
+            ));
+        }
     }
     let de = &mut serde_json::Deserializer::from_slice(body);
     serde_path_to_error::deserialize(de).map_err(|e| {
         let path = e.path().to_string();
         let inner = e.into_inner();
+        let (line, column) = (inner.line(), inner.column());
+        let raw = inner.to_string();
+        // The parser's text without its " at line L column C" suffix.
+        let what = raw.split(" at line ").next().unwrap_or(&raw).to_string();
+        if inner.is_syntax() || inner.is_eof() {
+            return err(
+                "body",
+                format!(
+                    "not valid JSON at line {line}, column {column}: {}; send a JSON object, \
+                     e.g. {EXAMPLE}",
+                    syntax_in_words(&what)
+                ),
+            );
+        }
+        if let Some(name) = what.strip_prefix("unknown field `") {
+            let name = name.split('`').next().unwrap_or("");
+            return err(
+                name,
+                format!(
+                    "unknown field \"{name}\"; the fields are {}",
+                    FIELDS.join(", ")
+                ),
+            );
+        }
         let field = if path == "." {
-            // Unknown fields are reported at the parent; pull the name out of the message.
-            let msg = inner.to_string();
-            msg.split('`').nth(1).unwrap_or("").to_string()
+            "body".to_string()
         } else {
             path
         };
-        err(&field, inner.to_string())
+        err(&field, data_in_words(&what))
     })
+}
+
+/// The request's fields, for the unknown-field message.
+const FIELDS: [&str; 10] = [
+    "frames",
+    "focus_near_m",
+    "focus_far_m",
+    "spacing",
+    "lens_positions_steps",
+    "exposure_us",
+    "gain_db",
+    "method",
+    "targets",
+    "outputs",
+];
+
+/// serde_json's syntax messages, said plainly.
+fn syntax_in_words(what: &str) -> String {
+    match what {
+        "expected ident" => "a bare word where a value was expected (strings and keys go in \
+                             double quotes; the literals are true, false and null)"
+            .into(),
+        "key must be a string" => "a key without double quotes (write \"frames\": 17)".into(),
+        "trailing comma" => "a comma before a closing bracket or brace".into(),
+        "expected `:`" => "a key without a colon and value after it".into(),
+        "expected `,` or `}`" => "a missing comma or closing brace between fields".into(),
+        "expected `,` or `]`" => "a missing comma or closing bracket in a list".into(),
+        "expected value" => "no value where one was expected".into(),
+        "trailing characters" => "more text after the JSON object".into(),
+        w if w.starts_with("EOF while parsing") => "the body ends before the JSON does".into(),
+        w => w.to_string(),
+    }
+}
+
+/// serde's type messages (`invalid type: string "x", expected usize`), said plainly.
+fn data_in_words(what: &str) -> String {
+    let plain = |t: &str| -> String {
+        match t {
+            "usize" | "u32" | "u64" => "a whole number (0 or more)".into(),
+            "i64" | "i32" => "a whole number".into(),
+            "f64" | "f32" => "a number".into(),
+            "a sequence" => "a list [ … ]".into(),
+            t if t.starts_with("struct ") => "a JSON object { … }".into(),
+            t if t.starts_with("variant identifier") || t.starts_with("one of") => t.into(),
+            t => t.to_string(),
+        }
+    };
+    if let Some(rest) = what.strip_prefix("invalid type: ") {
+        if let Some((got, expected)) = rest.split_once(", expected ") {
+            return format!("expected {}, got {got}", plain(expected));
+        }
+    }
+    if let Some(rest) = what.strip_prefix("invalid value: ") {
+        if let Some((got, expected)) = rest.split_once(", expected ") {
+            return format!("expected {}, got {got}", plain(expected));
+        }
+    }
+    if let Some(rest) = what.strip_prefix("unknown variant ") {
+        return format!("unknown value {rest}");
+    }
+    what.to_string()
 }
 
 impl CaptureRequest {
@@ -211,7 +312,27 @@ mod tests {
         assert_eq!(e.field, "frame", "{e:?}");
         let e = parse(br#"{"outputs": ["depth", "hologram"]}"#).unwrap_err();
         assert!(e.field.starts_with("outputs"), "{e:?}");
-        assert!(parse(b"{not json").is_err());
+        let e = parse(b"{not json").unwrap_err();
+        assert_eq!(e.field, "body");
+        assert!(
+            e.message.contains("line 1, column 2") && e.message.contains("double quotes"),
+            "{e:?}"
+        );
+        assert!(!e.message.contains("ident"), "{e:?}");
+        let e = parse(br#"{"frames": "many"}"#).unwrap_err();
+        assert_eq!(
+            e.message,
+            r#"expected a whole number (0 or more), got string "many""#
+        );
+        let e = parse(br#"{"frames": 17,}"#).unwrap_err();
+        assert!(e.message.contains("a comma before a closing"), "{e:?}");
+        let e = parse(br#"{"frames": 17"#).unwrap_err();
+        assert!(e.message.contains("ends before"), "{e:?}");
+        let e = parse(br#"[17]"#).unwrap_err();
+        assert!(e.message.contains("a JSON object"), "{e:?}");
+        let e = parse(br#"{"framez": 3}"#).unwrap_err();
+        assert_eq!(e.field, "framez");
+        assert!(e.message.contains("the fields are frames,"), "{e:?}");
         assert_eq!(parse(b"").unwrap(), CaptureRequest::default());
     }
 
