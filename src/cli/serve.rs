@@ -118,10 +118,23 @@ fn load_detector(config: &Config) -> Result<Option<Detector>, String> {
     }
     m.runtime.intra_op_threads = config.detect.intra_threads.max(1);
     // `Detector::new` validates the configuration; its config errors name the file already.
-    let d = Detector::new(m).map_err(|e| match e {
-        DetectError::Config { .. } => format!("{key}: {e}"),
-        e => format!("{key}: {path}: {e}"),
-    })?;
+    // No ONNX Runtime anywhere (none configured): the daemon still runs, with class-agnostic
+    // targets from depth, and says so; a configured library that is not there stays an error.
+    let d = match Detector::new(m) {
+        Ok(d) => d,
+        Err(e @ DetectError::OrtLibraryNotFound { .. }) => {
+            tracing::warn!(
+                model = path,
+                "no detector: {e}; targets are class-agnostic, from the depth map"
+            );
+            return Ok(None);
+        }
+        Err(e @ DetectError::Config { .. }) => return Err(format!("{key}: {e}")),
+        Err(e @ DetectError::OrtLibrary { .. }) if !config.detect.ort_dylib_path.is_empty() => {
+            return Err(format!("detect.ort_dylib_path: {e}"))
+        }
+        Err(e) => return Err(format!("{key}: {path}: {e}")),
+    };
     tracing::info!(model = path, "detector loaded");
     Ok(Some(d))
 }

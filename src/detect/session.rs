@@ -2,9 +2,11 @@
 //! session per model, created once and reused for every frame.
 //!
 //! The library is loaded with `ort::init_from` (never `ort::init`, which panics when the library
-//! is missing). It is looked for, in order: the config's `runtime.ort_library`, the
-//! `ORT_DYLIB_PATH` environment variable, then the `capi/` folder of the Python `onnxruntime`
-//! package (asked of `$FOCUSD_PYTHON`, `python3`, `python`).
+//! is missing). It is looked for, in order: the configured path (a model config's
+//! `runtime.ort_library`, or the daemon's `detect.ort_dylib_path`), the `ORT_DYLIB_PATH`
+//! environment variable, then the `capi/` folder of the Python `onnxruntime` package (asked of
+//! `$FOCUSD_PYTHON`, the project's `.venv` beside the binary or in the working directory, as
+//! `scripts/setup.sh` makes it, then `python3` and `python`).
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -53,14 +55,15 @@ pub fn locate_ort_library(configured: Option<&Path>) -> Result<OrtLibrary, Detec
         return explicit(
             p.to_path_buf(),
             LibrarySource::Config,
-            "runtime.ort_library",
+            "the configured ONNX Runtime library",
         );
     }
     if let Some(p) = std::env::var_os(ORT_DYLIB_ENV).filter(|v| !v.is_empty()) {
         return explicit(PathBuf::from(p), LibrarySource::EnvVar, ORT_DYLIB_ENV);
     }
     let mut tried = vec![
-        "runtime.ort_library (not set)".to_string(),
+        "configured path (detect.ort_dylib_path, or a model config's runtime.ort_library): not set"
+            .to_string(),
         format!("{ORT_DYLIB_ENV} (not set)"),
     ];
     let mut pythons: Vec<String> = Vec::new();
@@ -69,6 +72,7 @@ pub fn locate_ort_library(configured: Option<&Path>) -> Result<OrtLibrary, Detec
             pythons.push(p);
         }
     }
+    pythons.extend(project_venv_pythons());
     pythons.extend(["python3".to_string(), "python".to_string()]);
     for python in &pythons {
         match python_package_dir(python) {
@@ -91,6 +95,25 @@ pub fn locate_ort_library(configured: Option<&Path>) -> Result<OrtLibrary, Detec
         }
     }
     Err(DetectError::OrtLibraryNotFound { tried })
+}
+
+/// The project's virtual environment (`.venv/bin/python`, made by `scripts/setup.sh`): in the
+/// working directory, or in a directory above the binary (`target/release/focusd` → the
+/// checkout), so a binary run without `scripts/env.sh` still finds the library.
+fn project_venv_pythons() -> Vec<String> {
+    let mut dirs: Vec<PathBuf> = std::env::current_dir().into_iter().collect();
+    if let Ok(exe) = std::env::current_exe() {
+        dirs.extend(exe.ancestors().skip(1).take(4).map(Path::to_path_buf));
+    }
+    let mut out: Vec<String> = Vec::new();
+    for d in dirs {
+        let py = d.join(".venv/bin/python");
+        let s = py.to_string_lossy().into_owned();
+        if py.is_file() && !out.contains(&s) {
+            out.push(s);
+        }
+    }
+    out
 }
 
 /// Ask a Python interpreter where the `onnxruntime` package is (without importing it).
