@@ -32,34 +32,14 @@ fn scene(name: &str) -> PathBuf {
         .join(name)
 }
 
-fn on_loopback(ip: Ipv4Addr) -> bool {
-    Command::new("ip")
-        .args(["-4", "addr", "show", "dev", "lo"])
-        .output()
-        .map(|o| String::from_utf8_lossy(&o.stdout).contains(&format!("inet {ip}/")))
-        .unwrap_or(false)
-}
-
-/// Put `ip` on `lo` (idempotent). False (and a message) where that is not allowed.
-fn ensure_address(ip: Ipv4Addr) -> bool {
-    if on_loopback(ip) {
-        return true;
-    }
-    let out = Command::new("ip")
-        .args(["addr", "add", &format!("{ip}/32"), "dev", "lo"])
-        .output();
-    match out {
-        Ok(o) if o.status.success() || on_loopback(ip) => true,
-        Ok(o) => {
-            eprintln!(
-                "skipping: cannot add {ip} to lo ({}); run as root",
-                String::from_utf8_lossy(&o.stderr).trim()
-            );
-            false
-        }
+/// `ip` on `lo` for as long as the guard lives (removed when it drops, also when the test
+/// fails); None, with a message, where it cannot be added (not root).
+fn loopback(ip: Ipv4Addr) -> Option<focusd_sim::loopback::LoopbackAddress> {
+    match focusd_sim::loopback::LoopbackAddress::acquire(ip) {
+        Ok(g) => Some(g),
         Err(e) => {
-            eprintln!("skipping: `ip` not available ({e})");
-            false
+            eprintln!("skipping: {e}");
+            None
         }
     }
 }
@@ -168,9 +148,9 @@ fn sharpness(frame: &Frame) -> f64 {
 #[test]
 fn frames_arrive_with_the_configured_size_format_exposure_and_gain() {
     let ip = Ipv4Addr::new(127, 0, 0, 61);
-    if !ensure_address(ip) {
+    let Some(_lo) = loopback(ip) else {
         return;
-    }
+    };
     let _rig = Rig::start(ip, &["--lens-position", "641"]);
     // Arv tools see the device and read its features.
     let tool = Command::new("arv-tool-0.8")
@@ -275,9 +255,9 @@ fn frames_arrive_with_the_configured_size_format_exposure_and_gain() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn sharpness_peaks_at_the_lens_position_focusing_the_plane() {
     let ip = Ipv4Addr::new(127, 0, 0, 62);
-    if !ensure_address(ip) {
+    let Some(_lo) = loopback(ip) else {
         return;
-    }
+    };
     let mut rig = Rig::start(ip, &["--lens-position", "0"]);
     let mut c = config(ip);
     c.pixel_format = Some(PixelFormat::Mono8);
@@ -325,9 +305,9 @@ async fn sharpness_peaks_at_the_lens_position_focusing_the_plane() {
 #[test]
 fn with_packet_loss_no_corrupt_frame_is_accepted_and_frames_are_reacquired() {
     let ip = Ipv4Addr::new(127, 0, 0, 63);
-    if !ensure_address(ip) {
+    let Some(_lo) = loopback(ip) else {
         return;
-    }
+    };
     // Noise off: every frame at one lens position is identical, so any corruption shows.
     let mut rig = Rig::start(ip, &["--lens-position", "641", "--no-noise"]);
     let mut c = config(ip);
@@ -408,9 +388,9 @@ fn with_packet_loss_no_corrupt_frame_is_accepted_and_frames_are_reacquired() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn killing_and_restarting_the_rig_mid_stream_is_reported_and_recovered() {
     let ip = Ipv4Addr::new(127, 0, 0, 64);
-    if !ensure_address(ip) {
+    let Some(_lo) = loopback(ip) else {
         return;
-    }
+    };
     let rig = Rig::start(ip, &["--lens-position", "641"]);
     let mut c = config(ip);
     c.frame_timeout_ms = 1_000;
@@ -457,9 +437,9 @@ async fn killing_and_restarting_the_rig_mid_stream_is_reported_and_recovered() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_camera_lost_while_idle_is_reported_and_reconnected_in_the_background() {
     let ip = Ipv4Addr::new(127, 0, 0, 66);
-    if !ensure_address(ip) {
+    let Some(_lo) = loopback(ip) else {
         return;
-    }
+    };
     let rig = Rig::start(ip, &["--lens-position", "641"]);
     let mut c = config(ip);
     c.reconnect.max_backoff_ms = 500;
@@ -515,9 +495,9 @@ fn rig_refuses_an_address_no_interface_carries() {
 #[test]
 fn cli_reports_settings_and_grabs_a_frame_to_png() {
     let ip = Ipv4Addr::new(127, 0, 0, 65);
-    if !ensure_address(ip) {
+    let Some(_lo) = loopback(ip) else {
         return;
-    }
+    };
     let _rig = Rig::start(ip, &["--lens-position", "641"]);
     let focusd = env!("CARGO_BIN_EXE_focusd");
     let out = Command::new(focusd)
@@ -568,9 +548,9 @@ fn cli_reports_settings_and_grabs_a_frame_to_png() {
 #[test]
 fn a_camera_opens_by_serial_number_through_discovery() {
     let ip = Ipv4Addr::new(127, 0, 0, 67);
-    if !ensure_address(ip) {
+    let Some(_lo) = loopback(ip) else {
         return;
-    }
+    };
     let _rig = Rig::start(ip, &["--serial", "SIM67"]);
     let cam = Camera::open_blocking(CameraConfig::new(DeviceSelector::Serial("SIM67".into())))
         .expect("open by serial");
@@ -588,9 +568,9 @@ fn a_camera_opens_by_serial_number_through_discovery() {
 #[test]
 fn free_run_capture_never_returns_a_frame_from_before_the_lens_move() {
     let ip = Ipv4Addr::new(127, 0, 0, 68);
-    if !ensure_address(ip) {
+    let Some(_lo) = loopback(ip) else {
         return;
-    }
+    };
     let mut rig = Rig::start(ip, &["--lens-position", "641", "--no-noise"]);
     let c = config(ip);
     let mut cam = Camera::open_blocking(c.clone()).expect("open camera");
@@ -637,9 +617,9 @@ fn free_run_capture_never_returns_a_frame_from_before_the_lens_move() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn stepping_the_simulated_servo_moves_the_focus_the_camera_sees() {
     let ip = Ipv4Addr::new(127, 0, 0, 69);
-    if !ensure_address(ip) {
+    let Some(_lo) = loopback(ip) else {
         return;
-    }
+    };
     let dir = tempfile::tempdir().expect("tempdir");
     let link = dir.path().join("servo");
     let link_arg = link.to_string_lossy().into_owned();

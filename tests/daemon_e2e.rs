@@ -26,27 +26,16 @@ fn repo(rel: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join(rel)
 }
 
-fn ensure_address(ip: Ipv4Addr) -> bool {
-    let on_lo = || {
-        Command::new("ip")
-            .args(["-4", "addr", "show", "dev", "lo"])
-            .output()
-            .map(|o| String::from_utf8_lossy(&o.stdout).contains(&format!("inet {ip}/")))
-            .unwrap_or(false)
-    };
-    if on_lo() {
-        return true;
+/// `ip` on `lo` for as long as the guard lives (removed when it drops, also when the test
+/// fails); None, with a message, where it cannot be added (not root).
+fn loopback(ip: Ipv4Addr) -> Option<focusd_sim::loopback::LoopbackAddress> {
+    match focusd_sim::loopback::LoopbackAddress::acquire(ip) {
+        Ok(g) => Some(g),
+        Err(e) => {
+            eprintln!("skipping: {e}");
+            None
+        }
     }
-    let ok = Command::new("ip")
-        .args(["addr", "add", &format!("{ip}/32"), "dev", "lo"])
-        .output()
-        .map(|o| o.status.success())
-        .unwrap_or(false);
-    if !(ok || on_lo()) {
-        eprintln!("skipping: cannot add {ip} to lo (run as root)");
-        return false;
-    }
-    true
 }
 
 /// A running rig, driven through its stdin control channel.
@@ -317,9 +306,9 @@ const SMALL: &str = r#"{"frames": 5, "focus_near_m": 0.35, "focus_far_m": 1.5}"#
 #[test]
 fn tabletop_capture_end_to_end_matches_the_scene_depth() {
     let ip = Ipv4Addr::new(127, 0, 0, 81);
-    if !ensure_address(ip) {
+    let Some(_lo) = loopback(ip) else {
         return;
-    }
+    };
     let dir = tempfile::tempdir().unwrap();
     // The scene's own sensor (1024×768): the size the reconstruction issue's bounds are for.
     let (w, h) = (1024usize, 768usize);
@@ -500,9 +489,9 @@ fn tabletop_capture_end_to_end_matches_the_scene_depth() {
 #[test]
 fn queue_full_gets_429_and_concurrent_triggers_all_finish() {
     let ip = Ipv4Addr::new(127, 0, 0, 82);
-    if !ensure_address(ip) {
+    let Some(_lo) = loopback(ip) else {
         return;
-    }
+    };
     let dir = tempfile::tempdir().unwrap();
     let rig = small_rig(ip, dir.path(), &[]);
     let d = Daemon::start(
@@ -566,9 +555,9 @@ fn queue_full_gets_429_and_concurrent_triggers_all_finish() {
 #[test]
 fn restart_mid_capture_marks_the_capture_failed_with_the_reason() {
     let ip = Ipv4Addr::new(127, 0, 0, 83);
-    if !ensure_address(ip) {
+    let Some(_lo) = loopback(ip) else {
         return;
-    }
+    };
     let dir = tempfile::tempdir().unwrap();
     let rig = small_rig(ip, dir.path(), &[]);
     let mut d = Daemon::start(&rig, ip, &dir.path().join("data"), 18783, &[]);
@@ -611,9 +600,9 @@ fn restart_mid_capture_marks_the_capture_failed_with_the_reason() {
 #[test]
 fn servo_unplugged_mid_capture_retries_or_fails_cleanly() {
     let ip = Ipv4Addr::new(127, 0, 0, 84);
-    if !ensure_address(ip) {
+    let Some(_lo) = loopback(ip) else {
         return;
-    }
+    };
     let dir = tempfile::tempdir().unwrap();
     let mut rig = small_rig(ip, dir.path(), &[]);
     let d = Daemon::start(&rig, ip, &dir.path().join("data"), 18784, &[]);
@@ -650,9 +639,9 @@ fn servo_unplugged_mid_capture_retries_or_fails_cleanly() {
 #[test]
 fn camera_packet_loss_during_a_capture_is_recovered() {
     let ip = Ipv4Addr::new(127, 0, 0, 85);
-    if !ensure_address(ip) {
+    let Some(_lo) = loopback(ip) else {
         return;
-    }
+    };
     let dir = tempfile::tempdir().unwrap();
     // 1.5 % of ≈ 36 packets per frame: a frame is hit with probability ≈ 0.4 per attempt.
     let rig = small_rig(ip, dir.path(), &["--packet-loss", "0.015"]);

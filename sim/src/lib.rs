@@ -2,6 +2,7 @@
 
 pub mod camera;
 pub mod geometry;
+pub mod loopback;
 pub mod pty;
 pub mod render;
 pub mod scene;

@@ -13,7 +13,7 @@ use std::process::ExitCode;
 use std::sync::atomic::{AtomicI64, Ordering};
 use std::sync::Arc;
 
-use anyhow::{bail, Context};
+use anyhow::Context;
 use focusd_sim::camera::{
     atomic_lens_source, focus_distance_m, LensPositionSource, SimCamera, SimCameraConfig,
 };
@@ -96,30 +96,6 @@ fn parse_size(s: &str) -> Result<(u32, u32), String> {
     Ok((w, h))
 }
 
-fn on_loopback(ip: Ipv4Addr) -> bool {
-    std::process::Command::new("ip")
-        .args(["-4", "addr", "show", "dev", "lo"])
-        .output()
-        .map(|o| String::from_utf8_lossy(&o.stdout).contains(&format!("inet {ip}/")))
-        .unwrap_or(false)
-}
-
-/// Add `ip/32` to the loopback interface unless it is there already.
-fn add_loopback_address(ip: Ipv4Addr) -> anyhow::Result<()> {
-    if on_loopback(ip) {
-        return Ok(());
-    }
-    let out = std::process::Command::new("ip")
-        .args(["addr", "add", &format!("{ip}/32"), "dev", "lo"])
-        .output()
-        .context("running `ip addr add` (is iproute2 installed?)")?;
-    let stderr = String::from_utf8_lossy(&out.stderr);
-    if out.status.success() || on_loopback(ip) {
-        return Ok(());
-    }
-    bail!("`ip addr add {ip}/32 dev lo` failed: {}", stderr.trim())
-}
-
 fn reply(value: serde_json::Value) {
     let mut out = std::io::stdout().lock();
     // A closed stdout only loses replies; the camera keeps serving.
@@ -135,9 +111,15 @@ pub fn run(args: RigArgs) -> anyhow::Result<ExitCode> {
             return Ok(ExitCode::from(2));
         }
     };
-    if args.add_address {
-        add_loopback_address(args.camera_ip)?;
-    }
+    // Held until the rig exits (quit, or EOF with --exit-on-eof): the address goes with it.
+    let _address = if args.add_address {
+        Some(
+            focusd_sim::loopback::LoopbackAddress::acquire(args.camera_ip)
+                .map_err(anyhow::Error::msg)?,
+        )
+    } else {
+        None
+    };
     let cam = &scene.file.camera;
     let (sensor_w, sensor_h) = args.sensor.unwrap_or((cam.width_px, cam.height_px));
     let focal_length_m = cam.focal_length_mm / 1000.0;
