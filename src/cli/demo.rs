@@ -28,8 +28,9 @@ pub struct DemoArgs {
     /// which needs root).
     #[arg(long, default_value = "127.0.0.1")]
     pub camera_ip: Ipv4Addr,
-    /// Port of the daemon's REST API.
-    #[arg(long, default_value_t = 8741)]
+    /// Port of the daemon's REST API (the shipped config's, so the README's examples work with
+    /// `--keep-running`).
+    #[arg(long, default_value_t = 8740)]
     pub port: u16,
     /// Frames of the capture (default: the scene's).
     #[arg(long)]
@@ -40,6 +41,10 @@ pub struct DemoArgs {
     /// Rays per pixel of the rig's renderer (default: the scene's).
     #[arg(long)]
     pub samples: Option<u32>,
+    /// Sensor size `WxH` of the simulated camera (default: the scene's; the field of view
+    /// stays the scene's).
+    #[arg(long)]
+    pub sensor: Option<String>,
     /// The shipped daemon config the demo starts from.
     #[arg(long, default_value = "config/focusd.toml")]
     pub config: PathBuf,
@@ -50,7 +55,29 @@ pub struct DemoArgs {
     /// Give up after this long (seconds).
     #[arg(long, default_value_t = 1800)]
     pub timeout_s: u64,
+    /// Leave the daemon and the rig running after the capture (until Ctrl-C or SIGTERM), and
+    /// print its URL and a request that triggers another capture.
+    #[arg(long)]
+    pub keep_running: bool,
 }
+
+/// What the demo writes into `--out` (besides the stack's frames): the names `focusd
+/// reconstruct` writes, so the directory is a stack with its results beside it.
+const RESULTS: [&str; 9] = [
+    "stack.toml",
+    "depth_preview.png",
+    "depth_m.pfm",
+    "depth_mm.png",
+    "confidence.png",
+    "allfocus.png",
+    "cloud.ply",
+    "targets.json",
+    "report.json",
+];
+
+/// Left in `--out` by earlier versions of the demo, or by an earlier run: removed first, so
+/// nothing stale sits beside the new results.
+const STALE: [&str; 4] = ["depth.pfm", "depth.png", "frames", "targets"];
 
 /// A child process killed (and reaped) when dropped.
 struct Guard(Option<Child>);
@@ -62,6 +89,36 @@ impl Drop for Guard {
             let _ = c.wait();
         }
     }
+}
+
+/// The rig's control channel; closing it (drop) ends the rig. Give it a moment to exit by
+/// itself before its guard kills it.
+struct RigStdin(Option<ChildStdin>);
+
+impl Drop for RigStdin {
+    fn drop(&mut self) {
+        if self.0.take().is_some() {
+            std::thread::sleep(Duration::from_millis(300));
+        }
+    }
+}
+
+impl Guard {
+    /// The child's exit status, if it has exited.
+    fn exited(&mut self) -> Option<std::process::ExitStatus> {
+        self.0.as_mut().and_then(|c| c.try_wait().ok().flatten())
+    }
+}
+
+/// The daemon exited: its status and the last lines of its log (where it says why).
+fn daemon_exited(status: std::process::ExitStatus, log: &Path) -> anyhow::Error {
+    let text = std::fs::read_to_string(log).unwrap_or_default();
+    let lines: Vec<&str> = text.lines().filter(|l| !l.trim().is_empty()).collect();
+    let tail = lines[lines.len().saturating_sub(8)..].join("\n  ");
+    anyhow::anyhow!(
+        "focusd serve exited ({status}); the end of {}:\n  {tail}",
+        log.display()
+    )
 }
 
 /// The `focusd-sim` binary: beside this one (cargo's target dir), else on `PATH`.
@@ -84,6 +141,7 @@ pub fn run(args: DemoArgs) -> anyhow::Result<ExitCode> {
     }
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("creating {}", args.out.display()))?;
+    clear_results(&args.out)?;
     let data_dir = args.out.join("daemon-data");
     if data_dir.exists() {
         std::fs::remove_dir_all(&data_dir)
@@ -115,12 +173,18 @@ pub fn run(args: DemoArgs) -> anyhow::Result<ExitCode> {
     if let Some(s) = args.samples {
         rig_cmd.arg("--samples").arg(s.to_string());
     }
+    if let Some(s) = &args.sensor {
+        rig_cmd.arg("--sensor").arg(s);
+    }
     let mut rig_child = rig_cmd
         .spawn()
         .context("starting focusd-sim (build the workspace: cargo build --release --workspace)")?;
-    let rig_stdin: Option<ChildStdin> = rig_child.stdin.take();
+    let rig_stdin = rig_child.stdin.take();
     let rig_stdout = rig_child.stdout.take().context("rig stdout")?;
     let rig = Guard(Some(rig_child));
+    // Declared after the guard, so dropped before it on every path: the rig sees EOF and exits
+    // by itself (removing an address it added) before the guard would kill it.
+    let rig_stdin = RigStdin(rig_stdin);
     let (tx, rx) = mpsc::channel::<String>();
     std::thread::spawn(move || {
         for line in BufReader::new(rig_stdout).lines().map_while(Result::ok) {
@@ -188,10 +252,12 @@ pub fn run(args: DemoArgs) -> anyhow::Result<ExitCode> {
         "demo: starting focusd serve on http://{addr} (log: {})",
         log_path.display()
     );
-    let serve = Guard(Some(serve_cmd.spawn().context("starting focusd serve")?));
+    let mut serve = Guard(Some(serve_cmd.spawn().context("starting focusd serve")?));
     wait_ready(
         addr,
         deadline.min(Instant::now() + Duration::from_secs(120)),
+        &mut serve,
+        &log_path,
     )?;
 
     // 3. One capture over REST.
@@ -234,14 +300,11 @@ pub fn run(args: DemoArgs) -> anyhow::Result<ExitCode> {
         if Instant::now() > deadline {
             bail!("the capture did not finish within {} s", args.timeout_s);
         }
+        if let Some(status) = serve.exited() {
+            return Err(daemon_exited(status, &log_path));
+        }
         let v = http::request(addr, "GET", &location, None, Duration::from_secs(10))?.json()?;
-        let stage = format!(
-            "{} {} ({}/{})",
-            v["state"].as_str().unwrap_or("?"),
-            v["progress"]["stage"].as_str().unwrap_or(""),
-            v["progress"]["frame"],
-            v["progress"]["of"]
-        );
+        let stage = progress_line(&v);
         if stage != last_stage {
             eprintln!("[{:>6.1}s] {stage}", t_trigger.elapsed().as_secs_f64());
             last_stage = stage;
@@ -256,16 +319,10 @@ pub fn run(args: DemoArgs) -> anyhow::Result<ExitCode> {
     };
     let trigger_to_done_s = t_trigger.elapsed().as_secs_f64();
 
-    // 4. Download the results.
+    // 4. Download the results: `--out` becomes the stack (its manifest and frames, under the
+    // names the manifest gives) with the results beside it, as `focusd reconstruct` writes them.
     let mut files = Vec::new();
-    for name in [
-        "depth.pfm",
-        "depth.png",
-        "allfocus.png",
-        "cloud.ply",
-        "targets.json",
-        "stack.toml",
-    ] {
+    for name in RESULTS {
         files.push(download(addr, &location, name, &args.out.join(name))?);
     }
     let targets: Value = serde_json::from_slice(&std::fs::read(args.out.join("targets.json"))?)?;
@@ -274,43 +331,43 @@ pub fn run(args: DemoArgs) -> anyhow::Result<ExitCode> {
         let rel = format!("targets/{n}/cloud.ply");
         files.push(download(addr, &location, &rel, &args.out.join(&rel))?);
     }
-    for k in 0..frames {
-        let rel = format!("frames/{k}.png");
+    let manifest = focusd::stack::Manifest::from_toml(&std::fs::read_to_string(
+        args.out.join(focusd::stack::MANIFEST_FILE),
+    )?)
+    .map_err(|e| anyhow::anyhow!("the capture's stack.toml: {e}"))?;
+    for (k, f) in manifest.frames.iter().enumerate() {
         download(
             addr,
             &location,
-            &rel,
-            &args.out.join(format!("frames/{k:02}.png")),
+            &format!("frames/{k}.png"),
+            &args.out.join(&f.file),
         )?;
     }
+    let stack = focusd::stack::Stack::open(&args.out)
+        .with_context(|| format!("{} is not a valid stack", args.out.display()))?;
 
-    // 5. Stop the daemon (SIGTERM: graceful) and the rig.
+    // 5. Stop the daemon (SIGTERM: graceful) and the rig, unless asked to keep them.
+    if args.keep_running {
+        keep_running(addr, &req, &mut serve, &log_path)?;
+    }
     stop(serve, Duration::from_secs(10));
+    // EOF on its control channel ends the rig (which then removes an address it added to lo).
     drop(rig_stdin);
-    stop(rig, Duration::from_secs(5));
+    wait_exit(rig, Duration::from_secs(5));
 
     // 6. Summary.
-    let depth = focusd::imageio::read_depth_m(&args.out.join("depth.pfm"))?;
-    let mut d: Vec<f32> = depth
-        .data
-        .iter()
-        .copied()
-        .filter(|v| v.is_finite() && *v > 0.0)
-        .collect();
-    d.sort_by(f32::total_cmp);
+    let out = args.out.display();
     println!(
         "\nfocusd demo: capture {} done in {trigger_to_done_s:.1} s (trigger → done)",
         capture["id"].as_str().unwrap_or("?")
     );
-    if !d.is_empty() {
-        let q = |p: f64| d[((d.len() - 1) as f64 * p) as usize];
-        println!(
-            "depth: {:.3} … {:.3} m (2nd–98th percentile), median {:.3} m, {:.1} % of pixels valid",
-            q(0.02),
-            q(0.98),
-            q(0.5),
-            100.0 * d.len() as f64 / depth.data.len().max(1) as f64
-        );
+    if let Some(line) = render_note(&capture, frames) {
+        println!("{line}");
+    }
+    let depth = focusd::imageio::read_depth_m(&args.out.join("depth_m.pfm"))?;
+    let report: Value = serde_json::from_slice(&std::fs::read(args.out.join("report.json"))?)?;
+    for line in depth_summary(&depth.data, &report) {
+        println!("{line}");
     }
     println!(
         "targets ({}): {}",
@@ -345,17 +402,185 @@ pub fn run(args: DemoArgs) -> anyhow::Result<ExitCode> {
             .collect();
         println!("timings: {}", parts.join(", "));
     }
-    println!("files in {}:", args.out.display());
+    println!("\nOpen first: {out}/depth_preview.png (depth, colour bar in metres under it).");
+    println!("files in {out}:");
     for f in &files {
         println!("  {}", f.display());
     }
-    println!("  frames/NN.png ({frames} raw frames), focusd-serve.log");
+    println!(
+        "  {} frames (frame_NN.png) and stack.toml: {out} is a stack, so",
+        stack.frames.len()
+    );
+    println!("    focusd reconstruct {out} --out {out}/again   re-runs the reconstruction");
+    println!("  focusd-serve.log (the daemon's log), daemon-data/ (its data directory)");
     Ok(ExitCode::SUCCESS)
 }
 
-fn wait_ready(addr: SocketAddr, until: Instant) -> anyhow::Result<()> {
+/// Remove what an earlier run (or an earlier version of the demo) left in `out`.
+fn clear_results(out: &Path) -> anyhow::Result<()> {
+    let mut names: Vec<String> = RESULTS
+        .iter()
+        .chain(&STALE)
+        .map(|s| s.to_string())
+        .collect();
+    if let Ok(dir) = std::fs::read_dir(out) {
+        for e in dir.flatten() {
+            let n = e.file_name().to_string_lossy().into_owned();
+            if n.starts_with("frame_") && n.ends_with(".png") {
+                names.push(n);
+            }
+        }
+    }
+    for n in names {
+        let p = out.join(&n);
+        let r = if p.is_dir() {
+            std::fs::remove_dir_all(&p)
+        } else {
+            std::fs::remove_file(&p)
+        };
+        match r {
+            Err(e) if e.kind() != std::io::ErrorKind::NotFound => {
+                return Err(e).with_context(|| format!("clearing {}", p.display()))
+            }
+            _ => {}
+        }
+    }
+    Ok(())
+}
+
+/// One line per stage change: `acquiring frame 3/17`, `processing: reconstructing`, `done`.
+fn progress_line(v: &Value) -> String {
+    let state = v["state"].as_str().unwrap_or("?");
+    let stage = v["progress"]["stage"].as_str().unwrap_or("");
+    let (k, n) = (
+        v["progress"]["frame"].as_u64().unwrap_or(0),
+        v["progress"]["of"].as_u64().unwrap_or(0),
+    );
+    match state {
+        "acquiring" if stage == "acquiring" || stage.is_empty() => {
+            format!("acquiring frame {k}/{n}")
+        }
+        "done" | "failed" | "cancelled" | "queued" => state.to_string(),
+        _ if stage.is_empty() || stage == state => state.to_string(),
+        _ => format!("{state}: {stage}"),
+    }
+}
+
+/// What the depth map holds and what the cloud kept, and why (from `report.json`).
+fn depth_summary(depth_m: &[f32], report: &Value) -> Vec<String> {
+    let mut d: Vec<f32> = depth_m
+        .iter()
+        .copied()
+        .filter(|v| v.is_finite() && *v > 0.0)
+        .collect();
+    d.sort_by(f32::total_cmp);
+    let mut out = Vec::new();
+    if d.is_empty() {
+        out.push("depth: no pixel has a depth".to_string());
+        return out;
+    }
+    let q = |p: f64| d[((d.len() - 1) as f64 * p) as usize];
+    out.push(format!(
+        "depth: {:.3} … {:.3} m (2nd–98th percentile), median {:.3} m; {} of {} pixels have a \
+         depth (depth_m.pfm is dense; confidence.png says how far to trust each)",
+        q(0.02),
+        q(0.98),
+        q(0.5),
+        d.len(),
+        depth_m.len()
+    ));
+    let cloud = &report["cloud"];
+    if let (Some(points), Some(left), Some(frac), Some(minc)) = (
+        cloud["points"].as_u64(),
+        cloud["left_out_low_confidence"].as_u64(),
+        cloud["left_out_fraction"].as_f64(),
+        cloud["min_confidence"].as_f64(),
+    ) {
+        out.push(format!(
+            "cloud.ply: {points} points; {left} pixels ({:.1} %) left out, their confidence \
+             below {minc} (--min-confidence: weakly textured or unbracketed pixels, whose depth \
+             is filled from their surface in depth_m.pfm but would float in a cloud)",
+            100.0 * frac
+        ));
+    }
+    out
+}
+
+/// How long the simulated camera spent rendering, and what a real camera would have taken.
+fn render_note(capture: &Value, frames: usize) -> Option<String> {
+    let t = &capture["timings"];
+    let acquire_s: f64 = ["move_s", "exposure_s", "transfer_s", "store_s"]
+        .iter()
+        .filter_map(|k| t[k].as_f64())
+        .sum();
+    if acquire_s <= 0.0 {
+        return None;
+    }
+    let exposure_s = capture["request"]["exposure_us"]
+        .as_f64()
+        .unwrap_or(15_000.0)
+        * 1e-6;
+    Some(format!(
+        "acquisition took {acquire_s:.1} s, mostly the simulated camera rendering each lens \
+         position (ray-traced defocus); a real camera would take about {:.1} s for {frames} \
+         frames (exposure + readout + a lens step of ~30 ms each)",
+        frames as f64 * (exposure_s + 0.03 + 0.02)
+    ))
+}
+
+/// `--keep-running`: the URL and a working request, then wait for Ctrl-C / SIGTERM (or the
+/// daemon's exit).
+fn keep_running(
+    addr: SocketAddr,
+    req: &Value,
+    serve: &mut Guard,
+    log_path: &Path,
+) -> anyhow::Result<()> {
+    println!("\nfocusd serve is running at http://{addr} (Ctrl-C stops it and the rig). Try:");
+    println!(
+        "  curl -s -X POST http://{addr}/v1/captures -H 'Content-Type: application/json' \\\n       -d '{req}'"
+    );
+    println!("  curl -s http://{addr}/v1/captures | head -c 600");
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .context("starting a runtime for the signal handler")?;
+    let exited = rt.block_on(async {
+        let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())?;
+        let mut tick = tokio::time::interval(Duration::from_millis(500));
+        loop {
+            tokio::select! {
+                _ = tokio::signal::ctrl_c() => return Ok::<_, std::io::Error>(None),
+                _ = term.recv() => return Ok(None),
+                _ = tick.tick() => {
+                    if let Some(status) = serve.exited() {
+                        return Ok(Some(status));
+                    }
+                }
+            }
+        }
+    })?;
+    match exited {
+        Some(status) => Err(daemon_exited(status, log_path)),
+        None => {
+            eprintln!("demo: stopping");
+            Ok(())
+        }
+    }
+}
+
+fn wait_ready(
+    addr: SocketAddr,
+    until: Instant,
+    serve: &mut Guard,
+    log_path: &Path,
+) -> anyhow::Result<()> {
     let mut last = String::from("no answer");
     while Instant::now() < until {
+        // The daemon may have exited (a bad config, a port in use): say why at once.
+        if let Some(status) = serve.exited() {
+            return Err(daemon_exited(status, log_path));
+        }
         match http::request(addr, "GET", "/readyz", None, Duration::from_secs(2)) {
             Ok(r) if r.status == 200 => return Ok(()),
             Ok(r) => last = String::from_utf8_lossy(&r.body).into_owned(),
@@ -387,6 +612,19 @@ fn download(addr: SocketAddr, location: &str, name: &str, to: &Path) -> anyhow::
     let mut f = std::fs::File::create(to).with_context(|| format!("writing {}", to.display()))?;
     f.write_all(&r.body)?;
     Ok(to.to_path_buf())
+}
+
+/// Wait up to `grace` for the child to exit by itself, then stop it.
+fn wait_exit(mut guard: Guard, grace: Duration) {
+    let until = Instant::now() + grace;
+    while Instant::now() < until {
+        if guard.exited().is_some() {
+            guard.0 = None;
+            return;
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    stop(guard, Duration::from_secs(2));
 }
 
 /// SIGTERM, then SIGKILL after `grace`.

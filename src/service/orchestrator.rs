@@ -497,6 +497,12 @@ async fn process(
         .as_str()
         .map(str::to_string)
         .unwrap_or_else(|| inner.config.reconstruct.method.clone());
+    // The frames stay counted through the stages after acquisition.
+    let (frames_done, frames_total) = inner
+        .store
+        .get(id)
+        .map(|r| (r.frames_done, r.frames_total))
+        .unwrap_or((0, 0));
     let classes: Vec<String> = request["targets"]
         .as_array()
         .map(|a| {
@@ -520,14 +526,14 @@ async fn process(
         Some(path.into_os_string())
     } else if let Some(det) = detector {
         let t = Instant::now();
-        let _ = inner.store.set_progress(id, 0, "detecting");
+        let _ = inner.store.set_progress(id, frames_done, "detecting");
         publish(
             &state,
             id,
             CaptureState::Processing,
             "detecting",
-            0,
-            0,
+            frames_done,
+            frames_total,
             None,
         );
         let st = state.clone();
@@ -543,14 +549,14 @@ async fn process(
     } else {
         Some("depth".into())
     };
-    let _ = inner.store.set_progress(id, 0, "reconstructing");
+    let _ = inner.store.set_progress(id, frames_done, "reconstructing");
     publish(
         &state,
         id,
         CaptureState::Processing,
         "reconstructing",
-        0,
-        0,
+        frames_done,
+        frames_total,
         None,
     );
     let t = Instant::now();
@@ -597,11 +603,20 @@ async fn process(
                     .store
                     .write_file(id, "timings.json", json!(timings).to_string().as_bytes());
             let _ = inner.store.update_size(id);
+            let _ = inner.store.set_progress(id, frames_done, "done");
             if let Err(e) = inner.store.set_state(id, CaptureState::Done, None) {
                 tracing::error!(error = %e, "could not record completion");
             }
             Metrics::inc(&inner.metrics.captures_done);
-            publish(&state, id, CaptureState::Done, "done", 0, 0, None);
+            publish(
+                &state,
+                id,
+                CaptureState::Done,
+                "done",
+                frames_done,
+                frames_total,
+                None,
+            );
             let c = &inner.config.storage;
             if let Err(e) = inner
                 .store
