@@ -671,6 +671,17 @@ fn camera_packet_loss_during_a_capture_is_recovered() {
     for _ in 0..5 {
         let (_, v) = d.trigger(&json!({"frames": 9, "focus_near_m": 0.35, "focus_far_m": 1.5}));
         let id = v["id"].as_str().unwrap().to_string();
+        // Mid-capture the counters are live (the capture holds the camera for its whole length).
+        let mid = d.wait(&id, Duration::from_secs(120), |v| {
+            is_final(v) || v["progress"]["frame"].as_u64().unwrap_or(0) >= 4
+        });
+        if !is_final(&mid) {
+            let s = stats(delivered + 3);
+            assert!(
+                s["frames"].as_u64().unwrap_or(0) >= delivered + 3,
+                "frozen mid-capture: {s} at {mid}"
+            );
+        }
         let v = d.wait(&id, Duration::from_secs(120), is_final);
         // Re-acquired frames, or (rarely: one frame hit 9 times) a clean failure naming the
         // camera; never a hang, never a corrupt frame.
@@ -684,10 +695,57 @@ fn camera_packet_loss_during_a_capture_is_recovered() {
         assert!(s["frames"].as_u64().unwrap_or(0) >= delivered, "{s}");
         if s["incomplete_buffers"].as_u64().unwrap_or(0) > 0 {
             assert!(s["reacquisitions"].as_u64().unwrap_or(0) > 0, "{s}");
+            // The capture that was hit says so, and the metrics count it.
+            if v["state"] == "done" && v["camera"]["incomplete_buffers"].as_u64().unwrap_or(0) > 0 {
+                assert!(
+                    v["camera"]["reacquisitions"].as_u64().unwrap_or(0) > 0,
+                    "{v}"
+                );
+            }
+            let (_, _, m) = http(d.addr, "GET", "/metrics", None).unwrap();
+            let m = String::from_utf8_lossy(&m);
+            assert!(m.contains("focusd_camera_disconnects_total"), "{m}");
+            let dropped: u64 = m
+                .lines()
+                .find_map(|l| l.strip_prefix("focusd_camera_dropped_frames_total "))
+                .and_then(|v| v.trim().parse().ok())
+                .unwrap_or(0);
+            assert!(dropped > 0, "{m}");
             return;
         }
     }
     panic!("no frame lost a packet in 5 captures at 1.5 % loss");
+}
+
+#[test]
+fn slow_renders_do_not_cost_the_camera_its_heartbeat() {
+    let ip = Ipv4Addr::new(127, 0, 0, 88);
+    let Some(_lo) = loopback(ip) else {
+        return;
+    };
+    let dir = tempfile::tempdir().unwrap();
+    // Every render takes over 4 s: longer than the fake camera's 3 s heartbeat timeout. Were
+    // it done on the camera's thread (which also answers control packets), each frame would
+    // cost the daemon its control of the camera; the rig renders while its servo holds the
+    // move open instead.
+    let rig = small_rig(
+        ip,
+        dir.path(),
+        &["--render-delay-ms", "4000", "--prerender"],
+    );
+    let d = Daemon::start(&rig, ip, &dir.path().join("data"), 18788, &[]);
+    let (_, v) = d.trigger(&json!({"frames": 3, "focus_near_m": 0.5, "focus_far_m": 1.0}));
+    let id = v["id"].as_str().unwrap().to_string();
+    let v = d.wait(&id, Duration::from_secs(180), is_final);
+    assert_eq!(v["state"], "done", "{v}");
+    assert_eq!(v["camera"]["disconnects"], 0, "{v}");
+    assert_eq!(v["camera"]["timeouts"], 0, "{v}");
+    // The moves waited for the renders (the servo held them), the frames did not.
+    assert!(v["timings"]["move_s"].as_f64().unwrap() > 3.0 * 4.0, "{v}");
+    let (_, _, dev) = http(d.addr, "GET", "/v1/device", None).unwrap();
+    let dev: Value = serde_json::from_slice(&dev).unwrap();
+    assert_eq!(dev["camera"]["stats"]["disconnects"], 0, "{dev}");
+    assert_eq!(dev["camera"]["connected"], true, "{dev}");
 }
 
 #[test]

@@ -90,6 +90,12 @@ pub struct SimCameraConfig {
     /// Mount jitter σ (px per axis), seeded by the lens position (the same position, the same
     /// shift, so renders stay cacheable).
     pub jitter_px: f64,
+    /// Keep every render on disk here too, keyed by everything it depends on (scene, sensor,
+    /// ROI, rays, seed, optics, lens position): a second run of the same rig renders nothing.
+    pub render_cache_dir: Option<std::path::PathBuf>,
+    /// Extra time each render takes (ms): stands in for a slow renderer or a large sensor in
+    /// tests of what rendering must not block.
+    pub render_delay_ms: u64,
 }
 
 /// Counters of the simulated camera (updated on the fake camera's thread).
@@ -98,6 +104,7 @@ struct SimStats {
     frames: AtomicU64,
     renders: AtomicU64,
     cache_hits: AtomicU64,
+    disk_hits: AtomicU64,
     errors: AtomicU64,
     last_lens_position_steps: AtomicI64,
 }
@@ -108,10 +115,14 @@ pub struct SimCameraStats {
     pub frames: u64,
     pub renders: u64,
     pub cache_hits: u64,
+    /// Renders read from the on-disk render cache.
+    pub disk_hits: u64,
     pub errors: u64,
     pub last_lens_position_steps: i64,
 }
 
+/// Sensor size and ROI `(x, y, w, h)` of a frame request.
+type FrameGeometry = ((u32, u32), (u32, u32, u32, u32));
 /// Key of one render: lens position, sensor size, ROI.
 type RenderKey = (i64, u32, u32, u32, u32);
 /// Key of one noise-free finished frame: the render key plus exposure, gain raw, pixel format.
@@ -125,14 +136,24 @@ struct Cache {
     frames_order: VecDeque<FrameKey>,
 }
 
-/// Everything the fill callback needs; lives (boxed, never moved) as long as the camera.
-struct FillState {
+/// What rendering needs, shared by the fill callback and the background renders.
+struct Core {
     scene: Arc<Scene>,
-    lens: LensPositionSource,
     config: SimCameraConfig,
-    fake: *mut aravis_sys::ArvFakeCamera,
     cache: Mutex<Cache>,
     stats: SimStats,
+    /// Sensor size and ROI of the last frame request (the full sensor before the first): what
+    /// a background render renders.
+    geometry: Mutex<FrameGeometry>,
+    /// Render keys being rendered in the background.
+    pending: Mutex<std::collections::HashSet<RenderKey>>,
+}
+
+/// Everything the fill callback needs; lives (boxed, never moved) as long as the camera.
+struct FillState {
+    lens: LensPositionSource,
+    fake: *mut aravis_sys::ArvFakeCamera,
+    core: Arc<Core>,
 }
 
 // SAFETY: `fake` is only used for register reads (plain memory reads inside Aravis) on the fake
@@ -185,19 +206,17 @@ struct Request {
     roi: (u32, u32, u32, u32),
 }
 
-impl FillState {
-    fn register(&self, address: u32) -> u32 {
-        let mut value = 0u32;
-        // SAFETY: `fake` is the live fake camera owning this state (see `SimCamera::drop`).
-        unsafe { aravis_sys::arv_fake_camera_read_register(self.fake, address, &mut value) };
-        value
-    }
+fn render_key(req: &Request) -> RenderKey {
+    (
+        req.lens_position_steps,
+        req.roi.0,
+        req.roi.1,
+        req.roi.2,
+        req.roi.3,
+    )
+}
 
-    fn payload(&self) -> usize {
-        // SAFETY: as above.
-        unsafe { aravis_sys::arv_fake_camera_get_payload(self.fake) }
-    }
-
+impl Core {
     /// Radiance of the ROI at the lens position, rendered once per key.
     fn radiance(&self, req: &Request) -> Arc<Radiance> {
         let key: RenderKey = (
@@ -213,14 +232,33 @@ impl FillState {
                 return r.clone();
             }
         }
-        let r = Arc::new(render_roi(
-            &self.scene,
-            &self.config,
-            req.lens_position_steps,
-            req.sensor,
-            req.roi,
-        ));
-        self.stats.renders.fetch_add(1, Ordering::Relaxed);
+        let disk = self.disk_path(req);
+        let r = match disk.as_deref().and_then(read_radiance) {
+            Some(r) => {
+                self.stats.disk_hits.fetch_add(1, Ordering::Relaxed);
+                Arc::new(r)
+            }
+            None => {
+                if self.config.render_delay_ms > 0 {
+                    std::thread::sleep(std::time::Duration::from_millis(
+                        self.config.render_delay_ms,
+                    ));
+                }
+                let r = render_roi(
+                    &self.scene,
+                    &self.config,
+                    req.lens_position_steps,
+                    req.sensor,
+                    req.roi,
+                );
+                self.stats.renders.fetch_add(1, Ordering::Relaxed);
+                if let Some(path) = &disk {
+                    // A cache that cannot be written only costs the next run a render.
+                    let _ = write_radiance(path, &r);
+                }
+                Arc::new(r)
+            }
+        };
         if let Ok(mut cache) = self.cache.lock() {
             if cache.radiance.insert(key, r.clone()).is_none() {
                 cache.radiance_order.push_back(key);
@@ -235,6 +273,83 @@ impl FillState {
             }
         }
         r
+    }
+
+    /// The on-disk cache file of a render: a hash of everything the render depends on.
+    fn disk_path(&self, req: &Request) -> Option<std::path::PathBuf> {
+        let dir = self.config.render_cache_dir.as_ref()?;
+        let c = &self.config;
+        let key = format!(
+            "{}|{:?}|{:?}|{}|{}|{}|{}|{}|{}",
+            serde_json::to_string(&self.scene.file).ok()?,
+            req.sensor,
+            req.roi,
+            req.lens_position_steps,
+            c.samples,
+            c.seed,
+            c.steps_per_mm,
+            c.breathing_factor,
+            c.jitter_px
+        );
+        // FNV-1a, 64 bits: stable across runs and builds (std's hasher is not).
+        let h = key.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| {
+            (h ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3)
+        });
+        Some(dir.join(format!("radiance-{h:016x}.f32")))
+    }
+
+    /// Whether the radiance at `lens_position_steps` (last request's geometry) is cached; if
+    /// not, render it on a background thread (once per key) and say false.
+    fn ready_or_render(self: &Arc<Self>, lens_position_steps: i64) -> bool {
+        let (sensor, roi) = match self.geometry.lock() {
+            Ok(g) => *g,
+            Err(_) => return true,
+        };
+        let req = Request {
+            lens_position_steps,
+            sensor,
+            roi,
+        };
+        let key = render_key(&req);
+        if let Ok(cache) = self.cache.lock() {
+            if cache.radiance.contains_key(&key) {
+                return true;
+            }
+        }
+        let Ok(mut pending) = self.pending.lock() else {
+            return true;
+        };
+        if pending.insert(key) {
+            let core = Arc::clone(self);
+            let spawned = std::thread::Builder::new()
+                .name("sim-render".into())
+                .spawn(move || {
+                    core.radiance(&req);
+                    if let Ok(mut p) = core.pending.lock() {
+                        p.remove(&key);
+                    }
+                });
+            if spawned.is_err() {
+                // No thread: let the fill callback render it (on the camera's thread).
+                pending.remove(&key);
+                return true;
+            }
+        }
+        false
+    }
+}
+
+impl FillState {
+    fn register(&self, address: u32) -> u32 {
+        let mut value = 0u32;
+        // SAFETY: `fake` is the live fake camera owning this state (see `SimCamera::drop`).
+        unsafe { aravis_sys::arv_fake_camera_read_register(self.fake, address, &mut value) };
+        value
+    }
+
+    fn payload(&self) -> usize {
+        // SAFETY: as above.
+        unsafe { aravis_sys::arv_fake_camera_get_payload(self.fake) }
     }
 
     /// The frame bytes (GenICam layout: Mono16 little-endian) for one request.
@@ -259,34 +374,34 @@ impl FillState {
             gain_raw,
             pixel_format,
         );
-        if !self.config.noise {
-            if let Ok(cache) = self.cache.lock() {
+        if !self.core.config.noise {
+            if let Ok(cache) = self.core.cache.lock() {
                 if let Some(f) = cache.frames.get(&key) {
-                    self.stats.cache_hits.fetch_add(1, Ordering::Relaxed);
+                    self.core.stats.cache_hits.fetch_add(1, Ordering::Relaxed);
                     return f.clone();
                 }
             }
         }
-        let radiance = self.radiance(req);
+        let radiance = self.core.radiance(req);
         let exposure = Exposure {
             exposure_us: exposure_us as f64,
             gain_db: gain_raw as f64,
         };
         let bytes = Arc::new(sensor_bytes(
             &radiance,
-            &self.scene.file.sensor,
+            &self.core.scene.file.sensor,
             exposure,
             format,
-            self.config.noise,
-            self.config.seed,
+            self.core.config.noise,
+            self.core.config.seed,
             frame_id,
         ));
-        if !self.config.noise {
-            if let Ok(mut cache) = self.cache.lock() {
+        if !self.core.config.noise {
+            if let Ok(mut cache) = self.core.cache.lock() {
                 if cache.frames.insert(key, bytes.clone()).is_none() {
                     cache.frames_order.push_back(key);
                 }
-                while cache.frames.len() > self.config.cache_capacity.max(1) {
+                while cache.frames.len() > self.core.config.cache_capacity.max(1) {
                     match cache.frames_order.pop_front() {
                         Some(old) => {
                             cache.frames.remove(&old);
@@ -298,6 +413,43 @@ impl FillState {
         }
         bytes
     }
+}
+
+/// A cached render: "FRAD", width and height (u32 LE), then RGB f32 LE. None if absent or not
+/// one (a truncated or foreign file is re-rendered).
+fn read_radiance(path: &std::path::Path) -> Option<Radiance> {
+    let bytes = std::fs::read(path).ok()?;
+    let (head, body) = bytes.split_at_checked(12)?;
+    if &head[..4] != b"FRAD" {
+        return None;
+    }
+    let width = u32::from_le_bytes(head[4..8].try_into().ok()?) as usize;
+    let height = u32::from_le_bytes(head[8..12].try_into().ok()?) as usize;
+    if body.len() != width.checked_mul(height)?.checked_mul(12)? {
+        return None;
+    }
+    let rgb = body
+        .chunks_exact(4)
+        .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+        .collect();
+    Some(Radiance { width, height, rgb })
+}
+
+/// Write a render for [`read_radiance`], atomically (a temporary file renamed into place).
+fn write_radiance(path: &std::path::Path, r: &Radiance) -> std::io::Result<()> {
+    if let Some(dir) = path.parent() {
+        std::fs::create_dir_all(dir)?;
+    }
+    let mut bytes = Vec::with_capacity(12 + r.rgb.len() * 4);
+    bytes.extend_from_slice(b"FRAD");
+    bytes.extend_from_slice(&(r.width as u32).to_le_bytes());
+    bytes.extend_from_slice(&(r.height as u32).to_le_bytes());
+    for v in &r.rgb {
+        bytes.extend_from_slice(&v.to_le_bytes());
+    }
+    let tmp = path.with_extension(format!("tmp{}", std::process::id()));
+    std::fs::write(&tmp, &bytes)?;
+    std::fs::rename(&tmp, path)
 }
 
 /// Render the ROI `(x, y, w, h)` of a `sensor`-sized sensor over the scene's field of view.
@@ -403,7 +555,7 @@ unsafe extern "C" fn fill_pattern(
     let ptr = unsafe { aravis_sys::arv_buffer_get_data(buffer, &mut size) };
     let frame_id = unsafe { aravis_sys::arv_buffer_get_frame_id(buffer) };
     if ptr.is_null() {
-        state.stats.errors.fetch_add(1, Ordering::Relaxed);
+        state.core.stats.errors.fetch_add(1, Ordering::Relaxed);
         return;
     }
     // Never unwind into C.
@@ -425,7 +577,11 @@ unsafe extern "C" fn fill_pattern(
         if req.roi.2 == 0 || req.roi.3 == 0 || req.sensor.0 == 0 || req.sensor.1 == 0 {
             return None;
         }
+        if let Ok(mut g) = state.core.geometry.lock() {
+            *g = (req.sensor, req.roi);
+        }
         state
+            .core
             .stats
             .last_lens_position_steps
             .store(req.lens_position_steps, Ordering::Relaxed);
@@ -441,13 +597,24 @@ unsafe extern "C" fn fill_pattern(
             unsafe { std::ptr::copy_nonoverlapping(bytes.as_ptr(), ptr, n) };
             if bytes.len() < expected {
                 // A format whose payload the sensor model does not fill (never expected).
-                state.stats.errors.fetch_add(1, Ordering::Relaxed);
+                state.core.stats.errors.fetch_add(1, Ordering::Relaxed);
             }
-            state.stats.frames.fetch_add(1, Ordering::Relaxed);
+            state.core.stats.frames.fetch_add(1, Ordering::Relaxed);
         }
         _ => {
-            state.stats.errors.fetch_add(1, Ordering::Relaxed);
+            state.core.stats.errors.fetch_add(1, Ordering::Relaxed);
         }
+    }
+}
+
+/// See [`SimCamera::prefetcher`].
+#[derive(Clone)]
+pub struct Prefetcher(Arc<Core>);
+
+impl Prefetcher {
+    /// Whether the frame at `lens_position_steps` is rendered; if not, starts rendering it.
+    pub fn ready_or_render(&self, lens_position_steps: i64) -> bool {
+        self.0.ready_or_render(lens_position_steps)
     }
 }
 
@@ -511,12 +678,16 @@ impl SimCamera {
         fake.set_trigger_frequency(1000.0);
         gv.set_gvsp_lost_ratio(config.gvsp_lost_ratio);
         let state = Box::new(FillState {
-            scene,
             lens,
-            config,
             fake: fake_ptr,
-            cache: Mutex::new(Cache::default()),
-            stats: SimStats::default(),
+            core: Arc::new(Core {
+                scene,
+                geometry: Mutex::new(((sw, sh), (0, 0, sw, sh))),
+                config,
+                cache: Mutex::new(Cache::default()),
+                stats: SimStats::default(),
+                pending: Mutex::new(Default::default()),
+            }),
         });
         // SAFETY: the state is boxed (stable address) and outlives the registration (`drop`).
         unsafe {
@@ -536,7 +707,7 @@ impl SimCamera {
     /// Render (and cache) the full sensor at `lens_position_steps` now, so the first frame at
     /// that position costs no render on the camera's thread.
     pub fn prerender(&self, lens_position_steps: i64) {
-        let s = &self.state;
+        let s = &self.state.core;
         let req = Request {
             lens_position_steps,
             sensor: (s.config.sensor_width_px, s.config.sensor_height_px),
@@ -558,15 +729,24 @@ impl SimCamera {
     }
 
     pub fn config(&self) -> &SimCameraConfig {
-        &self.state.config
+        &self.state.core.config
+    }
+
+    /// A handle that asks whether a lens position's frame is rendered, and starts rendering it
+    /// in the background if not: the rig's servo holds each move until it is (see
+    /// `SimServoHandle::set_settle_gate`), so the fake camera's thread, which also answers the
+    /// client's control packets and heartbeats, never spends seconds in a render.
+    pub fn prefetcher(&self) -> Prefetcher {
+        Prefetcher(Arc::clone(&self.state.core))
     }
 
     pub fn stats(&self) -> SimCameraStats {
-        let s = &self.state.stats;
+        let s = &self.state.core.stats;
         SimCameraStats {
             frames: s.frames.load(Ordering::Relaxed),
             renders: s.renders.load(Ordering::Relaxed),
             cache_hits: s.cache_hits.load(Ordering::Relaxed),
+            disk_hits: s.disk_hits.load(Ordering::Relaxed),
             errors: s.errors.load(Ordering::Relaxed),
             last_lens_position_steps: s.last_lens_position_steps.load(Ordering::Relaxed),
         }
@@ -621,6 +801,26 @@ mod tests {
         assert_eq!(packed, vec![0, 4, 7, 11]);
         let packed = pack(&img, SimFormat::Bayer8([2, 1, 1, 0]));
         assert_eq!(packed, vec![2, 4, 7, 9]);
+    }
+
+    #[test]
+    fn cached_render_round_trips_and_rejects_a_truncated_file() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("sub/r.f32");
+        let r = Radiance {
+            width: 3,
+            height: 2,
+            rgb: (0..18).map(|i| i as f32 * 0.25 - 1.0).collect(),
+        };
+        write_radiance(&path, &r).unwrap();
+        let back = read_radiance(&path).unwrap();
+        assert_eq!((back.width, back.height), (3, 2));
+        assert_eq!(back.rgb, r.rgb);
+        let bytes = std::fs::read(&path).unwrap();
+        std::fs::write(&path, &bytes[..bytes.len() - 4]).unwrap();
+        assert!(read_radiance(&path).is_none());
+        std::fs::write(&path, b"FRA").unwrap();
+        assert!(read_radiance(&path).is_none());
     }
 
     #[test]

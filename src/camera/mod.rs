@@ -272,6 +272,38 @@ pub struct CameraStats {
     pub stream_missing_packets: u64,
 }
 
+/// A shared view of a camera's counters (see [`Camera::stats_handle`]).
+#[derive(Debug, Clone)]
+pub struct StatsHandle(Arc<Counters>);
+
+impl StatsHandle {
+    pub fn snapshot(&self) -> CameraStats {
+        self.0.snapshot()
+    }
+}
+
+impl CameraStats {
+    /// Connected now: every disconnect was followed by a reconnect.
+    pub fn connected(&self) -> bool {
+        self.disconnects <= self.reconnects
+    }
+
+    /// What happened between `before` and `self` (counters only grow).
+    pub fn since(&self, before: &CameraStats) -> CameraStats {
+        let d = |a: u64, b: u64| a.saturating_sub(b);
+        CameraStats {
+            frames: d(self.frames, before.frames),
+            reacquisitions: d(self.reacquisitions, before.reacquisitions),
+            incomplete_buffers: d(self.incomplete_buffers, before.incomplete_buffers),
+            timeouts: d(self.timeouts, before.timeouts),
+            disconnects: d(self.disconnects, before.disconnects),
+            reconnects: d(self.reconnects, before.reconnects),
+            stream_resent_packets: d(self.stream_resent_packets, before.stream_resent_packets),
+            stream_missing_packets: d(self.stream_missing_packets, before.stream_missing_packets),
+        }
+    }
+}
+
 impl Counters {
     fn snapshot(&self) -> CameraStats {
         let l = |a: &AtomicU64| a.load(Ordering::Relaxed);
@@ -381,6 +413,12 @@ impl Camera {
 
     pub fn stats(&self) -> CameraStats {
         self.counters.snapshot()
+    }
+
+    /// The live counters, readable without this handle (which a capture holds for its whole
+    /// length): what `/v1/device` and `/metrics` show while a capture runs.
+    pub fn stats_handle(&self) -> StatsHandle {
+        StatsHandle(self.counters.clone())
     }
 
     /// Connection events (disconnects, reconnects) from now on.

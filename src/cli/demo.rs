@@ -41,6 +41,10 @@ pub struct DemoArgs {
     /// Rays per pixel of the rig's renderer (default: the scene's).
     #[arg(long)]
     pub samples: Option<u32>,
+    /// Where the simulated camera keeps its renders between runs (default: `OUT/render-cache`);
+    /// `none`: render every time.
+    #[arg(long)]
+    pub render_cache: Option<String>,
     /// Sensor size `WxH` of the simulated camera (default: the scene's; the field of view
     /// stays the scene's).
     #[arg(long)]
@@ -176,6 +180,19 @@ pub fn run(args: DemoArgs) -> anyhow::Result<ExitCode> {
     if let Some(s) = &args.sensor {
         rig_cmd.arg("--sensor").arg(s);
     }
+    // Renders are kept: the first run ray-traces every lens position, later runs of the same
+    // scene and settings read them back.
+    match args.render_cache.as_deref() {
+        Some("none") => {}
+        Some(dir) => {
+            rig_cmd.arg("--render-cache").arg(dir);
+        }
+        None => {
+            rig_cmd
+                .arg("--render-cache")
+                .arg(args.out.join("render-cache"));
+        }
+    }
     let mut rig_child = rig_cmd
         .spawn()
         .context("starting focusd-sim (build the workspace: cargo build --release --workspace)")?;
@@ -221,8 +238,10 @@ pub fn run(args: DemoArgs) -> anyhow::Result<ExitCode> {
         .env("FOCUSD__STORAGE__DATA_DIR", &data_dir)
         .env("FOCUSD__SERVO__PORT", &link)
         .env("FOCUSD__CAMERA__DEVICE", args.camera_ip.to_string())
-        // The simulated camera renders each new lens position on demand (seconds per frame).
+        // The simulated rig renders each new lens position while its servo holds the move open
+        // (seconds per frame at full size): give moves and frames the time.
         .env("FOCUSD__CAMERA__FRAME_TIMEOUT_MS", "60000")
+        .env("FOCUSD__SERVO__MOVE_TIMEOUT_MS", "120000")
         .stdin(Stdio::null())
         .stdout(log.try_clone()?)
         .stderr(log);
@@ -402,6 +421,9 @@ pub fn run(args: DemoArgs) -> anyhow::Result<ExitCode> {
             .collect();
         println!("timings: {}", parts.join(", "));
     }
+    if let Some(line) = camera_note(&capture["camera"]) {
+        println!("{line}");
+    }
     println!("\nOpen first: {out}/depth_preview.png (depth, colour bar in metres under it).");
     println!("files in {out}:");
     for f in &files {
@@ -413,6 +435,22 @@ pub fn run(args: DemoArgs) -> anyhow::Result<ExitCode> {
     );
     println!("    focusd reconstruct {out} --out {out}/again   re-runs the reconstruction");
     println!("  focusd-serve.log (the daemon's log), daemon-data/ (its data directory)");
+    if args.render_cache.is_none() {
+        let dir = args.out.join("render-cache");
+        let bytes: u64 = std::fs::read_dir(&dir)
+            .map(|d| {
+                d.flatten()
+                    .filter_map(|e| e.metadata().ok())
+                    .map(|m| m.len())
+                    .sum()
+            })
+            .unwrap_or(0);
+        println!(
+            "  render-cache/ ({:.0} MB): the simulated camera's renders, read back by the next \
+             run of the same scene and settings (delete it freely)",
+            bytes as f64 / 1e6
+        );
+    }
     Ok(ExitCode::SUCCESS)
 }
 
@@ -506,6 +544,23 @@ fn depth_summary(depth_m: &[f32], report: &Value) -> Vec<String> {
     out
 }
 
+/// The camera trouble the capture survived (`camera` of the capture view), if any.
+fn camera_note(camera: &Value) -> Option<String> {
+    let n = |k: &str| camera[k].as_u64().unwrap_or(0);
+    let (disc, reco, tmo, rej) = (
+        n("disconnects"),
+        n("reconnects"),
+        n("timeouts"),
+        n("incomplete_buffers"),
+    );
+    (disc + tmo + rej > 0).then(|| {
+        format!(
+            "camera: the capture survived {disc} disconnect(s) ({reco} reconnect(s)), {tmo} \
+             frame timeout(s) and {rej} rejected buffer(s); see focusd-serve.log"
+        )
+    })
+}
+
 /// How long the simulated camera spent rendering, and what a real camera would have taken.
 fn render_note(capture: &Value, frames: usize) -> Option<String> {
     let t = &capture["timings"];
@@ -521,9 +576,9 @@ fn render_note(capture: &Value, frames: usize) -> Option<String> {
         .unwrap_or(15_000.0)
         * 1e-6;
     Some(format!(
-        "acquisition took {acquire_s:.1} s, mostly the simulated camera rendering each lens \
-         position (ray-traced defocus); a real camera would take about {:.1} s for {frames} \
-         frames (exposure + readout + a lens step of ~30 ms each)",
+        "acquisition took {acquire_s:.1} s, mostly the simulated rig ray-tracing each lens \
+         position (its servo holds each move until the frame is rendered); a real camera would \
+         take about {:.1} s for {frames} frames (exposure + readout + a lens step of ~30 ms each)",
         frames as f64 * (exposure_s + 0.03 + 0.02)
     ))
 }

@@ -167,6 +167,7 @@ async fn serve(
         camera: Mutex::new(None),
         camera_config: camera_config.clone(),
         detector: detector.map(|d| Arc::new(std::sync::Mutex::new(d))),
+        camera_view: std::sync::Mutex::new(None),
     });
     tokio::spawn(open_camera(devices.clone(), camera_config));
 
@@ -276,6 +277,7 @@ async fn open_camera(devices: Arc<Devices>, config: CameraConfig) {
         match Camera::open(config.clone()).await {
             Ok(cam) => {
                 tracing::info!(device = %config.device, "camera open");
+                devices.show_camera(&cam);
                 *devices.camera.lock().await = Some(cam);
                 return;
             }
@@ -295,23 +297,19 @@ async fn watch_devices(devices: Arc<Devices>, tx: watch::Sender<DeviceState>) {
         tick.tick().await;
         let servo = devices.servo.state();
         let sc = devices.servo.counters();
-        let (camera, cam_ready, cc) = match devices.camera.try_lock() {
-            Ok(guard) => match guard.as_ref() {
-                Some(cam) => {
-                    let st = cam.stats();
-                    (
-                        json!({"connected": true, "settings": cam.opened_settings(), "stats": st}),
-                        true,
-                        Some(st),
-                    )
-                }
-                None => (json!({"connected": false}), false, None),
-            },
-            // Busy capturing: keep the previous camera view.
-            Err(_) => {
-                let prev = tx.borrow();
-                (prev.camera.clone(), prev.ready, None)
+        // The live counters, also while a capture holds the camera.
+        let view = devices.camera_view.lock().ok().and_then(|v| v.clone());
+        let (camera, cam_ready, cc) = match view {
+            Some(v) => {
+                let st = v.stats.snapshot();
+                let connected = st.connected();
+                (
+                    json!({"connected": connected, "settings": v.settings, "stats": st}),
+                    connected,
+                    Some(st),
+                )
             }
+            None => (json!({"connected": false}), false, None),
         };
         let mut counters = vec![
             c(
@@ -367,6 +365,11 @@ async fn watch_devices(devices: Arc<Devices>, tx: watch::Sender<DeviceState>) {
                     "focusd_camera_timeouts_total",
                     "Camera frame timeouts",
                     st.timeouts,
+                ),
+                c(
+                    "focusd_camera_disconnects_total",
+                    "Camera disconnects (control lost, heartbeat or link)",
+                    st.disconnects,
                 ),
                 c(
                     "focusd_camera_reconnects_total",

@@ -316,6 +316,9 @@ struct CaptureView {
     error: Option<String>,
     request: serde_json::Value,
     timings: serde_json::Value,
+    /// What the camera went through during the acquisition (disconnects it survived, timeouts,
+    /// rejected buffers); null before the acquisition ends.
+    camera: serde_json::Value,
     links: serde_json::Value,
     /// Only in the answer to a trigger taken while the devices are not ready.
     #[serde(skip_serializing_if = "Option::is_none")]
@@ -338,6 +341,10 @@ fn view(st: &AppState, rec: CaptureRecord) -> CaptureView {
         request: serde_json::from_str(&rec.request).unwrap_or(serde_json::Value::Null),
         timings,
         warning: None,
+        camera: std::fs::read(st.0.store.capture_dir(rec.id).join("camera.json"))
+            .ok()
+            .and_then(|b| serde_json::from_slice(&b).ok())
+            .unwrap_or(serde_json::Value::Null),
         links: json!({
             "self": base,
             "depth_pfm": format!("{base}/depth.pfm"),

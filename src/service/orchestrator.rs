@@ -32,6 +32,28 @@ pub struct Devices {
     /// The detector (uplink), created once at start when a model is configured; it runs on
     /// each frame as it arrives, while the lens moves to the next position.
     pub detector: Option<Arc<std::sync::Mutex<Detector>>>,
+    /// The open camera's live counters and its settings, readable while a capture holds
+    /// `camera` (for `/v1/device` and `/metrics`).
+    pub camera_view: std::sync::Mutex<Option<CameraView>>,
+}
+
+/// What the device watcher shows of the camera without locking it.
+#[derive(Debug, Clone)]
+pub struct CameraView {
+    pub stats: crate::camera::StatsHandle,
+    pub settings: serde_json::Value,
+}
+
+impl Devices {
+    /// Record the camera's counters and settings for the watcher (on open and on reconfigure).
+    pub fn show_camera(&self, camera: &crate::camera::Camera) {
+        if let Ok(mut v) = self.camera_view.lock() {
+            *v = Some(CameraView {
+                stats: camera.stats_handle(),
+                settings: serde_json::to_value(camera.opened_settings()).unwrap_or_default(),
+            });
+        }
+    }
 }
 
 /// A stack on disk, ready for the pool.
@@ -336,7 +358,9 @@ async fn acquire_stack(
             .configure(cfg)
             .await
             .map_err(|e| format!("camera: setting exposure and gain: {e}"))?;
+        devices.show_camera(camera);
     }
+    let camera_before = camera.stats();
     let mut manifest_frames = Vec::with_capacity(frames.len());
     let mut pending = Vec::new();
     let want_targets = job.plan.outputs.contains(&Output::Targets);
@@ -406,6 +430,19 @@ async fn acquire_stack(
             None,
         );
     }
+    // What the camera went through during this capture: the reconnects it survived.
+    let during = camera.stats().since(&camera_before);
+    if during.disconnects > 0 || during.timeouts > 0 || during.incomplete_buffers > 0 {
+        tracing::warn!(
+            disconnects = during.disconnects,
+            reconnects = during.reconnects,
+            timeouts = during.timeouts,
+            rejected_buffers = during.incomplete_buffers,
+            reacquisitions = during.reacquisitions,
+            "capture survived camera trouble"
+        );
+    }
+    let _ = store.write_file(id, "camera.json", json!(during).to_string().as_bytes());
     let c = &inner.config.camera;
     let manifest = Manifest {
         schema: crate::stack::SCHEMA_VERSION,

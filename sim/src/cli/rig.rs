@@ -67,6 +67,13 @@ pub struct RigArgs {
     /// Mount jitter σ (px per axis), one seeded shift per lens position.
     #[arg(long, default_value_t = 0.0)]
     jitter_px: f64,
+    /// Keep renders on disk in this directory as well, keyed by everything they depend on:
+    /// a later rig of the same scene and settings renders nothing (`focusd demo` uses one).
+    #[arg(long)]
+    render_cache: Option<PathBuf>,
+    /// Extra time (ms) each render takes: a stand-in, in tests, for a slow renderer.
+    #[arg(long, default_value_t = 0)]
+    render_delay_ms: u64,
     /// Device serial number.
     #[arg(long, default_value = "FOCUSD-SIM")]
     serial: String,
@@ -136,6 +143,8 @@ pub fn run(args: RigArgs) -> anyhow::Result<ExitCode> {
         cache_capacity: args.cache.max(1),
         breathing_factor: args.breathing_factor,
         jitter_px: args.jitter_px.max(0.0),
+        render_cache_dir: args.render_cache.clone(),
+        render_delay_ms: args.render_delay_ms,
     };
     let position = Arc::new(AtomicI64::new(args.lens_position));
     // With a simulated servo, the lens is where the servo's motion model has it.
@@ -162,6 +171,16 @@ pub fn run(args: RigArgs) -> anyhow::Result<ExitCode> {
         SimCamera::start(scene.clone(), source, config).context("starting the simulated camera")?;
     if args.prerender {
         camera.prerender(args.lens_position);
+    }
+    // Render each new lens position in the background while the servo holds the move open:
+    // the fake camera's one thread also answers control packets and heartbeats, and a render
+    // of seconds there would lose the client its control (a real sensor exposes in ms).
+    if let Some(sim) = &servo {
+        let prefetch = camera.prefetcher();
+        sim.set_settle_gate(Box::new(move |lens_steps| {
+            prefetch.ready_or_render(lens_steps.round() as i64)
+        }))
+        .context("connecting the servo to the camera")?;
     }
     let focus = |steps: i64| {
         let z = focus_distance_m(steps, focal_length_m, args.steps_per_mm);

@@ -122,6 +122,8 @@ pub struct Firmware {
     stall_at_steps: Option<f64>,
     blocked_s: f64,
     last_tick_s: Option<f64>,
+    /// Hold a reached motion in its settle phase (see [`Firmware::set_settle_hold`]).
+    settle_hold: bool,
     /// Last mutating command and its reply, to answer retransmissions without re-executing.
     dup_cache: Option<(u8, Message, Packet)>,
     event_seq: u8,
@@ -153,6 +155,7 @@ impl Firmware {
             stall_at_steps: None,
             blocked_s: 0.0,
             last_tick_s: None,
+            settle_hold: false,
             dup_cache: None,
             event_seq: 0,
             counters: FirmwareCounters::default(),
@@ -223,6 +226,27 @@ impl Firmware {
 
     fn position_steps(&self) -> i32 {
         self.lens_estimate.round() as i32
+    }
+
+    /// While set, a motion that reached its target stays in its settle phase (reported as
+    /// moving) instead of completing. Not firmware behaviour: the simulated rig holds the lens
+    /// there until its camera has rendered the new position, so rendering never runs on the
+    /// camera's control thread (a real sensor exposes in milliseconds).
+    pub fn set_settle_hold(&mut self, hold: bool) {
+        self.settle_hold = hold;
+    }
+
+    /// Settling after a move that reached its target, past the settle time: what the hold
+    /// applies to.
+    pub fn reached_and_settled(&self, now_s: f64) -> bool {
+        matches!(
+            self.phase,
+            Phase::Settling {
+                until_s,
+                result: MoveResult::Reached,
+                ..
+            } if now_s >= until_s
+        )
     }
 
     pub fn status(&self) -> Status {
@@ -515,7 +539,7 @@ impl Firmware {
                 until_s,
                 result,
             } => {
-                if now_s < until_s {
+                if now_s < until_s || (self.settle_hold && result == MoveResult::Reached) {
                     return None;
                 }
                 Some(self.complete(seq, result))
@@ -681,6 +705,31 @@ mod tests {
         assert_eq!(done.move_seq, 1);
         assert_eq!(done.position_steps, 0);
         f
+    }
+
+    #[test]
+    fn a_held_settle_keeps_the_move_open_until_released() {
+        let mut t = 0.0;
+        let mut f = homed_fw(&mut t);
+        f.set_settle_hold(true);
+        assert_eq!(
+            cmd(&mut f, 9, move_to(2000)),
+            Message::Ack { command_id: 3 }
+        );
+        // Held: arrived and settled, but no MoveDone, and the status says moving.
+        assert!(run_until_event(&mut f, &mut t, 3.0).is_none());
+        assert!(f.reached_and_settled(t));
+        assert!(f.status().moving());
+        assert!((f.lens_position_steps() - 2000.0).abs() < 1e-6);
+        f.set_settle_hold(false);
+        let d = run_until_event(&mut f, &mut t, 0.01).expect("released");
+        assert_eq!((d.move_seq, d.result), (9, MoveResult::Reached));
+        assert!(!f.status().moving());
+        // Homing is never held.
+        f.set_settle_hold(true);
+        cmd(&mut f, 10, Message::Home);
+        let d = run_until_event(&mut f, &mut t, 5.0).expect("homing is not held");
+        assert_eq!(d.result, MoveResult::Homed);
     }
 
     #[test]

@@ -143,7 +143,12 @@ enum Control {
     Reset,
     Disconnect(Duration),
     Inject(Vec<u8>),
+    SettleGate(SettleGate),
 }
+
+/// Asked, with the lens position (steps), whether a reached motion may complete; false keeps
+/// it settling (reported as moving). See [`SimServoHandle::set_settle_gate`].
+pub type SettleGate = Box<dyn FnMut(f64) -> bool + Send>;
 
 struct Shared {
     lens_position_bits: AtomicU64,
@@ -231,6 +236,13 @@ impl SimServoHandle {
         lock(&self.shared.slave_path).clone()
     }
 
+    /// Hold each reached motion until `gate` says the lens position is ready (the rig: until
+    /// the camera has rendered it), so the controller reports MoveDone, and status "moving"
+    /// until then, as a slow servo would.
+    pub fn set_settle_gate(&self, gate: SettleGate) -> Result<(), SimServoError> {
+        self.send(Control::SettleGate(gate))
+    }
+
     fn send(&self, c: Control) -> Result<(), SimServoError> {
         self.control.send(c).map_err(|_| SimServoError::Stopped)
     }
@@ -298,6 +310,7 @@ impl SimServo {
             outq: VecDeque::new(),
             start: Instant::now(),
             counters: SimCounters::default(),
+            settle_gate: None,
         };
         let thread = std::thread::Builder::new()
             .name("sim-servo".into())
@@ -364,6 +377,7 @@ struct LinkLoop {
     outq: VecDeque<(Instant, Vec<u8>)>,
     start: Instant,
     counters: SimCounters,
+    settle_gate: Option<SettleGate>,
 }
 
 impl LinkLoop {
@@ -398,6 +412,11 @@ impl LinkLoop {
                 }
             }
             let now_s = self.start.elapsed().as_secs_f64();
+            if let Some(gate) = self.settle_gate.as_mut() {
+                let hold =
+                    self.fw.reached_and_settled(now_s) && !gate(self.fw.lens_position_steps());
+                self.fw.set_settle_hold(hold);
+            }
             if let Some(event) = self.fw.tick(now_s) {
                 self.send(event, &faults);
             }
@@ -429,6 +448,7 @@ impl LinkLoop {
                     self.decoder.reset();
                     self.reconnect_at = Some(Instant::now() + down_for);
                 }
+                Control::SettleGate(gate) => self.settle_gate = Some(gate),
                 Control::Inject(bytes) => {
                     self.counters.garbage_bytes_injected += bytes.len() as u64;
                     self.outq.push_back((Instant::now(), bytes));
