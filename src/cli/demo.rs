@@ -365,16 +365,7 @@ pub fn run(args: DemoArgs) -> anyhow::Result<ExitCode> {
     let stack = focusd::stack::Stack::open(&args.out)
         .with_context(|| format!("{} is not a valid stack", args.out.display()))?;
 
-    // 5. Stop the daemon (SIGTERM: graceful) and the rig, unless asked to keep them.
-    if args.keep_running {
-        keep_running(addr, &req, &mut serve, &log_path)?;
-    }
-    stop(serve, Duration::from_secs(10));
-    // EOF on its control channel ends the rig (which then removes an address it added to lo).
-    drop(rig_stdin);
-    wait_exit(rig, Duration::from_secs(5));
-
-    // 6. Summary.
+    // 5. Summary (while the daemon is still up: with --keep-running it stays).
     let out = args.out.display();
     println!(
         "\nfocusd demo: capture {} done in {trigger_to_done_s:.1} s (trigger → done)",
@@ -451,6 +442,15 @@ pub fn run(args: DemoArgs) -> anyhow::Result<ExitCode> {
             bytes as f64 / 1e6
         );
     }
+
+    // 6. Stop the daemon (SIGTERM: graceful) and the rig, unless asked to keep them.
+    if args.keep_running {
+        keep_running(addr, &req, &mut serve, &log_path)?;
+    }
+    stop(serve, Duration::from_secs(10));
+    // EOF on its control channel ends the rig (which then removes an address it added to lo).
+    drop(rig_stdin);
+    wait_exit(rig, Duration::from_secs(5));
     Ok(ExitCode::SUCCESS)
 }
 
