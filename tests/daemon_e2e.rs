@@ -22,6 +22,14 @@ fn bin(name: &str) -> PathBuf {
     p
 }
 
+/// One e2e test at a time: each runs a rig (ray-tracing on every core) and a daemon, and the
+/// timing budgets below (renders, moves, heartbeats) are for one rig on the machine's cores,
+/// not for eight sharing two.
+fn one_at_a_time() -> std::sync::MutexGuard<'static, ()> {
+    static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    SERIAL.lock().unwrap_or_else(|e| e.into_inner())
+}
+
 fn repo(rel: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join(rel)
 }
@@ -305,6 +313,7 @@ const SMALL: &str = r#"{"frames": 5, "focus_near_m": 0.35, "focus_far_m": 1.5}"#
 
 #[test]
 fn tabletop_capture_end_to_end_matches_the_scene_depth() {
+    let _serial = one_at_a_time();
     let ip = Ipv4Addr::new(127, 0, 0, 81);
     let Some(_lo) = loopback(ip) else {
         return;
@@ -324,7 +333,11 @@ fn tabletop_capture_end_to_end_matches_the_scene_depth() {
     let detector_env = detector.display().to_string();
     // The simulated camera renders each new lens position on demand (seconds at this size on
     // a loaded CI machine; a real camera answers in milliseconds).
-    let mut env = vec![("FOCUSD__CAMERA__FRAME_TIMEOUT_MS", "30000")];
+    // The rig's servo holds each move until its render is done: moves take that long too.
+    let mut env = vec![
+        ("FOCUSD__CAMERA__FRAME_TIMEOUT_MS", "30000"),
+        ("FOCUSD__SERVO__MOVE_TIMEOUT_MS", "120000"),
+    ];
     if model_there {
         env.push(("FOCUSD__DETECT__MODEL_CONFIG", detector_env.as_str()));
     } else {
@@ -336,7 +349,12 @@ fn tabletop_capture_end_to_end_matches_the_scene_depth() {
     assert_eq!(status, 202, "{v}");
     let id = v["id"].as_str().unwrap().to_string();
     let done = d.wait(&id, Duration::from_secs(600), is_final);
-    assert_eq!(done["state"], "done", "{done}");
+    assert_eq!(
+        done["state"],
+        "done",
+        "{done}\ndaemon log:\n{}",
+        d.log_text()
+    );
     eprintln!(
         "trigger → done {:.1} s; timings {}",
         t0.elapsed().as_secs_f64(),
@@ -488,6 +506,7 @@ fn tabletop_capture_end_to_end_matches_the_scene_depth() {
 
 #[test]
 fn queue_full_gets_429_and_concurrent_triggers_all_finish() {
+    let _serial = one_at_a_time();
     let ip = Ipv4Addr::new(127, 0, 0, 82);
     let Some(_lo) = loopback(ip) else {
         return;
@@ -554,6 +573,7 @@ fn queue_full_gets_429_and_concurrent_triggers_all_finish() {
 
 #[test]
 fn restart_mid_capture_marks_the_capture_failed_with_the_reason() {
+    let _serial = one_at_a_time();
     let ip = Ipv4Addr::new(127, 0, 0, 83);
     let Some(_lo) = loopback(ip) else {
         return;
@@ -599,6 +619,7 @@ fn restart_mid_capture_marks_the_capture_failed_with_the_reason() {
 
 #[test]
 fn servo_unplugged_mid_capture_retries_or_fails_cleanly() {
+    let _serial = one_at_a_time();
     let ip = Ipv4Addr::new(127, 0, 0, 84);
     let Some(_lo) = loopback(ip) else {
         return;
@@ -638,6 +659,7 @@ fn servo_unplugged_mid_capture_retries_or_fails_cleanly() {
 
 #[test]
 fn camera_packet_loss_during_a_capture_is_recovered() {
+    let _serial = one_at_a_time();
     let ip = Ipv4Addr::new(127, 0, 0, 85);
     let Some(_lo) = loopback(ip) else {
         return;
@@ -719,6 +741,7 @@ fn camera_packet_loss_during_a_capture_is_recovered() {
 
 #[test]
 fn slow_renders_do_not_cost_the_camera_its_heartbeat() {
+    let _serial = one_at_a_time();
     let ip = Ipv4Addr::new(127, 0, 0, 88);
     let Some(_lo) = loopback(ip) else {
         return;
@@ -737,7 +760,7 @@ fn slow_renders_do_not_cost_the_camera_its_heartbeat() {
     let (_, v) = d.trigger(&json!({"frames": 3, "focus_near_m": 0.5, "focus_far_m": 1.0}));
     let id = v["id"].as_str().unwrap().to_string();
     let v = d.wait(&id, Duration::from_secs(180), is_final);
-    assert_eq!(v["state"], "done", "{v}");
+    assert_eq!(v["state"], "done", "{v}\ndaemon log:\n{}", d.log_text());
     assert_eq!(v["camera"]["disconnects"], 0, "{v}");
     assert_eq!(v["camera"]["timeouts"], 0, "{v}");
     // The moves waited for the renders (the servo held them), the frames did not.
@@ -750,6 +773,7 @@ fn slow_renders_do_not_cost_the_camera_its_heartbeat() {
 
 #[test]
 fn invalid_config_exits_2_naming_the_key() {
+    let _serial = one_at_a_time();
     let out = Command::new(bin("focusd"))
         .args(["serve", "--config"])
         .arg(repo("config/focusd.toml"))
@@ -771,6 +795,7 @@ fn invalid_config_exits_2_naming_the_key() {
 
 #[test]
 fn the_binary_answers_bad_requests_with_4xx_json_even_without_devices() {
+    let _serial = one_at_a_time();
     // No rig: the servo port and camera are absent, so the daemon is alive but not ready.
     let dir = tempfile::tempdir().unwrap();
     let addr = SocketAddr::from(([127, 0, 0, 1], 18786));
