@@ -719,7 +719,7 @@ pub fn evaluate(
             "depth bumpiness": "mean Frobenius norm of the Hessian of the depth error (m per px², central differences), each clipped at 0.05, ×100",
             "disparity bumpiness": "the same on the disparity error (px per px²)",
             "mse_x100": "mean squared disparity error (px²) ×100",
-            "badpix_*": "fraction of pixels whose disparity error exceeds the threshold (px)",
+            "badpix_*": "percent of pixels whose disparity error exceeds the threshold (px)",
             "depth_edges": "halo_width_px and blur_diameter_px in pixels; bad_rate_by_distance[k] is the bad-pixel rate at bad_rate_distance_px[k] px from the nearest depth edge",
             "psnr_db": "decibels (peak 1)",
         }),

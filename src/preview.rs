@@ -29,7 +29,9 @@ pub fn depth_range_m(depth_m: &[f32]) -> Option<(f32, f32)> {
     }
     v.sort_by(f32::total_cmp);
     let q = |p: f64| v[((v.len() - 1) as f64 * p) as usize];
-    Some((q(0.02), q(0.98).max(q(0.02) + 1e-6)))
+    // A flat range still gets a width that f32 can resolve at its distance.
+    let lo = q(0.02);
+    Some((lo, q(0.98).max(lo + lo.abs().max(1.0) * 1e-4)))
 }
 
 /// Colour-mapped depth (invalid = black) over a strip with the colour bar and the range's

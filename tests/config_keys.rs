@@ -118,7 +118,24 @@ fn every_config_key_named_in_a_message_exists() {
     let mut missing = Vec::new();
     let mut named = 0;
     for f in &files {
-        let text = std::fs::read_to_string(f).unwrap();
+        let raw = std::fs::read_to_string(f).unwrap();
+        // A literal continued with `\` at the end of a line goes on after the next line's
+        // indentation (Rust's rule): join such lines, so keys in long messages are scanned.
+        let mut text = String::with_capacity(raw.len());
+        let mut lines = raw.lines().peekable();
+        while let Some(line) = lines.next() {
+            let mut line = line.to_string();
+            while line.ends_with('\\') && !line.trim_start().starts_with("//") {
+                line.pop();
+                match lines.next() {
+                    Some(next) => line.push_str(next.trim_start()),
+                    None => break,
+                }
+                text.push('\n'); // keep the line numbers of what follows
+            }
+            text.push_str(&line);
+            text.push('\n');
+        }
         for (n, line) in text.lines().enumerate() {
             for lit in literals(line) {
                 let words =

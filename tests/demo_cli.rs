@@ -148,22 +148,43 @@ fn demo_output_is_a_stack_with_results_preview_and_what_the_cloud_kept() {
 fn demo_reports_at_once_why_the_daemon_did_not_start() {
     let ip = Ipv4Addr::new(127, 0, 0, 87);
     let Some(_lo) = loopback(ip) else { return };
-    // The daemon's port is taken: it exits at once, and the demo must say so, not wait 120 s.
-    let taken = TcpListener::bind("127.0.0.1:0").unwrap();
-    let port = taken.local_addr().unwrap().port();
     let dir = tempfile::tempdir().unwrap();
+    // A config the daemon refuses: it exits at once, and the demo must say why, not wait 120 s.
+    let shipped =
+        std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("config/focusd.toml"))
+            .unwrap();
+    let bad = dir.path().join("bad.toml");
+    std::fs::write(
+        &bad,
+        shipped.replace("format = \"plain\"", "format = \"xml\""),
+    )
+    .unwrap();
     let t0 = Instant::now();
-    let o = demo(ip, port, &dir.path().join("out")).output().unwrap();
+    let o = demo(ip, free_port(), &dir.path().join("out"))
+        .arg("--config")
+        .arg(&bad)
+        .output()
+        .unwrap();
     let took = t0.elapsed();
     let stderr = String::from_utf8_lossy(&o.stderr);
     assert!(!o.status.success(), "{stderr}");
     assert!(stderr.contains("focusd serve exited"), "{stderr}");
     assert!(
-        stderr.to_lowercase().contains("address already in use")
-            || stderr.to_lowercase().contains("address in use"),
+        stderr.contains("log.format"),
         "the daemon's reason: {stderr}"
     );
     // Well before the readiness wait would have given up (120 s).
     assert!(took < Duration::from_secs(60), "{took:?}");
+
+    // A port already taken (an installed focusd?) is named before any daemon starts.
+    let taken = TcpListener::bind("127.0.0.1:0").unwrap();
+    let port = taken.local_addr().unwrap().port();
+    let o = demo(ip, port, &dir.path().join("out2")).output().unwrap();
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success(), "{stderr}");
+    assert!(
+        stderr.contains(&format!("port {port} is taken")),
+        "{stderr}"
+    );
     drop(taken);
 }

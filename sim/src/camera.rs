@@ -121,6 +121,9 @@ pub struct SimCameraStats {
     pub last_lens_position_steps: i64,
 }
 
+/// Bumped when the cached radiance's meaning or layout changes.
+const RENDER_CACHE_VERSION: u32 = 1;
+
 /// Sensor size and ROI `(x, y, w, h)` of a frame request.
 type FrameGeometry = ((u32, u32), (u32, u32, u32, u32));
 /// Key of one render: lens position, sensor size, ROI.
@@ -279,8 +282,15 @@ impl Core {
     fn disk_path(&self, req: &Request) -> Option<std::path::PathBuf> {
         let dir = self.config.render_cache_dir.as_ref()?;
         let c = &self.config;
+        // The renderer itself: a rebuilt simulator invalidates the cache (its binary's time).
+        let build = std::env::current_exe()
+            .and_then(std::fs::metadata)
+            .and_then(|m| m.modified())
+            .ok()
+            .and_then(|t| t.duration_since(std::time::UNIX_EPOCH).ok())
+            .map_or(0, |d| d.as_secs());
         let key = format!(
-            "{}|{:?}|{:?}|{}|{}|{}|{}|{}|{}",
+            "v{RENDER_CACHE_VERSION}|{build}|{}|{:?}|{:?}|{}|{}|{}|{}|{}|{}",
             serde_json::to_string(&self.scene.file).ok()?,
             req.sensor,
             req.roi,
@@ -324,10 +334,9 @@ impl Core {
             let spawned = std::thread::Builder::new()
                 .name("sim-render".into())
                 .spawn(move || {
+                    // Cleared also if the render panics, or the position would wait forever.
+                    let _clear = ClearPending(&core, key);
                     core.radiance(&req);
-                    if let Ok(mut p) = core.pending.lock() {
-                        p.remove(&key);
-                    }
                 });
             if spawned.is_err() {
                 // No thread: let the fill callback render it (on the camera's thread).
@@ -336,6 +345,17 @@ impl Core {
             }
         }
         false
+    }
+}
+
+/// Removes a render key from `pending` when dropped.
+struct ClearPending<'a>(&'a Core, RenderKey);
+
+impl Drop for ClearPending<'_> {
+    fn drop(&mut self) {
+        if let Ok(mut p) = self.0.pending.lock() {
+            p.remove(&self.1);
+        }
     }
 }
 
@@ -735,7 +755,9 @@ impl SimCamera {
     /// A handle that asks whether a lens position's frame is rendered, and starts rendering it
     /// in the background if not: the rig's servo holds each move until it is (see
     /// `SimServoHandle::set_settle_gate`), so the fake camera's thread, which also answers the
-    /// client's control packets and heartbeats, never spends seconds in a render.
+    /// client's control packets and heartbeats, does not spend seconds in a render. It renders
+    /// the geometry (sensor, ROI) of the last frame request: the first frame after an ROI
+    /// change, and free-run frames taken while the lens moves, still render on that thread.
     pub fn prefetcher(&self) -> Prefetcher {
         Prefetcher(Arc::clone(&self.state.core))
     }

@@ -171,6 +171,9 @@ pub fn run(args: DemoArgs) -> anyhow::Result<ExitCode> {
         .arg("--exit-on-eof")
         .stdin(Stdio::piped())
         .stdout(Stdio::piped());
+    // Its own process group: a Ctrl-C at the terminal reaches the demo and the daemon, and the
+    // rig ends by EOF on its control channel (removing an address it added), not by SIGINT.
+    std::os::unix::process::CommandExt::process_group(&mut rig_cmd, 0);
     if args.camera_ip != Ipv4Addr::LOCALHOST {
         rig_cmd.arg("--add-address");
     }
@@ -271,6 +274,13 @@ pub fn run(args: DemoArgs) -> anyhow::Result<ExitCode> {
         "demo: starting focusd serve on http://{addr} (log: {})",
         log_path.display()
     );
+    // Something already on the port (an installed focusd?) would answer for our daemon.
+    if let Err(e) = std::net::TcpListener::bind(addr) {
+        bail!(
+            "port {} is taken ({e}): is a focusd already running there? Pass --port",
+            args.port
+        );
+    }
     let mut serve = Guard(Some(serve_cmd.spawn().context("starting focusd serve")?));
     wait_ready(
         addr,
@@ -322,7 +332,17 @@ pub fn run(args: DemoArgs) -> anyhow::Result<ExitCode> {
         if let Some(status) = serve.exited() {
             return Err(daemon_exited(status, &log_path));
         }
-        let v = http::request(addr, "GET", &location, None, Duration::from_secs(10))?.json()?;
+        let v = match http::request(addr, "GET", &location, None, Duration::from_secs(10)) {
+            Ok(r) => r.json()?,
+            // The daemon may have died between the check above and the request.
+            Err(e) => {
+                std::thread::sleep(Duration::from_millis(200));
+                if let Some(status) = serve.exited() {
+                    return Err(daemon_exited(status, &log_path));
+                }
+                return Err(e);
+            }
+        };
         let stage = progress_line(&v);
         if stage != last_stage {
             eprintln!("[{:>6.1}s] {stage}", t_trigger.elapsed().as_secs_f64());
@@ -601,11 +621,13 @@ fn keep_running(
         .build()
         .context("starting a runtime for the signal handler")?;
     let exited = rt.block_on(async {
-        let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())?;
+        use tokio::signal::unix::{signal, SignalKind};
+        let mut term = signal(SignalKind::terminate())?;
+        let mut int = signal(SignalKind::interrupt())?;
         let mut tick = tokio::time::interval(Duration::from_millis(500));
         loop {
             tokio::select! {
-                _ = tokio::signal::ctrl_c() => return Ok::<_, std::io::Error>(None),
+                _ = int.recv() => return Ok::<_, std::io::Error>(None),
                 _ = term.recv() => return Ok(None),
                 _ = tick.tick() => {
                     if let Some(status) = serve.exited() {

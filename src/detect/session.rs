@@ -5,8 +5,8 @@
 //! is missing). It is looked for, in order: the configured path (a model config's
 //! `runtime.ort_library`, or the daemon's `detect.ort_dylib_path`), the `ORT_DYLIB_PATH`
 //! environment variable, then the `capi/` folder of the Python `onnxruntime` package (asked of
-//! `$FOCUSD_PYTHON`, the project's `.venv` beside the binary or in the working directory, as
-//! `scripts/setup.sh` makes it, then `python3` and `python`).
+//! `$FOCUSD_PYTHON`, the project's `.venv` above the binary, as `scripts/setup.sh` makes it,
+//! then `python3` and `python`).
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -97,11 +97,12 @@ pub fn locate_ort_library(configured: Option<&Path>) -> Result<OrtLibrary, Detec
     Err(DetectError::OrtLibraryNotFound { tried })
 }
 
-/// The project's virtual environment (`.venv/bin/python`, made by `scripts/setup.sh`): in the
-/// working directory, or in a directory above the binary (`target/release/focusd` → the
-/// checkout), so a binary run without `scripts/env.sh` still finds the library.
+/// The project's virtual environment (`.venv/bin/python`, made by `scripts/setup.sh`) in a
+/// directory above the binary (`target/release/focusd` → the checkout), so a binary run
+/// without `scripts/env.sh` still finds the library. Not the working directory: a daemon must
+/// not run an interpreter that whoever owns its working directory put there.
 fn project_venv_pythons() -> Vec<String> {
-    let mut dirs: Vec<PathBuf> = std::env::current_dir().into_iter().collect();
+    let mut dirs: Vec<PathBuf> = Vec::new();
     if let Ok(exe) = std::env::current_exe() {
         dirs.extend(exe.ancestors().skip(1).take(4).map(Path::to_path_buf));
     }

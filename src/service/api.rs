@@ -317,7 +317,8 @@ struct CaptureView {
     request: serde_json::Value,
     timings: serde_json::Value,
     /// What the camera went through during the acquisition (disconnects it survived, timeouts,
-    /// rejected buffers); null before the acquisition ends.
+    /// rejected buffers); null until the acquisition has completed (and for one that failed:
+    /// its error says why).
     camera: serde_json::Value,
     links: serde_json::Value,
     /// Only in the answer to a trigger taken while the devices are not ready.
