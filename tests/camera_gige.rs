@@ -32,18 +32,6 @@ fn scene(name: &str) -> PathBuf {
         .join(name)
 }
 
-/// `ip` on `lo` for as long as the guard lives (removed when it drops, also when the test
-/// fails); None, with a message, where it cannot be added (not root).
-fn loopback(ip: Ipv4Addr) -> Option<focusd_sim::loopback::LoopbackAddress> {
-    match focusd_sim::loopback::LoopbackAddress::acquire(ip) {
-        Ok(g) => Some(g),
-        Err(e) => {
-            eprintln!("skipping: {e}");
-            None
-        }
-    }
-}
-
 /// A running `focusd-sim rig`, driven through its stdin control channel; killed on drop.
 struct Rig {
     child: Child,
@@ -148,7 +136,7 @@ fn sharpness(frame: &Frame) -> f64 {
 #[test]
 fn frames_arrive_with_the_configured_size_format_exposure_and_gain() {
     let ip = Ipv4Addr::new(127, 0, 0, 61);
-    let Some(_lo) = loopback(ip) else {
+    let Some(_lo) = focusd_sim::loopback::LoopbackAddress::acquire_or_skip(ip) else {
         return;
     };
     let _rig = Rig::start(ip, &["--lens-position", "641"]);
@@ -255,7 +243,7 @@ fn frames_arrive_with_the_configured_size_format_exposure_and_gain() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn sharpness_peaks_at_the_lens_position_focusing_the_plane() {
     let ip = Ipv4Addr::new(127, 0, 0, 62);
-    let Some(_lo) = loopback(ip) else {
+    let Some(_lo) = focusd_sim::loopback::LoopbackAddress::acquire_or_skip(ip) else {
         return;
     };
     let mut rig = Rig::start(ip, &["--lens-position", "0"]);
@@ -305,7 +293,7 @@ async fn sharpness_peaks_at_the_lens_position_focusing_the_plane() {
 #[test]
 fn with_packet_loss_no_corrupt_frame_is_accepted_and_frames_are_reacquired() {
     let ip = Ipv4Addr::new(127, 0, 0, 63);
-    let Some(_lo) = loopback(ip) else {
+    let Some(_lo) = focusd_sim::loopback::LoopbackAddress::acquire_or_skip(ip) else {
         return;
     };
     // Noise off: every frame at one lens position is identical, so any corruption shows.
@@ -388,7 +376,7 @@ fn with_packet_loss_no_corrupt_frame_is_accepted_and_frames_are_reacquired() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn killing_and_restarting_the_rig_mid_stream_is_reported_and_recovered() {
     let ip = Ipv4Addr::new(127, 0, 0, 64);
-    let Some(_lo) = loopback(ip) else {
+    let Some(_lo) = focusd_sim::loopback::LoopbackAddress::acquire_or_skip(ip) else {
         return;
     };
     let rig = Rig::start(ip, &["--lens-position", "641"]);
@@ -437,7 +425,7 @@ async fn killing_and_restarting_the_rig_mid_stream_is_reported_and_recovered() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_camera_lost_while_idle_is_reported_and_reconnected_in_the_background() {
     let ip = Ipv4Addr::new(127, 0, 0, 66);
-    let Some(_lo) = loopback(ip) else {
+    let Some(_lo) = focusd_sim::loopback::LoopbackAddress::acquire_or_skip(ip) else {
         return;
     };
     let rig = Rig::start(ip, &["--lens-position", "641"]);
@@ -495,7 +483,7 @@ fn rig_refuses_an_address_no_interface_carries() {
 #[test]
 fn cli_reports_settings_and_grabs_a_frame_to_png() {
     let ip = Ipv4Addr::new(127, 0, 0, 65);
-    let Some(_lo) = loopback(ip) else {
+    let Some(_lo) = focusd_sim::loopback::LoopbackAddress::acquire_or_skip(ip) else {
         return;
     };
     let _rig = Rig::start(ip, &["--lens-position", "641"]);
@@ -548,7 +536,7 @@ fn cli_reports_settings_and_grabs_a_frame_to_png() {
 #[test]
 fn a_camera_opens_by_serial_number_through_discovery() {
     let ip = Ipv4Addr::new(127, 0, 0, 67);
-    let Some(_lo) = loopback(ip) else {
+    let Some(_lo) = focusd_sim::loopback::LoopbackAddress::acquire_or_skip(ip) else {
         return;
     };
     let _rig = Rig::start(ip, &["--serial", "SIM67"]);
@@ -568,7 +556,7 @@ fn a_camera_opens_by_serial_number_through_discovery() {
 #[test]
 fn free_run_capture_never_returns_a_frame_from_before_the_lens_move() {
     let ip = Ipv4Addr::new(127, 0, 0, 68);
-    let Some(_lo) = loopback(ip) else {
+    let Some(_lo) = focusd_sim::loopback::LoopbackAddress::acquire_or_skip(ip) else {
         return;
     };
     let mut rig = Rig::start(ip, &["--lens-position", "641", "--no-noise"]);
@@ -617,7 +605,7 @@ fn free_run_capture_never_returns_a_frame_from_before_the_lens_move() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn stepping_the_simulated_servo_moves_the_focus_the_camera_sees() {
     let ip = Ipv4Addr::new(127, 0, 0, 69);
-    let Some(_lo) = loopback(ip) else {
+    let Some(_lo) = focusd_sim::loopback::LoopbackAddress::acquire_or_skip(ip) else {
         return;
     };
     let dir = tempfile::tempdir().expect("tempdir");

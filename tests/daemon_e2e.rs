@@ -34,18 +34,6 @@ fn repo(rel: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join(rel)
 }
 
-/// `ip` on `lo` for as long as the guard lives (removed when it drops, also when the test
-/// fails); None, with a message, where it cannot be added (not root).
-fn loopback(ip: Ipv4Addr) -> Option<focusd_sim::loopback::LoopbackAddress> {
-    match focusd_sim::loopback::LoopbackAddress::acquire(ip) {
-        Ok(g) => Some(g),
-        Err(e) => {
-            eprintln!("skipping: {e}");
-            None
-        }
-    }
-}
-
 /// A running rig, driven through its stdin control channel.
 struct Rig {
     child: Child,
@@ -315,7 +303,7 @@ const SMALL: &str = r#"{"frames": 5, "focus_near_m": 0.35, "focus_far_m": 1.5}"#
 fn tabletop_capture_end_to_end_matches_the_scene_depth() {
     let _serial = one_at_a_time();
     let ip = Ipv4Addr::new(127, 0, 0, 81);
-    let Some(_lo) = loopback(ip) else {
+    let Some(_lo) = focusd_sim::loopback::LoopbackAddress::acquire_or_skip(ip) else {
         return;
     };
     let dir = tempfile::tempdir().unwrap();
@@ -508,7 +496,7 @@ fn tabletop_capture_end_to_end_matches_the_scene_depth() {
 fn queue_full_gets_429_and_concurrent_triggers_all_finish() {
     let _serial = one_at_a_time();
     let ip = Ipv4Addr::new(127, 0, 0, 82);
-    let Some(_lo) = loopback(ip) else {
+    let Some(_lo) = focusd_sim::loopback::LoopbackAddress::acquire_or_skip(ip) else {
         return;
     };
     let dir = tempfile::tempdir().unwrap();
@@ -575,7 +563,7 @@ fn queue_full_gets_429_and_concurrent_triggers_all_finish() {
 fn restart_mid_capture_marks_the_capture_failed_with_the_reason() {
     let _serial = one_at_a_time();
     let ip = Ipv4Addr::new(127, 0, 0, 83);
-    let Some(_lo) = loopback(ip) else {
+    let Some(_lo) = focusd_sim::loopback::LoopbackAddress::acquire_or_skip(ip) else {
         return;
     };
     let dir = tempfile::tempdir().unwrap();
@@ -621,7 +609,7 @@ fn restart_mid_capture_marks_the_capture_failed_with_the_reason() {
 fn servo_unplugged_mid_capture_retries_or_fails_cleanly() {
     let _serial = one_at_a_time();
     let ip = Ipv4Addr::new(127, 0, 0, 84);
-    let Some(_lo) = loopback(ip) else {
+    let Some(_lo) = focusd_sim::loopback::LoopbackAddress::acquire_or_skip(ip) else {
         return;
     };
     let dir = tempfile::tempdir().unwrap();
@@ -661,7 +649,7 @@ fn servo_unplugged_mid_capture_retries_or_fails_cleanly() {
 fn camera_packet_loss_during_a_capture_is_recovered() {
     let _serial = one_at_a_time();
     let ip = Ipv4Addr::new(127, 0, 0, 85);
-    let Some(_lo) = loopback(ip) else {
+    let Some(_lo) = focusd_sim::loopback::LoopbackAddress::acquire_or_skip(ip) else {
         return;
     };
     let dir = tempfile::tempdir().unwrap();
@@ -743,7 +731,7 @@ fn camera_packet_loss_during_a_capture_is_recovered() {
 fn slow_renders_do_not_cost_the_camera_its_heartbeat() {
     let _serial = one_at_a_time();
     let ip = Ipv4Addr::new(127, 0, 0, 88);
-    let Some(_lo) = loopback(ip) else {
+    let Some(_lo) = focusd_sim::loopback::LoopbackAddress::acquire_or_skip(ip) else {
         return;
     };
     let dir = tempfile::tempdir().unwrap();

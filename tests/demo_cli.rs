@@ -17,16 +17,6 @@ fn bin(name: &str) -> PathBuf {
     p
 }
 
-fn loopback(ip: Ipv4Addr) -> Option<focusd_sim::loopback::LoopbackAddress> {
-    match focusd_sim::loopback::LoopbackAddress::acquire(ip) {
-        Ok(g) => Some(g),
-        Err(e) => {
-            eprintln!("skipping: {e}");
-            None
-        }
-    }
-}
-
 fn free_port() -> u16 {
     TcpListener::bind("127.0.0.1:0")
         .unwrap()
@@ -63,7 +53,9 @@ fn demo(ip: Ipv4Addr, port: u16, out: &Path) -> Command {
 #[test]
 fn demo_output_is_a_stack_with_results_preview_and_what_the_cloud_kept() {
     let ip = Ipv4Addr::new(127, 0, 0, 86);
-    let Some(_lo) = loopback(ip) else { return };
+    let Some(_lo) = focusd_sim::loopback::LoopbackAddress::acquire_or_skip(ip) else {
+        return;
+    };
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("demo-out");
     // What an older demo left behind goes.
@@ -147,7 +139,9 @@ fn demo_output_is_a_stack_with_results_preview_and_what_the_cloud_kept() {
 #[test]
 fn demo_reports_at_once_why_the_daemon_did_not_start() {
     let ip = Ipv4Addr::new(127, 0, 0, 87);
-    let Some(_lo) = loopback(ip) else { return };
+    let Some(_lo) = focusd_sim::loopback::LoopbackAddress::acquire_or_skip(ip) else {
+        return;
+    };
     let dir = tempfile::tempdir().unwrap();
     // A config the daemon refuses: it exits at once, and the demo must say why, not wait 120 s.
     let shipped =

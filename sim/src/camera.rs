@@ -150,6 +150,31 @@ struct Core {
     geometry: Mutex<FrameGeometry>,
     /// Render keys being rendered in the background.
     pending: Mutex<std::collections::HashSet<RenderKey>>,
+    /// What every on-disk render of this camera depends on besides the frame geometry and
+    /// lens position (None without a disk cache): computed once.
+    disk_key: Option<String>,
+}
+
+/// The per-camera part of a disk-cache key: cache version, simulator build, scene, rays, seed,
+/// optics.
+fn disk_key(scene: &Scene, c: &SimCameraConfig) -> Option<String> {
+    c.render_cache_dir.as_ref()?;
+    // The renderer itself: a rebuilt simulator invalidates the cache (its binary's time).
+    let build = std::env::current_exe()
+        .and_then(std::fs::metadata)
+        .and_then(|m| m.modified())
+        .ok()
+        .and_then(|t| t.duration_since(std::time::UNIX_EPOCH).ok())
+        .map_or(0, |d| d.as_secs());
+    Some(format!(
+        "v{RENDER_CACHE_VERSION}|{build}|{}|{}|{}|{}|{}|{}",
+        serde_json::to_string(&scene.file).ok()?,
+        c.samples,
+        c.seed,
+        c.steps_per_mm,
+        c.breathing_factor,
+        c.jitter_px
+    ))
 }
 
 /// Everything the fill callback needs; lives (boxed, never moved) as long as the camera.
@@ -222,13 +247,7 @@ fn render_key(req: &Request) -> RenderKey {
 impl Core {
     /// Radiance of the ROI at the lens position, rendered once per key.
     fn radiance(&self, req: &Request) -> Arc<Radiance> {
-        let key: RenderKey = (
-            req.lens_position_steps,
-            req.roi.0,
-            req.roi.1,
-            req.roi.2,
-            req.roi.3,
-        );
+        let key = render_key(req);
         if let Ok(cache) = self.cache.lock() {
             if let Some(r) = cache.radiance.get(&key) {
                 self.stats.cache_hits.fetch_add(1, Ordering::Relaxed);
@@ -281,25 +300,12 @@ impl Core {
     /// The on-disk cache file of a render: a hash of everything the render depends on.
     fn disk_path(&self, req: &Request) -> Option<std::path::PathBuf> {
         let dir = self.config.render_cache_dir.as_ref()?;
-        let c = &self.config;
-        // The renderer itself: a rebuilt simulator invalidates the cache (its binary's time).
-        let build = std::env::current_exe()
-            .and_then(std::fs::metadata)
-            .and_then(|m| m.modified())
-            .ok()
-            .and_then(|t| t.duration_since(std::time::UNIX_EPOCH).ok())
-            .map_or(0, |d| d.as_secs());
         let key = format!(
-            "v{RENDER_CACHE_VERSION}|{build}|{}|{:?}|{:?}|{}|{}|{}|{}|{}|{}",
-            serde_json::to_string(&self.scene.file).ok()?,
+            "{}|{:?}|{:?}|{}",
+            self.disk_key.as_ref()?,
             req.sensor,
             req.roi,
             req.lens_position_steps,
-            c.samples,
-            c.seed,
-            c.steps_per_mm,
-            c.breathing_factor,
-            c.jitter_px
         );
         // FNV-1a, 64 bits: stable across runs and builds (std's hasher is not).
         let h = key.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| {
@@ -382,18 +388,7 @@ impl FillState {
         format: SimFormat,
         frame_id: u64,
     ) -> Arc<Vec<u8>> {
-        let key: FrameKey = (
-            (
-                req.lens_position_steps,
-                req.roi.0,
-                req.roi.1,
-                req.roi.2,
-                req.roi.3,
-            ),
-            exposure_us,
-            gain_raw,
-            pixel_format,
-        );
+        let key: FrameKey = (render_key(req), exposure_us, gain_raw, pixel_format);
         if !self.core.config.noise {
             if let Ok(cache) = self.core.cache.lock() {
                 if let Some(f) = cache.frames.get(&key) {
@@ -701,6 +696,7 @@ impl SimCamera {
             lens,
             fake: fake_ptr,
             core: Arc::new(Core {
+                disk_key: disk_key(&scene, &config),
                 scene,
                 geometry: Mutex::new(((sw, sh), (0, 0, sw, sh))),
                 config,

@@ -45,6 +45,17 @@ impl LoopbackAddress {
         ))
     }
 
+    /// For tests: the guard, or None after saying why on stderr (not root: the test skips).
+    pub fn acquire_or_skip(ip: Ipv4Addr) -> Option<Self> {
+        match Self::acquire(ip) {
+            Ok(g) => Some(g),
+            Err(e) => {
+                eprintln!("skipping: {e}");
+                None
+            }
+        }
+    }
+
     pub fn ip(&self) -> Ipv4Addr {
         self.ip
     }
