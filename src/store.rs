@@ -43,6 +43,14 @@ pub enum StoreError {
     BadName(String),
     #[error("store lock poisoned")]
     Poisoned,
+    #[error("capture {id} is {from}: it cannot become {to}")]
+    Transition {
+        id: String,
+        from: CaptureState,
+        to: CaptureState,
+    },
+    #[error("data directory {path} is in use by another focusd{}", holder.map(|p| format!(" (pid {p})")).unwrap_or_default())]
+    Locked { path: PathBuf, holder: Option<u32> },
 }
 
 /// A capture's life: queued → acquiring → processing → done, or failed / cancelled.
@@ -87,6 +95,36 @@ impl CaptureState {
             self,
             CaptureState::Done | CaptureState::Failed | CaptureState::Cancelled
         )
+    }
+
+    /// The one place the capture life cycle is decided: forward along queued → acquiring →
+    /// processing → done, or to failed / cancelled from any state not yet final. Nothing
+    /// leaves a final state (no done after cancelled, no failed after done).
+    pub fn may_become(self, next: CaptureState) -> bool {
+        use CaptureState::*;
+        match (self, next) {
+            (s, _) if s.is_final() => false,
+            (_, Failed | Cancelled) => true,
+            (Queued, Acquiring) | (Acquiring, Processing) | (Processing, Done) => true,
+            // A restart re-queues a complete stack's reconstruction from `queued`.
+            (Queued, Processing) => true,
+            _ => false,
+        }
+    }
+
+    const ALL: [CaptureState; 6] = [
+        CaptureState::Queued,
+        CaptureState::Acquiring,
+        CaptureState::Processing,
+        CaptureState::Done,
+        CaptureState::Failed,
+        CaptureState::Cancelled,
+    ];
+}
+
+impl std::fmt::Display for CaptureState {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
     }
 }
 
@@ -155,6 +193,45 @@ pub struct CaptureRecord {
 pub struct Store {
     root: PathBuf,
     db: Mutex<Connection>,
+    /// The exclusive lock on the data directory, held while the store is open.
+    _lock: std::fs::File,
+}
+
+/// Name of the lock file in the data directory: held (`flock`) by the process that owns it.
+pub const LOCK_FILE: &str = "focusd.lock";
+
+/// Take the data directory's exclusive lock (before anything reads or repairs its index), and
+/// write our pid into the lock file for whoever finds it taken.
+fn lock_data_dir(root: &Path) -> Result<std::fs::File, StoreError> {
+    use std::io::{Read, Seek, Write};
+    let path = root.join(LOCK_FILE);
+    let io = |source| StoreError::Io {
+        path: path.clone(),
+        source,
+    };
+    let mut file = std::fs::OpenOptions::new()
+        .read(true)
+        .write(true)
+        .create(true)
+        .truncate(false)
+        .open(&path)
+        .map_err(io)?;
+    match file.try_lock() {
+        Ok(()) => {}
+        Err(std::fs::TryLockError::WouldBlock) => {
+            let mut text = String::new();
+            let _ = file.read_to_string(&mut text);
+            return Err(StoreError::Locked {
+                path: root.to_path_buf(),
+                holder: text.trim().parse().ok(),
+            });
+        }
+        Err(std::fs::TryLockError::Error(e)) => return Err(io(e)),
+    }
+    file.set_len(0).map_err(io)?;
+    file.rewind().map_err(io)?;
+    writeln!(file, "{}", std::process::id()).map_err(io)?;
+    Ok(file)
 }
 
 fn now_ms() -> i64 {
@@ -189,6 +266,7 @@ impl Store {
             path: captures.clone(),
             source,
         })?;
+        let lock = lock_data_dir(root)?;
         let path = root.join(INDEX_FILE);
         let db_err = |source| StoreError::Db {
             path: path.clone(),
@@ -205,6 +283,7 @@ impl Store {
         Ok(Self {
             root: root.to_path_buf(),
             db: Mutex::new(conn),
+            _lock: lock,
         })
     }
 
@@ -248,7 +327,7 @@ impl Store {
             source,
         })?;
         let now = now_ms();
-        self.with_db(|db| {
+        let inserted = self.with_db(|db| {
             db.execute(
                 "INSERT INTO captures (id, state, created_unix_ms, updated_unix_ms, request,
                  idempotency_key, frames_total) VALUES (?1, 'queued', ?2, ?2, ?3, ?4, ?5)",
@@ -260,11 +339,17 @@ impl Store {
                     frames_total
                 ],
             )
-        })?;
+        });
+        if let Err(e) = inserted {
+            // No row, no directory (a full disk must not leave orphans behind).
+            let _ = std::fs::remove_dir_all(&dir);
+            return Err(e);
+        }
         Ok((self.get(id)?, true))
     }
 
-    fn find_by_key(&self, key: &str) -> Result<Option<CaptureRecord>, StoreError> {
+    /// The capture created with this idempotency key, if any (creates nothing).
+    pub fn find_by_key(&self, key: &str) -> Result<Option<CaptureRecord>, StoreError> {
         let id: Option<String> = self.with_db(|db| {
             db.query_row(
                 "SELECT id FROM captures WHERE idempotency_key = ?1",
@@ -311,21 +396,39 @@ impl Store {
         })
     }
 
-    /// Move a capture to `state` (with an error message for `failed`).
+    /// Move a capture to `state` (with an error message for `failed`), if its life cycle
+    /// allows it ([`CaptureState::may_become`]); checked and applied in one statement, so a
+    /// racing cancel and completion cannot both win.
     pub fn set_state(
         &self,
         id: CaptureId,
         state: CaptureState,
         error: Option<&str>,
     ) -> Result<(), StoreError> {
+        // The allowed predecessors are our own constant names: safe to splice into the SQL.
+        let from: Vec<String> = CaptureState::ALL
+            .iter()
+            .filter(|s| s.may_become(state))
+            .map(|s| format!("'{}'", s.as_str()))
+            .collect();
+        let sql = format!(
+            "UPDATE captures SET state = ?2, error = ?3, updated_unix_ms = ?4
+             WHERE id = ?1 AND state IN ({})",
+            from.join(", ")
+        );
         let n = self.with_db(|db| {
             db.execute(
-                "UPDATE captures SET state = ?2, error = ?3, updated_unix_ms = ?4 WHERE id = ?1",
+                &sql,
                 params![id.to_string(), state.as_str(), error, now_ms()],
             )
         })?;
         if n == 0 {
-            return Err(StoreError::NotFound(id.to_string()));
+            let current = self.get(id)?;
+            return Err(StoreError::Transition {
+                id: id.to_string(),
+                from: current.state,
+                to: state,
+            });
         }
         Ok(())
     }
@@ -354,6 +457,11 @@ impl Store {
         bytes: &[u8],
     ) -> Result<PathBuf, StoreError> {
         let path = self.file_path(id, name)?;
+        // The capture's directory is made by `create` only: a late write for a deleted
+        // capture must not bring it back as an orphan.
+        if !self.capture_dir(id).is_dir() {
+            return Err(StoreError::NotFound(id.to_string()));
+        }
         if let Some(parent) = path.parent() {
             std::fs::create_dir_all(parent).map_err(|source| StoreError::Io {
                 path: parent.to_path_buf(),
@@ -437,6 +545,33 @@ impl Store {
             }
         }
         Ok(requeue)
+    }
+
+    /// Remove capture directories that have no index row (left by a crash between a
+    /// delete's two steps, or by older versions); returns what was removed. Names that are not
+    /// capture ids are not ours to judge and stay.
+    pub fn reclaim_orphans(&self) -> Result<Vec<PathBuf>, StoreError> {
+        let dir = self.root.join(CAPTURES_DIR);
+        let entries = std::fs::read_dir(&dir).map_err(|source| StoreError::Io {
+            path: dir.clone(),
+            source,
+        })?;
+        let mut removed = Vec::new();
+        for entry in entries.flatten() {
+            let name = entry.file_name();
+            let Some(id) = name.to_str().and_then(|n| CaptureId::parse(n).ok()) else {
+                continue;
+            };
+            if matches!(self.get(id), Err(StoreError::NotFound(_))) {
+                let path = entry.path();
+                std::fs::remove_dir_all(&path).map_err(|source| StoreError::Io {
+                    path: path.clone(),
+                    source,
+                })?;
+                removed.push(path);
+            }
+        }
+        Ok(removed)
     }
 
     /// Delete the oldest finished captures until at most `max_captures` (0: any number) and
@@ -527,6 +662,120 @@ mod tests {
         ] {
             assert!(CaptureId::parse(bad).is_err(), "{bad}");
         }
+    }
+
+    /// Take a queued capture forward to `to` through the states before it.
+    fn walk(store: &Store, id: CaptureId, to: CaptureState) {
+        use CaptureState::*;
+        for s in [Acquiring, Processing, Done] {
+            store.set_state(id, s, None).unwrap();
+            if s == to {
+                return;
+            }
+        }
+        panic!("walk to {to}");
+    }
+
+    #[test]
+    fn the_life_cycle_refuses_to_leave_a_final_state() {
+        use CaptureState::*;
+        let dir = tempfile::tempdir().unwrap();
+        let store = Store::open(dir.path()).unwrap();
+        // Cancelled while reconstructing: the completion that comes after is refused.
+        let (c, _) = store.create("{}", None, 3).unwrap();
+        store.set_state(c.id, Acquiring, None).unwrap();
+        store.set_state(c.id, Processing, None).unwrap();
+        store
+            .set_state(c.id, Cancelled, Some("cancelled by request"))
+            .unwrap();
+        let refused = store.set_state(c.id, Done, None).unwrap_err();
+        assert!(
+            matches!(
+                refused,
+                StoreError::Transition {
+                    from: Cancelled,
+                    to: Done,
+                    ..
+                }
+            ),
+            "{refused}"
+        );
+        assert!(store.set_state(c.id, Failed, Some("late")).is_err());
+        let got = store.get(c.id).unwrap();
+        assert_eq!(
+            (got.state, got.error.as_deref()),
+            (Cancelled, Some("cancelled by request"))
+        );
+        // Done stays done; nothing skips a stage; unknown ids are not found.
+        let (d, _) = store.create("{}", None, 3).unwrap();
+        assert!(store.set_state(d.id, Done, None).is_err());
+        walk(&store, d.id, Done);
+        assert!(store.set_state(d.id, Failed, Some("x")).is_err());
+        assert!(store.set_state(d.id, Cancelled, None).is_err());
+        assert_eq!(store.get(d.id).unwrap().state, Done);
+        assert!(matches!(
+            store.set_state(CaptureId::new(), Failed, None),
+            Err(StoreError::NotFound(_))
+        ));
+        // The table agrees with the SQL: every pair, against a fresh capture in `from`.
+        for from in CaptureState::ALL {
+            for to in CaptureState::ALL {
+                let expected = match (from, to) {
+                    (Done | Failed | Cancelled, _) => false,
+                    (_, Failed | Cancelled) => true,
+                    (Queued, Acquiring | Processing) => true,
+                    (Acquiring, Processing) | (Processing, Done) => true,
+                    _ => false,
+                };
+                assert_eq!(from.may_become(to), expected, "{from} -> {to}");
+            }
+        }
+    }
+
+    #[test]
+    fn a_second_store_on_the_same_directory_is_refused_naming_the_holder() {
+        let dir = tempfile::tempdir().unwrap();
+        let store = Store::open(dir.path()).unwrap();
+        let (c, _) = store.create("{}", None, 3).unwrap();
+        store
+            .set_state(c.id, CaptureState::Acquiring, None)
+            .unwrap();
+        match Store::open(dir.path()) {
+            Err(StoreError::Locked { holder, .. }) => {
+                assert_eq!(holder, Some(std::process::id()))
+            }
+            Err(e) => panic!("wrong error: {e}"),
+            Ok(_) => panic!("a second store opened a locked directory"),
+        }
+        // Nothing was repaired behind the holder's back; once it closes, the next may open.
+        assert_eq!(store.get(c.id).unwrap().state, CaptureState::Acquiring);
+        drop(store);
+        let again = Store::open(dir.path()).unwrap();
+        assert_eq!(again.get(c.id).unwrap().state, CaptureState::Acquiring);
+    }
+
+    #[test]
+    fn a_deleted_capture_is_not_recreated_and_orphans_are_reclaimed() {
+        let dir = tempfile::tempdir().unwrap();
+        let store = Store::open(dir.path()).unwrap();
+        let (c, _) = store.create("{}", None, 3).unwrap();
+        store.write_file(c.id, "frame_00.png", b"x").unwrap();
+        store.delete(c.id).unwrap();
+        assert!(matches!(
+            store.write_file(c.id, "frame_01.png", b"late"),
+            Err(StoreError::NotFound(_))
+        ));
+        assert!(!store.capture_dir(c.id).exists());
+        // A directory without a row (a crash between delete's two steps), a live capture and
+        // a foreign name: only the first goes.
+        let orphan = store.capture_dir(CaptureId::new());
+        std::fs::create_dir_all(&orphan).unwrap();
+        std::fs::write(orphan.join("frame_00.png"), b"x").unwrap();
+        let foreign = dir.path().join(CAPTURES_DIR).join("notes");
+        std::fs::create_dir_all(&foreign).unwrap();
+        let (live, _) = store.create("{}", None, 3).unwrap();
+        assert_eq!(store.reclaim_orphans().unwrap(), vec![orphan.clone()]);
+        assert!(!orphan.exists() && foreign.exists() && store.capture_dir(live.id).exists());
     }
 
     #[test]
@@ -638,7 +887,7 @@ mod tests {
             .set_state(proc_bad.id, CaptureState::Processing, None)
             .unwrap();
         let (done, _) = store.create("{}", None, 3).unwrap();
-        store.set_state(done.id, CaptureState::Done, None).unwrap();
+        walk(&store, done.id, CaptureState::Done);
 
         let requeued = store.recover().unwrap();
         assert_eq!(requeued, vec![proc_ok.id]);
@@ -669,7 +918,7 @@ mod tests {
             } else {
                 CaptureState::Done
             };
-            store.set_state(c.id, state, None).unwrap();
+            walk(&store, c.id, state);
             ids.push(c.id);
         }
         // The oldest is still acquiring: it is skipped; the next oldest goes.

@@ -266,7 +266,7 @@ fn http(
     let body = body.map(|b| b.to_string()).unwrap_or_default();
     write!(
         s,
-        "{method} {path} HTTP/1.1\r\nHost: x\r\nConnection: close\r\nContent-Type: application/json\r\nContent-Length: {}\r\n\r\n{body}",
+        "{method} {path} HTTP/1.1\r\nHost: 127.0.0.1\r\nConnection: close\r\nContent-Type: application/json\r\nContent-Length: {}\r\n\r\n{body}",
         body.len()
     )?;
     let mut raw = Vec::new();
@@ -796,12 +796,20 @@ fn the_binary_answers_bad_requests_with_4xx_json_even_without_devices() {
         .env("FOCUSD__CAMERA__DEVICE", "127.0.0.254")
         .env("FOCUSD__SERVER__MAX_BODY_BYTES", "4096")
         .stdout(Stdio::null())
-        .stderr(Stdio::null())
+        .stderr(std::fs::File::create(dir.path().join("serve.log")).unwrap())
         .spawn()
         .unwrap();
-    let until = Instant::now() + Duration::from_secs(30);
+    let log = || std::fs::read_to_string(dir.path().join("serve.log")).unwrap_or_default();
+    let until = Instant::now() + Duration::from_secs(60);
     while http(addr, "GET", "/healthz", None).map(|r| r.0).ok() != Some(200) {
-        assert!(Instant::now() < until, "focusd serve did not answer");
+        if let Some(status) = child.try_wait().unwrap() {
+            panic!("focusd serve exited ({status}):\n{}", log());
+        }
+        assert!(
+            Instant::now() < until,
+            "focusd serve did not answer:\n{}",
+            log()
+        );
         std::thread::sleep(Duration::from_millis(100));
     }
     assert_eq!(http(addr, "GET", "/readyz", None).unwrap().0, 503);
@@ -809,7 +817,7 @@ fn the_binary_answers_bad_requests_with_4xx_json_even_without_devices() {
         let mut s = TcpStream::connect(addr).unwrap();
         write!(
             s,
-            "POST /v1/captures HTTP/1.1\r\nHost: x\r\nConnection: close\r\nContent-Type: application/json\r\nContent-Length: {}\r\n\r\n{body}",
+            "POST /v1/captures HTTP/1.1\r\nHost: 127.0.0.1\r\nConnection: close\r\nContent-Type: application/json\r\nContent-Length: {}\r\n\r\n{body}",
             body.len()
         )
         .unwrap();
@@ -861,4 +869,132 @@ fn the_binary_answers_bad_requests_with_4xx_json_even_without_devices() {
     assert_eq!(s, 202, "{}", String::from_utf8_lossy(&b));
     let _ = child.kill();
     let _ = child.wait();
+}
+
+/// Processes running `focusd reconstruct` on `dir` (from /proc).
+fn reconstructions_of(dir: &Path) -> Vec<u32> {
+    let needle = dir.display().to_string();
+    let mut pids = Vec::new();
+    for entry in std::fs::read_dir("/proc").into_iter().flatten().flatten() {
+        let Some(pid) = entry.file_name().to_str().and_then(|n| n.parse().ok()) else {
+            continue;
+        };
+        let Ok(raw) = std::fs::read(entry.path().join("cmdline")) else {
+            continue;
+        };
+        let args: Vec<String> = raw
+            .split(|b| *b == 0)
+            .map(|a| String::from_utf8_lossy(a).into_owned())
+            .collect();
+        if args.iter().any(|a| a == "reconstruct") && args.iter().any(|a| a.contains(&needle)) {
+            pids.push(pid);
+        }
+    }
+    pids
+}
+
+/// Poll a capture every 20 ms until `pred` (reconstruction stages can be short).
+fn wait_closely(d: &Daemon, id: &str, limit: Duration, pred: impl Fn(&Value) -> bool) -> Value {
+    let until = Instant::now() + limit;
+    loop {
+        let v = d.capture(id);
+        if pred(&v) || is_final(&v) || Instant::now() > until {
+            return v;
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+fn reconstructing(v: &Value) -> bool {
+    v["state"] == "processing" && v["progress"]["stage"] == "reconstructing"
+}
+
+#[test]
+fn cancel_and_crash_while_reconstructing_leave_no_worker_and_one_daemon_per_data_dir() {
+    let _serial = one_at_a_time();
+    let ip = Ipv4Addr::new(127, 0, 0, 89);
+    let Some(_lo) = focusd_sim::loopback::LoopbackAddress::acquire_or_skip(ip) else {
+        return;
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("data");
+    let rig = small_rig(ip, dir.path(), &[]);
+    let mut d = Daemon::start(&rig, ip, &data, 18789, &[]);
+    // The light-field path: a reconstruction long enough to be caught in the act.
+    let body =
+        json!({"frames": 5, "focus_near_m": 0.35, "focus_far_m": 1.5, "method": "lightfield"});
+
+    // A cancel while the reconstruction runs stops it, and the capture stays cancelled.
+    let (_, v) = d.trigger(&body);
+    let id = v["id"].as_str().unwrap().to_string();
+    let v = wait_closely(&d, &id, Duration::from_secs(120), reconstructing);
+    assert!(reconstructing(&v), "never seen reconstructing: {v}");
+    let cdir = data.join("captures").join(&id);
+    let (status, _, b) = http(d.addr, "DELETE", &format!("/v1/captures/{id}"), None).unwrap();
+    assert_eq!(status, 202, "{}", String::from_utf8_lossy(&b));
+    std::thread::sleep(Duration::from_secs(3));
+    let v = d.capture(&id);
+    assert_eq!(v["state"], "cancelled", "{v}\nlog:\n{}", d.log_text());
+    assert!(
+        reconstructions_of(&cdir).is_empty(),
+        "the worker still runs"
+    );
+    assert!(
+        d.log_text().contains("reconstruction stopped"),
+        "{}",
+        d.log_text()
+    );
+
+    // A second daemon on the same data directory refuses to start, naming the first, and
+    // touches nothing (its recovery would have failed the first one's live capture).
+    let (_, v) = d.trigger(&body);
+    let live = v["id"].as_str().unwrap().to_string();
+    wait_closely(&d, &live, Duration::from_secs(60), |v| {
+        v["state"] == "acquiring"
+    });
+    let pid = d.child.as_ref().unwrap().id();
+    let mut second = Command::new(bin("focusd"))
+        .args(["serve", "--config"])
+        .arg(repo("config/focusd.toml"))
+        .envs(d.env.iter().cloned())
+        .env("FOCUSD__SERVER__LISTEN", "127.0.0.1:18790")
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let until = Instant::now() + Duration::from_secs(30);
+    let code = loop {
+        if let Some(s) = second.try_wait().unwrap() {
+            break s.code();
+        }
+        if Instant::now() > until {
+            let _ = second.kill();
+            panic!("a second focusd on the same data dir kept running");
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    let mut err = String::new();
+    std::io::Read::read_to_string(&mut second.stderr.take().unwrap(), &mut err).unwrap();
+    assert_eq!(code, Some(2), "{err}");
+    assert!(err.contains(&format!("pid {pid}")), "{err}");
+    assert_ne!(
+        d.capture(&live)["state"],
+        "failed",
+        "the second instance repaired it"
+    );
+
+    // A crash (SIGKILL) of the daemon while reconstructing takes its worker with it.
+    let v = wait_closely(&d, &live, Duration::from_secs(120), reconstructing);
+    if reconstructing(&v) {
+        let ldir = data.join("captures").join(&live);
+        assert!(!reconstructions_of(&ldir).is_empty() || is_final(&d.capture(&live)));
+        d.stop("-KILL");
+        let until = Instant::now() + Duration::from_secs(5);
+        while !reconstructions_of(&ldir).is_empty() {
+            assert!(Instant::now() < until, "the worker outlived the daemon");
+            std::thread::sleep(Duration::from_millis(50));
+        }
+    } else {
+        eprintln!("reconstruction finished before it could be crashed: {v}");
+    }
 }

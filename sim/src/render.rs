@@ -230,7 +230,7 @@ impl<'a> Renderer<'a> {
         let mut rng = PixelRng::new(&[0xd15c]);
         // With an even side the pattern is stored as `PASSES` interleaved sub-grids, each itself
         // stratified on a (side/2)² grid, so adaptive sampling can stop after any pass.
-        let passes = if side % 2 == 0 { PASSES } else { 1 };
+        let passes = if side.is_multiple_of(2) { PASSES } else { 1 };
         let mut disc = Vec::with_capacity(PATTERNS * side * side);
         for _ in 0..PATTERNS {
             let mut points = Vec::with_capacity(side * side);
@@ -365,7 +365,7 @@ impl<'a> Renderer<'a> {
                     let (sin, cos) = (std::f64::consts::TAU * rng.uniform()).sin_cos();
                     let (rs, rc) = (sin * c.aperture_radius_m, cos * c.aperture_radius_m);
                     let points = &self.disc[pattern * n..(pattern + 1) * n];
-                    let passes = if side % 2 == 0 { PASSES } else { 1 };
+                    let passes = if side.is_multiple_of(2) { PASSES } else { 1 };
                     let per_pass = n / passes;
                     // Luma moments for the adaptive stop.
                     let (mut sum, mut sum2) = (0f32, 0f32);

@@ -22,7 +22,7 @@ use focusd::service::metrics::Metrics;
 use focusd::service::orchestrator::{self, Devices};
 use focusd::service::systemd;
 use focusd::servo::{LinkState, ServoConfig, ServoHandle};
-use focusd::store::{CaptureState, Store};
+use focusd::store::{CaptureState, Store, StoreError};
 
 use super::EXIT_INVALID_INPUT;
 
@@ -70,12 +70,26 @@ pub fn run(args: ServeArgs, config: Config) -> anyhow::Result<ExitCode> {
             return Ok(ExitCode::from(EXIT_INVALID_INPUT));
         }
     };
+    // The data directory is ours alone (an exclusive lock, taken before recovery touches
+    // anything): a second instance on it exits 2 naming the one that holds it.
+    let data_dir = config.storage.data_dir.clone();
+    let store = match Store::open(&data_dir) {
+        Ok(s) => Arc::new(s),
+        Err(e @ StoreError::Locked { .. }) => {
+            eprintln!("error: {e}: stop it first, or give this one its own storage.data_dir");
+            return Ok(ExitCode::from(EXIT_INVALID_INPUT));
+        }
+        Err(e) => {
+            return Err(e)
+                .with_context(|| format!("opening the data directory {}", data_dir.display()))
+        }
+    };
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
         .thread_name("focusd")
         .build()
         .context("starting the async runtime")?;
-    runtime.block_on(serve(config, camera_config, detector))?;
+    runtime.block_on(serve(config, store, camera_config, detector))?;
     Ok(ExitCode::SUCCESS)
 }
 
@@ -141,15 +155,20 @@ fn load_detector(config: &Config) -> Result<Option<Detector>, String> {
 
 async fn serve(
     config: Config,
+    store: Arc<Store>,
     camera_config: CameraConfig,
     detector: Option<Detector>,
 ) -> anyhow::Result<()> {
     let data_dir = config.storage.data_dir.clone();
-    let store = Arc::new(
-        Store::open(&data_dir)
-            .with_context(|| format!("opening the data directory {}", data_dir.display()))?,
-    );
     let requeue = store.recover().context("recovering interrupted captures")?;
+    match store.reclaim_orphans() {
+        Ok(removed) => {
+            for path in removed {
+                tracing::warn!(path = %path.display(), "removed a capture directory with no index row");
+            }
+        }
+        Err(e) => tracing::warn!(error = %e, "could not look for orphan capture directories"),
+    }
     fail_queued(&store, "focusd restarted before the capture started");
     if !requeue.is_empty() {
         tracing::info!(

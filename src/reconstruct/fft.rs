@@ -106,7 +106,7 @@ pub fn odd_fft_size(n: usize) -> usize {
     loop {
         let mut r = m;
         for p in [3, 5, 7] {
-            while r % p == 0 {
+            while r.is_multiple_of(p) {
                 r /= p;
             }
         }

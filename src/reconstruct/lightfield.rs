@@ -481,7 +481,7 @@ pub fn run_pipeline(
 ) -> Result<Output, ReconstructError> {
     let g = src.geometry();
     let p = &params.lightfield;
-    if p.views_per_side == 0 || p.views_per_side % 2 == 0 {
+    if p.views_per_side == 0 || p.views_per_side.is_multiple_of(2) {
         return Err(ReconstructError::Param(format!(
             "--views must be odd (3, 5, 7, 9), got {}",
             p.views_per_side

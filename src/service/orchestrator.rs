@@ -20,7 +20,7 @@ use crate::detect::merge::{merge, FrameDetections, MergeParams, Target};
 use crate::detect::Detector;
 use crate::servo::ServoHandle;
 use crate::stack::{CameraManifest, FrameManifest, Manifest};
-use crate::store::{CaptureId, CaptureState};
+use crate::store::{CaptureId, CaptureState, StoreError};
 
 /// The hardware, reached only through the drivers' async handles. The camera is `None` until
 /// its first connection (its driver reconnects on its own after that).
@@ -284,15 +284,24 @@ fn publish(
 }
 
 fn fail(state: &AppState, id: CaptureId, reason: &str) {
+    let store = &state.inner().store;
+    // Its partial files count towards retention's byte budget like any other capture's.
+    let _ = store.update_size(id);
+    match store.set_state(id, CaptureState::Failed, Some(reason)) {
+        Ok(()) => {}
+        // Cancelled (or deleted) meanwhile: that answer stands; this failure is its echo.
+        Err(StoreError::Transition { from, .. }) => {
+            tracing::info!(%reason, state = %from, "capture ended before this failure");
+            return;
+        }
+        Err(StoreError::NotFound(_)) => {
+            tracing::info!(%reason, "capture deleted before this failure");
+            return;
+        }
+        Err(e) => tracing::error!(error = %e, %reason, "could not record the failure"),
+    }
     tracing::warn!(%reason, "capture failed");
     Metrics::inc(&state.inner().metrics.captures_failed);
-    if let Err(e) = state
-        .inner()
-        .store
-        .set_state(id, CaptureState::Failed, Some(reason))
-    {
-        tracing::error!(error = %e, "could not record the failure");
-    }
     publish(
         state,
         id,
@@ -302,6 +311,16 @@ fn fail(state: &AppState, id: CaptureId, reason: &str) {
         0,
         Some(reason.to_string()),
     );
+}
+
+/// Resolves once the capture is cancelled (or deleted); polled, as the API writes the state.
+async fn wait_cancelled(state: &AppState, id: CaptureId) {
+    loop {
+        tokio::time::sleep(Duration::from_millis(200)).await;
+        if cancelled(state, id) {
+            return;
+        }
+    }
 }
 
 fn cancelled(state: &AppState, id: CaptureId) -> bool {
@@ -613,7 +632,26 @@ async fn process(
     if !classes.is_empty() {
         cmd.arg("--target-classes").arg(classes.join(","));
     }
-    let out = cmd.output().await;
+    // The child dies with the daemon (a `kill -9` of focusd must not leave a writer in the
+    // capture directory that a restarted daemon would race).
+    // SAFETY: the closure runs in the forked child before exec and only calls prctl(2),
+    // which is async-signal-safe.
+    unsafe {
+        cmd.pre_exec(|| {
+            if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGKILL) != 0 {
+                return Err(std::io::Error::last_os_error());
+            }
+            Ok(())
+        });
+    }
+    // A DELETE while reconstructing stops the work: dropping the child's future kills it.
+    let out = tokio::select! {
+        out = cmd.output() => out,
+        () = wait_cancelled(&state, id) => {
+            tracing::info!("reconstruction stopped: the capture was cancelled");
+            return;
+        }
+    };
     timings.reconstruct_s = t.elapsed().as_secs_f64();
     inner.metrics.observe("reconstruct", timings.reconstruct_s);
     match out {
@@ -640,10 +678,18 @@ async fn process(
                     .store
                     .write_file(id, "timings.json", json!(timings).to_string().as_bytes());
             let _ = inner.store.update_size(id);
-            let _ = inner.store.set_progress(id, frames_done, "done");
-            if let Err(e) = inner.store.set_state(id, CaptureState::Done, None) {
-                tracing::error!(error = %e, "could not record completion");
+            match inner.store.set_state(id, CaptureState::Done, None) {
+                Ok(()) => {}
+                Err(StoreError::Transition { from, .. }) => {
+                    tracing::info!(state = %from, "reconstruction finished after the capture ended; kept {from}");
+                    return;
+                }
+                Err(e) => {
+                    tracing::error!(error = %e, "could not record completion");
+                    return;
+                }
             }
+            let _ = inner.store.set_progress(id, frames_done, "done");
             Metrics::inc(&inner.metrics.captures_done);
             publish(
                 &state,
