@@ -52,6 +52,9 @@ pub struct ServerConfig {
     pub queue_capacity: usize,
     /// Reconstructions running at once (the bounded worker pool).
     pub workers: usize,
+    /// Host names (besides IP literals and `localhost`) the `Host` header may carry: a
+    /// browser page on another name (DNS rebinding) is refused.
+    pub allowed_hosts: Vec<String>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

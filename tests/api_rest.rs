@@ -78,7 +78,13 @@ impl Reply {
 
 fn http(s: &Server, method: &str, path: &str, headers: &[(&str, &str)], body: &[u8]) -> Reply {
     let mut stream = TcpStream::connect(s.addr).unwrap();
-    let mut req = format!("{method} {path} HTTP/1.1\r\nHost: localhost\r\nConnection: close\r\nContent-Length: {}\r\n", body.len());
+    let mut req = format!(
+        "{method} {path} HTTP/1.1\r\nConnection: close\r\nContent-Length: {}\r\n",
+        body.len()
+    );
+    if !headers.iter().any(|(k, _)| k.eq_ignore_ascii_case("host")) {
+        req.push_str("Host: localhost\r\n");
+    }
     for (k, v) in headers {
         req.push_str(&format!("{k}: {v}\r\n"));
     }
@@ -309,4 +315,138 @@ fn bearer_token_is_enforced() {
         b"",
     );
     assert_eq!(right.status, 200);
+}
+
+#[test]
+fn a_full_queue_creates_nothing_even_with_an_idempotency_key() {
+    let s = start("", 1);
+    assert_eq!(post(&s, "{}").status, 202);
+    let k = [
+        ("Idempotency-Key", "while-full"),
+        ("Content-Type", "application/json"),
+    ];
+    for _ in 0..2 {
+        // Refused, with when to come back; and the refusal stored no row that would answer
+        // the retry with 200 and then never run.
+        let r = http(&s, "POST", "/v1/captures", &k, b"{}");
+        assert_eq!(r.status, 429, "{}", r.body);
+        assert!(
+            r.headers.to_ascii_lowercase().contains("retry-after: 5"),
+            "{}",
+            r.headers
+        );
+        assert!(r.json()["error"]["message"].is_string());
+    }
+    let list = get(&s, "/v1/captures").json();
+    assert_eq!(list["captures"].as_array().unwrap().len(), 1, "{list}");
+}
+
+#[test]
+fn only_a_json_object_with_its_content_type_is_a_trigger() {
+    let s = start("", 8);
+    for body in [
+        r#"{"frames": 5} x"#,
+        r#"[5, 0.5, 2.0]"#,
+        r#"{"frames": 5}{}"#,
+    ] {
+        let r = post(&s, body);
+        assert_eq!(r.status, 400, "{body}: {}", r.body);
+        assert_eq!(r.json()["error"]["field"], "body", "{body}");
+    }
+    // What a foreign page can POST without a preflight: refused.
+    for ct in [
+        Some("text/plain"),
+        Some("application/x-www-form-urlencoded"),
+        None,
+    ] {
+        let mut h = vec![];
+        if let Some(ct) = ct {
+            h.push(("Content-Type", ct));
+        }
+        let r = http(&s, "POST", "/v1/captures", &h, br#"{"frames": 5}"#);
+        assert_eq!(r.status, 415, "{ct:?}: {}", r.body);
+        assert_eq!(r.json()["error"]["field"], "Content-Type");
+    }
+    let r = http(
+        &s,
+        "POST",
+        "/v1/captures",
+        &[("Content-Type", "application/json; charset=utf-8")],
+        br#"{"frames": 5}"#,
+    );
+    assert_eq!(r.status, 202, "{}", r.body);
+    // An empty body is all defaults and needs no type.
+    assert_eq!(http(&s, "POST", "/v1/captures", &[], b"").status, 202);
+    assert_eq!(
+        get(&s, "/v1/captures").json()["captures"]
+            .as_array()
+            .unwrap()
+            .len(),
+        2
+    );
+}
+
+#[test]
+fn wrong_methods_get_json_405_with_allow() {
+    let s = start("", 4);
+    let r = http(&s, "PUT", "/v1/captures", &[], b"");
+    assert_eq!(r.status, 405, "{}", r.body);
+    let allow = r
+        .headers
+        .lines()
+        .find(|l| l.to_ascii_lowercase().starts_with("allow:"))
+        .unwrap_or_else(|| panic!("no Allow: {}", r.headers))
+        .to_ascii_uppercase();
+    assert!(allow.contains("GET") && allow.contains("POST"), "{allow}");
+    let msg = r.json()["error"]["message"].as_str().unwrap().to_string();
+    assert!(msg.contains("PUT") && msg.contains("POST"), "{msg}");
+    assert_eq!(
+        http(&s, "PATCH", "/healthz", &[], b"").json()["error"]["status"],
+        405
+    );
+}
+
+#[test]
+fn only_this_daemons_host_names_are_answered() {
+    let s = start("", 4);
+    for host in [
+        "127.0.0.1:8740",
+        "localhost",
+        "[::1]:8740",
+        "192.168.1.20",
+        "LOCALHOST:1",
+    ] {
+        let r = http(&s, "GET", "/v1/captures", &[("Host", host)], b"");
+        assert_eq!(r.status, 200, "{host}: {}", r.body);
+    }
+    // A DNS-rebinding page: its own name in Host.
+    for host in [
+        "attacker.example",
+        "attacker.example:8740",
+        "localhost.attacker.example",
+    ] {
+        let r = http(&s, "GET", "/v1/captures", &[("Host", host)], b"");
+        assert_eq!(r.status, 421, "{host}: {}", r.body);
+        assert!(r.json()["error"]["message"]
+            .as_str()
+            .unwrap()
+            .contains("server.allowed_hosts"));
+    }
+}
+
+#[test]
+fn the_bearer_scheme_is_case_insensitive_and_the_token_exact() {
+    let s = start("s3cret", 4);
+    for (auth, status) in [
+        ("bearer s3cret", 200),
+        ("BEARER s3cret", 200),
+        ("Bearer s3cre", 401),
+        ("Bearer s3cretX", 401),
+        ("Bearer ", 401),
+        ("Basic s3cret", 401),
+        ("s3cret", 401),
+    ] {
+        let r = http(&s, "GET", "/v1/captures", &[("Authorization", auth)], b"");
+        assert_eq!(r.status, status, "{auth:?}: {}", r.body);
+    }
 }

@@ -172,7 +172,9 @@ pub fn router(state: AppState) -> Router {
     let limit = state.0.config.server.max_body_bytes;
     app.fallback(|| async { ApiError::new(StatusCode::NOT_FOUND, "no such route") })
         .layer(DefaultBodyLimit::max(limit))
+        .layer(middleware::from_fn(json_errors))
         .layer(middleware::from_fn_with_state(state.clone(), auth))
+        .layer(middleware::from_fn_with_state(state.clone(), check_host))
         .with_state(state)
 }
 
@@ -230,12 +232,14 @@ async fn auth(State(st): State<AppState>, req: Request, next: Next) -> Response 
     if token.is_empty() || req.uri().path() == "/healthz" {
         return next.run(req).await;
     }
+    // The scheme is case-insensitive (RFC 7235 §2.1).
     let ok = req
         .headers()
         .get(header::AUTHORIZATION)
         .and_then(|v| v.to_str().ok())
-        .and_then(|v| v.strip_prefix("Bearer "))
-        .is_some_and(|t| constant_time_eq(t.as_bytes(), token.as_bytes()));
+        .and_then(|v| v.split_once(' '))
+        .filter(|(scheme, _)| scheme.eq_ignore_ascii_case("bearer"))
+        .is_some_and(|(_, t)| constant_time_eq(t.trim().as_bytes(), token.as_bytes()));
     if ok {
         next.run(req).await
     } else {
@@ -247,8 +251,101 @@ async fn auth(State(st): State<AppState>, req: Request, next: Next) -> Response 
     }
 }
 
-fn constant_time_eq(a: &[u8], b: &[u8]) -> bool {
-    a.len() == b.len() && a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
+/// Compares a candidate with the secret in time that depends only on the secret's length:
+/// no early return on the first differing byte, nor on a length mismatch.
+fn constant_time_eq(candidate: &[u8], secret: &[u8]) -> bool {
+    let mut diff = u8::from(candidate.len() != secret.len());
+    for (i, s) in secret.iter().enumerate() {
+        let c = candidate.get(i).copied().unwrap_or(!*s);
+        diff |= c ^ s;
+    }
+    std::hint::black_box(diff) == 0
+}
+
+/// Refuse a `Host` that names neither an IP address, `localhost`, nor a configured name
+/// (DNS rebinding: a page on attacker.example resolving to 127.0.0.1 must not reach us).
+async fn check_host(State(st): State<AppState>, req: Request, next: Next) -> Response {
+    let host = req
+        .headers()
+        .get(header::HOST)
+        .and_then(|v| v.to_str().ok())
+        .map(str::to_string);
+    match host {
+        Some(h) if !host_allowed(&h, &st.0.config.server.allowed_hosts) => ApiError::new(
+            StatusCode::MISDIRECTED_REQUEST,
+            format!(
+                "Host {h:?} is not this daemon's: use its IP address or localhost, or add the \
+                 name to server.allowed_hosts"
+            ),
+        )
+        .into_response(),
+        _ => next.run(req).await,
+    }
+}
+
+/// Whether a `Host` header value (`name[:port]`, `[v6]:port`) may reach the API.
+fn host_allowed(host: &str, allowed: &[String]) -> bool {
+    let name = match host.strip_prefix('[') {
+        Some(rest) => rest.split(']').next().unwrap_or(""),
+        None => host.rsplit_once(':').map_or(host, |(n, _)| n),
+    };
+    let name = name.trim_end_matches('.');
+    name.parse::<std::net::IpAddr>().is_ok()
+        || name.eq_ignore_ascii_case("localhost")
+        || allowed
+            .iter()
+            .any(|a| a.trim_end_matches('.').eq_ignore_ascii_case(name))
+}
+
+/// Every error is JSON: axum's own 405 gets a JSON body too (axum adds its `Allow` header
+/// after this layer has run, around the route's fallback).
+async fn json_errors(req: Request, next: Next) -> Response {
+    let method = req.method().clone();
+    let path = req.uri().path().to_string();
+    let resp = next.run(req).await;
+    if resp.status() != StatusCode::METHOD_NOT_ALLOWED {
+        return resp;
+    }
+    let allowed = allowed_methods(&path);
+    let mut out = ApiError::new(
+        StatusCode::METHOD_NOT_ALLOWED,
+        format!(
+            "{method} is not allowed on {path}; allowed: {}",
+            if allowed.is_empty() {
+                "none".to_string()
+            } else {
+                allowed.join(", ")
+            }
+        ),
+    )
+    .into_response();
+    if let Ok(v) = HeaderValue::from_str(&allowed.join(", ")) {
+        out.headers_mut().insert(header::ALLOW, v);
+    }
+    out
+}
+
+/// The methods [`ROUTES`] serve on a concrete path (`{name}` matches one segment).
+fn allowed_methods(path: &str) -> Vec<String> {
+    let segments: Vec<&str> = path.trim_end_matches('/').split('/').collect();
+    let mut methods: Vec<String> = ROUTES
+        .iter()
+        .filter(|r| {
+            let pattern: Vec<&str> = r.path.split('/').collect();
+            pattern.len() == segments.len()
+                && pattern
+                    .iter()
+                    .zip(&segments)
+                    .all(|(p, s)| p.starts_with('{') || p == s)
+        })
+        .map(|r| r.method.to_ascii_uppercase())
+        .collect();
+    if methods.iter().any(|m| m == "GET") {
+        methods.push("HEAD".into());
+    }
+    methods.sort();
+    methods.dedup();
+    methods
 }
 
 async fn healthz() -> Json<serde_json::Value> {
@@ -294,14 +391,25 @@ async fn device(State(st): State<AppState>) -> Json<DeviceState> {
 async fn events(
     State(st): State<AppState>,
 ) -> Sse<impl Stream<Item = Result<SseEvent, Infallible>>> {
-    let stream = tokio_stream::wrappers::BroadcastStream::new(st.0.events.subscribe())
-        .filter_map(|e: Result<Event, _>| e.ok())
-        .map(|e| {
-            Ok(SseEvent::default()
-                .event("progress")
-                .json_data(&e)
-                .unwrap_or_else(|_| SseEvent::default().comment("unserialisable event")))
-        });
+    use tokio_stream::wrappers::errors::BroadcastStreamRecvError;
+    let stream = tokio_stream::wrappers::BroadcastStream::new(st.0.events.subscribe()).map(
+        |e: Result<Event, BroadcastStreamRecvError>| {
+            Ok(match e {
+                Ok(e) => SseEvent::default()
+                    .event("progress")
+                    .json_data(&e)
+                    .unwrap_or_else(|_| SseEvent::default().comment("unserialisable event")),
+                // A client too slow for the bus missed events: tell it to re-read the list.
+                Err(BroadcastStreamRecvError::Lagged(n)) => SseEvent::default()
+                    .event("lagged")
+                    .json_data(json!({
+                        "missed": n,
+                        "resync": "/v1/captures",
+                    }))
+                    .unwrap_or_else(|_| SseEvent::default().comment("lagged")),
+            })
+        },
+    );
     Sse::new(stream).keep_alive(KeepAlive::default())
 }
 
@@ -367,6 +475,15 @@ async fn create_capture(
     body: Result<Bytes, BytesRejection>,
 ) -> Result<Response, ApiError> {
     let body = body.map_err(|e| ApiError::new(e.status(), e.body_text()))?;
+    // A JSON body says so: a form or text/plain POST (what a foreign web page can send
+    // without a CORS preflight) is refused. An empty body (all defaults) needs no type.
+    if !body.iter().all(u8::is_ascii_whitespace) && !is_json(&headers) {
+        return Err(ApiError::field(
+            StatusCode::UNSUPPORTED_MEDIA_TYPE,
+            "Content-Type",
+            "send the JSON body with Content-Type: application/json",
+        ));
+    }
     let req = request::parse(&body)
         .map_err(|e| ApiError::field(StatusCode::BAD_REQUEST, &e.field, e.message))?;
     let plan = req
@@ -395,10 +512,14 @@ async fn create_capture(
     // Refuse before creating anything when the queue is full.
     let permit = st.0.queue.try_reserve().map_err(|_| {
         Metrics::inc(&st.0.metrics.captures_rejected);
-        ApiError::new(
+        let mut resp = ApiError::new(
             StatusCode::TOO_MANY_REQUESTS,
             "capture queue is full; retry later",
         )
+        .into_response();
+        resp.headers_mut()
+            .insert(header::RETRY_AFTER, HeaderValue::from_static("5"));
+        resp
     });
     let request_json = serde_json::to_string(&req).unwrap_or_default();
     let frames_total = match &plan.focus {
@@ -408,15 +529,23 @@ async fn create_capture(
         crate::acquire::FocusRequest::Range { frames, .. } => *frames,
     } as u32;
     if let Some(k) = &key {
-        // A repeated key answers with the original capture even when the queue is full.
-        if let Ok((rec, false)) = st.0.store.create(&request_json, Some(k), frames_total) {
+        // A repeated key answers with the original capture even when the queue is full; a
+        // new key with a full queue creates nothing (no row that would never run).
+        if let Some(rec) = st.0.store.find_by_key(k)? {
             return Ok(accepted(&st, rec, StatusCode::OK));
         }
     }
-    let permit = permit?;
-    let (rec, _) =
+    let permit = match permit {
+        Ok(p) => p,
+        Err(resp) => return Ok(resp),
+    };
+    let (rec, created) =
         st.0.store
             .create(&request_json, key.as_deref(), frames_total)?;
+    if !created {
+        // The same key raced us here: the other request queued it.
+        return Ok(accepted(&st, rec, StatusCode::OK));
+    }
     Metrics::inc(&st.0.metrics.captures_started);
     permit.send(Job { id: rec.id, plan });
     st.0.events.publish(Event {
@@ -428,6 +557,15 @@ async fn create_capture(
         error: None,
     });
     Ok(accepted(&st, rec, StatusCode::ACCEPTED))
+}
+
+/// `Content-Type: application/json` (parameters such as `charset` allowed).
+fn is_json(headers: &HeaderMap) -> bool {
+    headers
+        .get(header::CONTENT_TYPE)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.split(';').next())
+        .is_some_and(|t| t.trim().eq_ignore_ascii_case("application/json"))
 }
 
 /// Why a capture taken now may not run (devices not ready), for the 202's `warning`.
@@ -518,9 +656,22 @@ async fn delete_capture(
         st.0.store.delete(id)?;
         Ok(StatusCode::NO_CONTENT.into_response())
     } else {
-        // The orchestrator sees the state at its next step and stops there.
-        st.0.store
-            .set_state(id, CaptureState::Cancelled, Some("cancelled by request"))?;
+        // The orchestrator sees the state at its next step (or, reconstructing, within a
+        // fraction of a second) and stops there.
+        match st
+            .0
+            .store
+            .set_state(id, CaptureState::Cancelled, Some("cancelled by request"))
+        {
+            Ok(()) => {}
+            Err(StoreError::Transition { from, .. }) => {
+                return Err(ApiError::new(
+                    StatusCode::CONFLICT,
+                    format!("the capture became {from} meanwhile; DELETE again to delete it"),
+                ))
+            }
+            Err(e) => return Err(e.into()),
+        }
         st.0.events.publish(Event {
             capture: id,
             state: CaptureState::Cancelled,
@@ -600,8 +751,15 @@ async fn get_frame(
     Path((id, frame)): Path<(String, String)>,
 ) -> Result<Response, ApiError> {
     let id = CaptureId::parse(&id)?;
+    // One URL per frame: plain decimal, no sign, no leading zeros (`frames/+0.png` and
+    // `frames/00.png` are not frame 0).
     let k: usize = frame
         .strip_suffix(".png")
+        .filter(|k| {
+            !k.is_empty()
+                && k.bytes().all(|b| b.is_ascii_digit())
+                && (k.len() == 1 || !k.starts_with('0'))
+        })
         .and_then(|k| k.parse().ok())
         .ok_or_else(|| ApiError::field(StatusCode::NOT_FOUND, "frame", "use frames/{k}.png"))?;
     send_file(&st, id, &format!("frame_{k:02}.png"), "image/png").await
@@ -622,4 +780,45 @@ async fn get_target_cloud(
         "application/octet-stream",
     )
     .await
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn token_comparison_is_exact() {
+        assert!(constant_time_eq(b"s3cret", b"s3cret"));
+        for bad in [&b"s3cre"[..], b"s3cretX", b"", b"S3cret", b"s3cres"] {
+            assert!(!constant_time_eq(bad, b"s3cret"), "{bad:?}");
+        }
+        assert!(constant_time_eq(b"", b""));
+    }
+
+    #[test]
+    fn host_names_ip_literals_localhost_and_the_allow_list() {
+        let allowed = vec!["robot-7.local".to_string()];
+        for ok in [
+            "127.0.0.1",
+            "127.0.0.1:8740",
+            "[::1]:8740",
+            "[fe80::1]",
+            "10.0.0.5:80",
+            "localhost:8740",
+            "localhost.",
+            "ROBOT-7.local:8740",
+            "robot-7.local.",
+        ] {
+            assert!(host_allowed(ok, &allowed), "{ok}");
+        }
+        for bad in [
+            "evil.example",
+            "robot-8.local",
+            "127.0.0.1.evil.example",
+            "",
+            "localhost.evil",
+        ] {
+            assert!(!host_allowed(bad, &allowed), "{bad}");
+        }
+    }
 }

@@ -12,7 +12,14 @@ pub fn document(routes: &[Route]) -> Value {
             .path
             .split('/')
             .filter_map(|seg| seg.strip_prefix('{').and_then(|s| s.strip_suffix('}')))
-            .map(|name| json!({"name": name, "in": "path", "required": true, "schema": {"type": "string"}}))
+            .map(|name| {
+                let schema = if name == "id" {
+                    json!({"type": "string", "format": "uuid"})
+                } else {
+                    json!({"type": "string"})
+                };
+                json!({"name": name, "in": "path", "required": true, "schema": schema})
+            })
             .collect();
         let mut op = json!({
             "summary": r.summary,
@@ -20,12 +27,35 @@ pub fn document(routes: &[Route]) -> Value {
                 "default": {"description": "JSON error", "content": {"application/json": {"schema": {"$ref": "#/components/schemas/Error"}}}}
             }
         });
-        let ok = match (r.method, r.path) {
-            ("post", _) => ("202", "Accepted"),
-            ("delete", _) => ("204", "Deleted (or 202: cancelling)"),
-            _ => ("200", "OK"),
+        let answers: &[(&str, &str)] = match r.method {
+            "post" => &[
+                ("202", "Accepted: queued (Location: the capture)"),
+                (
+                    "200",
+                    "The capture an earlier request with this Idempotency-Key created",
+                ),
+                ("415", "The body is not declared application/json"),
+                (
+                    "429",
+                    "The queue is full; nothing was created (Retry-After: seconds)",
+                ),
+            ],
+            "delete" => &[
+                (
+                    "202",
+                    "Cancelling: the capture is now cancelled and its work stops",
+                ),
+                ("204", "Deleted (the capture had finished)"),
+                (
+                    "409",
+                    "The capture finished while being cancelled; DELETE again to delete",
+                ),
+            ],
+            _ => &[("200", "OK")],
         };
-        op["responses"][ok.0] = json!({"description": ok.1});
+        for (code, what) in answers {
+            op["responses"][*code] = json!({"description": what});
+        }
         if !params.is_empty() {
             op["parameters"] = Value::Array(params);
         }
@@ -45,17 +75,20 @@ pub fn document(routes: &[Route]) -> Value {
             "schemas": {
                 "Error": {"type": "object", "properties": {"error": {"type": "object", "properties": {
                     "status": {"type": "integer"}, "message": {"type": "string"}, "field": {"type": "string"}}}}},
-                "CaptureRequest": {"type": "object", "additionalProperties": false, "properties": {
-                    "frames": {"type": "integer", "minimum": 3, "maximum": 128},
-                    "focus_near_m": {"type": "number", "exclusiveMinimum": true, "minimum": 0},
-                    "focus_far_m": {"type": "number", "exclusiveMinimum": true, "minimum": 0},
-                    "spacing": {"type": "string", "enum": ["dioptres", "metres"]},
-                    "lens_positions_steps": {"type": "array", "items": {"type": "integer"}, "minItems": 3, "maxItems": 128},
-                    "exposure_us": {"type": "number", "minimum": 1, "maximum": 10000000},
-                    "gain_db": {"type": "number", "minimum": 0, "maximum": 48},
-                    "method": {"type": "string", "enum": ["direct", "lightfield"]},
-                    "targets": {"type": "array", "items": {"type": "string"}},
-                    "outputs": {"type": "array", "items": {"type": "string", "enum": ["depth", "allfocus", "cloud", "targets"]}}
+                "CaptureRequest": {"type": "object", "additionalProperties": false,
+                    "description": "frames (with the focus range) or lens_positions_steps, not both",
+                    "not": {"required": ["frames", "lens_positions_steps"]},
+                    "properties": {
+                    "frames": {"nullable": true, "type": "integer", "minimum": 3, "maximum": 128},
+                    "focus_near_m": {"nullable": true, "type": "number", "exclusiveMinimum": true, "minimum": 0},
+                    "focus_far_m": {"nullable": true, "type": "number", "exclusiveMinimum": true, "minimum": 0},
+                    "spacing": {"nullable": true, "type": "string", "enum": ["dioptres", "metres"]},
+                    "lens_positions_steps": {"nullable": true, "type": "array", "items": {"type": "integer"}, "minItems": 3, "maxItems": 128},
+                    "exposure_us": {"nullable": true, "type": "number", "minimum": 1, "maximum": 10000000},
+                    "gain_db": {"nullable": true, "type": "number", "minimum": 0, "maximum": 48},
+                    "method": {"nullable": true, "type": "string", "enum": ["direct", "lightfield"]},
+                    "targets": {"nullable": true, "type": "array", "items": {"type": "string"}},
+                    "outputs": {"nullable": true, "type": "array", "items": {"type": "string", "enum": ["depth", "allfocus", "cloud", "targets"]}}
                 }}
             }
         },

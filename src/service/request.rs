@@ -61,33 +61,43 @@ fn err(field: &str, message: impl Into<String>) -> FieldError {
     }
 }
 
+const EXAMPLE: &str = r#"{"frames": 17, "focus_near_m": 0.5, "focus_far_m": 2.0}"#;
+
 /// Parse JSON, naming the field at fault (`serde_path_to_error`), in words a user reads: what
 /// was expected where, not the parser's token names.
 pub fn parse(body: &[u8]) -> Result<CaptureRequest, FieldError> {
     if body.iter().all(u8::is_ascii_whitespace) {
         return Ok(CaptureRequest::default());
     }
-    const EXAMPLE: &str = r#"{"frames": 17, "focus_near_m": 0.5, "focus_far_m": 2.0}"#;
     let first = body.iter().find(|b| !b.is_ascii_whitespace());
+    // Objects only: serde would also take a struct in its array form (`[5, 0.5, 2.0]`).
     if first != Some(&b'{') {
-        if let Ok(v) = serde_json::from_slice::<serde_json::Value>(body) {
-            let kind = match v {
-                serde_json::Value::Array(_) => "a list",
-                serde_json::Value::String(_) => "a string",
-                serde_json::Value::Number(_) => "a number",
-                serde_json::Value::Bool(_) => "a boolean",
-                _ => "null",
-            };
-            return Err(err(
-                "body",
-                format!("must be a JSON object, e.g. {EXAMPLE}; got {kind}"),
-            ));
-        }
+        let kind = match serde_json::from_slice::<serde_json::Value>(body) {
+            Ok(serde_json::Value::Array(_)) => "a list",
+            Ok(serde_json::Value::String(_)) => "a string",
+            Ok(serde_json::Value::Number(_)) => "a number",
+            Ok(serde_json::Value::Bool(_)) => "a boolean",
+            Ok(_) => "null",
+            Err(_) => "something that is not JSON",
+        };
+        return Err(err(
+            "body",
+            format!("must be a JSON object, e.g. {EXAMPLE}; got {kind}"),
+        ));
     }
     let de = &mut serde_json::Deserializer::from_slice(body);
-    serde_path_to_error::deserialize(de).map_err(|e| {
+    let req: CaptureRequest = serde_path_to_error::deserialize(&mut *de).map_err(|e| {
         let path = e.path().to_string();
-        let inner = e.into_inner();
+        in_words(&path, e.into_inner())
+    })?;
+    // Nothing but whitespace may follow the object (`{"frames": 5} x` is not a request).
+    de.end().map_err(|e| in_words(".", e))?;
+    Ok(req)
+}
+
+/// A parse error as a field and a sentence.
+fn in_words(path: &str, inner: serde_json::Error) -> FieldError {
+    {
         let (line, column) = (inner.line(), inner.column());
         let raw = inner.to_string();
         // The parser's text without its " at line L column C" suffix.
@@ -112,13 +122,9 @@ pub fn parse(body: &[u8]) -> Result<CaptureRequest, FieldError> {
                 ),
             );
         }
-        let field = if path == "." {
-            "body".to_string()
-        } else {
-            path
-        };
-        err(&field, data_in_words(&what))
-    })
+        let field = if path == "." { "body" } else { path };
+        err(field, data_in_words(&what))
+    }
 }
 
 /// The request's fields, for the unknown-field message.
@@ -278,10 +284,13 @@ impl CaptureRequest {
             .calibration()
             .map_err(|e| err("calibration", e.to_string()))?;
         crate::acquire::plan(&focus, &cal).map_err(|e| {
-            let field = if self.lens_positions_steps.is_some() {
-                "lens_positions_steps"
-            } else {
-                "focus_near_m"
+            // Name the end of the range the lens cannot reach.
+            let field = match &focus {
+                FocusRequest::Positions { .. } => "lens_positions_steps",
+                FocusRequest::Range { focus_far_m, .. } if cal.steps_for(*focus_far_m).is_err() => {
+                    "focus_far_m"
+                }
+                FocusRequest::Range { .. } => "focus_near_m",
             };
             err(field, e.to_string())
         })?;
@@ -337,6 +346,29 @@ mod tests {
     }
 
     #[test]
+    fn only_one_json_object_is_a_request() {
+        // Trailing text after the object, and the struct's array form, are refused.
+        for bad in [
+            &br#"{"frames": 5} x"#[..],
+            br#"{"frames": 5}{"frames": 6}"#,
+            br#"[5, 0.5, 2.0]"#,
+            br#"[5, 0.5, 2.0] x"#,
+            b"5",
+            b"null",
+        ] {
+            let e = parse(bad).unwrap_err();
+            assert_eq!(e.field, "body", "{}: {e:?}", String::from_utf8_lossy(bad));
+        }
+        let e = parse(br#"{"frames": 5} x"#).unwrap_err();
+        assert!(
+            e.message.contains("more text after the JSON object"),
+            "{e:?}"
+        );
+        // Whitespace around the object is fine.
+        assert_eq!(parse(b" {\"frames\": 5}\n\t ").unwrap().frames, Some(5));
+    }
+
+    #[test]
     fn defaults_and_ranges() {
         let cfg = cfg();
         let plan = CaptureRequest::default().plan(&cfg).unwrap();
@@ -351,6 +383,8 @@ mod tests {
             "focus_far_m"
         );
         assert_eq!(bad(br#"{"focus_near_m": 0.01}"#), "focus_near_m");
+        // Beyond the calibration's far end: the far end is named.
+        assert_eq!(bad(br#"{"focus_far_m": 1000}"#), "focus_far_m");
         assert_eq!(
             bad(br#"{"lens_positions_steps": [100, 200]}"#),
             "lens_positions_steps"
