@@ -637,3 +637,57 @@ async fn stepping_the_simulated_servo_moves_the_focus_the_camera_sees() {
     cam.close(Duration::from_secs(5)).await;
     servo.shutdown();
 }
+
+#[test]
+fn rig_removes_its_servo_link_on_sigterm_and_at_the_end_of_stdin() {
+    let ip = Ipv4Addr::new(127, 0, 0, 71);
+    let Some(_lo) = focusd_sim::loopback::LoopbackAddress::acquire_or_skip(ip) else {
+        return;
+    };
+    for how in ["SIGTERM", "end of stdin"] {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let link = dir.path().join("servo.pty");
+        let mut child = Command::new(sim_binary())
+            .args(["rig", "--scene"])
+            .arg(scene("test_plane.toml"))
+            .args(["--camera-ip", &ip.to_string(), "--servo-link"])
+            .arg(&link)
+            .stdin(Stdio::piped())
+            .stdout(Stdio::piped())
+            .spawn()
+            .expect("spawn focusd-sim rig");
+        let mut first = String::new();
+        std::io::BufRead::read_line(
+            &mut std::io::BufReader::new(child.stdout.take().unwrap()),
+            &mut first,
+        )
+        .unwrap();
+        assert!(first.contains("\"ready\""), "{first}");
+        assert!(link.symlink_metadata().is_ok(), "no link while running");
+        if how == "SIGTERM" {
+            let ok = Command::new("kill")
+                .args(["-TERM", &child.id().to_string()])
+                .status()
+                .unwrap();
+            assert!(ok.success());
+        } else {
+            drop(child.stdin.take());
+        }
+        let until = std::time::Instant::now() + Duration::from_secs(20);
+        let status = loop {
+            if let Some(s) = child.try_wait().unwrap() {
+                break s;
+            }
+            if std::time::Instant::now() > until {
+                let _ = child.kill();
+                panic!("{how}: the rig kept running");
+            }
+            std::thread::sleep(Duration::from_millis(50));
+        };
+        assert!(status.success(), "{how}: {status}");
+        assert!(
+            link.symlink_metadata().is_err(),
+            "{how}: the servo link was left behind"
+        );
+    }
+}

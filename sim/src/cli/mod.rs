@@ -1,6 +1,7 @@
 //! Command-line parsing and dispatch of `focusd-sim`.
 
 use std::process::ExitCode;
+use std::sync::atomic::{AtomicBool, Ordering};
 
 use clap::{Parser, Subcommand};
 
@@ -40,4 +41,48 @@ pub fn run() -> ExitCode {
             ExitCode::FAILURE
         }
     }
+}
+
+/// Set by SIGINT or SIGTERM: the long-running commands stop cleanly (their servo link and
+/// camera address are removed) instead of dying where they stand.
+static STOP: AtomicBool = AtomicBool::new(false);
+
+extern "C" fn on_signal(_: libc::c_int) {
+    STOP.store(true, Ordering::SeqCst);
+}
+
+pub(crate) fn install_signal_handlers() -> anyhow::Result<()> {
+    for sig in [libc::SIGINT, libc::SIGTERM] {
+        // SAFETY: the handler only stores to an atomic, which is async-signal-safe.
+        let prev = unsafe { libc::signal(sig, on_signal as *const () as libc::sighandler_t) };
+        if prev == libc::SIG_ERR {
+            anyhow::bail!("cannot install a handler for signal {sig}");
+        }
+    }
+    Ok(())
+}
+
+pub(crate) fn stop_requested() -> bool {
+    STOP.load(Ordering::SeqCst)
+}
+
+/// Stdin's lines on a channel (`None` at its end), read on a thread of their own so that the
+/// command loop can also watch for signals.
+pub(crate) fn stdin_lines() -> std::sync::mpsc::Receiver<Option<String>> {
+    use std::io::BufRead;
+    let (tx, rx) = std::sync::mpsc::channel::<Option<String>>();
+    std::thread::spawn(move || {
+        for line in std::io::stdin().lock().lines() {
+            match line {
+                Ok(l) => {
+                    if tx.send(Some(l)).is_err() {
+                        return;
+                    }
+                }
+                Err(_) => break,
+            }
+        }
+        let _ = tx.send(None);
+    });
+    rx
 }

@@ -5,8 +5,10 @@
 //! `lens STEPS` sets the lens position (without `--servo-link`), `loss RATIO` the GVSP
 //! packet-loss ratio, `servo-disconnect MS` unplugs the simulated servo for a while, `stats`
 //! prints the counters, `quit` exits. The first stdout line is `{"event":"ready",...}`.
+//! Like `focusd-sim servo`, it stops at the end of stdin (unless `--ignore-stdin`) and on
+//! SIGINT/SIGTERM, removing its `--servo-link` and the address it added.
 
-use std::io::{BufRead, Write};
+use std::io::Write;
 use std::net::Ipv4Addr;
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -83,9 +85,12 @@ pub struct RigArgs {
     /// Add the address to `lo` first (`ip addr add IP/32 dev lo`; needs root; idempotent).
     #[arg(long)]
     add_address: bool,
-    /// Exit when stdin closes (for a parent process that drives the control channel).
+    /// Keep running when stdin closes (stop with SIGINT/SIGTERM only), as `servo` does.
     #[arg(long)]
-    exit_on_eof: bool,
+    ignore_stdin: bool,
+    /// Exit when stdin closes: the default now (kept so older scripts still run).
+    #[arg(long = "exit-on-eof", hide = true)]
+    _exit_on_eof: bool,
 }
 
 fn parse_size(s: &str) -> Result<(u32, u32), String> {
@@ -118,7 +123,7 @@ pub fn run(args: RigArgs) -> anyhow::Result<ExitCode> {
             return Ok(ExitCode::from(2));
         }
     };
-    // Held until the rig exits (quit, or EOF with --exit-on-eof): the address goes with it.
+    // Held until the rig exits (quit, end of stdin, SIGINT/SIGTERM): the address goes with it.
     let _address = if args.add_address {
         Some(
             focusd_sim::loopback::LoopbackAddress::acquire(args.camera_ip)
@@ -207,14 +212,27 @@ pub fn run(args: RigArgs) -> anyhow::Result<ExitCode> {
         "scene_frames": scene.file.stack.frames,
     }));
 
-    let stdin = std::io::stdin();
-    for line in stdin.lock().lines() {
-        let Ok(line) = line else { break };
+    super::install_signal_handlers()?;
+    let lines = super::stdin_lines();
+    let mut stdin_open = true;
+    while !super::stop_requested() {
+        let line = match lines.recv_timeout(std::time::Duration::from_millis(50)) {
+            Ok(Some(line)) => line,
+            Ok(None) | Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => {
+                if stdin_open && !args.ignore_stdin {
+                    break;
+                }
+                stdin_open = false;
+                std::thread::sleep(std::time::Duration::from_millis(50));
+                continue;
+            }
+            Err(std::sync::mpsc::RecvTimeoutError::Timeout) => continue,
+        };
         let mut words = line.split_whitespace();
         match (words.next(), words.next()) {
             (None, _) => {}
             (Some("lens"), Some(_)) if servo.is_some() => reply(json!({"ok": false,
-                "error": "the simulated servo moves the lens: use the servo"})),
+                        "error": "the simulated servo moves the lens: use the servo"})),
             (Some("servo-disconnect"), Some(v)) => match (&servo, v.parse::<u64>()) {
                 (Some(sim), Ok(ms)) => match sim.disconnect(std::time::Duration::from_millis(ms)) {
                     Ok(()) => reply(json!({"ok": true, "servo": "disconnected", "ms": ms})),
@@ -226,7 +244,7 @@ pub fn run(args: RigArgs) -> anyhow::Result<ExitCode> {
                 Ok(steps) => {
                     position.store(steps, Ordering::Relaxed);
                     reply(json!({"ok": true, "lens_position_steps": steps,
-                                 "focus_distance_m": focus(steps)}));
+                                         "focus_distance_m": focus(steps)}));
                 }
                 Err(e) => reply(json!({"ok": false, "error": format!("lens {v:?}: {e}")})),
             },
@@ -246,14 +264,9 @@ pub fn run(args: RigArgs) -> anyhow::Result<ExitCode> {
                 return Ok(ExitCode::SUCCESS);
             }
             (Some(cmd), _) => reply(json!({"ok": false, "error": format!(
-                "unknown command {cmd:?}: use `lens STEPS`, `loss RATIO`, `servo-disconnect MS`, `stats` or `quit`")})),
+                        "unknown command {cmd:?}: use `lens STEPS`, `loss RATIO`, `servo-disconnect MS`, `stats` or `quit`")})),
         }
     }
-    if args.exit_on_eof {
-        return Ok(ExitCode::SUCCESS);
-    }
-    // No control channel: serve until killed.
-    loop {
-        std::thread::park();
-    }
+    // Quit, end of stdin or a signal: the servo's link and the camera go as they drop.
+    Ok(ExitCode::SUCCESS)
 }

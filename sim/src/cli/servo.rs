@@ -1,9 +1,7 @@
 //! `focusd-sim servo --link PATH`: the simulated lens-servo controller on a pty.
 
-use std::io::BufRead;
 use std::path::PathBuf;
 use std::process::ExitCode;
-use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::mpsc;
 use std::time::Duration;
 
@@ -80,23 +78,6 @@ fn parse_hex_u32(s: &str) -> Result<u32, String> {
     u32::from_str_radix(s.trim_start_matches("0x"), 16).map_err(|e| format!("{s}: {e}"))
 }
 
-static STOP: AtomicBool = AtomicBool::new(false);
-
-extern "C" fn on_signal(_: libc::c_int) {
-    STOP.store(true, Ordering::SeqCst);
-}
-
-fn install_signal_handlers() -> anyhow::Result<()> {
-    for sig in [libc::SIGINT, libc::SIGTERM] {
-        // SAFETY: the handler only stores to an atomic, which is async-signal-safe.
-        let prev = unsafe { libc::signal(sig, on_signal as *const () as libc::sighandler_t) };
-        if prev == libc::SIG_ERR {
-            anyhow::bail!("cannot install a handler for signal {sig}");
-        }
-    }
-    Ok(())
-}
-
 pub fn run(args: ServoArgs) -> anyhow::Result<ExitCode> {
     let mut config = SimServoConfig::new(args.link.clone());
     config.axis = AxisConfig {
@@ -123,7 +104,7 @@ pub fn run(args: ServoArgs) -> anyhow::Result<ExitCode> {
         stall_at_steps: args.stall_at,
     };
     config.seed = args.seed;
-    install_signal_handlers()?;
+    super::install_signal_handlers()?;
     let sim = SimServo::start(config).context("starting the simulated servo")?;
     let ready = serde_json::json!({
         "event": "ready",
@@ -132,22 +113,9 @@ pub fn run(args: ServoArgs) -> anyhow::Result<ExitCode> {
     });
     println!("{ready}");
 
-    let (tx, rx) = mpsc::channel::<Option<String>>();
-    std::thread::spawn(move || {
-        for line in std::io::stdin().lock().lines() {
-            match line {
-                Ok(l) => {
-                    if tx.send(Some(l)).is_err() {
-                        return;
-                    }
-                }
-                Err(_) => break,
-            }
-        }
-        let _ = tx.send(None);
-    });
+    let rx = super::stdin_lines();
     let mut stdin_open = true;
-    while !STOP.load(Ordering::SeqCst) {
+    while !super::stop_requested() {
         match rx.recv_timeout(Duration::from_millis(50)) {
             Ok(Some(line)) => {
                 let (reply, quit) = control(&sim.handle(), line.trim());
