@@ -55,6 +55,12 @@ pub struct ServerConfig {
     /// Host names (besides IP literals and `localhost`) the `Host` header may carry: a
     /// browser page on another name (DNS rebinding) is refused.
     pub allowed_hosts: Vec<String>,
+    /// A request's headers must arrive within this (slow-header clients are cut off).
+    pub header_timeout_ms: u64,
+    /// A request's body must arrive within this.
+    pub body_timeout_ms: u64,
+    /// Connections open at once; more wait until one closes.
+    pub max_connections: usize,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

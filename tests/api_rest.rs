@@ -3,11 +3,13 @@
 use std::io::{Read, Write};
 use std::net::{SocketAddr, TcpStream};
 use std::sync::Arc;
+use std::time::Duration;
 
 use focusd::config::Config;
 use focusd::service::api::{self, AppState, DeviceState, Inner, Job, ROUTES};
 use focusd::service::events::Bus;
 use focusd::service::metrics::Metrics;
+use focusd::service::server;
 use focusd::store::Store;
 use tokio::sync::{mpsc, watch};
 
@@ -19,8 +21,13 @@ struct Server {
 }
 
 fn start(token: &str, queue_capacity: usize) -> Server {
+    start_with(token, queue_capacity, &[])
+}
+
+/// A server with more `FOCUSD__SERVER__*` settings (name without the prefix, value).
+fn start_with(token: &str, queue_capacity: usize, server_env: &[(&str, &str)]) -> Server {
     let dir = tempfile::tempdir().unwrap();
-    let env = vec![
+    let mut env = vec![
         (
             "FOCUSD__SERVER__BEARER_TOKEN".to_string(),
             token.to_string(),
@@ -30,8 +37,12 @@ fn start(token: &str, queue_capacity: usize) -> Server {
             "4096".to_string(),
         ),
     ];
+    for (k, v) in server_env {
+        env.push((format!("FOCUSD__SERVER__{k}"), v.to_string()));
+    }
     let config =
         Config::load_with_env(Some(std::path::Path::new("config/focusd.toml")), env).unwrap();
+    let cfg_server = config.server.clone();
     let store = Arc::new(Store::open(dir.path()).unwrap());
     let (tx, rx) = mpsc::channel(queue_capacity);
     let (_dev_tx, dev_rx) = watch::channel(DeviceState::default());
@@ -54,7 +65,11 @@ fn start(token: &str, queue_capacity: usize) -> Server {
         rt.block_on(async move {
             let _keep = _dev_tx;
             let listener = tokio::net::TcpListener::from_std(listener).unwrap();
-            axum::serve(listener, api::router(state)).await.unwrap();
+            let limits = server::Limits {
+                header_timeout: Duration::from_millis(cfg_server.header_timeout_ms),
+                max_connections: cfg_server.max_connections,
+            };
+            server::run(listener, api::router(state), limits, std::future::pending()).await;
         });
     });
     Server {
@@ -449,4 +464,82 @@ fn the_bearer_scheme_is_case_insensitive_and_the_token_exact() {
         let r = http(&s, "GET", "/v1/captures", &[("Authorization", auth)], b"");
         assert_eq!(r.status, status, "{auth:?}: {}", r.body);
     }
+}
+
+/// Reads until the server closes the connection or `limit` passes; the bytes, and whether it
+/// closed.
+fn read_until_closed(s: &mut TcpStream, limit: Duration) -> (String, bool) {
+    s.set_read_timeout(Some(limit)).unwrap();
+    let mut out = Vec::new();
+    let mut buf = [0u8; 4096];
+    loop {
+        match s.read(&mut buf) {
+            Ok(0) => return (String::from_utf8_lossy(&out).into_owned(), true),
+            Ok(n) => out.extend_from_slice(&buf[..n]),
+            Err(e) if e.kind() == std::io::ErrorKind::ConnectionReset => {
+                return (String::from_utf8_lossy(&out).into_owned(), true)
+            }
+            Err(_) => return (String::from_utf8_lossy(&out).into_owned(), false),
+        }
+    }
+}
+
+#[test]
+fn slow_clients_are_cut_off_and_connections_are_capped() {
+    let s = start_with(
+        "",
+        4,
+        &[
+            ("HEADER_TIMEOUT_MS", "800"),
+            ("BODY_TIMEOUT_MS", "800"),
+            ("MAX_CONNECTIONS", "2"),
+        ],
+    );
+    // Headers that never end: the connection is closed (hyper answers 408 or just closes).
+    let mut slow = TcpStream::connect(s.addr).unwrap();
+    slow.write_all(b"GET /v1/captures HTTP/1.1\r\nHost: localhost\r\n")
+        .unwrap();
+    let (_, closed) = read_until_closed(&mut slow, Duration::from_secs(20));
+    assert!(closed, "a connection with unfinished headers stayed open");
+    // A body shorter than it says: 408 in JSON.
+    let mut short = TcpStream::connect(s.addr).unwrap();
+    short
+        .write_all(
+            b"POST /v1/captures HTTP/1.1\r\nHost: localhost\r\nContent-Type: application/json\r\nContent-Length: 100\r\n\r\n{\"frames\"",
+        )
+        .unwrap();
+    let (reply, _) = read_until_closed(&mut short, Duration::from_secs(20));
+    assert!(reply.starts_with("HTTP/1.1 408"), "{reply}");
+    assert!(reply.contains("server.body_timeout_ms"), "{reply}");
+    // A huge declared length: 413 before any of it is sent.
+    let mut huge = TcpStream::connect(s.addr).unwrap();
+    huge.write_all(
+        b"POST /v1/captures HTTP/1.1\r\nHost: localhost\r\nContent-Type: application/json\r\nContent-Length: 1000000000\r\n\r\n",
+    )
+    .unwrap();
+    let (reply, _) = read_until_closed(&mut huge, Duration::from_secs(20));
+    assert!(reply.starts_with("HTTP/1.1 413"), "{reply}");
+    drop((slow, short, huge));
+    // Two idle connections take both slots: a third request waits for one of them to go
+    // (cut off by the header deadline), then is answered.
+    std::thread::sleep(Duration::from_millis(300));
+    let idle: Vec<TcpStream> = (0..2)
+        .map(|_| TcpStream::connect(s.addr).unwrap())
+        .collect();
+    std::thread::sleep(Duration::from_millis(100));
+    let mut third = TcpStream::connect(s.addr).unwrap();
+    third
+        .write_all(b"GET /healthz HTTP/1.1\r\nHost: localhost\r\nConnection: close\r\n\r\n")
+        .unwrap();
+    third
+        .set_read_timeout(Some(Duration::from_millis(200)))
+        .unwrap();
+    let mut buf = [0u8; 64];
+    assert!(
+        third.read(&mut buf).is_err(),
+        "answered while both slots were taken"
+    );
+    let (reply, _) = read_until_closed(&mut third, Duration::from_secs(20));
+    assert!(reply.starts_with("HTTP/1.1 200"), "{reply}");
+    drop(idle);
 }

@@ -20,6 +20,7 @@ use focusd::service::api::{self, AppState, DeviceState, Inner};
 use focusd::service::events::Bus;
 use focusd::service::metrics::Metrics;
 use focusd::service::orchestrator::{self, Devices};
+use focusd::service::server;
 use focusd::service::systemd;
 use focusd::servo::{LinkState, ServoConfig, ServoHandle};
 use focusd::store::{CaptureState, Store, StoreError};
@@ -228,13 +229,16 @@ async fn serve(
     // On SIGTERM stop accepting, let requests in flight finish, but not for long: an open
     // event stream (SSE) would otherwise hold the shutdown forever.
     let (stop_tx, mut stop_rx) = watch::channel(false);
-    let server =
-        axum::serve(listener, api::router(state.clone())).with_graceful_shutdown(async move {
-            shutdown_signal().await;
-            let _ = stop_tx.send(true);
-        });
+    let limits = server::Limits {
+        header_timeout: Duration::from_millis(state.inner().config.server.header_timeout_ms.max(1)),
+        max_connections: state.inner().config.server.max_connections,
+    };
+    let server = server::run(listener, api::router(state.clone()), limits, async move {
+        shutdown_signal().await;
+        let _ = stop_tx.send(true);
+    });
     tokio::select! {
-        r = server => r.context("serving HTTP")?,
+        () = server => {}
         _ = async {
             let _ = stop_rx.wait_for(|s| *s).await;
             tokio::time::sleep(Duration::from_secs(3)).await;

@@ -172,6 +172,7 @@ pub fn router(state: AppState) -> Router {
     let limit = state.0.config.server.max_body_bytes;
     app.fallback(|| async { ApiError::new(StatusCode::NOT_FOUND, "no such route") })
         .layer(DefaultBodyLimit::max(limit))
+        .layer(middleware::from_fn_with_state(state.clone(), read_body))
         .layer(middleware::from_fn(json_errors))
         .layer(middleware::from_fn_with_state(state.clone(), auth))
         .layer(middleware::from_fn_with_state(state.clone(), check_host))
@@ -249,6 +250,51 @@ async fn auth(State(st): State<AppState>, req: Request, next: Next) -> Response 
             .insert(header::WWW_AUTHENTICATE, HeaderValue::from_static("Bearer"));
         resp
     }
+}
+
+/// The whole body, read before any handler sees the request: refused at once (413) when its
+/// declared length is over `server.max_body_bytes`, cut off (408) when it does not arrive
+/// within `server.body_timeout_ms`.
+async fn read_body(State(st): State<AppState>, req: Request, next: Next) -> Response {
+    let limit = st.0.config.server.max_body_bytes;
+    let declared = req
+        .headers()
+        .get(header::CONTENT_LENGTH)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.trim().parse::<u64>().ok());
+    let too_big = || {
+        ApiError::new(
+            StatusCode::PAYLOAD_TOO_LARGE,
+            format!("the body is larger than server.max_body_bytes ({limit} bytes)"),
+        )
+        .into_response()
+    };
+    if declared.is_some_and(|n| n > limit as u64) {
+        return too_big();
+    }
+    let (parts, body) = req.into_parts();
+    let wait = std::time::Duration::from_millis(st.0.config.server.body_timeout_ms.max(1));
+    let bytes = match tokio::time::timeout(wait, axum::body::to_bytes(body, limit)).await {
+        Ok(Ok(b)) => b,
+        // The limit (chunked bodies have no declared length), or a client that hung up.
+        Ok(Err(e)) if e.to_string().contains("length limit") => return too_big(),
+        Ok(Err(e)) => {
+            return ApiError::new(StatusCode::BAD_REQUEST, format!("reading the body: {e}"))
+                .into_response()
+        }
+        Err(_) => {
+            return ApiError::new(
+                StatusCode::REQUEST_TIMEOUT,
+                format!(
+                    "the body did not arrive within server.body_timeout_ms ({} ms)",
+                    wait.as_millis()
+                ),
+            )
+            .into_response()
+        }
+    };
+    next.run(Request::from_parts(parts, Body::from(bytes)))
+        .await
 }
 
 /// Compares a candidate with the secret in time that depends only on the secret's length:

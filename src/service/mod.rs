@@ -6,4 +6,5 @@ pub mod metrics;
 pub mod openapi;
 pub mod orchestrator;
 pub mod request;
+pub mod server;
 pub mod systemd;
