@@ -24,12 +24,18 @@ if ! command -v cargo >/dev/null 2>&1; then
   exit 1
 fi
 
-# Python environment for ONNX Runtime and the test-model builder.
-PY_PACKAGES=(onnxruntime onnx numpy)
+# Python environment for ONNX Runtime and the test-model builder. Pinned: the binary is built
+# for ONNX Runtime's C API version 31 (ort's `api-31`), and an unpinned onnxruntime can move
+# past what it was tested with; these are the versions the tests ran against.
+PY_PACKAGES=(onnxruntime==1.32.0 onnx==1.23.2 numpy==2.4.6)
 if [ ! -x .venv/bin/python ]; then
   python3 -m venv .venv 2>/dev/null || { python3 -m pip install -q virtualenv && python3 -m virtualenv -q .venv; }
 fi
-if ! .venv/bin/python -c "import onnxruntime, onnx, numpy" 2>/dev/null; then
+if ! .venv/bin/python - "${PY_PACKAGES[@]}" 2>/dev/null <<'PY'
+import importlib.metadata as m, sys
+sys.exit(0 if all(m.version(n) == v for n, v in (p.split("==") for p in sys.argv[1:])) else 1)
+PY
+then
   echo "setup: installing ${PY_PACKAGES[*]} into .venv" >&2
   .venv/bin/python -m pip install -q --disable-pip-version-check "${PY_PACKAGES[@]}"
 fi
