@@ -691,3 +691,38 @@ fn rig_removes_its_servo_link_on_sigterm_and_at_the_end_of_stdin() {
         );
     }
 }
+
+#[test]
+fn a_camera_that_answers_but_sends_nothing_is_reopened_and_delivers_again() {
+    let ip = Ipv4Addr::new(127, 0, 0, 72);
+    let Some(_lo) = focusd_sim::loopback::LoopbackAddress::acquire_or_skip(ip) else {
+        return;
+    };
+    let mut rig = Rig::start(ip, &["--lens-position", "641", "--no-noise"]);
+    let mut c = config(ip);
+    c.packet_resend = false;
+    c.frame_timeout_ms = 500;
+    c.max_reacquire = 20;
+    let cam = Camera::open_blocking(c).expect("open camera");
+    cam.capture_blocking().expect("a first frame");
+    // Every packet dropped: the camera answers its registers but no frame arrives, as with a
+    // stream that discards everything. After 1.5 s it sends again.
+    rig.command("loss 1");
+    let back = std::thread::spawn(move || {
+        std::thread::sleep(Duration::from_millis(1500));
+        rig.command("loss 0");
+        rig
+    });
+    let f = cam
+        .capture_blocking()
+        .expect("a frame once the camera sends again");
+    let stats = cam.stats();
+    assert!(f.meta.attempts >= 2, "{:?}", f.meta);
+    assert!(stats.timeouts >= 1, "{stats:?}");
+    assert_eq!(
+        stats.disconnects, 0,
+        "an answering camera is not lost: {stats:?}"
+    );
+    let _rig = back.join().expect("rig");
+    cam.capture_blocking().expect("frames after the reopen");
+}

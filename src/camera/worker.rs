@@ -77,15 +77,6 @@ impl Connection {
         }
     }
 
-    /// Stop and restart acquisition after a frame timeout on a camera that still answers: a
-    /// camera that stopped streaming (a stale stream destination, an acquisition another
-    /// controller left running) latches the current stream channel again on AcquisitionStart.
-    fn restart_acquisition(&self) -> Result<(), aravis::glib::Error> {
-        let _ = self.camera.stop_acquisition();
-        self.flush();
-        self.camera.start_acquisition()
-    }
-
     /// Stop the stream; on a lost camera skip the commands (they would only time out).
     fn stop(&mut self) {
         if self.acquiring && !self.lost.load(Ordering::Relaxed) {
@@ -292,14 +283,6 @@ impl Worker {
                     .ok_or_else(|| open_err(format!("bad address {ip}")))?;
                 let device =
                     aravis::GvDevice::new(&iface, &dev).map_err(|e| open_err(e.to_string()))?;
-                if ip.is_loopback() {
-                    // Aravis's packet-socket receiver (AF_PACKET, used when run as root)
-                    // sees every loopback packet twice, outgoing and incoming, and with it
-                    // fresh streams have been seen to start with a bogus last frame id and
-                    // discard the camera's next ~100 frames as "late". A loopback camera is
-                    // a simulator: the plain UDP socket is fast enough and exact.
-                    device.set_stream_options(aravis::GvStreamOption::PACKET_SOCKET_DISABLED);
-                }
                 let camera =
                     aravis::Camera::with_device(&device).map_err(|e| open_err(e.to_string()))?;
                 (camera, Some(*ip))
@@ -387,7 +370,6 @@ impl Worker {
         const MAX_LOSSES_PER_CAPTURE: u32 = 3;
         let mut attempts = 0u32;
         let mut losses = 0u32;
-        let mut timeouts = 0u32;
         let started = Instant::now();
         loop {
             if losses > MAX_LOSSES_PER_CAPTURE {
@@ -433,24 +415,17 @@ impl Worker {
                         continue;
                     }
                     let why = format!("no frame within {} ms", self.config.frame_timeout_ms);
-                    timeouts += 1;
-                    if timeouts % 2 == 1 {
-                        // A stale stream destination, or an acquisition another controller
-                        // left running: AcquisitionStart latches the stream channel again.
-                        match self.conn.as_ref().map(Connection::restart_acquisition) {
-                            Some(Err(e)) => format!("{why}; restarting acquisition failed: {e}"),
-                            _ => why,
-                        }
-                    } else {
-                        // Twice silent while answering: the receiving side may be what is
-                        // stuck (a stream discarding frames as late): a new connection gets a
-                        // new stream. Not a loss: the camera never stopped answering.
-                        tracing::warn!(device = %self.config.device, "no frame twice from a camera that answers: reopening it");
-                        self.drop_connection();
-                        match self.connect() {
-                            Ok(_) => why,
-                            Err(e) => format!("{why}; reopening the camera failed: {e}"),
-                        }
+                    // Silent while answering: what is stuck may be either side. A stale
+                    // stream destination or an acquisition another controller left running
+                    // (the camera), or a stream discarding every frame as "late" (Aravis: seen
+                    // under load, a fresh stream whose last frame id was bogus, 0xfe30…ffd6,
+                    // dropping the next ~100 frames). A new connection renews both: the
+                    // camera's stream channel and our stream. Not a loss: it answered.
+                    tracing::warn!(device = %self.config.device, "no frame from a camera that answers: reopening it");
+                    self.drop_connection();
+                    match self.connect() {
+                        Ok(_) => why,
+                        Err(e) => format!("{why}; reopening the camera failed: {e}"),
                     }
                 }
                 Miss::Lost(why) => {
