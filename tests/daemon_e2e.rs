@@ -998,3 +998,127 @@ fn cancel_and_crash_while_reconstructing_leave_no_worker_and_one_daemon_per_data
         eprintln!("reconstruction finished before it could be crashed: {v}");
     }
 }
+
+/// Resident set (kB) and open descriptors of a process.
+fn rss_kb_and_fds(pid: u32) -> (u64, usize) {
+    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap_or_default();
+    let rss = status
+        .lines()
+        .find_map(|l| l.strip_prefix("VmRSS:"))
+        .and_then(|v| v.split_whitespace().next())
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(0);
+    let fds = std::fs::read_dir(format!("/proc/{pid}/fd"))
+        .map(|d| d.count())
+        .unwrap_or(0);
+    (rss, fds)
+}
+
+/// RSS and descriptors once the daemon has been idle a moment (the fewest of three looks).
+fn settled(pid: u32) -> (u64, usize) {
+    (0..3)
+        .map(|_| {
+            std::thread::sleep(Duration::from_millis(300));
+            rss_kb_and_fds(pid)
+        })
+        .min_by_key(|r| r.1)
+        .unwrap_or((0, 0))
+}
+
+/// Back-to-back captures on one daemon (renders cached after the first): every one done,
+/// no descriptor leak, memory flat after warm-up, retention holding its bound. `FOCUSD_SOAK`
+/// sets the count (the soak run: `FOCUSD_SOAK=1000 cargo test --test daemon_e2e soak --
+/// --ignored --nocapture`); the default short run is in CI.
+fn soak(captures: usize, port: u16, ip: Ipv4Addr) {
+    let Some(_lo) = focusd_sim::loopback::LoopbackAddress::acquire_or_skip(ip) else {
+        return;
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("data");
+    let rig = small_rig(ip, dir.path(), &[]);
+    let keep = 8usize;
+    let keep_s = keep.to_string();
+    let d = Daemon::start(
+        &rig,
+        ip,
+        &data,
+        port,
+        &[("FOCUSD__STORAGE__RETENTION_MAX_CAPTURES", keep_s.as_str())],
+    );
+    let pid = d.child.as_ref().unwrap().id();
+    let body: Value = serde_json::from_str(SMALL).unwrap();
+    let warm = (captures / 5).clamp(3, 50);
+    let mut after_warmup = (0, 0);
+    let t0 = Instant::now();
+    for k in 0..captures {
+        let (s, v) = d.trigger(&body);
+        assert_eq!(s, 202, "capture {k}: {v}");
+        let id = v["id"].as_str().unwrap().to_string();
+        let v = d.wait(&id, Duration::from_secs(120), is_final);
+        assert_eq!(
+            v["state"],
+            "done",
+            "capture {k}: {v}\nlog:\n{}",
+            d.log_text()
+        );
+        if k + 1 == warm {
+            after_warmup = settled(pid);
+        }
+    }
+    let end = settled(pid);
+    let growth = end.0 as f64 / after_warmup.0.max(1) as f64 - 1.0;
+    eprintln!(
+        "soak: {captures} captures in {:.0} s ({:.2} s each); daemon RSS {} kB after {warm}, \
+         {} kB at the end ({:+.1} %); fds {} → {}",
+        t0.elapsed().as_secs_f64(),
+        t0.elapsed().as_secs_f64() / captures as f64,
+        after_warmup.0,
+        end.0,
+        100.0 * growth,
+        after_warmup.1,
+        end.1
+    );
+    // A descriptor or two may be in flight (an HTTP connection closing, a child's pipes).
+    assert!(
+        end.1 <= after_warmup.1 + 2,
+        "descriptors leaked: {after_warmup:?} → {end:?}"
+    );
+    assert!(
+        growth < 0.05,
+        "RSS grew {:.1} % after warm-up",
+        100.0 * growth
+    );
+    // Retention: the index and the directory hold the bound.
+    let (_, _, b) = http(d.addr, "GET", "/v1/captures?limit=1000", None).unwrap();
+    let list: Value = serde_json::from_slice(&b).unwrap();
+    let n = list["captures"].as_array().unwrap().len();
+    let dirs = std::fs::read_dir(data.join("captures")).unwrap().count();
+    assert!(
+        n <= keep && dirs <= keep,
+        "retention: {n} rows, {dirs} directories"
+    );
+    // No temporary files left behind.
+    for entry in std::fs::read_dir(data.join("captures")).unwrap().flatten() {
+        for f in std::fs::read_dir(entry.path()).unwrap().flatten() {
+            let name = f.file_name().to_string_lossy().into_owned();
+            assert!(!name.contains(".tmp"), "temporary file left: {name}");
+        }
+    }
+}
+
+#[test]
+fn a_short_soak_keeps_memory_descriptors_and_retention_flat() {
+    let _serial = one_at_a_time();
+    soak(30, 18791, Ipv4Addr::new(127, 0, 0, 90));
+}
+
+#[test]
+#[ignore = "long: FOCUSD_SOAK=1000 … -- --ignored"]
+fn soak_many_captures() {
+    let _serial = one_at_a_time();
+    let n = std::env::var("FOCUSD_SOAK")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(1000);
+    soak(n, 18792, Ipv4Addr::new(127, 0, 0, 91));
+}
