@@ -160,7 +160,6 @@ async fn serve(
     camera_config: CameraConfig,
     detector: Option<Detector>,
 ) -> anyhow::Result<()> {
-    let data_dir = config.storage.data_dir.clone();
     let requeue = store.recover().context("recovering interrupted captures")?;
     match store.reclaim_orphans() {
         Ok(removed) => {
@@ -214,7 +213,7 @@ async fn serve(
     let listener = tokio::net::TcpListener::bind(listen)
         .await
         .with_context(|| format!("listening on {listen}"))?;
-    tracing::info!(%listen, data_dir = %data_dir.display(), "focusd serving");
+    tracing::info!(%listen, data_dir = %store.root().display(), "focusd serving");
     tokio::spawn(notify_ready(device_rx));
     if let Some(every) = systemd::watchdog_ping_interval() {
         tokio::spawn(async move {

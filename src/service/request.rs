@@ -97,34 +97,32 @@ pub fn parse(body: &[u8]) -> Result<CaptureRequest, FieldError> {
 
 /// A parse error as a field and a sentence.
 fn in_words(path: &str, inner: serde_json::Error) -> FieldError {
-    {
-        let (line, column) = (inner.line(), inner.column());
-        let raw = inner.to_string();
-        // The parser's text without its " at line L column C" suffix.
-        let what = raw.split(" at line ").next().unwrap_or(&raw).to_string();
-        if inner.is_syntax() || inner.is_eof() {
-            return err(
-                "body",
-                format!(
-                    "not valid JSON at line {line}, column {column}: {}; send a JSON object, \
-                     e.g. {EXAMPLE}",
-                    syntax_in_words(&what)
-                ),
-            );
-        }
-        if let Some(name) = what.strip_prefix("unknown field `") {
-            let name = name.split('`').next().unwrap_or("");
-            return err(
-                name,
-                format!(
-                    "unknown field \"{name}\"; the fields are {}",
-                    FIELDS.join(", ")
-                ),
-            );
-        }
-        let field = if path == "." { "body" } else { path };
-        err(field, data_in_words(&what))
+    let (line, column) = (inner.line(), inner.column());
+    let raw = inner.to_string();
+    // The parser's text without its " at line L column C" suffix.
+    let what = raw.split(" at line ").next().unwrap_or(&raw).to_string();
+    if inner.is_syntax() || inner.is_eof() {
+        return err(
+            "body",
+            format!(
+                "not valid JSON at line {line}, column {column}: {}; send a JSON object, \
+                 e.g. {EXAMPLE}",
+                syntax_in_words(&what)
+            ),
+        );
     }
+    if let Some(name) = what.strip_prefix("unknown field `") {
+        let name = name.split('`').next().unwrap_or("");
+        return err(
+            name,
+            format!(
+                "unknown field \"{name}\"; the fields are {}",
+                FIELDS.join(", ")
+            ),
+        );
+    }
+    let field = if path == "." { "body" } else { path };
+    err(field, data_in_words(&what))
 }
 
 /// The request's fields, for the unknown-field message.

@@ -66,9 +66,10 @@ pub(crate) fn stop_requested() -> bool {
     STOP.load(Ordering::SeqCst)
 }
 
-/// Stdin's lines on a channel (`None` at its end), read on a thread of their own so that the
-/// command loop can also watch for signals.
-pub(crate) fn stdin_lines() -> std::sync::mpsc::Receiver<Option<String>> {
+/// The control channel's lines: stdin, read on a thread of its own so that the command loop
+/// also sees signals. It ends at a signal, or at the end of stdin unless `keep_after_eof`
+/// (then only a signal ends it).
+pub(crate) fn control_lines(keep_after_eof: bool) -> ControlLines {
     use std::io::BufRead;
     let (tx, rx) = std::sync::mpsc::channel::<Option<String>>();
     std::thread::spawn(move || {
@@ -84,5 +85,42 @@ pub(crate) fn stdin_lines() -> std::sync::mpsc::Receiver<Option<String>> {
         }
         let _ = tx.send(None);
     });
-    rx
+    ControlLines {
+        rx,
+        keep_after_eof,
+        open: true,
+    }
+}
+
+/// See [`control_lines`].
+pub(crate) struct ControlLines {
+    rx: std::sync::mpsc::Receiver<Option<String>>,
+    keep_after_eof: bool,
+    open: bool,
+}
+
+impl Iterator for ControlLines {
+    type Item = String;
+
+    fn next(&mut self) -> Option<String> {
+        use std::sync::mpsc::RecvTimeoutError;
+        let tick = std::time::Duration::from_millis(50);
+        while !stop_requested() {
+            if !self.open {
+                std::thread::sleep(tick);
+                continue;
+            }
+            match self.rx.recv_timeout(tick) {
+                Ok(Some(line)) => return Some(line),
+                Ok(None) | Err(RecvTimeoutError::Disconnected) => {
+                    if !self.keep_after_eof {
+                        return None;
+                    }
+                    self.open = false;
+                }
+                Err(RecvTimeoutError::Timeout) => {}
+            }
+        }
+        None
+    }
 }

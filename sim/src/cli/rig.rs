@@ -213,21 +213,7 @@ pub fn run(args: RigArgs) -> anyhow::Result<ExitCode> {
     }));
 
     super::install_signal_handlers()?;
-    let lines = super::stdin_lines();
-    let mut stdin_open = true;
-    while !super::stop_requested() {
-        let line = match lines.recv_timeout(std::time::Duration::from_millis(50)) {
-            Ok(Some(line)) => line,
-            Ok(None) | Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => {
-                if stdin_open && !args.ignore_stdin {
-                    break;
-                }
-                stdin_open = false;
-                std::thread::sleep(std::time::Duration::from_millis(50));
-                continue;
-            }
-            Err(std::sync::mpsc::RecvTimeoutError::Timeout) => continue,
-        };
+    for line in super::control_lines(args.ignore_stdin) {
         let mut words = line.split_whitespace();
         match (words.next(), words.next()) {
             (None, _) => {}

@@ -2,7 +2,6 @@
 
 use std::path::PathBuf;
 use std::process::ExitCode;
-use std::sync::mpsc;
 use std::time::Duration;
 
 use anyhow::Context;
@@ -113,25 +112,11 @@ pub fn run(args: ServoArgs) -> anyhow::Result<ExitCode> {
     });
     println!("{ready}");
 
-    let rx = super::stdin_lines();
-    let mut stdin_open = true;
-    while !super::stop_requested() {
-        match rx.recv_timeout(Duration::from_millis(50)) {
-            Ok(Some(line)) => {
-                let (reply, quit) = control(&sim.handle(), line.trim());
-                println!("{reply}");
-                if quit {
-                    break;
-                }
-            }
-            Ok(None) | Err(mpsc::RecvTimeoutError::Disconnected) => {
-                if stdin_open && !args.ignore_stdin {
-                    break;
-                }
-                stdin_open = false;
-                std::thread::sleep(Duration::from_millis(50));
-            }
-            Err(mpsc::RecvTimeoutError::Timeout) => {}
+    for line in super::control_lines(args.ignore_stdin) {
+        let (reply, quit) = control(&sim.handle(), line.trim());
+        println!("{reply}");
+        if quit {
+            break;
         }
     }
     let counters = sim.counters();
