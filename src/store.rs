@@ -398,7 +398,9 @@ impl Store {
 
     /// Move a capture to `state` (with an error message for `failed`), if its life cycle
     /// allows it ([`CaptureState::may_become`]); checked and applied in one statement, so a
-    /// racing cancel and completion cannot both win.
+    /// racing cancel and completion cannot both win. A final state also records the bytes the
+    /// capture occupies, so retention's byte budget counts a failed or cancelled capture's
+    /// partial files like a finished one's.
     pub fn set_state(
         &self,
         id: CaptureId,
@@ -412,14 +414,18 @@ impl Store {
             .map(|s| format!("'{}'", s.as_str()))
             .collect();
         let sql = format!(
-            "UPDATE captures SET state = ?2, error = ?3, updated_unix_ms = ?4
+            "UPDATE captures SET state = ?2, error = ?3, updated_unix_ms = ?4,
+                 bytes = COALESCE(?5, bytes)
              WHERE id = ?1 AND state IN ({})",
             from.join(", ")
         );
+        let bytes = state
+            .is_final()
+            .then(|| dir_size(&self.capture_dir(id)) as i64);
         let n = self.with_db(|db| {
             db.execute(
                 &sql,
-                params![id.to_string(), state.as_str(), error, now_ms()],
+                params![id.to_string(), state.as_str(), error, now_ms(), bytes],
             )
         })?;
         if n == 0 {
@@ -574,6 +580,48 @@ impl Store {
         Ok(removed)
     }
 
+    /// Remove the temporary files an interrupted atomic write leaves (`.NAME.tmp-PID`, see
+    /// [`imageio::write_file_atomic`]) in every capture directory and its subdirectories;
+    /// returns what was removed. Only safe while no other process writes there: the data
+    /// directory's lock, held before this runs, guarantees that.
+    pub fn remove_temporaries(&self) -> Result<Vec<PathBuf>, StoreError> {
+        let dir = self.root.join(CAPTURES_DIR);
+        let entries = std::fs::read_dir(&dir).map_err(|source| StoreError::Io {
+            path: dir.clone(),
+            source,
+        })?;
+        let mut removed = Vec::new();
+        let mut pending: Vec<(PathBuf, usize)> = entries
+            .flatten()
+            .filter(|e| e.file_type().is_ok_and(|t| t.is_dir()))
+            .filter(|e| {
+                e.file_name()
+                    .to_str()
+                    .is_some_and(|n| CaptureId::parse(n).is_ok())
+            })
+            .map(|e| (e.path(), 0))
+            .collect();
+        while let Some((dir, depth)) = pending.pop() {
+            for entry in std::fs::read_dir(&dir).into_iter().flatten().flatten() {
+                let Ok(kind) = entry.file_type() else {
+                    continue;
+                };
+                let path = entry.path();
+                if kind.is_dir() && depth < 2 {
+                    pending.push((path, depth + 1));
+                } else if kind.is_file() && is_temporary(&entry.file_name()) {
+                    std::fs::remove_file(&path).map_err(|source| StoreError::Io {
+                        path: path.clone(),
+                        source,
+                    })?;
+                    removed.push(path);
+                }
+            }
+        }
+        removed.sort();
+        Ok(removed)
+    }
+
     /// Delete the oldest finished captures until at most `max_captures` (0: any number) and
     /// `max_bytes` (0: any size) remain. Returns the deleted ids.
     pub fn enforce_retention(
@@ -628,6 +676,15 @@ fn row_to_record(r: &rusqlite::Row<'_>) -> rusqlite::Result<CaptureRecord> {
         frames_total: r.get(8)?,
         stage: r.get(9)?,
         bytes: r.get::<_, i64>(10)?.max(0) as u64,
+    })
+}
+
+/// A name [`imageio::write_file_atomic`] gives its temporary file: `.NAME.tmp-PID`.
+fn is_temporary(name: &std::ffi::OsStr) -> bool {
+    name.to_str().is_some_and(|n| {
+        n.starts_with('.')
+            && n.rsplit_once(".tmp-")
+                .is_some_and(|(_, pid)| !pid.is_empty() && pid.bytes().all(|b| b.is_ascii_digit()))
     })
 }
 
@@ -926,5 +983,78 @@ mod tests {
         assert!(!store.capture_dir(ids[1]).exists());
         assert_eq!(store.enforce_retention(0, 2500).unwrap(), vec![ids[2]]);
         assert_eq!(store.list(10, None).unwrap().len(), 2);
+    }
+
+    #[test]
+    fn failed_and_cancelled_captures_count_their_partial_files_for_retention() {
+        let dir = tempfile::tempdir().unwrap();
+        let store = Store::open(dir.path()).unwrap();
+        let partial = |store: &Store| {
+            let (c, _) = store.create("{}", None, 3).unwrap();
+            store
+                .set_state(c.id, CaptureState::Acquiring, None)
+                .unwrap();
+            store
+                .write_file(c.id, "frame_00.png", &vec![0u8; 1000])
+                .unwrap();
+            c.id
+        };
+        // Failed by the daemon, cancelled by a client, failed by recovery after a crash: each
+        // counts the 1000 bytes it left (the directory's size, with the manifest if any).
+        let failed = partial(&store);
+        store
+            .set_state(failed, CaptureState::Failed, Some("servo"))
+            .unwrap();
+        let cancelled = partial(&store);
+        store
+            .set_state(cancelled, CaptureState::Cancelled, None)
+            .unwrap();
+        let crashed = partial(&store);
+        assert_eq!(store.get(crashed).unwrap().bytes, 0, "not final yet");
+        store.recover().unwrap();
+        for id in [failed, cancelled, crashed] {
+            let r = store.get(id).unwrap();
+            assert!(r.state.is_final() && r.bytes >= 1000, "{r:?}");
+        }
+        // So a byte budget reclaims them, oldest first.
+        assert_eq!(store.enforce_retention(0, 2500).unwrap(), vec![failed]);
+        assert_eq!(
+            store.enforce_retention(0, 500).unwrap(),
+            vec![cancelled, crashed]
+        );
+    }
+
+    #[test]
+    fn temporaries_of_interrupted_writes_are_removed_and_nothing_else() {
+        let dir = tempfile::tempdir().unwrap();
+        let store = Store::open(dir.path()).unwrap();
+        let (c, _) = store.create("{}", None, 3).unwrap();
+        let cdir = store.capture_dir(c.id);
+        std::fs::create_dir_all(cdir.join("frames")).unwrap();
+        let temporaries = [
+            cdir.join(".frame_00.png.tmp-4242"),
+            cdir.join("frames").join(".0.png.tmp-7"),
+        ];
+        let kept = [
+            cdir.join("frame_00.png"),
+            cdir.join(".notes"),
+            cdir.join("x.png.tmp-12"),
+            cdir.join(".y.tmp-"),
+            cdir.join(".z.tmp-12a"),
+        ];
+        for p in temporaries.iter().chain(&kept) {
+            std::fs::write(p, b"x").unwrap();
+        }
+        // Outside capture directories, nothing is ours to judge.
+        let foreign = dir.path().join(CAPTURES_DIR).join("notes");
+        std::fs::create_dir_all(&foreign).unwrap();
+        std::fs::write(foreign.join(".a.tmp-1"), b"x").unwrap();
+        let mut want = temporaries.to_vec();
+        want.sort();
+        assert_eq!(store.remove_temporaries().unwrap(), want);
+        assert!(temporaries.iter().all(|p| !p.exists()));
+        assert!(kept.iter().all(|p| p.exists()));
+        assert!(foreign.join(".a.tmp-1").exists());
+        assert!(store.remove_temporaries().unwrap().is_empty());
     }
 }

@@ -1122,3 +1122,170 @@ fn soak_many_captures() {
         .unwrap_or(1000);
     soak(n, 18792, Ipv4Addr::new(127, 0, 0, 91));
 }
+
+/// Files under `dir`, recursively.
+fn files_under(dir: &Path) -> Vec<PathBuf> {
+    let mut out = Vec::new();
+    let mut pending = vec![dir.to_path_buf()];
+    while let Some(d) = pending.pop() {
+        for entry in std::fs::read_dir(&d).into_iter().flatten().flatten() {
+            let p = entry.path();
+            if p.is_dir() {
+                pending.push(p);
+            } else {
+                out.push(p);
+            }
+        }
+    }
+    out.sort();
+    out
+}
+
+/// `kill -9` at seeded random points of the capture life cycle (queued, acquiring, processing,
+/// reconstructing, or a random moment), a restart after each, and then: every capture final,
+/// every failure with its reason, no temporary file, every stored PNG decodes, every done
+/// stack passes `focusd stack check`, and a new capture completes. `FOCUSD_CRASH_SEED` and
+/// `FOCUSD_CRASH_ROUNDS` replay or lengthen it.
+#[test]
+fn kill_9_at_random_points_loses_nothing_and_leaves_nothing_half_done() {
+    let _serial = one_at_a_time();
+    let ip = Ipv4Addr::new(127, 0, 0, 92);
+    let Some(_lo) = focusd_sim::loopback::LoopbackAddress::acquire_or_skip(ip) else {
+        return;
+    };
+    let env_or = |k: &str, d: u64| {
+        std::env::var(k)
+            .ok()
+            .and_then(|v| v.parse().ok())
+            .unwrap_or(d)
+    };
+    let seed = env_or("FOCUSD_CRASH_SEED", 0x5eed_f0c5);
+    let rounds = env_or("FOCUSD_CRASH_ROUNDS", 6);
+    eprintln!("crash loop: seed {seed:#x}, {rounds} rounds");
+    // xorshift64*: reproducible without a dependency.
+    let mut state = seed | 1;
+    let mut next = move |n: u64| {
+        state ^= state >> 12;
+        state ^= state << 25;
+        state ^= state >> 27;
+        state.wrapping_mul(0x2545_f491_4f6c_dd1d) % n
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("data");
+    let rig = small_rig(ip, dir.path(), &[]);
+    let mut d = Daemon::start(&rig, ip, &data, 18793, &[]);
+    let mut ids = Vec::new();
+    let mut hit = Vec::new();
+    for round in 0..rounds {
+        // Two captures: the first is the one the kill aims at, the second waits in the queue
+        // behind it (or runs, when the kill comes late).
+        let method = if next(2) == 0 { "direct" } else { "lightfield" };
+        let frames = 4 + next(5);
+        let body =
+            json!({"frames": frames, "focus_near_m": 0.35, "focus_far_m": 1.5, "method": method});
+        let (s, v) = d.trigger(&body);
+        assert_eq!(s, 202, "{v}");
+        let aim = v["id"].as_str().unwrap().to_string();
+        let (s, v) = d.trigger(&json!({"frames": 4, "focus_near_m": 0.35, "focus_far_m": 1.5}));
+        assert_eq!(s, 202, "{v}");
+        ids.push(aim.clone());
+        ids.push(v["id"].as_str().unwrap().to_string());
+        let phase = next(5);
+        let at = next(frames);
+        let limit = Duration::from_secs(120);
+        let seen = match phase {
+            0 => wait_closely(&d, &aim, limit, |v| {
+                v["state"] == "acquiring" && v["progress"]["frame"].as_u64().unwrap_or(0) >= at
+            }),
+            1 => wait_closely(&d, &aim, limit, |v| v["state"] == "processing"),
+            2 => wait_closely(&d, &aim, limit, reconstructing),
+            3 => {
+                std::thread::sleep(Duration::from_millis(next(4000)));
+                d.capture(&aim)
+            }
+            _ => d.capture(&aim),
+        };
+        std::thread::sleep(Duration::from_millis(next(150)));
+        let what = format!(
+            "{}/{}",
+            seen["state"].as_str().unwrap_or("?"),
+            seen["progress"]["stage"].as_str().unwrap_or("-")
+        );
+        eprintln!("round {round}: {method}, {frames} frames, kill -9 at {what}");
+        hit.push(what);
+        let pid = d.child.as_ref().unwrap().id();
+        d.stop("-KILL");
+        // The window no timing hits reliably: a kill between an atomic write's temporary file
+        // and its rename (what `write_file_atomic` leaves is `.NAME.tmp-PID`).
+        let cdir = data.join("captures").join(&aim);
+        if round == 0 && cdir.is_dir() {
+            std::fs::write(
+                cdir.join(format!(".frame_00.png.tmp-{pid}")),
+                b"\x89PNG half",
+            )
+            .unwrap();
+        }
+        d.spawn();
+    }
+    assert!(
+        d.log_text().contains("removed temporary files"),
+        "{}",
+        d.log_text()
+    );
+    // What a restart re-queued (complete stacks) finishes; everything else is already final.
+    for id in &ids {
+        d.wait(id, Duration::from_secs(180), is_final);
+    }
+    let (_, _, b) = http(d.addr, "GET", "/v1/captures?limit=1000", None).unwrap();
+    let list: Value = serde_json::from_slice(&b).unwrap();
+    let list = list["captures"].as_array().unwrap();
+    assert_eq!(list.len(), ids.len(), "captures lost or added: {list:?}");
+    let mut done = 0;
+    for c in list {
+        let id = c["id"].as_str().unwrap();
+        let c = d.capture(id);
+        assert!(is_final(&c), "{c}");
+        if c["state"] == "failed" {
+            assert!(
+                c["error"].as_str().is_some_and(|e| !e.is_empty()),
+                "failed without a reason: {c}"
+            );
+        }
+        if c["state"] == "done" {
+            done += 1;
+            let out = Command::new(bin("focusd"))
+                .args(["stack", "check"])
+                .arg(data.join("captures").join(id))
+                .output()
+                .unwrap();
+            assert!(
+                out.status.success(),
+                "stack check {id}: {}",
+                String::from_utf8_lossy(&out.stderr)
+            );
+        }
+    }
+    let files = files_under(&data.join("captures"));
+    let mut pngs = 0;
+    for f in &files {
+        let name = f.file_name().unwrap().to_string_lossy();
+        assert!(
+            !name.contains(".tmp"),
+            "temporary file left: {}",
+            f.display()
+        );
+        if name.ends_with(".png") {
+            image::open(f).unwrap_or_else(|e| panic!("{}: {e}", f.display()));
+            pngs += 1;
+        }
+    }
+    eprintln!(
+        "crash loop: kills at {hit:?}; {} captures, {done} done, {pngs} PNGs decode",
+        list.len()
+    );
+    // And the daemon still works.
+    let (_, v) = d.trigger(&serde_json::from_str(SMALL).unwrap());
+    let id = v["id"].as_str().unwrap().to_string();
+    let v = d.wait(&id, Duration::from_secs(120), is_final);
+    assert_eq!(v["state"], "done", "{v}\nlog:\n{}", d.log_text());
+}

@@ -169,6 +169,15 @@ async fn serve(
         }
         Err(e) => tracing::warn!(error = %e, "could not look for orphan capture directories"),
     }
+    match store.remove_temporaries() {
+        Ok(removed) if !removed.is_empty() => tracing::warn!(
+            count = removed.len(),
+            first = %removed[0].display(),
+            "removed temporary files of writes a crash interrupted"
+        ),
+        Ok(_) => {}
+        Err(e) => tracing::warn!(error = %e, "could not look for temporary files"),
+    }
     fail_queued(&store, "focusd restarted before the capture started");
     if !requeue.is_empty() {
         tracing::info!(

@@ -285,8 +285,6 @@ fn publish(
 
 fn fail(state: &AppState, id: CaptureId, reason: &str) {
     let store = &state.inner().store;
-    // Its partial files count towards retention's byte budget like any other capture's.
-    let _ = store.update_size(id);
     match store.set_state(id, CaptureState::Failed, Some(reason)) {
         Ok(()) => {}
         // Cancelled (or deleted) meanwhile: that answer stands; this failure is its echo.
@@ -677,7 +675,6 @@ async fn process(
                 inner
                     .store
                     .write_file(id, "timings.json", json!(timings).to_string().as_bytes());
-            let _ = inner.store.update_size(id);
             match inner.store.set_state(id, CaptureState::Done, None) {
                 Ok(()) => {}
                 Err(StoreError::Transition { from, .. }) => {
