@@ -26,8 +26,9 @@ fi
 
 # Python environment for ONNX Runtime and the test-model builder. Pinned: the binary is built
 # for ONNX Runtime's C API version 31 (ort's `api-31`), and an unpinned onnxruntime can move
-# past what it was tested with; these are the versions the tests ran against.
-PY_PACKAGES=(onnxruntime==1.32.0 onnx==1.23.2 numpy==2.4.6)
+# past what it was tested with; these are the versions the tests ran against. Schemathesis
+# (with its Hypothesis) is the HTTP contract test in tests/daemon_e2e.rs.
+PY_PACKAGES=(onnxruntime==1.32.0 onnx==1.23.2 numpy==2.4.6 schemathesis==4.32.5 hypothesis==6.175.0)
 if [ ! -x .venv/bin/python ]; then
   python3 -m venv .venv 2>/dev/null || { python3 -m pip install -q virtualenv && python3 -m virtualenv -q .venv; }
 fi

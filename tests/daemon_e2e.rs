@@ -1289,3 +1289,81 @@ fn kill_9_at_random_points_loses_nothing_and_leaves_nothing_half_done() {
     let v = d.wait(&id, Duration::from_secs(120), is_final);
     assert_eq!(v["state"], "done", "{v}\nlog:\n{}", d.log_text());
 }
+
+/// Schemathesis (`scripts/setup.sh` pins it into `.venv`) against the daemon on the simulated
+/// rig, every check, a fixed seed and a bounded example count: 0 failures. Two runs: the file
+/// operations aimed at one capture that ended `done` (`tests/schemathesis/results.toml`), then
+/// every operation with generated ids (`tests/schemathesis/schemathesis.toml`, which names the
+/// checks it relaxes and why). `FOCUSD_ST_SEED` and `FOCUSD_ST_EXAMPLES` replay or widen it.
+#[test]
+fn schemathesis_finds_no_contract_violation() {
+    let _serial = one_at_a_time();
+    let st = repo(".venv/bin/st");
+    if !st.is_file() {
+        assert!(
+            std::env::var_os("CI").is_none(),
+            "{} is missing: scripts/setup.sh installs it",
+            st.display()
+        );
+        eprintln!(
+            "skipped: no schemathesis at {} (run scripts/setup.sh)",
+            st.display()
+        );
+        return;
+    }
+    let ip = Ipv4Addr::new(127, 0, 0, 93);
+    let Some(_lo) = focusd_sim::loopback::LoopbackAddress::acquire_or_skip(ip) else {
+        return;
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let rig = small_rig(ip, dir.path(), &[]);
+    let d = Daemon::start(&rig, ip, &dir.path().join("data"), 18795, &[]);
+    let (s, v) = d.trigger(&serde_json::from_str(SMALL).unwrap());
+    assert_eq!(s, 202, "{v}");
+    let done = v["id"].as_str().unwrap().to_string();
+    let v = d.wait(&done, Duration::from_secs(120), is_final);
+    assert_eq!(v["state"], "done", "{v}");
+    let seed = std::env::var("FOCUSD_ST_SEED").unwrap_or_else(|_| "1".into());
+    let examples = std::env::var("FOCUSD_ST_EXAMPLES").unwrap_or_else(|_| "100".into());
+    let schema = format!("http://{}/v1/openapi.json", d.addr);
+    let run = |config: &str, extra: &[&str]| {
+        let t0 = Instant::now();
+        let out = Command::new(&st)
+            .arg("--config-file")
+            .arg(repo(&format!("tests/schemathesis/{config}")))
+            .args(["run", &schema, "--seed", &seed, "--max-examples", &examples])
+            .args(["--workers", "1", "--request-timeout", "10", "--no-color"])
+            // Nothing kept between runs: the same seed tests the same cases.
+            .args(["--generation-database", "none"])
+            .args(extra)
+            .env("FOCUSD_DONE_ID", &done)
+            .current_dir(dir.path())
+            .output()
+            .expect("run schemathesis");
+        let text = String::from_utf8_lossy(&out.stdout).into_owned()
+            + &String::from_utf8_lossy(&out.stderr);
+        let summary = text
+            .lines()
+            .rev()
+            .find(|l| l.contains(" in ") && l.starts_with('='))
+            .unwrap_or("")
+            .to_string();
+        eprintln!(
+            "schemathesis {config}: {summary} ({:.0} s)",
+            t0.elapsed().as_secs_f64()
+        );
+        assert!(
+            out.status.success(),
+            "schemathesis {config} (seed {seed}) failed:\n{text}\ndaemon log:\n{}",
+            d.log_text()
+        );
+    };
+    run(
+        "results.toml",
+        &["--include-path-regex", r"^/v1/captures/\{id\}/."],
+    );
+    run("schemathesis.toml", &[]);
+    // The daemon is still whole after it all.
+    let (s, _, b) = http(d.addr, "GET", "/healthz", None).unwrap();
+    assert_eq!(s, 200, "{}", String::from_utf8_lossy(&b));
+}

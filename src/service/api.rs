@@ -734,21 +734,40 @@ async fn delete_capture(
     }
 }
 
-/// Public result names → files in the capture directory, with content types.
+/// Public result names (aliases included) → files in the capture directory, with content
+/// types; the OpenAPI document's `{file}` enum is this table's first column.
+pub(crate) const RESULTS: &[(&str, &str, &str)] = &[
+    ("depth_m.pfm", "depth_m.pfm", "image/x-portable-floatmap"),
+    ("depth.pfm", "depth_m.pfm", "image/x-portable-floatmap"),
+    ("depth_mm.png", "depth_mm.png", "image/png"),
+    ("depth.png", "depth_mm.png", "image/png"),
+    ("depth_preview.png", "depth_preview.png", "image/png"),
+    ("confidence.png", "confidence.png", "image/png"),
+    ("report.json", "report.json", "application/json"),
+    ("allfocus.png", "allfocus.png", "image/png"),
+    ("cloud.ply", "cloud.ply", "application/octet-stream"),
+    ("targets.json", "targets.json", "application/json"),
+    ("stack.toml", "stack.toml", "application/toml"),
+];
+
 fn result_file(name: &str) -> Option<(&'static str, &'static str)> {
-    Some(match name {
-        "depth_m.pfm" | "depth.pfm" => ("depth_m.pfm", "image/x-portable-floatmap"),
-        "depth_mm.png" | "depth.png" => ("depth_mm.png", "image/png"),
-        "depth_preview.png" => ("depth_preview.png", "image/png"),
-        "confidence.png" => ("confidence.png", "image/png"),
-        "report.json" => ("report.json", "application/json"),
-        "allfocus.png" => ("allfocus.png", "image/png"),
-        "cloud.ply" => ("cloud.ply", "application/octet-stream"),
-        "targets.json" => ("targets.json", "application/json"),
-        "stack.toml" => ("stack.toml", "application/toml"),
-        _ => return None,
-    })
+    RESULTS
+        .iter()
+        .find(|r| r.0 == name)
+        .map(|&(_, file, ty)| (file, ty))
 }
+
+/// An index in a URL, in its one spelling: plain decimal, no sign, no leading zeros (so
+/// `frames/+0.png` and `frames/00.png` are not a second URL for frame 0).
+fn canonical_index(s: &str) -> Option<usize> {
+    let plain = !s.is_empty()
+        && s.bytes().all(|b| b.is_ascii_digit())
+        && (s.len() == 1 || !s.starts_with('0'));
+    plain.then(|| s.parse().ok()).flatten()
+}
+
+/// The pattern [`canonical_index`] accepts (for the OpenAPI document).
+pub(crate) const INDEX_PATTERN: &str = "(0|[1-9][0-9]*)";
 
 async fn send_file(
     st: &AppState,
@@ -783,9 +802,8 @@ async fn get_result(
             StatusCode::NOT_FOUND,
             "file",
             format!(
-                "no result named {file:?}; results: depth_m.pfm, depth_mm.png, \
-                 depth_preview.png, confidence.png, allfocus.png, cloud.ply, targets.json, \
-                 report.json, stack.toml"
+                "no result named {file:?}; results: {}",
+                RESULTS.iter().map(|r| r.0).collect::<Vec<_>>().join(", ")
             ),
         )
     })?;
@@ -797,16 +815,9 @@ async fn get_frame(
     Path((id, frame)): Path<(String, String)>,
 ) -> Result<Response, ApiError> {
     let id = CaptureId::parse(&id)?;
-    // One URL per frame: plain decimal, no sign, no leading zeros (`frames/+0.png` and
-    // `frames/00.png` are not frame 0).
-    let k: usize = frame
+    let k = frame
         .strip_suffix(".png")
-        .filter(|k| {
-            !k.is_empty()
-                && k.bytes().all(|b| b.is_ascii_digit())
-                && (k.len() == 1 || !k.starts_with('0'))
-        })
-        .and_then(|k| k.parse().ok())
+        .and_then(canonical_index)
         .ok_or_else(|| ApiError::field(StatusCode::NOT_FOUND, "frame", "use frames/{k}.png"))?;
     send_file(&st, id, &format!("frame_{k:02}.png"), "image/png").await
 }
@@ -816,7 +827,7 @@ async fn get_target_cloud(
     Path((id, n)): Path<(String, String)>,
 ) -> Result<Response, ApiError> {
     let id = CaptureId::parse(&id)?;
-    let n: usize = n.parse().map_err(|_| {
+    let n = canonical_index(&n).ok_or_else(|| {
         ApiError::field(StatusCode::NOT_FOUND, "n", "target index must be a number")
     })?;
     send_file(
@@ -831,6 +842,32 @@ async fn get_target_cloud(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn indices_in_urls_have_one_spelling() {
+        for (s, k) in [("0", 0), ("7", 7), ("12", 12), ("127", 127)] {
+            assert_eq!(canonical_index(s), Some(k), "{s}");
+        }
+        for bad in [
+            "",
+            "+0",
+            "00",
+            "01",
+            "-1",
+            "1a",
+            " 1",
+            "1.0",
+            "99999999999999999999999",
+        ] {
+            assert_eq!(canonical_index(bad), None, "{bad:?}");
+        }
+        // Every public result name resolves, aliases to the same file.
+        for (name, file, _) in RESULTS {
+            assert_eq!(result_file(name).map(|r| r.0), Some(*file));
+        }
+        assert_eq!(result_file("depth.pfm"), result_file("depth_m.pfm"));
+        assert_eq!(result_file("frame_00.png"), None);
+    }
 
     #[test]
     fn token_comparison_is_exact() {

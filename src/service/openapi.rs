@@ -2,25 +2,45 @@
 
 use serde_json::{json, Map, Value};
 
-use super::api::Route;
+use super::api::{Route, INDEX_PATTERN, RESULTS};
 
 /// Build the document for `routes`.
 pub fn document(routes: &[Route]) -> Value {
     let mut paths = Map::new();
     for r in routes {
-        let params: Vec<Value> = r
+        let mut params: Vec<Value> = r
             .path
             .split('/')
             .filter_map(|seg| seg.strip_prefix('{').and_then(|s| s.strip_suffix('}')))
             .map(|name| {
-                let schema = if name == "id" {
-                    json!({"type": "string", "format": "uuid"})
-                } else {
-                    json!({"type": "string"})
+                let schema = match name {
+                    "id" => json!({"type": "string", "format": "uuid"}),
+                    "file" => json!({"type": "string",
+                                     "enum": RESULTS.iter().map(|r| r.0).collect::<Vec<_>>()}),
+                    "frame" => json!({"type": "string",
+                                      "pattern": format!("^{INDEX_PATTERN}\\.png$")}),
+                    "n" => json!({"type": "string", "pattern": format!("^{INDEX_PATTERN}$")}),
+                    _ => json!({"type": "string"}),
                 };
                 json!({"name": name, "in": "path", "required": true, "schema": schema})
             })
             .collect();
+        match (r.method, r.path) {
+            ("get", "/v1/captures") => params.extend([
+                json!({"name": "limit", "in": "query", "required": false,
+                       "description": "At most this many captures (default 50)",
+                       "schema": {"type": "integer", "minimum": 1, "maximum": 1000}}),
+                json!({"name": "before", "in": "query", "required": false,
+                       "description": "Only captures older than this one (the last page's next_before)",
+                       "schema": {"type": "string", "format": "uuid"}}),
+            ]),
+            ("post", "/v1/captures") => params.push(
+                json!({"name": "Idempotency-Key", "in": "header", "required": false,
+                       "description": "A retry with the same key answers the capture the first request created",
+                       "schema": {"type": "string", "minLength": 1, "maxLength": 200, "pattern": "^[\\x20-\\x7e]+$"}}),
+            ),
+            _ => {}
+        }
         let mut op = json!({
             "summary": r.summary,
             "responses": {
@@ -65,6 +85,23 @@ pub fn document(routes: &[Route]) -> Value {
         let entry = paths.entry(r.path.to_string()).or_insert_with(|| json!({}));
         entry[r.method] = op;
     }
+    // A focus range or lens positions, not both. A key whose value is null is absent to the
+    // parser: each "not" names two keys present with non-null values (a type without
+    // `nullable` refuses null).
+    let focus_exclusive: Vec<Value> = [
+        ("frames", "integer"),
+        ("focus_near_m", "number"),
+        ("focus_far_m", "number"),
+        ("spacing", "string"),
+    ]
+    .into_iter()
+    .map(|(field, kind)| {
+        let mut present = serde_json::Map::new();
+        present.insert(field.into(), json!({ "type": kind }));
+        present.insert("lens_positions_steps".into(), json!({"type": "array"}));
+        json!({"not": {"required": [field, "lens_positions_steps"], "properties": present}})
+    })
+    .collect();
     json!({
         "openapi": "3.0.3",
         "info": {"title": "focusd", "version": env!("CARGO_PKG_VERSION"),
@@ -76,18 +113,18 @@ pub fn document(routes: &[Route]) -> Value {
                 "Error": {"type": "object", "properties": {"error": {"type": "object", "properties": {
                     "status": {"type": "integer"}, "message": {"type": "string"}, "field": {"type": "string"}}}}},
                 "CaptureRequest": {"type": "object", "additionalProperties": false,
-                    "description": "frames (with the focus range) or lens_positions_steps, not both",
-                    "not": {"required": ["frames", "lens_positions_steps"]},
+                    "description": "a focus range (frames, focus_near_m, focus_far_m, spacing) or lens_positions_steps, not both (null counts as absent)",
+                    "allOf": focus_exclusive,
                     "properties": {
                     "frames": {"nullable": true, "type": "integer", "minimum": 3, "maximum": 128},
                     "focus_near_m": {"nullable": true, "type": "number", "exclusiveMinimum": true, "minimum": 0},
                     "focus_far_m": {"nullable": true, "type": "number", "exclusiveMinimum": true, "minimum": 0},
-                    "spacing": {"nullable": true, "type": "string", "enum": ["dioptres", "metres"]},
-                    "lens_positions_steps": {"nullable": true, "type": "array", "items": {"type": "integer"}, "minItems": 3, "maxItems": 128},
+                    "spacing": {"nullable": true, "type": "string", "enum": ["dioptres", "metres", null]},
+                    "lens_positions_steps": {"nullable": true, "type": "array", "items": {"type": "integer", "minimum": -2147483648, "maximum": 2147483647}, "minItems": 3, "maxItems": 128},
                     "exposure_us": {"nullable": true, "type": "number", "minimum": 1, "maximum": 10000000},
                     "gain_db": {"nullable": true, "type": "number", "minimum": 0, "maximum": 48},
-                    "method": {"nullable": true, "type": "string", "enum": ["direct", "lightfield"]},
-                    "targets": {"nullable": true, "type": "array", "items": {"type": "string"}},
+                    "method": {"nullable": true, "type": "string", "enum": ["direct", "lightfield", null]},
+                    "targets": {"nullable": true, "type": "array", "items": {"type": "string", "minLength": 1, "maxLength": 64}},
                     "outputs": {"nullable": true, "type": "array", "items": {"type": "string", "enum": ["depth", "allfocus", "cloud", "targets"]}}
                 }}
             }

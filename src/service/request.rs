@@ -263,7 +263,10 @@ impl CaptureRequest {
             ));
         }
         let targets = self.targets.clone().unwrap_or_default();
-        if let Some(t) = targets.iter().find(|t| t.is_empty() || t.len() > 64) {
+        if let Some(t) = targets
+            .iter()
+            .find(|t| t.is_empty() || t.chars().count() > 64)
+        {
             return Err(err(
                 "targets",
                 format!("class name {t:?} must be 1 … 64 characters"),
@@ -395,5 +398,14 @@ mod tests {
             .unwrap()
             .plan(&cfg)
             .is_ok());
+        // Class names are 1 … 64 characters, as the OpenAPI schema's maxLength counts them
+        // (characters, not UTF-8 bytes).
+        let targets = |name: String| {
+            let body = serde_json::json!({ "targets": [name] }).to_string();
+            parse(body.as_bytes()).unwrap().plan(&cfg).map(|_| ())
+        };
+        assert!(targets("é".repeat(64)).is_ok());
+        assert_eq!(targets("é".repeat(65)).unwrap_err().field, "targets");
+        assert_eq!(targets(String::new()).unwrap_err().field, "targets");
     }
 }
