@@ -343,6 +343,13 @@ impl Store {
         if let Err(e) = inserted {
             // No row, no directory (a full disk must not leave orphans behind).
             let _ = std::fs::remove_dir_all(&dir);
+            // A request with the same key inserted between our look-up and our insert (the
+            // key is UNIQUE, so one wins): answer with its capture, as for any repeat.
+            if let Some(key) = idempotency_key {
+                if let Ok(Some(existing)) = self.find_by_key(key) {
+                    return Ok((existing, false));
+                }
+            }
             return Err(e);
         }
         Ok((self.get(id)?, true))
@@ -1022,6 +1029,101 @@ mod tests {
             store.enforce_retention(0, 500).unwrap(),
             vec![cancelled, crashed]
         );
+    }
+
+    #[test]
+    fn concurrent_creates_with_one_idempotency_key_make_one_capture() {
+        let dir = tempfile::tempdir().unwrap();
+        let store = std::sync::Arc::new(Store::open(dir.path()).unwrap());
+        let threads = 8;
+        for round in 0..40 {
+            let key = format!("race-{round}");
+            let barrier = std::sync::Arc::new(std::sync::Barrier::new(threads));
+            let answers: Vec<(CaptureId, bool)> = (0..threads)
+                .map(|_| {
+                    let (store, barrier, key) = (store.clone(), barrier.clone(), key.clone());
+                    std::thread::spawn(move || {
+                        barrier.wait();
+                        let (rec, created) = store.create("{}", Some(&key), 3).unwrap();
+                        (rec.id, created)
+                    })
+                })
+                .collect::<Vec<_>>()
+                .into_iter()
+                .map(|t| t.join().unwrap())
+                .collect();
+            assert_eq!(answers.iter().filter(|a| a.1).count(), 1, "{answers:?}");
+            assert!(answers.iter().all(|a| a.0 == answers[0].0), "{answers:?}");
+        }
+        let dirs = std::fs::read_dir(dir.path().join(CAPTURES_DIR))
+            .unwrap()
+            .count();
+        assert_eq!((dirs, store.list(1000, None).unwrap().len()), (40, 40));
+    }
+
+    /// A 1 MiB tmpfs at a fresh directory, unmounted on drop; `None` (the test skips) where
+    /// mounting is not allowed (not root, or a container without CAP_SYS_ADMIN).
+    struct SmallDisk(tempfile::TempDir);
+
+    impl SmallDisk {
+        fn mount() -> Option<SmallDisk> {
+            let dir = tempfile::tempdir().ok()?;
+            let ok = std::process::Command::new("mount")
+                .args(["-t", "tmpfs", "-o", "size=1m", "focusd-test"])
+                .arg(dir.path())
+                .stderr(std::process::Stdio::null())
+                .status()
+                .is_ok_and(|s| s.success());
+            ok.then_some(SmallDisk(dir))
+        }
+    }
+
+    impl Drop for SmallDisk {
+        fn drop(&mut self) {
+            let _ = std::process::Command::new("umount")
+                .arg(self.0.path())
+                .status();
+        }
+    }
+
+    #[test]
+    fn a_full_disk_refuses_a_new_capture_cleanly_and_keeps_what_is_stored() {
+        let Some(disk) = SmallDisk::mount() else {
+            eprintln!("skipped: cannot mount a tmpfs here (needs root)");
+            return;
+        };
+        let store = Store::open(disk.0.path()).unwrap();
+        let (kept, _) = store.create("{}", None, 3).unwrap();
+        store.write_file(kept.id, "frame_00.png", b"frame").unwrap();
+        // Fill the disk to the last block.
+        let filler = disk.0.path().join("filler");
+        {
+            let mut f = std::fs::File::create(&filler).unwrap();
+            let block = vec![0u8; 4096];
+            while std::io::Write::write_all(&mut f, &block).is_ok() {}
+        }
+        let dirs = || {
+            std::fs::read_dir(disk.0.path().join(CAPTURES_DIR))
+                .unwrap()
+                .count()
+        };
+        let before = dirs();
+        let err = store.create("{}", None, 3).unwrap_err();
+        assert!(err.to_string().contains("full"), "{err}");
+        assert_eq!(dirs(), before, "a refused create left a directory");
+        // A write into the stored capture fails too, and leaves no temporary behind.
+        assert!(store
+            .write_file(kept.id, "frame_01.png", &[0u8; 8192])
+            .is_err());
+        assert!(store.remove_temporaries().unwrap().is_empty());
+        // What was stored before stays readable.
+        assert_eq!(store.get(kept.id).unwrap().state, CaptureState::Queued);
+        let frame = store.file_path(kept.id, "frame_00.png").unwrap();
+        assert_eq!(std::fs::read(frame).unwrap(), b"frame");
+        // Space again: creating works again.
+        std::fs::remove_file(&filler).unwrap();
+        assert!(store.create("{}", None, 3).unwrap().1);
+        drop(store);
     }
 
     #[test]

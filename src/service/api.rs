@@ -437,8 +437,16 @@ async fn device(State(st): State<AppState>) -> Json<DeviceState> {
 async fn events(
     State(st): State<AppState>,
 ) -> Sse<impl Stream<Item = Result<SseEvent, Infallible>>> {
+    Sse::new(sse_events(st.0.events.subscribe())).keep_alive(KeepAlive::default())
+}
+
+/// The bus as server-sent events: `progress` for each event, and `lagged` (with the count
+/// missed and where to re-read the state) when this subscriber fell behind the bus.
+fn sse_events(
+    rx: tokio::sync::broadcast::Receiver<Event>,
+) -> impl Stream<Item = Result<SseEvent, Infallible>> {
     use tokio_stream::wrappers::errors::BroadcastStreamRecvError;
-    let stream = tokio_stream::wrappers::BroadcastStream::new(st.0.events.subscribe()).map(
+    tokio_stream::wrappers::BroadcastStream::new(rx).map(
         |e: Result<Event, BroadcastStreamRecvError>| {
             Ok(match e {
                 Ok(e) => SseEvent::default()
@@ -455,8 +463,7 @@ async fn events(
                     .unwrap_or_else(|_| SseEvent::default().comment("lagged")),
             })
         },
-    );
-    Sse::new(stream).keep_alive(KeepAlive::default())
+    )
 }
 
 /// A capture as the API shows it.
@@ -842,6 +849,49 @@ async fn get_target_cloud(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[tokio::test]
+    async fn a_subscriber_that_falls_behind_is_told_how_much_it_missed_and_to_resync() {
+        let (tx, rx) = tokio::sync::broadcast::channel(2);
+        for k in 0..5 {
+            tx.send(Event {
+                capture: CaptureId::new(),
+                state: CaptureState::Acquiring,
+                stage: "acquiring".into(),
+                frames_done: k,
+                frames_total: 5,
+                error: None,
+            })
+            .unwrap();
+        }
+        // The sender gone, the stream ends after what the bus still holds.
+        drop(tx);
+        let body = Sse::new(sse_events(rx)).into_response().into_body();
+        let bytes = axum::body::to_bytes(body, 1 << 20).await.unwrap();
+        let text = String::from_utf8(bytes.to_vec()).unwrap();
+        let events: Vec<(&str, serde_json::Value)> = text
+            .split("\n\n")
+            .filter(|e| !e.is_empty())
+            .map(|e| {
+                let field = |name: &str| {
+                    e.lines()
+                        .find_map(|l| l.strip_prefix(name))
+                        .unwrap_or_default()
+                };
+                let data = serde_json::from_str(field("data: ")).unwrap();
+                (field("event: "), data)
+            })
+            .collect();
+        // Three of five were pushed out of a bus of two before it read: it hears that first,
+        // then the two the bus kept, in order.
+        assert_eq!(events.len(), 3, "{text}");
+        assert_eq!(events[0].0, "lagged");
+        assert_eq!(events[0].1["missed"], 3);
+        assert_eq!(events[0].1["resync"], "/v1/captures");
+        assert_eq!(events[1].0, "progress");
+        assert_eq!(events[1].1["frames_done"], 3);
+        assert_eq!(events[2].1["frames_done"], 4);
+    }
 
     #[test]
     fn indices_in_urls_have_one_spelling() {
