@@ -3,7 +3,8 @@
 //! 17 × 2736×2192 Mono8 (≤ 1.5 s), light-field path 5×5 views × 8 iterations on 17 × 1024×768
 //! (≤ 10 s). The direct benches run the default registration (`auto`: by image, then the
 //! optics where they agree); `direct_17x1024x768_rgb_optics` skips it, so the pair gives the
-//! cost of registration by image (issue 11: at most 30 % on top).
+//! cost of registration by image (issue 11: at most 30 % on top), and
+//! `direct_17x1024x768_rgb_robust0` the cost of the robust passes of the depth smoothing.
 //! Run: `cargo bench --bench reconstruct` (`-- direct` etc. to filter).
 
 use criterion::{criterion_group, criterion_main, Criterion};
@@ -43,6 +44,12 @@ fn benches(c: &mut Criterion) {
     optics.registration.mode = Registration::Optics;
     g.bench_function("direct_17x1024x768_rgb_optics", |b| {
         b.iter(|| run(&rgb, &optics))
+    });
+    // Without the robust re-weighting of the depth smoothing: the pair gives its cost.
+    let mut plain = Params::default();
+    plain.direct.robust_passes = 0;
+    g.bench_function("direct_17x1024x768_rgb_robust0", |b| {
+        b.iter(|| run(&rgb, &plain))
     });
     let lf = Params {
         method: Method::Lightfield,

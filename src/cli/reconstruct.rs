@@ -64,6 +64,9 @@ pub struct ReconstructArgs {
     /// Exponent p of the confidence weight (confidence^p) in the direct path's depth smoothing.
     #[arg(long, default_value_t = defaults().direct.confidence_power)]
     pub confidence_power: f32,
+    /// Passes of robust re-weighting of the depth smoothing (0: the plain weighted fill)
+    #[arg(long, default_value_t = defaults().direct.robust_passes)]
+    pub robust_passes: usize,
     /// Confidence ramp LO,HI of the map the direct path reads the all-in-focus image at (below
     /// LO a pixel takes the depth of confident pixels on its surface).
     #[arg(long, value_delimiter = ',', default_values_t = defaults().direct.allfocus_confidence)]
@@ -211,6 +214,7 @@ pub fn run(args: ReconstructArgs) -> anyhow::Result<ExitCode> {
     params.direct.sigma_spatial_px = args.sigma_spatial;
     params.direct.sigma_range = args.sigma_range;
     params.direct.confidence_power = args.confidence_power;
+    params.direct.robust_passes = args.robust_passes;
     match args.allfocus_confidence[..] {
         [lo, hi] if lo.is_finite() && hi.is_finite() && lo < hi => {
             params.direct.allfocus_confidence = [lo, hi]

@@ -711,6 +711,12 @@ impl FocusState {
             .max(1e-12);
         let d: Vec<f32> = dioptres.iter().map(|&v| v as f32).collect();
         let last = d.len().saturating_sub(1);
+        let e = 1e-3 * floor;
+        // The focus curve's width near each end of the sweep, for peaks at an end frame.
+        let widths = [
+            self.curve_width_sq(&d, fit, e, 1..4.min(last)),
+            self.curve_width_sq(&d, fit, e, last.saturating_sub(3).max(1)..last),
+        ];
         let mut dio = vec![0f32; self.best_v.len()];
         let mut conf = vec![0f32; self.best_v.len()];
         dio.par_iter_mut()
@@ -741,7 +747,26 @@ impl FocusState {
                 if (k > 0 && f0.is_nan()) || (k < last && f2.is_nan()) {
                     *c = 0.0;
                 }
-                if k == 0 || k >= last || !f0.is_finite() || !f2.is_finite() {
+                if k == 0 || k >= last {
+                    // Peak at an end of the sweep: its one neighbour and the curve's width
+                    // (measured on the interior peaks nearby) place the vertex between the
+                    // two frames or up to half a step beyond the end.
+                    let (f_in, x_in, w2) = if k == 0 {
+                        (f2, d.get(1), widths[0])
+                    } else {
+                        (f0, last.checked_sub(1).and_then(|j| d.get(j)), widths[1])
+                    };
+                    if let (Some(&x_in), Some(w2)) = (x_in, w2) {
+                        if f_in.is_finite() && last > 0 {
+                            if let Some(u) = end_offset(fit, f1 + e, f_in + e, x_in - d[k], w2) {
+                                // Not beyond infinity focus.
+                                *o = (d[k] + u).max(0.0);
+                            }
+                        }
+                    }
+                    return;
+                }
+                if !f0.is_finite() || !f2.is_finite() {
                     return;
                 }
                 let (x0, x1, x2) = (d[k - 1], d[k], d[k + 1]);
@@ -758,17 +783,8 @@ impl FocusState {
                     }
                     return;
                 }
-                let (y0, y1, y2) = match fit {
-                    PeakFit::Gaussian => {
-                        let e = 1e-3 * floor;
-                        ((f0 + e).ln(), (f1 + e).ln(), (f2 + e).ln())
-                    }
-                    PeakFit::Parabola => (f0, f1, f2),
-                    PeakFit::Lorentzian => {
-                        let e = 1e-3 * floor;
-                        (-1.0 / (f0 + e), -1.0 / (f1 + e), -1.0 / (f2 + e))
-                    }
-                    PeakFit::None | PeakFit::Equiangular => return,
+                let Some((y0, y1, y2)) = fit_values(fit, [f0, f1, f2], e) else {
+                    return;
                 };
                 let num = (x1 - x0).powi(2) * (y1 - y2) - (x1 - x2).powi(2) * (y1 - y0);
                 let den = (x1 - x0) * (y1 - y2) - (x1 - x2) * (y1 - y0);
@@ -780,6 +796,109 @@ impl FocusState {
             });
         (dio, conf)
     }
+}
+
+impl FocusState {
+    /// Median squared width (dioptres²) of the focus curves peaking inside the sweep at a
+    /// frame in `frames`, from the three-sample fit of the model: σ² of the Gaussian, γ² of
+    /// the Lorentzian. Only confident, cleanly bracketed peaks count (every 4th pixel, enough
+    /// for a median); `None` for models without a width or with fewer than 64 such peaks.
+    fn curve_width_sq(
+        &self,
+        d: &[f32],
+        fit: PeakFit,
+        e: f32,
+        frames: std::ops::Range<usize>,
+    ) -> Option<f32> {
+        if !matches!(fit, PeakFit::Gaussian | PeakFit::Lorentzian) || d.len() < 3 {
+            return None;
+        }
+        let floor = 1000.0 * e;
+        let mut w2: Vec<f32> = (0..self.best_v.len())
+            .into_par_iter()
+            .step_by(4)
+            .filter_map(|i| {
+                let k = self.best_i[i] as usize;
+                if !frames.contains(&k) || k == 0 || k + 1 >= d.len() {
+                    return None;
+                }
+                let (f0, f1, f2) = (self.prev_v[i], self.best_v[i], self.next_v[i]);
+                // A clear peak: well above what a featureless pixel scores.
+                if !(f0.is_finite() && f2.is_finite() && f1 > 4.0 * floor) {
+                    return None;
+                }
+                let (y0, y1, y2) = fit_values(fit, [f0, f1, f2], e)?;
+                let (x0, x1, x2) = (d[k - 1], d[k], d[k + 1]);
+                let alpha = ((y2 - y1) / (x2 - x1) - (y1 - y0) / (x1 - x0)) / (x2 - x0);
+                if alpha.is_nan() || alpha >= 0.0 {
+                    return None;
+                }
+                let w2 = match fit {
+                    PeakFit::Gaussian => -0.5 / alpha,
+                    _ => {
+                        // y = −1/f: the vertex value −1/A over the curvature −1/(Aγ²).
+                        let num = (x1 - x0).powi(2) * (y1 - y2) - (x1 - x2).powi(2) * (y1 - y0);
+                        let den = (x1 - x0) * (y1 - y2) - (x1 - x2) * (y1 - y0);
+                        let mu = x1 - 0.5 * num / den;
+                        let vertex = y1 - alpha * (x1 - mu).powi(2);
+                        vertex / alpha
+                    }
+                };
+                (w2.is_finite() && w2 > 0.0).then_some(w2)
+            })
+            .collect();
+        if w2.len() < 64 {
+            return None;
+        }
+        let mid = w2.len() / 2;
+        w2.select_nth_unstable_by(mid, f32::total_cmp);
+        Some(w2[mid])
+    }
+}
+
+/// The samples a peak model fits a parabola to: log focus measure (Gaussian), −1/focus
+/// measure (Lorentzian) or the measure itself; `e` keeps zero scores finite.
+fn fit_values(fit: PeakFit, [f0, f1, f2]: [f32; 3], e: f32) -> Option<(f32, f32, f32)> {
+    match fit {
+        PeakFit::Gaussian => Some(((f0 + e).ln(), (f1 + e).ln(), (f2 + e).ln())),
+        PeakFit::Parabola => Some((f0, f1, f2)),
+        PeakFit::Lorentzian => Some((-1.0 / (f0 + e), -1.0 / (f1 + e), -1.0 / (f2 + e))),
+        PeakFit::None | PeakFit::Equiangular => None,
+    }
+}
+
+/// Vertex offset `u` (dioptres, from the end frame) of a peak whose best sample is an end of
+/// the sweep: `f_end` there and `f_in` at its one neighbour, `h` dioptres inwards, for a curve
+/// of squared width `w2`. The model's ratio f_end/f_in fixes where the vertex lies: halfway at
+/// equal scores, moving out as the end dominates. Clamped to [−h/2, h/2]: between the two
+/// frames, or up to half a step beyond the end, where the stack still resolves focus.
+fn end_offset(fit: PeakFit, f_end: f32, f_in: f32, h: f32, w2: f32) -> Option<f32> {
+    if !(f_end > 0.0 && f_in > 0.0 && h != 0.0 && w2 > 0.0) {
+        return None;
+    }
+    let half = 0.5 * h.abs();
+    let u = match fit {
+        // ln f = c − (x − μ)²/(2σ²): ln f_end − ln f_in = (h² − 2hu)/(2σ²).
+        PeakFit::Gaussian => 0.5 * h - w2 * (f_end.ln() - f_in.ln()) / h,
+        // f = A/(1 + (x − μ)²/γ²): with q = f_end/f_in − 1, q·u² + 2h·u − h² + q·γ² = 0; the
+        // root that tends to h/2 as q → 0.
+        PeakFit::Lorentzian => {
+            let q = f_end / f_in - 1.0;
+            if q.abs() < 1e-6 {
+                0.5 * h
+            } else {
+                let disc = (q + 1.0) * h * h - q * q * w2;
+                if disc < 0.0 {
+                    // Far more peaked than the width allows: as far out as the clamp permits.
+                    -h.signum() * half
+                } else {
+                    (-h + h.signum() * disc.sqrt()) / q
+                }
+            }
+        }
+        _ => return None,
+    };
+    u.is_finite().then(|| u.clamp(-half, half))
 }
 
 /// Sub-frame interpolation of the focus peak.
@@ -842,6 +961,42 @@ pub fn regularise(
         sigma_range,
     );
     r.pop().unwrap_or_default()
+}
+
+/// Robust re-weighting of a [`regularise`]d map (`smooth`, from `raw` under `weights`):
+/// `passes` times, each pixel's weight is scaled by the Cauchy factor 1/(1 + (Δ/`scale`)²) of
+/// its raw value's distance Δ from the smoothed map, and the map is smoothed again. So a
+/// confident peak that disagrees with its surface by several frame steps (noise, a halo)
+/// stops pulling the surface, as in an M-estimate, where a weighted mean gives it its full say.
+#[allow(clippy::too_many_arguments)]
+pub fn robust_refine(
+    mut smooth: Vec<f32>,
+    raw: &[f32],
+    weights: &[f32],
+    guide: &[f32],
+    (w, h): (usize, usize),
+    (sigma_spatial_px, sigma_range): (f32, f32),
+    scale: f32,
+    passes: usize,
+) -> Vec<f32> {
+    for _ in 0..passes {
+        let reweighted: Vec<f32> = weights
+            .par_iter()
+            .zip(raw)
+            .zip(&smooth)
+            .map(|((&c, &r), &s)| {
+                let e = (r - s) / scale;
+                if e.is_finite() {
+                    c / (1.0 + e * e)
+                } else {
+                    c
+                }
+            })
+            .collect();
+        let (next, _) = regularise(raw, &reweighted, guide, w, h, sigma_spatial_px, sigma_range);
+        smooth = next;
+    }
+    smooth
 }
 
 /// One weighting of [`regularise_many`]: per-pixel weights, and whether the fine level is
@@ -1294,6 +1449,96 @@ mod tests {
             p[0]
         );
         assert!(conf[0] > 0.0);
+    }
+
+    #[test]
+    fn a_peak_at_an_end_of_the_sweep_is_placed_by_the_curve_width() {
+        // Frames at 3.0 … 0.6 dioptres (0.3 D steps); 2048 pixels peak inside the sweep, which
+        // gives the curve's width, and two peak between the last two frames or beyond.
+        let d: Vec<f64> = (0..9).map(|k| 3.0 - 0.3 * k as f64).collect();
+        let ends = [0.70f64, 0.55, 2.9];
+        for (fit, curve) in [
+            (
+                PeakFit::Gaussian,
+                (|x: f64| (-x * x / (2.0 * 0.09)).exp()) as fn(f64) -> f64,
+            ),
+            (PeakFit::Lorentzian, |x: f64| 1.0 / (1.0 + x * x / 0.09)),
+        ] {
+            let m = 2048;
+            let n = m + ends.len();
+            let peaks: Vec<f64> = (0..m)
+                .map(|i| 0.85 + 1.9 * i as f64 / (m - 1) as f64)
+                .chain(ends)
+                .collect();
+            let mut st = FocusState::new(Window::full(n, 1));
+            for (k, &dk) in d.iter().enumerate() {
+                let fm: Vec<f32> = peaks.iter().map(|&p| curve(dk - p) as f32).collect();
+                st.fold_values(k, &fm, &vec![0.5; n]);
+            }
+            let (got, _) = st.finish(&d, fit);
+            // Between the last two frames: the model's vertex, not the end frame's 0.6 D.
+            assert!((got[m] - 0.70).abs() < 0.01, "{fit:?}: {}", got[m]);
+            // Beyond the end: no further than half a step (0.45 D).
+            assert!((got[m + 1] - 0.55).abs() < 0.01, "{fit:?}: {}", got[m + 1]);
+            // At the near end likewise (2.9 D, between 3.0 and 2.7).
+            assert!((got[m + 2] - 2.9).abs() < 0.01, "{fit:?}: {}", got[m + 2]);
+            // Interior peaks as before.
+            assert!((got[1000] as f64 - peaks[1000]).abs() < 0.01);
+        }
+        // No width (too few interior peaks): the end frame itself, as before.
+        let mut st = FocusState::new(Window::full(1, 1));
+        for (k, &dk) in d.iter().enumerate() {
+            st.fold_values(k, &[(-(dk - 0.7).powi(2) / 0.18).exp() as f32], &[0.5]);
+        }
+        assert_eq!(st.finish(&d, PeakFit::Gaussian).0[0], 0.6);
+    }
+
+    #[test]
+    fn robust_refinement_stops_confident_outliers_pulling_a_surface() {
+        // A flat surface at 1.0 D, weakly confident (weight 0.04), with every fifth pixel a
+        // noise peak at 2.5 D that weighs more (0.1): the weighted fill is pulled half-way to
+        // them; each robust pass moves it back towards the surface.
+        let (w, h) = (64, 48);
+        let guide = vec![0.5f32; w * h];
+        let outlier = |i: usize| i.is_multiple_of(5);
+        let raw: Vec<f32> = (0..w * h)
+            .map(|i| if outlier(i) { 2.5 } else { 1.0 })
+            .collect();
+        let weights: Vec<f32> = (0..w * h)
+            .map(|i| if outlier(i) { 0.1 } else { 0.04 })
+            .collect();
+        let (plain, _) = regularise(&raw, &weights, &guide, w, h, 8.0, 0.08);
+        let mean_err = |m: &[f32]| m.iter().map(|v| (v - 1.0).abs()).sum::<f32>() / m.len() as f32;
+        assert!(mean_err(&plain) > 0.4, "plain fill {}", mean_err(&plain));
+        let robust = robust_refine(
+            plain.clone(),
+            &raw,
+            &weights,
+            &guide,
+            (w, h),
+            (8.0, 0.08),
+            0.15,
+            4,
+        );
+        assert!(
+            mean_err(&robust) < 0.05,
+            "robust fill {}",
+            mean_err(&robust)
+        );
+        // No passes: the map as it came.
+        assert_eq!(
+            robust_refine(
+                plain.clone(),
+                &raw,
+                &weights,
+                &guide,
+                (w, h),
+                (8.0, 0.08),
+                0.15,
+                0
+            ),
+            plain
+        );
     }
 
     #[test]

@@ -234,6 +234,11 @@ pub struct DirectParams {
     /// [0.25, 0.65] by measurement: all-in-focus PSNR outdoor 43.28 dB, slanted plane 40.95,
     /// tabletop 35.54 (per-pixel oracles 42.89, 40.76, 34.86).
     pub allfocus_confidence: [f32; 2],
+    /// Passes of robust re-weighting after the first smoothing: a pixel whose own peak lies
+    /// far from its smoothed surface (in frame steps, Cauchy weight 1/(1 + (Δ/step)²)) loses
+    /// its say, and the map is smoothed again. A weighted mean is pulled by confident noise
+    /// peaks; this makes the fill a robust (M-) estimate of the surface's depth.
+    pub robust_passes: usize,
 }
 
 impl Default for DirectParams {
@@ -247,6 +252,7 @@ impl Default for DirectParams {
             sigma_range: 0.08,
             confidence_power: 2.0,
             allfocus_confidence: [0.25, 0.65],
+            robust_passes: 1,
         }
     }
 }
@@ -474,8 +480,23 @@ fn run_direct(
         )
         .into_iter()
         .map(|r| r.0);
-        match (maps.next(), maps.next()) {
+        let first = (maps.next(), maps.next());
+        let step = median_step(&dioptres);
+        let robust = |d: Vec<f32>| {
+            direct::robust_refine(
+                d,
+                &raw,
+                &depth_w,
+                state.guide(),
+                (win.width, win.height),
+                (p.sigma_spatial_px, p.sigma_range),
+                step,
+                p.robust_passes,
+            )
+        };
+        match first {
             (Some(d), Some(fill)) => {
+                let d = robust(d);
                 // The all-in-focus map: the depth where confident, the coarse fill where not.
                 let af: Vec<f32> = d
                     .iter()
@@ -485,7 +506,7 @@ fn run_direct(
                     .collect();
                 (d, Some(af))
             }
-            (Some(d), None) => (d, None),
+            (Some(d), None) => (robust(d), None),
             _ => (raw, None),
         }
     } else {
@@ -509,6 +530,20 @@ fn run_direct(
     )?;
     out.registration = registration;
     Ok(out)
+}
+
+/// The median spacing of neighbouring frames (dioptres; 1 for fewer than two frames).
+fn median_step(dioptres: &[f64]) -> f32 {
+    let mut steps: Vec<f32> = dioptres
+        .windows(2)
+        .map(|w| (w[0] - w[1]).abs() as f32)
+        .filter(|s| *s > 0.0)
+        .collect();
+    if steps.is_empty() {
+        return 1.0;
+    }
+    steps.sort_by(f32::total_cmp);
+    steps[steps.len() / 2]
 }
 
 /// Shared tail of both paths: all-in-focus (eq. 13) read at `af_dio`, full-size maps,
