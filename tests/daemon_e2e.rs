@@ -456,10 +456,10 @@ fn tabletop_capture_end_to_end_matches_the_scene_depth() {
          {median_tex:.4} over {n_tex} textured px"
     );
     assert!(n_all > w * h / 2, "only {n_all} valid depths");
-    // Measured through the daemon: median AbsRel 0.030 (all) / 0.0082 (textured) with the
-    // photo cards, 0.020 / 0.0064 with their noise fallback (no shared data); offline
-    // (`focusd-sim render` + `focusd reconstruct`) 0.033 / 0.0075 and 0.022 / 0.0058. The textured bound is the
-    // reconstruction issue's (≤ 1 %). A broken acquisition (wrong lens positions, frames out of
+    // Measured through the daemon with the photo cards: median AbsRel 0.0155 (all) / 0.0053
+    // (textured); 0.030 / 0.0082 before the end-of-sweep peak fit and the robust smoothing
+    // (the wall sits between the last two frames). The textured bound is the reconstruction
+    // issue's (≤ 1 %). A broken acquisition (wrong lens positions, frames out of
     // order, a constant or random map) scores > 0.25; straight-line calibration 0.0097.
     assert!(
         median_tex <= 0.01,

@@ -160,7 +160,6 @@ async fn serve(
     camera_config: CameraConfig,
     detector: Option<Detector>,
 ) -> anyhow::Result<()> {
-    let requeue = store.recover().context("recovering interrupted captures")?;
     match store.reclaim_orphans() {
         Ok(removed) => {
             for path in removed {
@@ -178,6 +177,8 @@ async fn serve(
         Ok(_) => {}
         Err(e) => tracing::warn!(error = %e, "could not look for temporary files"),
     }
+    // After the temporaries are gone, so that the captures recovery fails count what is left.
+    let requeue = store.recover().context("recovering interrupted captures")?;
     fail_queued(&store, "focusd restarted before the capture started");
     if !requeue.is_empty() {
         tracing::info!(

@@ -698,8 +698,11 @@ impl FocusState {
         &self.guide
     }
 
-    /// Sub-frame peak in dioptres (eq.: vertex of a Gaussian fit, i.e. a parabola in log focus
-    /// measure, over the best frame and its two neighbours at their dioptre positions) and a
+    /// Sub-frame peak in dioptres (eq.: vertex of the model's parabola, e.g. log focus measure
+    /// for a Gaussian, over the best frame and its two neighbours at their dioptre positions;
+    /// at the first or last frame, [`end_offset`] from the one neighbour and the curve width
+    /// measured on the interior peaks, at most half a step beyond the end and never beyond
+    /// infinity focus) and a
     /// confidence in [0, 1): (peak − mean)/(peak + floor), floor = median of the per-pixel
     /// minimum (what a featureless pixel scores), so low-texture pixels get low confidence.
     pub fn finish(&self, dioptres: &[f64], fit: PeakFit) -> (Vec<f32>, Vec<f32>) {
@@ -758,9 +761,10 @@ impl FocusState {
                     };
                     if let (Some(&x_in), Some(w2)) = (x_in, w2) {
                         if f_in.is_finite() && last > 0 {
-                            if let Some(u) = end_offset(fit, f1 + e, f_in + e, x_in - d[k], w2) {
+                            let x_end = d[k.min(last)];
+                            if let Some(u) = end_offset(fit, f1 + e, f_in + e, x_in - x_end, w2) {
                                 // Not beyond infinity focus.
-                                *o = (d[k] + u).max(0.0);
+                                *o = (x_end + u).max(0.0);
                             }
                         }
                     }
@@ -883,18 +887,12 @@ fn end_offset(fit: PeakFit, f_end: f32, f_in: f32, h: f32, w2: f32) -> Option<f3
         // f = A/(1 + (x − μ)²/γ²): with q = f_end/f_in − 1, q·u² + 2h·u − h² + q·γ² = 0; the
         // root that tends to h/2 as q → 0.
         PeakFit::Lorentzian => {
+            // The root (−h + sign(h)·√disc)/q in its cancellation-free form (no loss of
+            // precision as q → 0, where it tends to h/2). A ratio beyond what the width allows
+            // (disc < 0) continues the root past its end instead of jumping to the clamp.
             let q = f_end / f_in - 1.0;
-            if q.abs() < 1e-6 {
-                0.5 * h
-            } else {
-                let disc = (q + 1.0) * h * h - q * q * w2;
-                if disc < 0.0 {
-                    // Far more peaked than the width allows: as far out as the clamp permits.
-                    -h.signum() * half
-                } else {
-                    (-h + h.signum() * disc.sqrt()) / q
-                }
-            }
+            let disc = ((q + 1.0) * h * h - q * q * w2).max(0.0);
+            (h * h - q * w2) / (h + h.signum() * disc.sqrt())
         }
         _ => return None,
     };

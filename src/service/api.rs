@@ -682,7 +682,12 @@ async fn list_captures(
             "use 1 … 1000",
         ));
     }
-    let before = q.before.as_deref().map(CaptureId::parse).transpose()?;
+    let before = q
+        .before
+        .as_deref()
+        .map(CaptureId::parse)
+        .transpose()
+        .map_err(|e| ApiError::field(StatusCode::BAD_REQUEST, "before", e.to_string()))?;
     let records = st.0.store.list(limit, before)?;
     let next = (records.len() == limit)
         .then(|| records.last().map(|r| r.id.to_string()))

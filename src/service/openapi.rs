@@ -4,6 +4,10 @@ use serde_json::{json, Map, Value};
 
 use super::api::{Route, INDEX_PATTERN, RESULTS};
 
+/// Capture ids in their one spelling: lowercase, hyphenated (what `CaptureId` prints and
+/// parses).
+const ID_PATTERN: &str = "^[0-9a-f]{8}-[0-9a-f]{4}-[0-9a-f]{4}-[0-9a-f]{4}-[0-9a-f]{12}$";
+
 /// Build the document for `routes`.
 pub fn document(routes: &[Route]) -> Value {
     let mut paths = Map::new();
@@ -14,7 +18,7 @@ pub fn document(routes: &[Route]) -> Value {
             .filter_map(|seg| seg.strip_prefix('{').and_then(|s| s.strip_suffix('}')))
             .map(|name| {
                 let schema = match name {
-                    "id" => json!({"type": "string", "format": "uuid"}),
+                    "id" => json!({"type": "string", "format": "uuid", "pattern": ID_PATTERN}),
                     "file" => json!({"type": "string",
                                      "enum": RESULTS.iter().map(|r| r.0).collect::<Vec<_>>()}),
                     "frame" => json!({"type": "string",
@@ -32,7 +36,7 @@ pub fn document(routes: &[Route]) -> Value {
                        "schema": {"type": "integer", "minimum": 1, "maximum": 1000}}),
                 json!({"name": "before", "in": "query", "required": false,
                        "description": "Only captures older than this one (the last page's next_before)",
-                       "schema": {"type": "string", "format": "uuid"}}),
+                       "schema": {"type": "string", "format": "uuid", "pattern": ID_PATTERN}}),
             ]),
             ("post", "/v1/captures") => params.push(
                 json!({"name": "Idempotency-Key", "in": "header", "required": false,

@@ -243,7 +243,13 @@ pub async fn run(
         };
         let (st, pool, det) = (state.clone(), pool.clone(), devices.detector.clone());
         let span = tracing::info_span!("capture", %id);
-        tokio::spawn(async move { process(st, pool, id, acquired, det).await }.instrument(span));
+        tokio::spawn(
+            async move {
+                process(st.clone(), pool, id, acquired, det).await;
+                settle_size(&st, id);
+            }
+            .instrument(span),
+        );
     }
     while let Some(job) = queue.recv().await {
         let id = job.id;
@@ -255,12 +261,29 @@ pub async fn run(
             Ok(Some(acquired)) => {
                 let (st, pool, det) = (state.clone(), pool.clone(), devices.detector.clone());
                 tokio::spawn(
-                    async move { process(st, pool, id, acquired, det).await }.instrument(span),
+                    async move {
+                        process(st.clone(), pool, id, acquired, det).await;
+                        settle_size(&st, id);
+                    }
+                    .instrument(span),
                 );
             }
-            Ok(None) => tracing::info!("capture cancelled during acquisition"),
+            Ok(None) => {
+                tracing::info!("capture cancelled during acquisition");
+                settle_size(&state, id);
+            }
             Err(reason) => fail(&state, id, &reason),
         }
+    }
+}
+
+/// Measure a capture's bytes again once its work has stopped. Its final state recorded them
+/// already, but a cancel can arrive while a frame or the reconstruction's outputs are still
+/// being written; retention must count what is left.
+fn settle_size(state: &AppState, id: CaptureId) {
+    match state.inner().store.update_size(id) {
+        Ok(_) | Err(StoreError::NotFound(_)) => {}
+        Err(e) => tracing::warn!(error = %e, "could not measure the capture's size"),
     }
 }
 
