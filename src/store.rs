@@ -560,23 +560,30 @@ impl Store {
         Ok(requeue)
     }
 
-    /// Remove capture directories that have no index row (left by a crash between a
-    /// delete's two steps, or by older versions); returns what was removed. Names that are not
-    /// capture ids are not ours to judge and stay.
-    pub fn reclaim_orphans(&self) -> Result<Vec<PathBuf>, StoreError> {
+    /// The entries of the captures directory whose names are capture ids (anything else
+    /// there is not ours to judge).
+    fn capture_entries(&self) -> Result<Vec<(CaptureId, PathBuf)>, StoreError> {
         let dir = self.root.join(CAPTURES_DIR);
         let entries = std::fs::read_dir(&dir).map_err(|source| StoreError::Io {
             path: dir.clone(),
             source,
         })?;
+        Ok(entries
+            .flatten()
+            .filter_map(|e| {
+                let id = CaptureId::parse(e.file_name().to_str()?).ok()?;
+                Some((id, e.path()))
+            })
+            .collect())
+    }
+
+    /// Remove capture directories that have no index row (left by a crash between a
+    /// delete's two steps, or by older versions); returns what was removed. Names that are not
+    /// capture ids are not ours to judge and stay.
+    pub fn reclaim_orphans(&self) -> Result<Vec<PathBuf>, StoreError> {
         let mut removed = Vec::new();
-        for entry in entries.flatten() {
-            let name = entry.file_name();
-            let Some(id) = name.to_str().and_then(|n| CaptureId::parse(n).ok()) else {
-                continue;
-            };
+        for (id, path) in self.capture_entries()? {
             if matches!(self.get(id), Err(StoreError::NotFound(_))) {
-                let path = entry.path();
                 std::fs::remove_dir_all(&path).map_err(|source| StoreError::Io {
                     path: path.clone(),
                     source,
@@ -592,21 +599,12 @@ impl Store {
     /// returns what was removed. Only safe while no other process writes there: the data
     /// directory's lock, held before this runs, guarantees that.
     pub fn remove_temporaries(&self) -> Result<Vec<PathBuf>, StoreError> {
-        let dir = self.root.join(CAPTURES_DIR);
-        let entries = std::fs::read_dir(&dir).map_err(|source| StoreError::Io {
-            path: dir.clone(),
-            source,
-        })?;
         let mut removed = Vec::new();
-        let mut pending: Vec<(PathBuf, usize)> = entries
-            .flatten()
-            .filter(|e| e.file_type().is_ok_and(|t| t.is_dir()))
-            .filter(|e| {
-                e.file_name()
-                    .to_str()
-                    .is_some_and(|n| CaptureId::parse(n).is_ok())
-            })
-            .map(|e| (e.path(), 0))
+        let mut pending: Vec<(PathBuf, usize)> = self
+            .capture_entries()?
+            .into_iter()
+            .filter(|(_, path)| std::fs::symlink_metadata(path).is_ok_and(|m| m.is_dir()))
+            .map(|(_, path)| (path, 0))
             .collect();
         while let Some((dir, depth)) = pending.pop() {
             for entry in std::fs::read_dir(&dir).into_iter().flatten().flatten() {

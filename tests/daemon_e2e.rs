@@ -1098,11 +1098,9 @@ fn soak(captures: usize, port: u16, ip: Ipv4Addr) {
         "retention: {n} rows, {dirs} directories"
     );
     // No temporary files left behind.
-    for entry in std::fs::read_dir(data.join("captures")).unwrap().flatten() {
-        for f in std::fs::read_dir(entry.path()).unwrap().flatten() {
-            let name = f.file_name().to_string_lossy().into_owned();
-            assert!(!name.contains(".tmp"), "temporary file left: {name}");
-        }
+    for f in files_under(&data.join("captures")) {
+        let name = f.file_name().unwrap().to_string_lossy().into_owned();
+        assert!(!name.contains(".tmp"), "temporary file left: {name}");
     }
 }
 

@@ -790,10 +790,7 @@ impl FocusState {
                 let Some((y0, y1, y2)) = fit_values(fit, [f0, f1, f2], e) else {
                     return;
                 };
-                let num = (x1 - x0).powi(2) * (y1 - y2) - (x1 - x2).powi(2) * (y1 - y0);
-                let den = (x1 - x0) * (y1 - y2) - (x1 - x2) * (y1 - y0);
-                if den.abs() > 0.0 {
-                    let v = x1 - 0.5 * num / den;
+                if let Some(v) = parabola_vertex([x0, x1, x2], [y0, y1, y2]) {
                     // Stay between the neighbouring frames (dioptres decrease with k).
                     *o = v.clamp(x2, x0);
                 }
@@ -818,7 +815,7 @@ impl FocusState {
             return None;
         }
         let floor = 1000.0 * e;
-        let mut w2: Vec<f32> = (0..self.best_v.len())
+        let w2: Vec<f32> = (0..self.best_v.len())
             .into_par_iter()
             .step_by(4)
             .filter_map(|i| {
@@ -841,9 +838,7 @@ impl FocusState {
                     PeakFit::Gaussian => -0.5 / alpha,
                     _ => {
                         // y = −1/f: the vertex value −1/A over the curvature −1/(Aγ²).
-                        let num = (x1 - x0).powi(2) * (y1 - y2) - (x1 - x2).powi(2) * (y1 - y0);
-                        let den = (x1 - x0) * (y1 - y2) - (x1 - x2) * (y1 - y0);
-                        let mu = x1 - 0.5 * num / den;
+                        let mu = parabola_vertex([x0, x1, x2], [y0, y1, y2])?;
                         let vertex = y1 - alpha * (x1 - mu).powi(2);
                         vertex / alpha
                     }
@@ -851,13 +846,16 @@ impl FocusState {
                 (w2.is_finite() && w2 > 0.0).then_some(w2)
             })
             .collect();
-        if w2.len() < 64 {
-            return None;
-        }
-        let mid = w2.len() / 2;
-        w2.select_nth_unstable_by(mid, f32::total_cmp);
-        Some(w2[mid])
+        (w2.len() >= 64).then(|| median(&w2))
     }
+}
+
+/// Vertex abscissa of the parabola through three samples (any spacing); `None` when they are
+/// collinear.
+fn parabola_vertex([x0, x1, x2]: [f32; 3], [y0, y1, y2]: [f32; 3]) -> Option<f32> {
+    let num = (x1 - x0).powi(2) * (y1 - y2) - (x1 - x2).powi(2) * (y1 - y0);
+    let den = (x1 - x0) * (y1 - y2) - (x1 - x2) * (y1 - y0);
+    (den.abs() > 0.0).then(|| x1 - 0.5 * num / den)
 }
 
 /// The samples a peak model fits a parabola to: log focus measure (Gaussian), −1/focus
@@ -1508,23 +1506,7 @@ mod tests {
         let (plain, _) = regularise(&raw, &weights, &guide, w, h, 8.0, 0.08);
         let mean_err = |m: &[f32]| m.iter().map(|v| (v - 1.0).abs()).sum::<f32>() / m.len() as f32;
         assert!(mean_err(&plain) > 0.4, "plain fill {}", mean_err(&plain));
-        let robust = robust_refine(
-            plain.clone(),
-            &raw,
-            &weights,
-            &guide,
-            (w, h),
-            (8.0, 0.08),
-            0.15,
-            4,
-        );
-        assert!(
-            mean_err(&robust) < 0.05,
-            "robust fill {}",
-            mean_err(&robust)
-        );
-        // No passes: the map as it came.
-        assert_eq!(
+        let refine = |passes| {
             robust_refine(
                 plain.clone(),
                 &raw,
@@ -1533,10 +1515,17 @@ mod tests {
                 (w, h),
                 (8.0, 0.08),
                 0.15,
-                0
-            ),
-            plain
+                passes,
+            )
+        };
+        let robust = refine(4);
+        assert!(
+            mean_err(&robust) < 0.05,
+            "robust fill {}",
+            mean_err(&robust)
         );
+        // No passes: the map as it came.
+        assert_eq!(refine(0), plain);
     }
 
     #[test]

@@ -534,16 +534,16 @@ fn run_direct(
 
 /// The median spacing of neighbouring frames (dioptres; 1 for fewer than two frames).
 fn median_step(dioptres: &[f64]) -> f32 {
-    let mut steps: Vec<f32> = dioptres
+    let steps: Vec<f32> = dioptres
         .windows(2)
         .map(|w| (w[0] - w[1]).abs() as f32)
         .filter(|s| *s > 0.0)
         .collect();
     if steps.is_empty() {
-        return 1.0;
+        1.0
+    } else {
+        direct::median(&steps)
     }
-    steps.sort_by(f32::total_cmp);
-    steps[steps.len() / 2]
 }
 
 /// Shared tail of both paths: all-in-focus (eq. 13) read at `af_dio`, full-size maps,

@@ -277,11 +277,16 @@ pub async fn run(
     }
 }
 
-/// Measure a capture's bytes again once its work has stopped. Its final state recorded them
-/// already, but a cancel can arrive while a frame or the reconstruction's outputs are still
-/// being written; retention must count what is left.
+/// Measure a cancelled capture's bytes again once its work has stopped. Its final state
+/// recorded them already, but a cancel can arrive while a frame or the reconstruction's
+/// outputs are still being written; retention must count what is left. (Every other final
+/// state is set after the last write, so its size stands.)
 fn settle_size(state: &AppState, id: CaptureId) {
-    match state.inner().store.update_size(id) {
+    let store = &state.inner().store;
+    if !matches!(store.get(id), Ok(r) if r.state == CaptureState::Cancelled) {
+        return;
+    }
+    match store.update_size(id) {
         Ok(_) | Err(StoreError::NotFound(_)) => {}
         Err(e) => tracing::warn!(error = %e, "could not measure the capture's size"),
     }
