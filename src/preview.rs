@@ -19,11 +19,17 @@ pub fn ramp(t: f32) -> [u8; 3] {
 
 /// The 2nd–98th percentile of the finite, positive depths (the preview's range), or None.
 pub fn depth_range_m(depth_m: &[f32]) -> Option<(f32, f32)> {
-    let mut v: Vec<f32> = depth_m
-        .iter()
-        .copied()
-        .filter(|d| d.is_finite() && *d > 0.0)
-        .collect();
+    value_range(depth_m, metric)
+}
+
+/// A metric depth counts where it is finite and positive.
+fn metric(d: f32) -> bool {
+    d.is_finite() && d > 0.0
+}
+
+/// The 2nd–98th percentile of the values that count.
+fn value_range(values: &[f32], counts: fn(f32) -> bool) -> Option<(f32, f32)> {
+    let mut v: Vec<f32> = values.iter().copied().filter(|&d| counts(d)).collect();
     if v.is_empty() {
         return None;
     }
@@ -37,7 +43,23 @@ pub fn depth_range_m(depth_m: &[f32]) -> Option<(f32, f32)> {
 /// Colour-mapped depth (invalid = black) over a strip with the colour bar and the range's
 /// ends and middle in metres. Returns (width, height, RGB8).
 pub fn depth_preview(depth_m: &[f32], width: usize, height: usize) -> (usize, usize, Vec<u8>) {
-    let (lo, hi) = depth_range_m(depth_m).unwrap_or((0.0, 1.0));
+    preview(depth_m, width, height, metric, " m")
+}
+
+/// The same for an order-only stack's relative depth (focus index, any finite value; the
+/// labels carry no unit).
+pub fn index_preview(index: &[f32], width: usize, height: usize) -> (usize, usize, Vec<u8>) {
+    preview(index, width, height, f32::is_finite, "")
+}
+
+fn preview(
+    depth_m: &[f32],
+    width: usize,
+    height: usize,
+    counts: fn(f32) -> bool,
+    unit: &str,
+) -> (usize, usize, Vec<u8>) {
+    let (lo, hi) = value_range(depth_m, counts).unwrap_or((0.0, 1.0));
     let strip = strip_height(width);
     let out_h = height + strip;
     let mut rgb = vec![0u8; width * out_h * 3];
@@ -45,7 +67,7 @@ pub fn depth_preview(depth_m: &[f32], width: usize, height: usize) -> (usize, us
         .chunks_exact_mut(3)
         .zip(depth_m.iter().take(width * height))
     {
-        if d.is_finite() && d > 0.0 {
+        if counts(d) {
             px.copy_from_slice(&ramp((d - lo) / (hi - lo)));
         }
     }
@@ -66,9 +88,12 @@ pub fn depth_preview(depth_m: &[f32], width: usize, height: usize) -> (usize, us
     }
     let label_y = bar_y1 + strip / 10;
     let labels = [
-        (bar_x0, format!("{lo:.2} m")),
-        ((bar_x0 + bar_x1) / 2, format!("{:.2} m", 0.5 * (lo + hi))),
-        (bar_x1, format!("{hi:.2} m")),
+        (bar_x0, format!("{lo:.2}{unit}")),
+        (
+            (bar_x0 + bar_x1) / 2,
+            format!("{:.2}{unit}", 0.5 * (lo + hi)),
+        ),
+        (bar_x1, format!("{hi:.2}{unit}")),
     ];
     for (x_centre, text) in &labels {
         let text_w = text.len() * 6 * scale;
@@ -172,6 +197,23 @@ mod tests {
             .filter(|&(x, y)| px(x, y) == [255, 255, 255])
             .count();
         assert!(white > 50, "{white} label pixels");
+    }
+
+    #[test]
+    fn index_preview_counts_negative_indices_and_labels_without_metres() {
+        let (w, h) = (320, 40);
+        // Focus index from −0.5 (half a step nearer than the nearest frame) to 6.
+        let index: Vec<f32> = (0..w * h)
+            .map(|i| -0.5 + 6.5 * (i % w) as f32 / (w - 1) as f32)
+            .collect();
+        let (_, _, rgb) = index_preview(&index, w, h);
+        let (_, _, as_depth) = depth_preview(&index, w, h);
+        // Left column: the near colour (warm) as an index, black (invalid) as a depth.
+        let left = &rgb[(10 * w) * 3..(10 * w) * 3 + 3];
+        assert!(left[0] > 200, "{left:?}");
+        assert_eq!(&as_depth[(10 * w) * 3..(10 * w) * 3 + 3], &[0, 0, 0]);
+        // The labels differ (no " m" glyph pair) but both strips carry text.
+        assert_ne!(rgb[w * h * 3..], as_depth[w * h * 3..]);
     }
 
     #[test]

@@ -12,6 +12,8 @@ use thiserror::Error;
 use crate::imageio::{self, Image, ImageIoError};
 use crate::optics;
 
+pub mod init;
+
 /// The schema version this build reads and writes.
 pub const SCHEMA_VERSION: u32 = 1;
 /// Name of the manifest inside a stack directory.
@@ -61,11 +63,18 @@ pub struct TruthManifest {
 }
 
 /// One `[[frames]]` entry.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct FrameManifest {
     pub file: PathBuf,
-    pub focus_distance_m: f64,
+    /// Distance in focus (m, from the lens plane). Each frame gives this or `focus_index`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub focus_distance_m: Option<f64>,
+    /// Order-only stacks, where no focus distance is known: the frame's place in the sweep,
+    /// 0 = focused nearest, increasing with the distance in focus (need not be whole numbers
+    /// or evenly spaced). Depth then comes out in these units, not in metres.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub focus_index: Option<f64>,
     /// Magnification relative to the reference frame (1.0 = already aligned); absent: from the
     /// thin lens.
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -120,8 +129,13 @@ pub struct Frame {
     /// Position of this frame in the manifest's `[[frames]]` list.
     pub manifest_index: usize,
     pub path: PathBuf,
-    pub focus_distance_m: f64,
-    /// Lens-to-sensor distance that focuses `focus_distance_m` (thin lens).
+    /// Distance in focus; `None` in an order-only stack.
+    pub focus_distance_m: Option<f64>,
+    /// Place in the sweep of an order-only stack (see [`FrameManifest::focus_index`]).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub focus_index: Option<f64>,
+    /// Lens-to-sensor distance that focuses `focus_distance_m` (thin lens); the focal length
+    /// (focus at infinity) in an order-only stack, where only the cloud's pinhole uses it.
     pub sensor_distance_mm: f64,
     /// Magnification relative to the reference frame (≥ 1 when derived: see [`Stack`]).
     pub scale: f64,
@@ -154,6 +168,8 @@ pub struct Stack {
     /// Bit depth and channel count shared by all frames (from the first frame's header).
     pub bit_depth: u8,
     pub channels: usize,
+    /// No frame gives a focus distance, only its order (`focus_index`): depth is relative.
+    pub order_only: bool,
 }
 
 /// One thing wrong with a stack.
@@ -181,6 +197,18 @@ pub enum Problem {
     },
     /// Some frames give `scale` and others don't: they could refer to different references.
     MixedScale,
+    /// A frame gives neither `focus_distance_m` nor `focus_index`, or both.
+    FocusMissing {
+        file: PathBuf,
+        both: bool,
+    },
+    /// Some frames give `focus_distance_m` and others `focus_index`.
+    MixedFocus,
+    SameFocusIndex {
+        a: PathBuf,
+        b: PathBuf,
+        focus_index: f64,
+    },
     Unreadable {
         file: PathBuf,
         reason: String,
@@ -234,6 +262,27 @@ impl fmt::Display for Problem {
                 "{}: focus_distance_m = {focus_distance_m} is not beyond the focal length \
                  ({focal_length_mm} mm): no real image forms",
                 file.display()
+            ),
+            Problem::FocusMissing { file, both: false } => write!(
+                f,
+                "{}: gives neither focus_distance_m nor focus_index (one of them is needed)",
+                file.display()
+            ),
+            Problem::FocusMissing { file, both: true } => write!(
+                f,
+                "{}: gives both focus_distance_m and focus_index (give one)",
+                file.display()
+            ),
+            Problem::MixedFocus => write!(
+                f,
+                "some frames give focus_distance_m and others focus_index: a stack is either \
+                 metric or order-only"
+            ),
+            Problem::SameFocusIndex { a, b, focus_index } => write!(
+                f,
+                "{} and {} have the same focus_index = {focus_index}",
+                a.display(),
+                b.display()
             ),
             Problem::MixedScale => write!(
                 f,
@@ -364,12 +413,28 @@ impl Stack {
                     });
                 }
             };
-            positive("focus_distance_m", f.focus_distance_m);
+            if let Some(z) = f.focus_distance_m {
+                positive("focus_distance_m", z);
+            }
             if let Some(s) = f.scale {
                 positive("scale", s);
             }
             if let Some(e) = f.exposure_us {
                 positive("exposure_us", e);
+            }
+        }
+        for (i, f) in m.frames.iter().enumerate() {
+            if let Some(k) = f.focus_index.filter(|k| !k.is_finite()) {
+                problems.push(Problem::NotPositive {
+                    key: format!("frames[{i}].focus_index ({})", f.file.display()),
+                    value: k,
+                });
+            }
+            if f.focus_distance_m.is_some() == f.focus_index.is_some() {
+                problems.push(Problem::FocusMissing {
+                    file: f.file.clone(),
+                    both: f.focus_distance_m.is_some(),
+                });
             }
         }
         if m.frames.len() < MIN_FRAMES {
@@ -381,6 +446,16 @@ impl Stack {
         if with_scale != 0 && with_scale != m.frames.len() {
             problems.push(Problem::MixedScale);
         }
+        let with_index = m.frames.iter().filter(|f| f.focus_index.is_some()).count();
+        let with_distance = m
+            .frames
+            .iter()
+            .filter(|f| f.focus_distance_m.is_some())
+            .count();
+        if with_index != 0 && with_distance != 0 {
+            problems.push(Problem::MixedFocus);
+        }
+        let order_only = with_index > 0 && with_distance == 0;
 
         let resolve = |p: &Path, problems: &mut Vec<Problem>| -> PathBuf {
             if p.is_absolute()
@@ -397,34 +472,58 @@ impl Stack {
         let mut frames = Vec::with_capacity(m.frames.len());
         for (i, f) in m.frames.iter().enumerate() {
             let path = resolve(&f.file, &mut problems);
-            let sensor = optics::sensor_distance_mm(c.focal_length_mm, f.focus_distance_m);
-            if sensor.is_none() && f.focus_distance_m > 0.0 && c.focal_length_mm > 0.0 {
-                problems.push(Problem::NotBeyondFocalLength {
-                    file: f.file.clone(),
-                    focus_distance_m: f.focus_distance_m,
-                    focal_length_mm: c.focal_length_mm,
-                });
-            }
+            let sensor = match f.focus_distance_m {
+                Some(z) => {
+                    let sensor = optics::sensor_distance_mm(c.focal_length_mm, z);
+                    if sensor.is_none() && z > 0.0 && c.focal_length_mm > 0.0 {
+                        problems.push(Problem::NotBeyondFocalLength {
+                            file: f.file.clone(),
+                            focus_distance_m: z,
+                            focal_length_mm: c.focal_length_mm,
+                        });
+                    }
+                    sensor
+                }
+                None => Some(c.focal_length_mm),
+            };
             frames.push(Frame {
                 manifest_index: i,
                 path,
                 focus_distance_m: f.focus_distance_m,
+                focus_index: f.focus_index,
                 sensor_distance_mm: sensor.unwrap_or(f64::NAN),
-                scale: f.scale.unwrap_or(f64::NAN),
+                // Order-only: no optics to predict breathing from; registration measures it.
+                scale: f.scale.unwrap_or(if order_only { 1.0 } else { f64::NAN }),
                 scale_from_manifest: f.scale.is_some(),
                 lens_position_steps: f.lens_position_steps,
                 exposure_us: f.exposure_us,
                 gain_db: f.gain_db,
             });
         }
-        frames.sort_by(|a, b| a.focus_distance_m.total_cmp(&b.focus_distance_m));
+        // Near → far: by distance, or by place in the sweep.
+        let key = |f: &Frame| f.focus_distance_m.or(f.focus_index).unwrap_or(f64::NAN);
+        frames.sort_by(|a, b| key(a).total_cmp(&key(b)));
         for w in frames.windows(2) {
-            if w[0].focus_distance_m == w[1].focus_distance_m {
-                problems.push(Problem::SameFocusDistance {
-                    a: m.frames[w[0].manifest_index].file.clone(),
-                    b: m.frames[w[1].manifest_index].file.clone(),
-                    focus_distance_m: w[0].focus_distance_m,
-                });
+            let (a, b) = (
+                m.frames[w[0].manifest_index].file.clone(),
+                m.frames[w[1].manifest_index].file.clone(),
+            );
+            if let (Some(z0), Some(z1)) = (w[0].focus_distance_m, w[1].focus_distance_m) {
+                if z0 == z1 {
+                    problems.push(Problem::SameFocusDistance {
+                        a,
+                        b,
+                        focus_distance_m: z0,
+                    });
+                }
+            } else if let (Some(k0), Some(k1)) = (w[0].focus_index, w[1].focus_index) {
+                if k0 == k1 {
+                    problems.push(Problem::SameFocusIndex {
+                        a,
+                        b,
+                        focus_index: k0,
+                    });
+                }
             }
         }
 
@@ -479,7 +578,7 @@ impl Stack {
         let reference = frames.len() - 1;
         let s_ref = frames[reference].sensor_distance_mm;
         for f in &mut frames {
-            if !f.scale_from_manifest {
+            if !f.scale_from_manifest && !order_only {
                 f.scale = f.sensor_distance_mm / s_ref;
             }
         }
@@ -502,6 +601,7 @@ impl Stack {
             reference,
             bit_depth,
             channels,
+            order_only,
         })
     }
 
@@ -532,16 +632,16 @@ impl Stack {
     /// A short human-readable summary (what `focusd stack check` prints).
     pub fn summary(&self) -> String {
         let c = &self.camera;
-        let near = self
-            .frames
-            .first()
-            .map(|f| f.focus_distance_m)
-            .unwrap_or(0.0);
-        let far = self
-            .frames
-            .last()
-            .map(|f| f.focus_distance_m)
-            .unwrap_or(0.0);
+        let focus = |f: Option<&Frame>| f.and_then(|f| f.focus_distance_m.or(f.focus_index));
+        let (near, far) = (
+            focus(self.frames.first()).unwrap_or(0.0),
+            focus(self.frames.last()).unwrap_or(0.0),
+        );
+        let (unit, digits) = if self.order_only {
+            ("(frame index, order only)", 2)
+        } else {
+            ("m", 3)
+        };
         let scales: Vec<f64> = self.frames.iter().map(|f| f.scale).collect();
         let (smin, smax) = scales
             .iter()
@@ -550,7 +650,7 @@ impl Stack {
             });
         let mut s = format!(
             "stack {}\n  camera: {}x{} px, {} µm pitch, f = {} mm, f/{}, principal point ({:.1}, {:.1})\n  \
-             frames: {} ({}-bit, {} channel(s)), focus {:.3} … {:.3} m, scale {:.5} … {:.5} ({})\n",
+             frames: {} ({}-bit, {} channel(s)), focus {:.digits$} … {:.digits$} {unit}, scale {:.5} … {:.5} ({})\n",
             self.dir.display(),
             c.width_px,
             c.height_px,
@@ -568,6 +668,8 @@ impl Stack {
             smax,
             if self.frames[0].scale_from_manifest {
                 "from manifest"
+            } else if self.order_only {
+                "none predicted: no optics in an order-only stack"
             } else {
                 "from thin lens"
             },
@@ -618,7 +720,8 @@ mod tests {
             imageio::write_png(&dir.join(&file), &img).unwrap();
             frames.push(FrameManifest {
                 file,
-                focus_distance_m: 0.5 + 0.3 * i as f64,
+                focus_distance_m: Some(0.5 + 0.3 * i as f64),
+                focus_index: None,
                 scale: None,
                 lens_position_steps: Some(100 * i as i64),
                 exposure_us: Some(15000.0),
@@ -746,7 +849,7 @@ exposure_us = 15000
         );
 
         let mut m = base.clone();
-        m.frames[0].focus_distance_m = -1.0;
+        m.frames[0].focus_distance_m = Some(-1.0);
         m.camera.pixel_pitch_um = f64::NAN;
         let p = problems(dir.path(), &m);
         assert!(
@@ -759,7 +862,7 @@ exposure_us = 15000
         );
 
         let mut m = base.clone();
-        m.frames[0].focus_distance_m = 0.02;
+        m.frames[0].focus_distance_m = Some(0.02);
         let p = problems(dir.path(), &m);
         assert!(
             p.iter().any(|p| p.contains("not beyond the focal length")),
@@ -803,6 +906,75 @@ exposure_us = 15000
         assert!(problems(dir.path(), &m)
             .iter()
             .any(|p| p.contains("all frames or none")));
+    }
+
+    /// The same frames as an order-only stack: `focus_index` instead of distances.
+    fn order_only(m: &Manifest) -> Manifest {
+        let mut m = m.clone();
+        let n = m.frames.len();
+        for (i, f) in m.frames.iter_mut().enumerate() {
+            f.focus_distance_m = None;
+            f.focus_index = Some((n - 1 - i) as f64 * 0.5);
+        }
+        m
+    }
+
+    #[test]
+    fn order_only_stack_sorts_by_index_and_predicts_no_breathing() {
+        let dir = tempfile::tempdir().unwrap();
+        let m = order_only(&write_frames(dir.path(), 4, 6, 4));
+        let text = m.to_toml();
+        assert!(text.contains("focus_index = 1.5"), "{text}");
+        assert!(!text.contains("focus_distance_m"), "{text}");
+        assert_eq!(Manifest::from_toml(&text).unwrap(), m);
+        let s = Stack::from_manifest(dir.path(), &m, FrameCheck::Decode).unwrap();
+        assert!(s.order_only);
+        let idx: Vec<f64> = s.frames.iter().map(|f| f.focus_index.unwrap()).collect();
+        assert_eq!(idx, [0.0, 0.5, 1.0, 1.5]);
+        // Near → far is the manifest's last frame first.
+        assert_eq!(s.frames[0].manifest_index, 3);
+        assert!(s
+            .frames
+            .iter()
+            .all(|f| f.scale == 1.0 && !f.scale_from_manifest));
+        assert!(s.frames.iter().all(|f| f.sensor_distance_mm == 25.0));
+        assert!(s.summary().contains("order only"), "{}", s.summary());
+    }
+
+    #[test]
+    fn order_only_mistakes_are_each_named() {
+        let dir = tempfile::tempdir().unwrap();
+        let base = write_frames(dir.path(), 4, 4, 3);
+        let oo = order_only(&base);
+
+        let mut m = oo.clone();
+        m.frames[1].focus_distance_m = Some(1.0);
+        m.frames[2].focus_index = None;
+        let p = problems(dir.path(), &m);
+        assert!(p.iter().any(|p| p.contains("gives both")), "{p:?}");
+        assert!(
+            p.iter().any(|p| p.contains("metric or order-only")),
+            "{p:?}"
+        );
+
+        let mut m = oo.clone();
+        m.frames[2].focus_index = None;
+        let p = problems(dir.path(), &m);
+        assert!(
+            p.iter()
+                .any(|p| p.contains("frame_02.png") && p.contains("neither")),
+            "{p:?}"
+        );
+
+        let mut m = oo.clone();
+        m.frames[2].focus_index = m.frames[1].focus_index;
+        m.frames[3].focus_index = Some(f64::INFINITY);
+        let p = problems(dir.path(), &m);
+        assert!(p.iter().any(|p| p.contains("same focus_index")), "{p:?}");
+        assert!(
+            p.iter().any(|p| p.contains("frames[3].focus_index")),
+            "{p:?}"
+        );
     }
 
     #[test]

@@ -922,7 +922,8 @@ mod tests {
             imageio::write_png(&sdir.join(&name), &img).unwrap();
             frames.push(crate::stack::FrameManifest {
                 file: name.into(),
-                focus_distance_m: 1.0 + i as f64,
+                focus_distance_m: Some(1.0 + i as f64),
+                focus_index: None,
                 scale: None,
                 lens_position_steps: None,
                 exposure_us: None,

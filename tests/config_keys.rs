@@ -86,7 +86,8 @@ fn every_config_key_named_in_a_message_exists() {
         }),
         frames: vec![FrameManifest {
             file: "f.png".into(),
-            focus_distance_m: 1.0,
+            focus_distance_m: Some(1.0),
+            focus_index: None,
             scale: Some(1.0),
             lens_position_steps: Some(0),
             exposure_us: Some(1.0),

@@ -21,25 +21,33 @@ fn shared_stacks() -> Option<PathBuf> {
     }
 }
 
-/// A stack directory for photographed frames (near → far): links to the JPEGs and a manifest
-/// with made-up focus distances (only the order of the sweep is known) and `scale = 1`, so the
-/// optics predict no breathing at all and every magnification is registration's to find.
-fn make_stack(dir: &Path, frames: &[PathBuf], near_m: f64, far_m: f64, camera: &str) -> PathBuf {
-    std::fs::create_dir_all(dir).unwrap();
-    let mut toml = format!("schema = 1\n\n[camera]\n{camera}\n");
-    let n = frames.len();
-    for (i, f) in frames.iter().enumerate() {
-        let name = f.file_name().unwrap();
-        std::os::unix::fs::symlink(f, dir.join(name)).unwrap();
-        let d = 1.0 / near_m + (1.0 / far_m - 1.0 / near_m) * i as f64 / (n - 1) as f64;
-        toml += &format!(
-            "\n[[frames]]\nfile = {:?}\nfocus_distance_m = {}\nscale = 1.0\n",
-            name.to_str().unwrap(),
-            1.0 / d
-        );
-    }
-    std::fs::write(dir.join("stack.toml"), toml).unwrap();
-    dir.to_path_buf()
+/// `focusd stack init SRC --out DIR ARGS…`: the stack a user gets from a folder of photos, with
+/// no hand-written manifest (order-only: no focus distance is known for these stacks). Returns
+/// the stack directory and what `stack init` printed.
+fn stack_init(src: &Path, dir: &Path, args: &[&str]) -> (PathBuf, String) {
+    let o = Command::new(env!("CARGO_BIN_EXE_focusd"))
+        .args([
+            "stack",
+            "init",
+            src.to_str().unwrap(),
+            "--out",
+            dir.to_str().unwrap(),
+        ])
+        .args(args)
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&o.stdout).to_string();
+    assert!(
+        o.status.success(),
+        "stack init: {stdout}{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let text = std::fs::read_to_string(dir.join("stack.toml")).unwrap();
+    assert!(
+        text.contains("focus_index") && !text.contains("focus_distance_m"),
+        "{text}"
+    );
+    (dir.to_path_buf(), stdout)
 }
 
 /// `focusd reconstruct STACK --out OUT` (defaults: registration auto); returns report.json.
@@ -90,10 +98,6 @@ fn check_registration(
     ratios.iter().sum::<f64>() / ratios.len() as f64
 }
 
-fn frames(dir: &Path, names: impl Iterator<Item = String>) -> Vec<PathBuf> {
-    names.map(|n| dir.join(n)).collect()
-}
-
 fn read_pfm(path: &Path) -> (usize, usize, Vec<f32>) {
     let m = focusd::imageio::read_pfm(path).unwrap();
     (m.width, m.height, m.data)
@@ -106,13 +110,21 @@ fn keyboard_registers_and_its_depth_grows_from_the_bottom_rows_up() {
     let Some(root) = shared_stacks() else { return };
     let tmp = tempfile::tempdir().unwrap();
     let src = root.join("mobiledepth_keyboard");
-    let stack = make_stack(
+    // No EXIF in these frames: the camera comes from flags; the sweep (00 farthest) from the
+    // images.
+    let (stack, said) = stack_init(
+        &src,
         &tmp.path().join("stack"),
-        &frames(&src, (0..32).rev().map(|i| format!("{i:02}.jpg"))),
-        0.08,
-        0.5,
-        "width_px = 640\nheight_px = 360\npixel_pitch_um = 1.5\nfocal_length_mm = 4.0\nf_number = 2.0",
+        &[
+            "--pixel-pitch-um",
+            "1.5",
+            "--focal-length-mm",
+            "4",
+            "--f-number",
+            "2",
+        ],
     );
+    assert!(said.contains("from the images: far → near"), "{said}");
     // `stack check --registration` measures the same warps without reconstructing.
     let o = Command::new(env!("CARGO_BIN_EXE_focusd"))
         .args([
@@ -141,8 +153,8 @@ fn keyboard_registers_and_its_depth_grows_from_the_bottom_rows_up() {
     let ratio = check_registration(&report, (0.9, 1.1), 0.08);
     eprintln!("keyboard: residual after / before registration {ratio:.3}");
     assert!(ratio < 0.7, "{ratio}");
-    // Median depth of eight horizontal bands, bottom to top: the keyboard recedes.
-    let (w, h, depth) = read_pfm(&out.join("depth_m.pfm"));
+    // Median depth (focus index) of eight horizontal bands, bottom to top: the keyboard recedes.
+    let (w, h, depth) = read_pfm(&out.join("depth_index.pfm"));
     let bands: Vec<f32> = (0..8)
         .map(|j| {
             // Rows top to bottom (read_pfm flips the file's bottom-up order).
@@ -155,45 +167,66 @@ fn keyboard_registers_and_its_depth_grows_from_the_bottom_rows_up() {
             v[v.len() / 2]
         })
         .collect();
-    eprintln!("keyboard band medians (m, bottom to top): {bands:?}");
+    eprintln!("keyboard band medians (focus index, bottom to top): {bands:?}");
     assert!(bands.windows(2).all(|p| p[1] > p[0]), "{bands:?}");
 }
 
-/// focus-stack's PCB (7 frames, 2048×1536, nearest first) and its tactile switch (10 frames on
-/// a focus rail: the magnification changes by 14 % over the sweep, so its scale bound is
-/// wider than the 0.9–1.1 a lens alone gives). Registration must find every frame; the
-/// residual roughly halves (measured 0.46 and 0.33 of the optics'; the keyboard's 0.44).
+/// focus-stack's PCB (7 frames, 2048×1536, nearest first; its folder also holds focus-stack's
+/// own result, `expected.jpg`, left out) and its tactile switch (10 frames, farthest first, seen
+/// from above: the magnification changes by 14 % over the sweep, macro focusing by extension,
+/// so its scale bound is wider than the 0.9–1.1 elsewhere). `stack init` takes the camera's
+/// focal length and f-number from their EXIF and must find each sweep's direction: the PCB's
+/// from its floor and its breathing, the switch's from its breathing alone (a view from above
+/// has no floor), which then puts the switch's button nearer than the board. Registration must
+/// find every frame; the residual roughly halves (measured 0.46 and 0.33 of the optics'; the
+/// keyboard's 0.44).
 #[test]
 fn focus_stack_examples_register_by_image() {
     let Some(root) = shared_stacks() else { return };
     let tmp = tempfile::tempdir().unwrap();
-    let camera = "width_px = 2048\nheight_px = 1536\npixel_pitch_um = 3.0\nfocal_length_mm = 25.0\nf_number = 2.8";
-    let pcb = make_stack(
+    let (pcb, said) = stack_init(
+        &root.join("focusstack_pcb"),
         &tmp.path().join("pcb"),
-        &frames(
-            &root.join("focusstack_pcb"),
-            (1..=7).map(|i| format!("pcb_{i:03}.jpg")),
-        ),
-        0.20,
-        0.30,
-        camera,
+        &["--pixel-pitch-um", "3", "--exclude", "expected.jpg"],
     );
+    assert!(
+        said.contains("focal_length_mm = 2.5: from the EXIF"),
+        "{said}"
+    );
+    assert!(said.contains("from the images: near → far"), "{said}");
     let r = reconstruct(&pcb, &tmp.path().join("pcb_out"));
+    assert_eq!(r["stack"]["frames"].as_array().map(Vec::len), Some(7));
     let ratio = check_registration(&r, (0.9, 1.1), 0.08);
     eprintln!("pcb: residual after / before registration {ratio:.3}");
     assert!(ratio < 0.75, "{ratio}");
-    let switch = make_stack(
+    let (switch, said) = stack_init(
+        &root.join("focusstack_depthmap"),
         &tmp.path().join("switch"),
-        &frames(
-            &root.join("focusstack_depthmap"),
-            (0..10).map(|i| format!("pcb_{i:03}.JPG")),
-        ),
-        0.20,
-        0.22,
-        camera,
+        &["--pixel-pitch-um", "3"],
     );
-    let r = reconstruct(&switch, &tmp.path().join("switch_out"));
+    assert!(said.contains("from the images: far → near"), "{said}");
+    let out = tmp.path().join("switch_out");
+    let r = reconstruct(&switch, &out);
     let ratio = check_registration(&r, (0.8, 1.2), 0.08);
     eprintln!("switch: residual after / before registration {ratio:.3}");
     assert!(ratio < 0.75, "{ratio}");
+    // The button (image centre) is nearer than the board (the left and right edges).
+    let (w, h, index) = read_pfm(&out.join("depth_index.pfm"));
+    let region = |x0: usize, x1: usize, y0: usize, y1: usize| {
+        let mut v: Vec<f32> = (y0..y1)
+            .flat_map(|y| index[y * w + x0..y * w + x1].iter().copied())
+            .filter(|k| k.is_finite())
+            .collect();
+        v.sort_by(f32::total_cmp);
+        v[v.len() / 2]
+    };
+    let button = region(
+        w / 2 - w / 20,
+        w / 2 + w / 20,
+        h / 2 - h / 20,
+        h / 2 + h / 20,
+    );
+    let board = region(0, w / 20, h / 4, 3 * h / 4).min(region(w - w / 20, w, h / 4, 3 * h / 4));
+    eprintln!("switch: button at focus index {button:.2}, board {board:.2}");
+    assert!(button + 2.0 < board, "{button} {board}");
 }

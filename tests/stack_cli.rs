@@ -19,7 +19,8 @@ fn write_stack(dir: &Path, n: usize) -> Manifest {
         imageio::write_png(&dir.join(&file), &img).unwrap();
         frames.push(FrameManifest {
             file: file.into(),
-            focus_distance_m: 2.0 - 0.5 * i as f64,
+            focus_distance_m: Some(2.0 - 0.5 * i as f64),
+            focus_index: None,
             scale: None,
             lens_position_steps: Some(i as i64 * 10),
             exposure_us: None,
@@ -193,4 +194,171 @@ fn eval_with_a_truth_of_the_wrong_size_is_a_clear_error() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert_eq!(out.status.code(), Some(2), "{err}");
     assert!(err.contains("all-in-focus image is 4x3"), "{err}");
+}
+
+/// Bare frames with no manifest, named the way a camera names them (`shot_0` … `shot_10`,
+/// farthest focus first, so name order sweeps far → near): a floor receding from the bottom of
+/// the view (0.6 m) to the top (2.2 m), lens breathing as the thin lens predicts.
+fn bare_frames(dir: &Path) -> (focusd::reconstruct::synth::Synth, Vec<f64>) {
+    use focusd::reconstruct::synth::{focus_sweep, render, SynthSpec};
+    let (w, h) = (160usize, 120usize);
+    let focus = focus_sweep(0.5, 2.5, 11);
+    let depth: Vec<f32> = (0..w * h)
+        .map(|i| {
+            let up = 1.0 - (i / w) as f64 / (h - 1) as f64;
+            (1.0 / (1.0 / 0.6 + up * (1.0 / 2.2 - 1.0 / 0.6))) as f32
+        })
+        .collect();
+    let spec = SynthSpec {
+        width: w,
+        height: h,
+        channels: 3,
+        focal_length_mm: 25.0,
+        f_number: 1.6,
+        pixel_pitch_um: 12.0,
+        focus_distances_m: focus.clone(),
+        seed: 7,
+        uniform_blur: false,
+        noise: 0.002,
+    };
+    let s = render(&spec, depth);
+    // Frames are near → far; shot_0 is the farthest.
+    let n = s.source.frames.len();
+    for (i, img) in s.source.frames.iter().enumerate() {
+        imageio::write_png(&dir.join(format!("shot_{}.png", n - 1 - i)), img).unwrap();
+    }
+    (s, focus)
+}
+
+fn median(mut v: Vec<f32>) -> f32 {
+    v.retain(|x| x.is_finite());
+    v.sort_by(f32::total_cmp);
+    v[v.len() / 2]
+}
+
+#[test]
+fn stack_init_makes_an_order_only_or_a_metric_stack_from_bare_frames() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("photos");
+    std::fs::create_dir(&dir).unwrap();
+    let (synth, focus) = bare_frames(&dir);
+    let run = |args: &[&str]| {
+        let o = focusd().args(args).output().unwrap();
+        let text = format!(
+            "{}{}",
+            String::from_utf8_lossy(&o.stdout),
+            String::from_utf8_lossy(&o.stderr)
+        );
+        (o.status.code(), text)
+    };
+    let d = dir.to_str().unwrap();
+
+    // PNGs carry no EXIF: every missing camera field is named with its flag, nothing written.
+    let (code, text) = run(&["stack", "init", d]);
+    assert_eq!(code, Some(2), "{text}");
+    for flag in ["--pixel-pitch-um", "--focal-length-mm", "--f-number"] {
+        assert!(text.contains(flag), "{text}");
+    }
+    assert!(!dir.join("stack.toml").exists());
+
+    // Order-only: the images tell the sweep runs far → near (the floor and the breathing).
+    let camera = [
+        "--pixel-pitch-um",
+        "12",
+        "--focal-length-mm",
+        "25",
+        "--f-number",
+        "1.6",
+    ];
+    let (code, text) = run(&[&["stack", "init", d][..], &camera].concat());
+    assert_eq!(code, Some(0), "{text}");
+    assert!(
+        text.contains("sweep direction from the images: far → near"),
+        "{text}"
+    );
+    let m = Manifest::from_toml(&std::fs::read_to_string(dir.join("stack.toml")).unwrap()).unwrap();
+    let names: Vec<String> = m
+        .frames
+        .iter()
+        .map(|f| f.file.display().to_string())
+        .collect();
+    assert_eq!(names[..3], ["shot_0.png", "shot_1.png", "shot_2.png"]);
+    assert_eq!(names[10], "shot_10.png", "natural order");
+    assert_eq!(
+        m.frames[0].focus_index,
+        Some(10.0),
+        "shot_0 is the farthest"
+    );
+    assert!(m.frames.iter().all(|f| f.focus_distance_m.is_none()));
+
+    // Relative depth: each pixel's place in the sweep, against the truth's.
+    let out = tmp.path().join("relative");
+    let o = out.to_str().unwrap();
+    let (code, text) = run(&["reconstruct", d, "--out", o]);
+    assert_eq!(code, Some(0), "{text}");
+    assert!(out.join("depth_index.pfm").exists() && out.join("allfocus.png").exists());
+    for absent in ["depth_m.pfm", "depth_mm.png", "cloud.ply"] {
+        assert!(!out.join(absent).exists(), "{absent}");
+    }
+    let report: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("report.json")).unwrap()).unwrap();
+    assert_eq!(report["depth_units"], "focus_index");
+    let index = imageio::read_pfm(&out.join("depth_index.pfm"))
+        .unwrap()
+        .data;
+    let dioptres: Vec<f64> = focus.iter().map(|z| 1.0 / z).collect();
+    let step = dioptres[0] - dioptres[1];
+    let err: Vec<f32> = index
+        .iter()
+        .zip(&synth.depth_m)
+        .map(|(&k, &z)| (k - ((dioptres[0] - 1.0 / z as f64) / step) as f32).abs())
+        .collect();
+    let med = median(err);
+    eprintln!("order-only: median |focus index error| {med:.3} frames");
+    assert!(med < 0.3, "{med}");
+
+    // What needs metres says so; a relative cloud on request.
+    let (code, text) = run(&["eval", o, "--truth", d]);
+    assert_eq!(code, Some(2), "{text}");
+    assert!(text.contains("relative depth"), "{text}");
+    let (code, text) = run(&["reconstruct", d, "--out", o, "--method", "lightfield"]);
+    assert_eq!(code, Some(2), "{text}");
+    assert!(text.contains("order-only"), "{text}");
+    let (code, text) = run(&["reconstruct", d, "--out", o, "--relative-cloud"]);
+    assert_eq!(code, Some(0), "{text}");
+    assert!(out.join("cloud.ply").exists());
+
+    // A manifest is not replaced without --force; with a focus range the stack is metric.
+    let (code, text) = run(&[&["stack", "init", d][..], &camera].concat());
+    assert_eq!(code, Some(2), "{text}");
+    assert!(text.contains("--force"), "{text}");
+    let range = ["--focus-near-m", "0.5", "--focus-far-m", "2.5", "--force"];
+    let (code, text) = run(&[&["stack", "init", d][..], &camera, &range].concat());
+    assert_eq!(code, Some(0), "{text}");
+    let m = Manifest::from_toml(&std::fs::read_to_string(dir.join("stack.toml")).unwrap()).unwrap();
+    for f in &m.frames {
+        let k: usize = f.file.to_str().unwrap()[5..]
+            .trim_end_matches(".png")
+            .parse()
+            .unwrap();
+        let expect = focus[10 - k];
+        let z = f.focus_distance_m.unwrap();
+        assert!(
+            (z - expect).abs() < 1e-9,
+            "{}: {z} against {expect}",
+            f.file.display()
+        );
+    }
+    let out = tmp.path().join("metric");
+    let (code, text) = run(&["reconstruct", d, "--out", out.to_str().unwrap()]);
+    assert_eq!(code, Some(0), "{text}");
+    let depth = imageio::read_pfm(&out.join("depth_m.pfm")).unwrap().data;
+    let rel: Vec<f32> = depth
+        .iter()
+        .zip(&synth.depth_m)
+        .map(|(&e, &t)| (e - t).abs() / t)
+        .collect();
+    let med = median(rel);
+    eprintln!("metric: median AbsRel {:.2} %", 100.0 * med);
+    assert!(med < 0.03, "{med}");
 }

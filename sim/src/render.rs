@@ -662,7 +662,8 @@ pub fn render_stack(
         imageio::write_png(&out.join(&name), &img)?;
         frames.push(FrameManifest {
             file: name.into(),
-            focus_distance_m: z,
+            focus_distance_m: Some(z),
+            focus_index: None,
             scale: Some(sensor_m[i] / s_ref),
             lens_position_steps: None,
             exposure_us: Some(exposure.exposure_us),

@@ -195,7 +195,7 @@ fn in_focus_plane_matches_the_pinhole_truth() {
     let stack = focusd::stack::Stack::open(dir.path()).unwrap();
     let s_ref = thin_lens_s_mm(25.0, 1.5);
     for f in &stack.frames {
-        let expect = thin_lens_s_mm(25.0, f.focus_distance_m) / s_ref;
+        let expect = thin_lens_s_mm(25.0, f.focus_distance_m.unwrap()) / s_ref;
         assert!((f.scale - expect).abs() < 1e-9);
     }
 }

@@ -116,6 +116,11 @@ pub struct ReconstructArgs {
     /// Keep only targets of these classes (comma-separated; default: all).
     #[arg(long, value_delimiter = ',')]
     pub target_classes: Vec<String>,
+    /// Order-only stacks (focus_index, no distances): also write cloud.ply in relative units
+    /// (z = focus index + 1, x and y back-projected through the pinhole at that z; the shape is
+    /// not metric, hence off unless asked for).
+    #[arg(long)]
+    pub relative_cloud: bool,
 }
 
 fn parse_roi(s: &str) -> Result<[usize; 4], String> {
@@ -238,6 +243,17 @@ pub fn run(args: ReconstructArgs) -> anyhow::Result<ExitCode> {
     params.disparity.tv_iterations = args.tv_iterations;
     params.nlmeans.h_factor = args.nlmeans_h;
     params.registration.mode = args.registration;
+    if stack.order_only && args.targets.is_some() {
+        eprintln!(
+            "error: --targets needs metric depth, and this stack is order-only (focus_index): \
+             give focus distances (focusd stack init --focus-near-m/--focus-far-m)"
+        );
+        return Ok(ExitCode::from(EXIT_INVALID_INPUT));
+    }
+    if !stack.order_only && args.relative_cloud {
+        eprintln!("error: --relative-cloud is for order-only stacks; this one is metric");
+        return Ok(ExitCode::from(EXIT_INVALID_INPUT));
+    }
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("creating {}", args.out.display()))?;
 
@@ -265,19 +281,36 @@ pub fn run(args: ReconstructArgs) -> anyhow::Result<ExitCode> {
         principal_point_px: src.geometry.principal_point_px,
     };
     let roi_box = params.roi;
-    let points = fuse::point_cloud(
-        &out.depth_m,
-        &out.confidence,
-        &out.allfocus,
-        out.channels,
-        out.width,
-        out.height,
-        &cam,
-        args.min_confidence,
-        roi_box,
-    );
+    // Order-only: depth in focus-index units; a cloud (relative units) only on request.
+    let index_map = src.geometry.focus_index_map(&out.depth_m);
+    let cloud_depth = match &index_map {
+        Some(k) => args
+            .relative_cloud
+            .then(|| k.iter().map(|&v| v + 1.0).collect::<Vec<f32>>()),
+        None => Some(out.depth_m.clone()),
+    };
+    let points = match &cloud_depth {
+        Some(depth) => fuse::point_cloud(
+            depth,
+            &out.confidence,
+            &out.allfocus,
+            out.channels,
+            out.width,
+            out.height,
+            &cam,
+            args.min_confidence,
+            roi_box,
+        ),
+        None => Vec::new(),
+    };
     let t_cloud = t_write.elapsed().as_secs_f64();
-    write_outputs(&args.out, &out, &points, args.write_views)?;
+    write_outputs(
+        &args.out,
+        &out,
+        index_map.as_deref(),
+        cloud_depth.is_some().then_some(&points[..]),
+        args.write_views,
+    )?;
     let target_count = match &args.targets {
         Some(spec) => match write_targets(&args, spec, &out, &cam) {
             Ok(n) => Some(n),
@@ -316,6 +349,15 @@ pub fn run(args: ReconstructArgs) -> anyhow::Result<ExitCode> {
             "allfocus": out.average_gradient_allfocus,
         },
         "registration": out.registration,
+        "depth_units": if index_map.is_some() { "focus_index" } else { "m" },
+        "depth_file": if index_map.is_some() { "depth_index.pfm" } else { "depth_m.pfm" },
+        "order_only": index_map.as_ref().map(|_| serde_json::json!({
+            "note": "no focus distance is known, only the frames' order: depth_index.pfm holds \
+                     each pixel's fractional place in the sweep (0 = the nearest frame's focus), \
+                     affine in dioptres where the frames are evenly spaced in dioptres; no \
+                     metric depth, no depth_mm.png; cloud.ply only with --relative-cloud",
+            "relative_cloud": args.relative_cloud,
+        })),
         "points": points.len(),
         "targets": target_count,
         "valid_depth_pixels": valid,
@@ -339,38 +381,43 @@ pub fn run(args: ReconstructArgs) -> anyhow::Result<ExitCode> {
     Ok(ExitCode::SUCCESS)
 }
 
+/// Write the products; an order-only stack's depth (`index_map`) goes to depth_index.pfm in
+/// place of depth_m.pfm and depth_mm.png; `points: None` writes no cloud.
 fn write_outputs(
     dir: &Path,
     out: &reconstruct::Output,
-    points: &[ply::Point],
+    index_map: Option<&[f32]>,
+    points: Option<&[ply::Point]>,
     write_views: bool,
 ) -> anyhow::Result<()> {
     let (w, h) = (out.width, out.height);
-    imageio::write_pfm(
-        &dir.join("depth_m.pfm"),
-        &FloatMap {
-            width: w,
-            height: h,
-            channels: 1,
-            data: out.depth_m.clone(),
-        },
-    )?;
-    let mm: Vec<u16> = out
-        .depth_m
-        .iter()
-        .map(|&d| {
-            if d.is_finite() && d > 0.0 {
-                (d * 1000.0).round().clamp(1.0, 65535.0) as u16
-            } else {
-                0
-            }
-        })
-        .collect();
     let img = |r: Option<Image>| r.context("image buffer size");
-    imageio::write_png(
-        &dir.join("depth_mm.png"),
-        &img(Image::from_u16(w, h, 1, mm))?,
-    )?;
+    let pfm = |data: &[f32]| FloatMap {
+        width: w,
+        height: h,
+        channels: 1,
+        data: data.to_vec(),
+    };
+    if let Some(k) = index_map {
+        imageio::write_pfm(&dir.join("depth_index.pfm"), &pfm(k))?;
+    } else {
+        imageio::write_pfm(&dir.join("depth_m.pfm"), &pfm(&out.depth_m))?;
+        let mm: Vec<u16> = out
+            .depth_m
+            .iter()
+            .map(|&d| {
+                if d.is_finite() && d > 0.0 {
+                    (d * 1000.0).round().clamp(1.0, 65535.0) as u16
+                } else {
+                    0
+                }
+            })
+            .collect();
+        imageio::write_png(
+            &dir.join("depth_mm.png"),
+            &img(Image::from_u16(w, h, 1, mm))?,
+        )?;
+    }
     let conf: Vec<u8> = out
         .confidence
         .iter()
@@ -383,7 +430,10 @@ fn write_outputs(
     imageio::write_png(
         &dir.join("depth_preview.png"),
         &img({
-            let (pw, ph, rgb) = focusd::preview::depth_preview(&out.depth_m, w, h);
+            let (pw, ph, rgb) = match index_map {
+                Some(k) => focusd::preview::index_preview(k, w, h),
+                None => focusd::preview::depth_preview(&out.depth_m, w, h),
+            };
             Image::from_u8(pw, ph, 3, rgb)
         })?,
     )?;
@@ -392,7 +442,9 @@ fn write_outputs(
         &dir.join("allfocus.png"),
         &img(Image::from_f32(w, h, out.channels, &out.allfocus, bits))?,
     )?;
-    ply::write(&dir.join("cloud.ply"), points)?;
+    if let Some(points) = points {
+        ply::write(&dir.join("cloud.ply"), points)?;
+    }
     if write_views {
         if let Some(lf) = &out.lightfield {
             std::fs::create_dir_all(dir.join("views"))?;
@@ -613,6 +665,14 @@ impl ProgressBar {
 }
 
 pub fn run_eval(args: EvalArgs) -> anyhow::Result<ExitCode> {
+    if !args.out.join("depth_m.pfm").exists() && args.out.join("depth_index.pfm").exists() {
+        eprintln!(
+            "error: {} holds relative depth (depth_index.pfm, an order-only stack): focusd eval \
+             scores metric depth; give the stack focus distances to compare with a truth",
+            args.out.display()
+        );
+        return Ok(ExitCode::from(EXIT_INVALID_INPUT));
+    }
     let stack = match Stack::open(&args.truth) {
         Ok(s) => s,
         Err(err) => {

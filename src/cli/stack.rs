@@ -1,4 +1,4 @@
-//! `focusd stack check DIR [--registration MODE]`.
+//! `focusd stack check DIR [--registration MODE]` and `focusd stack init DIR`.
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -7,7 +7,8 @@ use focusd::reconstruct::register::{
     FrameRegistration, RegisterParams, Registration, StackRegistration,
 };
 use focusd::reconstruct::{register_frames, StackGeometry};
-use focusd::stack::{FrameCheck, Stack, StackError};
+use focusd::stack::init::{self, InitError, InitOptions, Spacing, Sweep};
+use focusd::stack::{FrameCheck, Stack, StackError, MANIFEST_FILE};
 
 use super::EXIT_INVALID_INPUT;
 
@@ -32,10 +33,61 @@ enum StackCommand {
         #[arg(long, value_enum)]
         registration: Option<Registration>,
     },
+    /// Write `stack.toml` for a folder of photos: frames in name order, the camera from EXIF
+    /// or the flags, focus distances from --focus-near-m/--focus-far-m or EXIF, else an
+    /// order-only stack (relative depth). Says where every value came from.
+    Init(InitArgs),
+}
+
+/// Arguments of `focusd stack init`.
+#[derive(Debug, clap::Args)]
+struct InitArgs {
+    /// The folder of frames (.png, .jpg, .jpeg, .tif, .tiff; 8- or 16-bit).
+    dir: PathBuf,
+    /// Write the stack here instead (links to the frames plus stack.toml), e.g. when DIR is
+    /// read-only.
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Sensor pixel pitch (µm), where EXIF does not give it.
+    #[arg(long)]
+    pixel_pitch_um: Option<f64>,
+    /// Focal length (mm), over EXIF's.
+    #[arg(long)]
+    focal_length_mm: Option<f64>,
+    /// f-number, over EXIF's.
+    #[arg(long)]
+    f_number: Option<f64>,
+    /// Nearest focus of the sweep (m); with --focus-far-m, the frames get distances spread
+    /// over the range (see --spacing). Without both: EXIF's, else order-only.
+    #[arg(long, requires = "focus_far_m")]
+    focus_near_m: Option<f64>,
+    /// Farthest focus of the sweep (m).
+    #[arg(long, requires = "focus_near_m")]
+    focus_far_m: Option<f64>,
+    /// How the distances spread over the range.
+    #[arg(long, value_enum, default_value_t = Spacing::Dioptres)]
+    spacing: Spacing,
+    /// Which way the files, in name order, sweep the focus (`auto`: from the images).
+    #[arg(long, value_enum, default_value_t = Sweep::Auto)]
+    sweep: Sweep,
+    /// Leave these names out (exact, or `*` wildcards; repeatable), e.g. a stacker's result.
+    #[arg(long)]
+    exclude: Vec<String>,
+    /// Replace an existing stack.toml.
+    #[arg(long)]
+    force: bool,
 }
 
 pub fn run(args: StackArgs) -> anyhow::Result<ExitCode> {
     match args.command {
+        StackCommand::Init(a) => match init_stack(&a) {
+            Ok(()) => Ok(ExitCode::SUCCESS),
+            Err(InitFailure::Input(msg)) => {
+                eprintln!("error: {msg}");
+                Ok(ExitCode::from(EXIT_INVALID_INPUT))
+            }
+            Err(InitFailure::Other(e)) => Err(e),
+        },
         StackCommand::Check {
             dir,
             json,
@@ -80,6 +132,200 @@ pub fn run(args: StackArgs) -> anyhow::Result<ExitCode> {
             }
         },
     }
+}
+
+/// Why `stack init` wrote nothing: the user's input (exit 2), or the machine.
+enum InitFailure {
+    Input(String),
+    Other(anyhow::Error),
+}
+
+impl From<InitError> for InitFailure {
+    fn from(e: InitError) -> Self {
+        match e {
+            InitError::Io { .. } => InitFailure::Other(e.into()),
+            _ => InitFailure::Input(e.to_string()),
+        }
+    }
+}
+
+impl From<StackError> for InitFailure {
+    fn from(e: StackError) -> Self {
+        match e {
+            StackError::Invalid { .. } | StackError::Parse { .. } | StackError::Image(_) => {
+                InitFailure::Input(e.to_string())
+            }
+            StackError::Io { .. } => InitFailure::Other(e.into()),
+        }
+    }
+}
+
+fn other(e: impl Into<anyhow::Error>) -> InitFailure {
+    InitFailure::Other(e.into())
+}
+
+fn init_stack(a: &InitArgs) -> Result<(), InitFailure> {
+    let files = init::list_frames(&a.dir, &a.exclude)?;
+    let out = a.out.clone().unwrap_or_else(|| a.dir.clone());
+    let manifest_path = out.join(MANIFEST_FILE);
+    if manifest_path.exists() && !a.force {
+        return Err(InitFailure::Input(format!(
+            "{} exists: pass --force to replace it",
+            manifest_path.display()
+        )));
+    }
+    let (w, h) = image::image_dimensions(a.dir.join(&files[0]))
+        .map_err(|e| InitFailure::Input(format!("{}: {e}", a.dir.join(&files[0]).display())))?;
+    let (w, h) = (w as usize, h as usize);
+    let exif: Vec<_> = files
+        .iter()
+        .map(|f| init::read_exif(&a.dir.join(f), w, h))
+        .collect();
+    if a.out.is_some() {
+        std::fs::create_dir_all(&out).map_err(other)?;
+        let src = std::fs::canonicalize(&a.dir).map_err(other)?;
+        for f in &files {
+            let link = out.join(f);
+            if std::fs::symlink_metadata(&link).is_ok() {
+                std::fs::remove_file(&link).map_err(other)?;
+            }
+            std::os::unix::fs::symlink(src.join(f), &link).map_err(other)?;
+        }
+    }
+    let opts = InitOptions {
+        pixel_pitch_um: a.pixel_pitch_um,
+        focal_length_mm: a.focal_length_mm,
+        f_number: a.f_number,
+        focus_m: a.focus_near_m.zip(a.focus_far_m).map(|(n, f)| [n, f]),
+        spacing: Some(a.spacing),
+        exclude: a.exclude.clone(),
+    };
+    let size = (w, h);
+    let far_to_near = a.sweep == Sweep::FarToNear;
+    // Every frame checked (sizes, formats, readability) together with the camera fields:
+    // every problem at once.
+    let (mut draft, missing) = match init::draft(&files, size, &exif, &opts, far_to_near) {
+        Ok(d) => (d, Vec::new()),
+        Err(InitError::Missing(missing)) => {
+            let placeholders = InitOptions {
+                pixel_pitch_um: Some(opts.pixel_pitch_um.unwrap_or(1.0)),
+                focal_length_mm: Some(opts.focal_length_mm.unwrap_or(1.0)),
+                f_number: Some(opts.f_number.unwrap_or(1.0)),
+                ..opts.clone()
+            };
+            let d = init::draft(&files, size, &exif, &placeholders, far_to_near)?;
+            (d, missing)
+        }
+        Err(e) => return Err(e.into()),
+    };
+    let problems = match Stack::from_manifest(&out, &draft.manifest, FrameCheck::Headers) {
+        Ok(_) => Vec::new(),
+        Err(problems) => problems.iter().map(|p| p.to_string()).collect(),
+    };
+    if !missing.is_empty() || !problems.is_empty() {
+        let mut msg = format!("{}: cannot write a stack:", a.dir.display());
+        for m in missing.iter().chain(&problems) {
+            msg.push_str(&format!("\n  - {m}"));
+        }
+        if problems.iter().any(|p| p.contains("expected")) {
+            msg.push_str("\n  (a file that is not a frame can be left out with --exclude NAME)");
+        }
+        return Err(InitFailure::Input(msg));
+    }
+    let metric_from_exif =
+        draft.manifest.frames[0].focus_distance_m.is_some() && opts.focus_m.is_none();
+    if a.sweep == Sweep::Auto && !metric_from_exif {
+        let (floor, breathing) = sweep_from_images(&out, &files, size, &exif, &opts)?;
+        let words = |v: Option<bool>| match v {
+            Some(true) => "near → far",
+            Some(false) => "far → near",
+            None => "undecided",
+        };
+        // Both cues are priors (see their docs): one decisive and the other not against it
+        // decides; a conflict leaves name order as near → far.
+        let decided = match (floor.near_to_far, breathing) {
+            (Some(a), Some(b)) if a != b => None,
+            (Some(a), _) | (None, Some(a)) => Some(a),
+            (None, None) => None,
+        };
+        draft = init::draft(&files, size, &exif, &opts, decided == Some(false))?;
+        draft.provenance.push(format!(
+            "sweep direction from the images: {} (floor cue: the sharpest frame's index changes \
+             by {:+.2} from the bottom row to the top, correlation {:+.2}, a nearer floor at the \
+             bottom of the view -> {}; breathing cue: magnification against file order -> {}){}",
+            match decided {
+                Some(v) => words(Some(v)).to_string(),
+                None => "not told, name order taken as near → far".to_string(),
+            },
+            floor.index_rise_bottom_to_top,
+            floor.correlation,
+            words(floor.near_to_far),
+            words(breathing),
+            "; pass --sweep if wrong",
+        ));
+    }
+    let text = draft.to_toml();
+    focusd::imageio::write_file_atomic(&manifest_path, text.as_bytes()).map_err(other)?;
+    let stack = Stack::open(&out)?;
+    for line in &draft.provenance {
+        println!("{line}");
+    }
+    print!("{}", stack.summary());
+    println!("wrote {}", manifest_path.display());
+    Ok(())
+}
+
+/// Reconstruct the stack as order-only, files near → far in name order, and read the
+/// direction off the relative depth ([`init::sweep_evidence`]) and off the magnification that
+/// registration measured ([`init::breathing_evidence`]; frames it left at the optics count as
+/// unmeasured).
+fn sweep_from_images(
+    out: &std::path::Path,
+    files: &[String],
+    size: (usize, usize),
+    exif: &[init::ExifFields],
+    opts: &InitOptions,
+) -> Result<(init::SweepEvidence, Option<bool>), InitFailure> {
+    let order = InitOptions {
+        focus_m: None,
+        ..opts.clone()
+    };
+    let mut draft = init::draft(files, size, exif, &order, false)?;
+    // EXIF distances would make it metric: force order-only for this look.
+    for (i, f) in draft.manifest.frames.iter_mut().enumerate() {
+        f.focus_distance_m = None;
+        f.focus_index = Some(i as f64);
+    }
+    let stack =
+        Stack::from_manifest(out, &draft.manifest, FrameCheck::Headers).map_err(|problems| {
+            StackError::Invalid {
+                path: out.join(MANIFEST_FILE),
+                problems,
+            }
+        })?;
+    let src = focusd::reconstruct::StackSource::new(&stack).map_err(other)?;
+    let params = focusd::reconstruct::Params::default();
+    let o = focusd::reconstruct::reconstruct(&src, &params, &mut |_, _, _| {}).map_err(other)?;
+    let index = src
+        .geometry
+        .focus_index_map(&o.depth_m)
+        .ok_or_else(|| other(anyhow::anyhow!("order-only stack without an index map")))?;
+    let floor = init::sweep_evidence(&index, &o.confidence, o.width, o.height, files.len());
+    // Registration's frames are near → far in the stack, which is name order here.
+    let scales: Vec<f64> = o
+        .registration
+        .as_ref()
+        .map(|r| {
+            r.frames
+                .iter()
+                .map(|f| match f.source {
+                    "image" | "reference" => f.scale,
+                    _ => f64::NAN,
+                })
+                .collect()
+        })
+        .unwrap_or_default();
+    Ok((floor, init::breathing_evidence(&scales)))
 }
 
 /// Register a validated stack's frames by image.

@@ -268,7 +268,8 @@ pub fn build_stack(src: &Path, out: &Path, opts: &HciStackOptions) -> Result<(),
         imageio::write_png(&out.join(&file), &img)?;
         frames.push(FrameManifest {
             file: file.clone(),
-            focus_distance_m: cam.depth_m(d),
+            focus_distance_m: Some(cam.depth_m(d)),
+            focus_index: None,
             scale: Some(1.0),
             lens_position_steps: None,
             exposure_us: None,

@@ -58,7 +58,12 @@ pub enum ReconstructError {
 /// Geometry of one frame, as the algorithms need it.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct FrameGeometry {
+    /// Distance in focus (m); in an order-only stack the reciprocal of its pseudo-dioptre
+    /// (see [`StackGeometry::dioptres`]).
     pub focus_distance_m: f64,
+    /// Place in the sweep of an order-only stack (0 = nearest), else `None`.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub focus_index: Option<f64>,
     pub sensor_distance_mm: f64,
     /// Magnification relative to the reference frame.
     pub scale: f64,
@@ -84,16 +89,24 @@ pub struct StackGeometry {
     pub frames: Vec<FrameGeometry>,
     /// Views per side of the grid a shift-and-add stack was made from (e.g. 9 for HCI).
     pub lightfield_views_per_side: Option<usize>,
+    /// Only the frames' order is known: depth comes out in focus-index units.
+    pub order_only: bool,
 }
 
 impl StackGeometry {
     pub fn from_stack(stack: &Stack) -> Result<Self, ReconstructError> {
         let lf = hci::LightfieldManifest::load_for(stack)?;
+        let top = index_top(stack.frames.iter().filter_map(|f| f.focus_index));
         let frames = stack
             .frames
             .iter()
             .map(|f| FrameGeometry {
-                focus_distance_m: f.focus_distance_m,
+                focus_distance_m: match (f.focus_distance_m, f.focus_index) {
+                    (Some(z), _) => z,
+                    (None, Some(k)) => 1.0 / (top - k),
+                    (None, None) => f64::NAN,
+                },
+                focus_index: f.focus_index,
                 sensor_distance_mm: f.sensor_distance_mm,
                 scale: f.scale,
                 shift_px: [0.0, 0.0],
@@ -122,10 +135,16 @@ impl StackGeometry {
             reference: stack.reference,
             frames,
             lightfield_views_per_side: lf.map(|m| m.views_per_side),
+            order_only: stack.order_only,
         })
     }
 
-    /// Frame focus in dioptres (decreasing, frames near → far).
+    /// Frame focus in dioptres (decreasing, frames near → far). In an order-only stack,
+    /// pseudo-dioptres `top − focus_index` (top = largest index + 1): one unit per index unit,
+    /// decreasing near → far and positive, so the direct path's peak fit, regularisation and
+    /// all-in-focus blend run unchanged, and its "not beyond infinity focus" clamp sits one
+    /// unit past the farthest frame. Physically this assumes the frames evenly spaced in
+    /// dioptres (a lens stepped evenly); the depth is then affine in true dioptres.
     pub fn dioptres(&self) -> Vec<f64> {
         self.frames
             .iter()
@@ -144,10 +163,26 @@ impl StackGeometry {
             .collect()
     }
 
+    /// An order-only stack's depth map (pseudo-metres from [`reconstruct`]) in focus-index
+    /// units: fractional place in the sweep, 0 = the nearest frame's focus; `None` for a
+    /// metric stack.
+    pub fn focus_index_map(&self, depth: &[f32]) -> Option<Vec<f32>> {
+        if !self.order_only {
+            return None;
+        }
+        let top = index_top(self.frames.iter().filter_map(|f| f.focus_index)) as f32;
+        Some(depth.iter().map(|&z| top - 1.0 / z).collect())
+    }
+
     /// Pinhole focal length of the reference frame in pixels (eq. 14): s₀ / pitch.
     pub fn focal_length_px(&self) -> f64 {
         self.frames[self.reference].sensor_distance_mm * 1000.0 / self.pixel_pitch_um
     }
+}
+
+/// One past the largest focus index (the pseudo-dioptre origin of an order-only stack).
+fn index_top(indices: impl Iterator<Item = f64>) -> f64 {
+    indices.fold(f64::NEG_INFINITY, f64::max) + 1.0
 }
 
 /// Where frames come from: a stack on disk, or memory (benchmarks, tests).
@@ -392,6 +427,14 @@ pub fn reconstruct(
             "window {}x{} is too small",
             win.width, win.height
         )));
+    }
+    if g.order_only && params.method == Method::Lightfield {
+        return Err(ReconstructError::Param(
+            "the light-field path needs each frame's focus distance (its refocus geometry is \
+             metric), and this stack is order-only (focus_index): use --method direct, or give \
+             focus_distance_m (e.g. focusd stack init --focus-near-m/--focus-far-m)"
+                .into(),
+        ));
     }
     match params.method {
         Method::Direct => run_direct(src, params, win, progress),

@@ -169,6 +169,7 @@ pub fn render(spec: &SynthSpec, depth_m: Vec<f32>) -> Synth {
             .zip(&sensor)
             .map(|(&z, &s)| FrameGeometry {
                 focus_distance_m: z,
+                focus_index: None,
                 sensor_distance_mm: s,
                 scale: s / s_ref,
                 shift_px: [0.0, 0.0],
@@ -176,6 +177,7 @@ pub fn render(spec: &SynthSpec, depth_m: Vec<f32>) -> Synth {
             })
             .collect(),
         lightfield_views_per_side: None,
+        order_only: false,
     };
     Synth {
         source: MemorySource { geometry, frames },

@@ -457,7 +457,8 @@ async fn acquire_stack(
         size = (frame.image.width as u32, frame.image.height as u32);
         manifest_frames.push(FrameManifest {
             file: name.into(),
-            focus_distance_m: f.focus_distance_m,
+            focus_distance_m: Some(f.focus_distance_m),
+            focus_index: None,
             scale: None,
             lens_position_steps: Some(f.lens_position_steps),
             exposure_us: Some(frame.meta.exposure_us),
