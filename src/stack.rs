@@ -197,6 +197,11 @@ pub enum Problem {
     },
     /// Some frames give `scale` and others don't: they could refer to different references.
     MixedScale,
+    /// A number that must be finite (any sign) is not.
+    NotFinite {
+        key: String,
+        value: f64,
+    },
     /// A frame gives neither `focus_distance_m` nor `focus_index`, or both.
     FocusMissing {
         file: PathBuf,
@@ -263,6 +268,9 @@ impl fmt::Display for Problem {
                  ({focal_length_mm} mm): no real image forms",
                 file.display()
             ),
+            Problem::NotFinite { key, value } => {
+                write!(f, "{key} = {value} must be a finite number")
+            }
             Problem::FocusMissing { file, both: false } => write!(
                 f,
                 "{}: gives neither focus_distance_m nor focus_index (one of them is needed)",
@@ -425,7 +433,7 @@ impl Stack {
         }
         for (i, f) in m.frames.iter().enumerate() {
             if let Some(k) = f.focus_index.filter(|k| !k.is_finite()) {
-                problems.push(Problem::NotPositive {
+                problems.push(Problem::NotFinite {
                     key: format!("frames[{i}].focus_index ({})", f.file.display()),
                     value: k,
                 });

@@ -260,6 +260,11 @@ fn stack_init_makes_an_order_only_or_a_metric_stack_from_bare_frames() {
         assert!(text.contains(flag), "{text}");
     }
     assert!(!dir.join("stack.toml").exists());
+    // Nor with --out: nothing is linked or made before everything checked out.
+    let elsewhere = tmp.path().join("elsewhere");
+    let (code, _) = run(&["stack", "init", d, "--out", elsewhere.to_str().unwrap()]);
+    assert_eq!(code, Some(2));
+    assert!(!elsewhere.exists());
 
     // Order-only: the images tell the sweep runs far → near (the floor and the breathing).
     let camera = [
@@ -349,9 +354,10 @@ fn stack_init_makes_an_order_only_or_a_metric_stack_from_bare_frames() {
             f.file.display()
         );
     }
-    let out = tmp.path().join("metric");
-    let (code, text) = run(&["reconstruct", d, "--out", out.to_str().unwrap()]);
+    // Into the same OUT as the relative run: its files of the other kind go.
+    let (code, text) = run(&["reconstruct", d, "--out", o]);
     assert_eq!(code, Some(0), "{text}");
+    assert!(!out.join("depth_index.pfm").exists() && out.join("depth_mm.png").exists());
     let depth = imageio::read_pfm(&out.join("depth_m.pfm")).unwrap().data;
     let rel: Vec<f32> = depth
         .iter()

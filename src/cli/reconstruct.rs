@@ -117,8 +117,8 @@ pub struct ReconstructArgs {
     #[arg(long, value_delimiter = ',')]
     pub target_classes: Vec<String>,
     /// Order-only stacks (focus_index, no distances): also write cloud.ply in relative units
-    /// (z = focus index + 1, x and y back-projected through the pinhole at that z; the shape is
-    /// not metric, hence off unless asked for).
+    /// (z = focus index − the nearest frame's + 1, x and y back-projected through the pinhole at
+    /// that z; the shape is not metric, hence off unless asked for).
     #[arg(long)]
     pub relative_cloud: bool,
 }
@@ -284,9 +284,17 @@ pub fn run(args: ReconstructArgs) -> anyhow::Result<ExitCode> {
     // Order-only: depth in focus-index units; a cloud (relative units) only on request.
     let index_map = src.geometry.focus_index_map(&out.depth_m);
     let cloud_depth = match &index_map {
-        Some(k) => args
-            .relative_cloud
-            .then(|| k.iter().map(|&v| v + 1.0).collect::<Vec<f32>>()),
+        Some(k) => args.relative_cloud.then(|| {
+            // One unit in front of the nearest frame's focus index, so every depth is positive
+            // (the end fit stays within half a step of the sweep).
+            let first = src
+                .geometry
+                .frames
+                .iter()
+                .filter_map(|f| f.focus_index)
+                .fold(f64::INFINITY, f64::min) as f32;
+            k.iter().map(|&v| v - first + 1.0).collect::<Vec<f32>>()
+        }),
         None => Some(out.depth_m.clone()),
     };
     let points = match &cloud_depth {
@@ -353,8 +361,9 @@ pub fn run(args: ReconstructArgs) -> anyhow::Result<ExitCode> {
         "depth_file": if index_map.is_some() { "depth_index.pfm" } else { "depth_m.pfm" },
         "order_only": index_map.as_ref().map(|_| serde_json::json!({
             "note": "no focus distance is known, only the frames' order: depth_index.pfm holds \
-                     each pixel's fractional place in the sweep (0 = the nearest frame's focus), \
-                     affine in dioptres where the frames are evenly spaced in dioptres; no \
+                     each pixel's depth in the manifest's focus_index units (stack init writes \
+                     0, 1, 2, …: the fractional place in the sweep, 0 = the nearest frame's \
+                     focus), affine in dioptres where the frames are evenly spaced in dioptres; no \
                      metric depth, no depth_mm.png; cloud.ply only with --relative-cloud",
             "relative_cloud": args.relative_cloud,
         })),
@@ -366,7 +375,12 @@ pub fn run(args: ReconstructArgs) -> anyhow::Result<ExitCode> {
             "min_confidence": (args.min_confidence as f64 * 1e6).round() / 1e6,
             "left_out_low_confidence": valid - confident,
             "left_out_fraction": (valid - confident) as f64 / valid.max(1) as f64,
-            "note": "depth_m.pfm stays dense; cloud.ply leaves out the pixels whose confidence is below min_confidence (and, with an ROI, those outside it)",
+            "written": cloud_depth.is_some(),
+            "note": if index_map.is_some() {
+                "depth_index.pfm stays dense; cloud.ply (only with --relative-cloud) leaves out the pixels whose confidence is below min_confidence (and, with an ROI, those outside it)"
+            } else {
+                "depth_m.pfm stays dense; cloud.ply leaves out the pixels whose confidence is below min_confidence (and, with an ROI, those outside it)"
+            },
         },
         "log": out.log,
     });
@@ -398,6 +412,20 @@ fn write_outputs(
         channels: 1,
         data: data.to_vec(),
     };
+    // A rerun into the same OUT must not leave the other kind's files behind.
+    let stale: &[&str] = match (index_map.is_some(), points.is_some()) {
+        (true, true) => &["depth_m.pfm", "depth_mm.png"],
+        (true, false) => &["depth_m.pfm", "depth_mm.png", "cloud.ply"],
+        (false, _) => &["depth_index.pfm"],
+    };
+    for name in stale {
+        match std::fs::remove_file(dir.join(name)) {
+            Err(e) if e.kind() != std::io::ErrorKind::NotFound => {
+                return Err(anyhow::Error::new(e).context(format!("removing a stale {name}")))
+            }
+            _ => {}
+        }
+    }
     if let Some(k) = index_map {
         imageio::write_pfm(&dir.join("depth_index.pfm"), &pfm(k))?;
     } else {
@@ -665,7 +693,16 @@ impl ProgressBar {
 }
 
 pub fn run_eval(args: EvalArgs) -> anyhow::Result<ExitCode> {
-    if !args.out.join("depth_m.pfm").exists() && args.out.join("depth_index.pfm").exists() {
+    // What the reconstruction in OUT wrote (report.json), else which depth file is there.
+    let units = std::fs::read(args.out.join("report.json"))
+        .ok()
+        .and_then(|b| serde_json::from_slice::<serde_json::Value>(&b).ok())
+        .and_then(|v| v["depth_units"].as_str().map(str::to_owned));
+    let relative = match units.as_deref() {
+        Some(u) => u == "focus_index",
+        None => !args.out.join("depth_m.pfm").exists() && args.out.join("depth_index.pfm").exists(),
+    };
+    if relative {
         eprintln!(
             "error: {} holds relative depth (depth_index.pfm, an order-only stack): focusd eval \
              scores metric depth; give the stack focus distances to compare with a truth",
@@ -682,6 +719,14 @@ pub fn run_eval(args: EvalArgs) -> anyhow::Result<ExitCode> {
     };
     if stack.truth.is_none() {
         eprintln!("error: {} has no [truth] table", args.truth.display());
+        return Ok(ExitCode::from(EXIT_INVALID_INPUT));
+    }
+    if stack.order_only {
+        eprintln!(
+            "error: {} is order-only (focus_index): a truth in metres needs the frames' focus \
+             distances",
+            args.truth.display()
+        );
         return Ok(ExitCode::from(EXIT_INVALID_INPUT));
     }
     if args.bands.len() < 2

@@ -166,7 +166,19 @@ fn other(e: impl Into<anyhow::Error>) -> InitFailure {
 
 fn init_stack(a: &InitArgs) -> Result<(), InitFailure> {
     let files = init::list_frames(&a.dir, &a.exclude)?;
-    let out = a.out.clone().unwrap_or_else(|| a.dir.clone());
+    // `--out` naming DIR itself (or the same folder through a link) is no `--out` at all: its
+    // frames must never be replaced by links.
+    let same_dir = match &a.out {
+        Some(o) => match (std::fs::canonicalize(o), std::fs::canonicalize(&a.dir)) {
+            (Ok(x), Ok(y)) => x == y,
+            _ => false,
+        },
+        None => true,
+    };
+    let out = match &a.out {
+        Some(o) if !same_dir => o.clone(),
+        _ => a.dir.clone(),
+    };
     let manifest_path = out.join(MANIFEST_FILE);
     if manifest_path.exists() && !a.force {
         return Err(InitFailure::Input(format!(
@@ -181,17 +193,6 @@ fn init_stack(a: &InitArgs) -> Result<(), InitFailure> {
         .iter()
         .map(|f| init::read_exif(&a.dir.join(f), w, h))
         .collect();
-    if a.out.is_some() {
-        std::fs::create_dir_all(&out).map_err(other)?;
-        let src = std::fs::canonicalize(&a.dir).map_err(other)?;
-        for f in &files {
-            let link = out.join(f);
-            if std::fs::symlink_metadata(&link).is_ok() {
-                std::fs::remove_file(&link).map_err(other)?;
-            }
-            std::os::unix::fs::symlink(src.join(f), &link).map_err(other)?;
-        }
-    }
     let opts = InitOptions {
         pixel_pitch_um: a.pixel_pitch_um,
         focal_length_mm: a.focal_length_mm,
@@ -202,25 +203,38 @@ fn init_stack(a: &InitArgs) -> Result<(), InitFailure> {
     };
     let size = (w, h);
     let far_to_near = a.sweep == Sweep::FarToNear;
-    // Every frame checked (sizes, formats, readability) together with the camera fields:
-    // every problem at once.
-    let (mut draft, missing) = match init::draft(&files, size, &exif, &opts, far_to_near) {
-        Ok(d) => (d, Vec::new()),
-        Err(InitError::Missing(missing)) => {
+    // Every frame checked (sizes, formats, readability) together with the camera fields and
+    // the focus range: every problem at once, all against DIR (nothing is written yet).
+    let mut missing = Vec::new();
+    let mut draft = match init::draft(&files, size, &exif, &opts, far_to_near) {
+        Ok(d) => Some(d),
+        Err(InitError::Missing(m)) => {
+            missing = m;
             let placeholders = InitOptions {
                 pixel_pitch_um: Some(opts.pixel_pitch_um.unwrap_or(1.0)),
                 focal_length_mm: Some(opts.focal_length_mm.unwrap_or(1.0)),
                 f_number: Some(opts.f_number.unwrap_or(1.0)),
                 ..opts.clone()
             };
-            let d = init::draft(&files, size, &exif, &placeholders, far_to_near)?;
-            (d, missing)
+            match init::draft(&files, size, &exif, &placeholders, far_to_near) {
+                Ok(d) => Some(d),
+                Err(e) => {
+                    missing.push(e.to_string());
+                    None
+                }
+            }
         }
-        Err(e) => return Err(e.into()),
+        Err(e) => {
+            missing.push(e.to_string());
+            None
+        }
     };
-    let problems = match Stack::from_manifest(&out, &draft.manifest, FrameCheck::Headers) {
-        Ok(_) => Vec::new(),
-        Err(problems) => problems.iter().map(|p| p.to_string()).collect(),
+    let problems = match &draft {
+        Some(d) => match Stack::from_manifest(&a.dir, &d.manifest, FrameCheck::Headers) {
+            Ok(_) => Vec::new(),
+            Err(problems) => problems.iter().map(|p| p.to_string()).collect(),
+        },
+        None => Vec::new(),
     };
     if !missing.is_empty() || !problems.is_empty() {
         let mut msg = format!("{}: cannot write a stack:", a.dir.display());
@@ -232,10 +246,23 @@ fn init_stack(a: &InitArgs) -> Result<(), InitFailure> {
         }
         return Err(InitFailure::Input(msg));
     }
+    let Some(mut draft) = draft.take() else {
+        return Err(InitFailure::Input("no manifest could be drafted".into()));
+    };
     let metric_from_exif =
         draft.manifest.frames[0].focus_distance_m.is_some() && opts.focus_m.is_none();
+    if metric_from_exif && a.sweep != Sweep::Auto {
+        draft
+            .provenance
+            .push("--sweep is not used: every frame's EXIF gives its own focus distance".into());
+    }
     if a.sweep == Sweep::Auto && !metric_from_exif {
-        let (floor, breathing) = sweep_from_images(&out, &files, size, &exif, &opts)?;
+        let (floor, breathing) = sweep_from_images(&a.dir, &files, size, &exif, &opts)?;
+        // A camera that moves on a rail (metres spacing) magnifies the other way; a frame
+        // stored rotated (EXIF orientation) turns the floor cue's rows.
+        let breathing = breathing.filter(|_| a.spacing != Spacing::Metres);
+        let upright = exif.iter().all(|e| e.orientation.is_none_or(|o| o == 1));
+        let floor_dir = floor.near_to_far.filter(|_| upright);
         let words = |v: Option<bool>| match v {
             Some(true) => "near → far",
             Some(false) => "far → near",
@@ -243,7 +270,7 @@ fn init_stack(a: &InitArgs) -> Result<(), InitFailure> {
         };
         // Both cues are priors (see their docs): one decisive and the other not against it
         // decides; a conflict leaves name order as near → far.
-        let decided = match (floor.near_to_far, breathing) {
+        let decided = match (floor_dir, breathing) {
             (Some(a), Some(b)) if a != b => None,
             (Some(a), _) | (None, Some(a)) => Some(a),
             (None, None) => None,
@@ -252,17 +279,30 @@ fn init_stack(a: &InitArgs) -> Result<(), InitFailure> {
         draft.provenance.push(format!(
             "sweep direction from the images: {} (floor cue: the sharpest frame's index changes \
              by {:+.2} from the bottom row to the top, correlation {:+.2}, a nearer floor at the \
-             bottom of the view -> {}; breathing cue: magnification against file order -> {}){}",
+             bottom of the view -> {}{}; breathing cue: magnification against file order -> \
+             {}{}); pass --sweep if wrong",
             match decided {
                 Some(v) => words(Some(v)).to_string(),
                 None => "not told, name order taken as near → far".to_string(),
             },
             floor.index_rise_bottom_to_top,
             floor.correlation,
-            words(floor.near_to_far),
+            words(floor_dir),
+            if upright {
+                ""
+            } else {
+                ", not used: frames stored rotated (EXIF orientation)"
+            },
             words(breathing),
-            "; pass --sweep if wrong",
+            if a.spacing == Spacing::Metres {
+                ", not used: a rail (--spacing metres) magnifies the other way"
+            } else {
+                ""
+            },
         ));
+    }
+    if out != a.dir {
+        link_frames(&a.dir, &out, &files)?;
     }
     let text = draft.to_toml();
     focusd::imageio::write_file_atomic(&manifest_path, text.as_bytes()).map_err(other)?;
@@ -275,12 +315,38 @@ fn init_stack(a: &InitArgs) -> Result<(), InitFailure> {
     Ok(())
 }
 
+/// Link each frame of `src` into `out` (created); an existing link of that name is replaced,
+/// anything else of that name is an error (never removed).
+fn link_frames(
+    src: &std::path::Path,
+    out: &std::path::Path,
+    files: &[String],
+) -> Result<(), InitFailure> {
+    std::fs::create_dir_all(out).map_err(other)?;
+    let src = std::fs::canonicalize(src).map_err(other)?;
+    for f in files {
+        let link = out.join(f);
+        match std::fs::symlink_metadata(&link) {
+            Ok(m) if m.file_type().is_symlink() => std::fs::remove_file(&link).map_err(other)?,
+            Ok(_) => {
+                return Err(InitFailure::Input(format!(
+                    "{} exists and is not a link: stack init does not replace files in --out",
+                    link.display()
+                )))
+            }
+            Err(_) => {}
+        }
+        std::os::unix::fs::symlink(src.join(f), &link).map_err(other)?;
+    }
+    Ok(())
+}
+
 /// Reconstruct the stack as order-only, files near → far in name order, and read the
 /// direction off the relative depth ([`init::sweep_evidence`]) and off the magnification that
 /// registration measured ([`init::breathing_evidence`]; frames it left at the optics count as
 /// unmeasured).
 fn sweep_from_images(
-    out: &std::path::Path,
+    dir: &std::path::Path,
     files: &[String],
     size: (usize, usize),
     exif: &[init::ExifFields],
@@ -297,9 +363,9 @@ fn sweep_from_images(
         f.focus_index = Some(i as f64);
     }
     let stack =
-        Stack::from_manifest(out, &draft.manifest, FrameCheck::Headers).map_err(|problems| {
+        Stack::from_manifest(dir, &draft.manifest, FrameCheck::Headers).map_err(|problems| {
             StackError::Invalid {
-                path: out.join(MANIFEST_FILE),
+                path: dir.join(MANIFEST_FILE),
                 problems,
             }
         })?;

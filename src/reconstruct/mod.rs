@@ -163,9 +163,9 @@ impl StackGeometry {
             .collect()
     }
 
-    /// An order-only stack's depth map (pseudo-metres from [`reconstruct`]) in focus-index
-    /// units: fractional place in the sweep, 0 = the nearest frame's focus; `None` for a
-    /// metric stack.
+    /// An order-only stack's depth map (pseudo-metres from [`reconstruct`]) in the manifest's
+    /// focus-index units (with indices 0, 1, 2, …: the fractional place in the sweep, 0 = the
+    /// nearest frame's focus); `None` for a metric stack.
     pub fn focus_index_map(&self, depth: &[f32]) -> Option<Vec<f32>> {
         if !self.order_only {
             return None;

@@ -76,6 +76,8 @@ pub struct ExifFields {
     /// From `FocalPlaneXResolution` (scaled to the file's width where the file was resized
     /// from `PixelXDimension`), else from `FocalLengthIn35mmFilm` (the 43.27 mm diagonal).
     pub pixel_pitch_um: Option<f64>,
+    /// `Orientation` (1 = stored upright), where given.
+    pub orientation: Option<u32>,
 }
 
 /// A manifest ready to write, and where each of its values came from (one line each, written
@@ -244,7 +246,17 @@ pub fn exif_fields(e: &exif::Exif, width_px: usize, height_px: usize) -> ExifFie
     ExifFields {
         focal_length_mm: focal,
         f_number: number(Tag::FNumber),
-        subject_distance_m: number(Tag::SubjectDistance).filter(|d| d.is_finite()),
+        // A numerator of 0xFFFFFFFF means infinity, 0 unknown: neither is a distance.
+        subject_distance_m: match e
+            .get_field(Tag::SubjectDistance, In::PRIMARY)
+            .map(|f| &f.value)
+        {
+            Some(Value::Rational(v)) if v.first().is_some_and(|r| r.num == u32::MAX) => None,
+            _ => number(Tag::SubjectDistance),
+        },
+        orientation: e
+            .get_field(Tag::Orientation, In::PRIMARY)
+            .and_then(|f| f.value.get_uint(0)),
         pixel_pitch_um: pitch_from_plane.or(pitch_from_35mm),
     }
 }
@@ -636,6 +648,19 @@ mod tests {
         let expect = 43.27 * 4.0 / 28.0 * 1000.0 / 5000.0;
         assert!((e.pixel_pitch_um.unwrap() - expect).abs() < 1e-9, "{e:?}");
         assert_eq!(e.subject_distance_m, None);
+
+        // SubjectDistance "infinity" is no distance; the orientation is read.
+        let bytes = jpeg_with_exif(&[
+            rational(Tag::SubjectDistance, u32::MAX, 1),
+            exif::Field {
+                tag: Tag::Orientation,
+                ifd_num: exif::In::PRIMARY,
+                value: exif::Value::Short(vec![3]),
+            },
+        ]);
+        std::fs::write(&path, bytes).unwrap();
+        let e = read_exif(&path, 8, 6);
+        assert_eq!((e.subject_distance_m, e.orientation), (None, Some(3)));
 
         // No EXIF at all, and not an image at all: nothing, no error.
         let img = image::GrayImage::from_pixel(4, 4, image::Luma([7]));
