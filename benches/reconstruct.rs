@@ -51,6 +51,12 @@ fn benches(c: &mut Criterion) {
     g.bench_function("direct_17x1024x768_rgb_robust0", |b| {
         b.iter(|| run(&rgb, &plain))
     });
+    // The fine focus measure alone (no coarse band-energy measure beside it): its cost.
+    let mut fine = Params::default();
+    fine.direct.coarse_measure = None;
+    g.bench_function("direct_17x1024x768_rgb_fine_only", |b| {
+        b.iter(|| run(&rgb, &fine))
+    });
     let lf = Params {
         method: Method::Lightfield,
         ..Params::default()

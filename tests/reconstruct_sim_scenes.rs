@@ -108,8 +108,8 @@ fn outdoor_depth_by_band_and_allfocus_above_the_oracle() {
         f(&all["bad_5pct"]),
         f(&all["bad_25pct"])
     );
-    // Measured 1.59 %, 1.4 %, 23.4 % (1.89 %, 2.5 %, 26.9 % before the robust smoothing and
-    // the end-of-sweep peak fit).
+    // Measured 1.59 %, 1.4 %, 23.4 %, as with the fine focus measure alone (1.89 %, 2.5 %,
+    // 26.9 % before the robust smoothing and the end-of-sweep peak fit).
     assert!(f(&all["abs_rel_median"]) <= 0.018, "{all}");
     assert!(f(&all["bad_25pct"]) <= 0.025, "{all}");
     assert!(f(&all["bad_5pct"]) <= 0.26, "{all}");
@@ -128,16 +128,17 @@ fn outdoor_depth_by_band_and_allfocus_above_the_oracle() {
     assert!(f(&af["psnr_db"]) >= f(&af["oracle_psnr_db"]), "{af}");
 }
 
-/// One textured plane slanted over 0.6–3 m. Measured: median 0.58 %, 3.4 % beyond 5 % (the
-/// downlink issue's bound: 5 %), all-in-focus 43.88 dB against the oracle's 43.55 dB (before:
-/// 5.7 % beyond 5 % without the robust smoothing; 1.10 %, 20.6 % earlier still; 7.4 % beyond 5 %
+/// One textured plane slanted over 0.6–3 m. Measured: median 0.55 %, 1.9 % beyond 5 % (the
+/// downlink issue's bound: 5 %), all-in-focus 43.87 dB against the oracle's 43.55 dB (before:
+/// 0.58 % and 3.4 % with the fine focus measure alone, no coarse band energy beside it; 5.7 %
+/// beyond 5 % without the robust smoothing; 1.10 %, 20.6 % earlier still; 7.4 % beyond 5 %
 /// when the border strip that only far frames see kept its full confidence).
 ///
 /// The same stack through a lens that breathes half as much as the thin lens predicts (the
 /// manifest keeps the thin lens' scale) with 1.5 px of mount jitter: registration by image
 /// recovers each frame's warp (scale within 1.1e-4, shift within 0.07 px measured) and the
-/// reconstruction matches the clean stack's (median 0.60 %, all-in-focus 44.42 dB); with the
-/// optics' warp alone it falls to 1.11 % and 29.9 dB.
+/// reconstruction matches the clean stack's (median 0.53 %, 0.3 % beyond 5 %, all-in-focus
+/// 44.41 dB); with the optics' warp alone it falls to 1.11 % and 29.9 dB.
 #[test]
 fn slanted_plane_few_outliers_and_breathing_and_jitter_registered_away() {
     let tmp = tempfile::tempdir().unwrap();
@@ -145,7 +146,7 @@ fn slanted_plane_few_outliers_and_breathing_and_jitter_registered_away() {
     let all = &clean["depth"];
     eprintln!("slanted plane: {all}");
     assert!(f(&all["abs_rel_median"]) <= 0.0065, "{all}");
-    assert!(f(&all["bad_5pct"]) <= 0.05, "{all}");
+    assert!(f(&all["bad_5pct"]) <= 0.03, "{all}");
     let af = &clean["allfocus"];
     assert!(f(&af["psnr_db"]) >= f(&af["oracle_psnr_db"]), "{af}");
     // The optics are exact here: auto registration keeps them.

@@ -46,6 +46,16 @@ pub struct ReconstructArgs {
     /// Focus measure of the direct path.
     #[arg(long, value_enum, default_value_t = defaults().direct.measure)]
     pub focus_measure: FocusMeasure,
+    /// A coarser focus measure run beside it; where its peak is the more prominent (confidence
+    /// × --coarse-gain), its depth is taken.
+    #[arg(long, value_enum, default_value_t = FocusMeasure::BandEnergy)]
+    pub coarse_measure: FocusMeasure,
+    /// Run the fine focus measure alone (no --coarse-measure).
+    #[arg(long)]
+    pub no_coarse: bool,
+    /// Weight of the coarse measure's confidence against the fine one's.
+    #[arg(long, default_value_t = defaults().direct.coarse_gain)]
+    pub coarse_gain: f32,
     /// Focus-measure window radius (px) of the direct path.
     #[arg(long, default_value_t = defaults().direct.window_radius)]
     pub window_radius: usize,
@@ -211,6 +221,8 @@ pub fn run(args: ReconstructArgs) -> anyhow::Result<ExitCode> {
     };
     params.direct.measure = args.focus_measure;
     params.direct.window_radius = args.window_radius;
+    params.direct.coarse_measure = (!args.no_coarse).then_some(args.coarse_measure);
+    params.direct.coarse_gain = args.coarse_gain;
     params.direct.peak_fit = args.peak_fit;
     params.direct.regularise = !args.no_regularise;
     params.lightfield.views_per_side = args.views;
@@ -233,6 +245,12 @@ pub fn run(args: ReconstructArgs) -> anyhow::Result<ExitCode> {
         anyhow::bail!(
             "--confidence-power must be a positive number, got {}",
             args.confidence_power
+        );
+    }
+    if !(args.coarse_gain.is_finite() && args.coarse_gain >= 0.0) {
+        anyhow::bail!(
+            "--coarse-gain must be a finite number ≥ 0, got {}",
+            args.coarse_gain
         );
     }
     params.lightfield.relaxation = args.relaxation;

@@ -38,6 +38,12 @@ pub enum FocusMeasure {
     /// win where there is no texture, while texture of a few pixels' period keeps most of its
     /// score. Clamped at zero. The default.
     SmlNoiseCorrected,
+    /// Band energy: Σ_window (G₁ ∗ I − G₃ ∗ I)², the luma's energy between about 1 and 3 px
+    /// of Gaussian scale (a 5-tap binomial, σ = 1, against three boxes of radius 2, 3, 3,
+    /// σ ≈ 3.2). Texture at 6–20 px period keeps its contrast over several frames either side
+    /// of focus and loses it steadily beyond, while pixel noise, which dominates the finest
+    /// scale, hardly reaches this band.
+    BandEnergy,
     /// Tenengrad: Σ_window of the squared Sobel gradient magnitude.
     Tenengrad,
     /// Local grey-level variance over the window.
@@ -87,8 +93,23 @@ const NOISE_CORRECTION: f32 = 0.5 * WHITE_NOISE_SML_RATIO;
 /// HCI antinous MSE×100 37.8 → 36.2 (BadPix 36.0 → 36.4 %).
 const NOISE_SHARE_RAMP: [f32; 2] = [0.5, 0.75];
 
-/// Rows per parallel work item (its halo of radius + 2 rows is recomputed: keep bands tall).
+/// Rows per parallel work item (its halo of radius + the operator's support is recomputed:
+/// keep bands tall).
 const BAND_ROWS: usize = 32;
+
+/// Box radii whose chain approximates the coarse Gaussian of [`FocusMeasure::BandEnergy`]
+/// (variance Σ r(r+1)/3 = 2 + 4 + 4 = 10 px²).
+const BAND_BOXES: [usize; 3] = [2, 3, 3];
+
+impl FocusMeasure {
+    /// Rows (and columns) of luma a pixel's per-pixel measure reads either side of it.
+    fn support(self) -> usize {
+        match self {
+            FocusMeasure::BandEnergy => BAND_BOXES.iter().sum(),
+            _ => 2,
+        }
+    }
+}
 
 /// Sum over `rows` of the paper's average-gradient term sqrt((gx² + gy²)/2) (0–255 luma,
 /// forward differences); `luma` starts at row `ly0` and must hold the row after each.
@@ -233,7 +254,7 @@ fn measure_on_frame_grid(
     // Frame rows (relative to the frame-grid window) this band samples.
     let by0 = map(win.y0 + rows.start, ay, ih) - fy0;
     let by1 = ((map(win.y0 + rows.end - 1, ay, ih) + 2).min(fy1)) - fy0;
-    let halo = radius + 2;
+    let halo = radius + measure.support();
     let ly0 = by0.saturating_sub(halo);
     let ly1 = (by1 + halo).min(fh);
     scratch.luma.resize((ly1 - ly0) * fw, 0.0);
@@ -302,7 +323,7 @@ fn measure_on_frame_grid(
 
 /// Focus measure of a band of `rows` (reference rows, inside `win`) of one registered frame.
 /// `luma` holds registered luma for rows `ly0 .. ly0 + luma.len() / w` (window columns) and
-/// must cover `rows` widened by `radius + 2` (clamped to the window). With `aux`, a
+/// must cover `rows` widened by `radius` + the measure's support (clamped to the window). With `aux`, a
 /// [`FocusMeasure::SmlNoiseCorrected`] band also gets the uncorrected window sums there.
 #[allow(clippy::too_many_arguments)]
 fn band_measure(
@@ -314,7 +335,7 @@ fn band_measure(
     w: usize,
     rows: std::ops::Range<usize>,
     out: &mut [f32],
-    mut aux: Option<&mut [f32]>,
+    aux: Option<&mut [f32]>,
 ) {
     let lrows = luma.len() / w;
     let ly1 = ly0 + lrows;
@@ -323,6 +344,11 @@ fn band_measure(
     let my0 = rows.start.saturating_sub(r);
     let my1 = (rows.end + r).min(win_h);
     let mrows = my1 - my0;
+    if measure == FocusMeasure::BandEnergy {
+        let m = band_energy(luma, ly0, win_h, w, my0..my1);
+        window_sums(measure, r, &m, 1, my0, my1, w, rows, out, aux);
+        return;
+    }
     // Luma rows my0−2 ..= my1+1 (clamped), each with two replicated columns on either side.
     let pw2 = w + 4;
     let mut pad2 = vec![0f32; (mrows + 4) * pw2];
@@ -406,6 +432,8 @@ fn band_measure(
                     row2[x] = sm;
                 }
             }
+            // Computed by `band_energy` above.
+            FocusMeasure::BandEnergy => {}
             FocusMeasure::Tenengrad => {
                 for x in 0..w {
                     let gx =
@@ -425,6 +453,26 @@ fn band_measure(
             }
         }
     }
+    window_sums(measure, r, &m, planes, my0, my1, w, rows, out, aux);
+}
+
+/// The window sums of the per-pixel measure planes `m` (rows `my0 .. my1`, `planes` of
+/// them) over (2r+1)², written for `rows` (and, for the noise-corrected measure, the
+/// uncorrected plane into `aux`).
+#[allow(clippy::too_many_arguments)]
+fn window_sums(
+    measure: FocusMeasure,
+    r: usize,
+    m: &[f32],
+    planes: usize,
+    my0: usize,
+    my1: usize,
+    w: usize,
+    rows: std::ops::Range<usize>,
+    out: &mut [f32],
+    mut aux: Option<&mut [f32]>,
+) {
+    let mrows = my1 - my0;
     // Separable box sum over (2r+1)² with clamped borders: running sums both ways.
     let mut hs = vec![0f32; planes * mrows * w];
     for (src, dst) in m.chunks_exact(w).zip(hs.chunks_exact_mut(w)) {
@@ -468,6 +516,181 @@ fn band_measure(
             }
         }
     }
+}
+
+/// Per-pixel band energy (G₁ ∗ I − G₃ ∗ I)² of [`FocusMeasure::BandEnergy`] for window rows
+/// `my` (luma rows from `ly0`, replicated beyond the luma held and the window's `win_h` rows,
+/// and beyond the row ends).
+fn band_energy(
+    luma: &[f32],
+    ly0: usize,
+    win_h: usize,
+    w: usize,
+    my: std::ops::Range<usize>,
+) -> Vec<f32> {
+    let lrows = luma.len() / w;
+    let s = FocusMeasure::BandEnergy.support();
+    let n_in = my.len() + 2 * s;
+    // Horizontal passes over the rows my.start − s .. my.end + s (clamped). The boxes are
+    // left unnormalised (one scale at the end).
+    let mut fine = vec![0f32; n_in * w];
+    let mut coarse = vec![0f32; n_in * w];
+    let mut tmp = vec![0f32; w];
+    let mut padded = vec![0f32; w + 4];
+    for j in 0..n_in {
+        let y = (my.start + j)
+            .saturating_sub(s)
+            .min(win_h - 1)
+            .clamp(ly0, ly0 + lrows - 1);
+        let src = &luma[(y - ly0) * w..(y - ly0 + 1) * w];
+        padded[2..w + 2].copy_from_slice(src);
+        padded[..2].fill(src[0]);
+        padded[w + 2..].fill(src[w - 1]);
+        let f = &mut fine[j * w..(j + 1) * w];
+        let taps = padded
+            .iter()
+            .zip(&padded[1..])
+            .zip(&padded[2..])
+            .zip(&padded[3..])
+            .zip(&padded[4..]);
+        for (v, ((((&a, &b), &c), &d), &e)) in f.iter_mut().zip(taps) {
+            *v = (a + e) + 4.0 * (b + d) + 6.0 * c;
+        }
+        let c = &mut coarse[j * w..(j + 1) * w];
+        box_row(src, BAND_BOXES[0], &mut tmp);
+        box_row(&tmp, BAND_BOXES[1], c);
+        box_row(c, BAND_BOXES[2], &mut tmp);
+        c.copy_from_slice(&tmp);
+    }
+    // Vertical passes, each keeping only the rows it has all its taps for.
+    let mut rows_c = n_in;
+    let mut next = vec![0f32; n_in * w];
+    let mut acc: Vec<f32> = vec![0.0; w];
+    for &br in &BAND_BOXES {
+        let out_rows = rows_c - 2 * br;
+        acc.fill(0.0);
+        for j in 0..=2 * br {
+            for (a, &v) in acc.iter_mut().zip(&coarse[j * w..(j + 1) * w]) {
+                *a += v;
+            }
+        }
+        for j in 0..out_rows {
+            next[j * w..(j + 1) * w].copy_from_slice(&acc);
+            if j + 1 < out_rows {
+                let add = &coarse[(j + 2 * br + 1) * w..(j + 2 * br + 2) * w];
+                let sub = &coarse[j * w..(j + 1) * w];
+                for ((a, &ad), &sb) in acc.iter_mut().zip(add).zip(sub) {
+                    *a += ad - sb;
+                }
+            }
+        }
+        std::mem::swap(&mut coarse, &mut next);
+        rows_c = out_rows;
+    }
+    // The boxes' and the binomial's normalisations, once.
+    let k2: f32 = BAND_BOXES
+        .iter()
+        .map(|&r| 1.0 / (2 * r + 1) as f32)
+        .product::<f32>()
+        .powi(2);
+    let k1 = 1.0 / 256.0;
+    let mut e = vec![0f32; my.len() * w];
+    for (j, er) in e.chunks_exact_mut(w).enumerate() {
+        // Fine rows are offset by s; the binomial reads ±2 of them.
+        let f = |d: usize| &fine[(j + s + d - 2) * w..(j + s + d - 1) * w];
+        let (f0, f1, f2, f3, f4) = (f(0), f(1), f(2), f(3), f(4));
+        let c = &coarse[j * w..(j + 1) * w];
+        let rows = f0.iter().zip(f1).zip(f2).zip(f3).zip(f4).zip(c);
+        for (o, (((((&a, &b), &cc), &d), &ee), &g2)) in er.iter_mut().zip(rows) {
+            let g1 = (a + ee) + 4.0 * (b + d) + 6.0 * cc;
+            let v = k1 * g1 - k2 * g2;
+            *o = v * v;
+        }
+    }
+    e
+}
+
+/// Frames, warps and window at half resolution (2×2 means of the luma, 16-bit grey), for a
+/// coarse focus measure at a quarter of the cost. Half-grid pixel i covers full pixels 2i and
+/// 2i + 1: full coordinate x = 2·x_h + ½, so a warp's centre maps to (c − ½)/2 and its shift
+/// halves.
+pub fn half_resolution(
+    frames: &[Image],
+    warps: &[Warp],
+    win: Window,
+) -> (Vec<Image>, Vec<Warp>, Window) {
+    let half = frames
+        .par_iter()
+        .map(|img| {
+            let (w, h) = (img.width, img.height);
+            let (hw, hh) = ((w / 2).max(1), (h / 2).max(1));
+            let mut luma = vec![0f32; w * h];
+            Warp::IDENTITY.luma_into(img, 0..h, 0..w, &mut luma);
+            let at = |x: usize, y: usize| luma[y.min(h - 1) * w + x.min(w - 1)];
+            let px: Vec<f32> = (0..hw * hh)
+                .map(|i| {
+                    let (x, y) = (2 * (i % hw), 2 * (i / hw));
+                    0.25 * (at(x, y) + at(x + 1, y) + at(x, y + 1) + at(x + 1, y + 1))
+                })
+                .collect();
+            Image::from_f32(hw, hh, 1, &px, 16)
+        })
+        .collect::<Option<Vec<Image>>>()
+        .unwrap_or_default();
+    let warps = warps
+        .iter()
+        .map(|wp| Warp {
+            scale: wp.scale,
+            principal_point_px: wp.principal_point_px.map(|c| (c - 0.5) / 2.0),
+            shift_px: wp.shift_px.map(|t| t / 2.0),
+        })
+        .collect();
+    let (hw, hh) = half.first().map_or((0, 0), |i| (i.width, i.height));
+    let (x0, y0) = (
+        (win.x0 / 2).min(hw.saturating_sub(1)),
+        (win.y0 / 2).min(hh.saturating_sub(1)),
+    );
+    let x1 = (win.x0 + win.width)
+        .div_ceil(2)
+        .clamp(x0 + 1, hw.max(x0 + 1));
+    let y1 = (win.y0 + win.height)
+        .div_ceil(2)
+        .clamp(y0 + 1, hh.max(y0 + 1));
+    let hwin = Window {
+        x0,
+        y0,
+        width: x1 - x0,
+        height: y1 - y0,
+    };
+    (half, warps, hwin)
+}
+
+/// A half-resolution map over `hwin` (see [`half_resolution`]) sampled bilinearly at every
+/// pixel of the full-resolution window `win`.
+pub fn upsample_half(map: &[f32], hwin: Window, win: Window) -> Vec<f32> {
+    let (hw, hh) = (hwin.width, hwin.height);
+    let mut out = vec![0f32; win.len()];
+    if hw == 0 || hh == 0 || map.len() < hw * hh {
+        return out;
+    }
+    let coord = |p: usize, o: usize, n: usize| -> (usize, usize, f32) {
+        let c = ((p as f32 - 0.5) / 2.0 - o as f32).clamp(0.0, (n - 1) as f32);
+        let i0 = c.floor() as usize;
+        (i0, (i0 + 1).min(n - 1), c - i0 as f32)
+    };
+    out.par_chunks_mut(win.width)
+        .enumerate()
+        .for_each(|(j, row)| {
+            let (y0, y1, ty) = coord(win.y0 + j, hwin.y0, hh);
+            for (i, o) in row.iter_mut().enumerate() {
+                let (x0, x1, tx) = coord(win.x0 + i, hwin.x0, hw);
+                let v = |x: usize, y: usize| map[y * hw + x];
+                let top = v(x0, y0) + tx * (v(x1, y0) - v(x0, y0));
+                let bot = v(x0, y1) + tx * (v(x1, y1) - v(x0, y1));
+                *o = top + ty * (bot - top);
+            }
+        });
+    out
 }
 
 /// Running box sum of radius `r` along a row, replicating the border samples.
@@ -1247,6 +1470,7 @@ mod tests {
             FocusMeasure::Sml,
             FocusMeasure::SmlSmoothed,
             FocusMeasure::SmlNoiseCorrected,
+            FocusMeasure::BandEnergy,
             FocusMeasure::Tenengrad,
             FocusMeasure::Variance,
         ] {
@@ -1258,6 +1482,128 @@ mod tests {
             assert!(run(&sharp) > 1.5 * run(&blur), "{m:?}");
             assert!(run(&vec![0.5; w * h]).abs() < 1e-6, "{m:?}");
         }
+    }
+
+    /// The half-resolution frames are 2×2 means of the luma, their warps send a reference point
+    /// where the full warp sends it (in half-grid coordinates), and a map upsampled from the
+    /// half grid reproduces a smooth full-resolution map.
+    #[test]
+    fn half_resolution_keeps_geometry_and_upsampling_inverts_it() {
+        let (w, h) = (40usize, 30usize);
+        let data: Vec<u16> = (0..w * h).map(|i| ((i * 7919) % 65000) as u16).collect();
+        let img = Image::from_u16(w, h, 1, data.clone()).unwrap();
+        let warp = Warp {
+            scale: 1.03,
+            principal_point_px: [19.5, 14.5],
+            shift_px: [0.8, -0.4],
+        };
+        let win = Window {
+            x0: 3,
+            y0: 2,
+            width: 33,
+            height: 25,
+        };
+        let (half, hw, hwin) = half_resolution(&[img], &[warp], win);
+        assert_eq!((half[0].width, half[0].height), (20, 15));
+        let v = |x: usize, y: usize| data[y * w + x] as f32 / 65535.0;
+        let mut got = vec![0f32; 20 * 15];
+        Warp::IDENTITY.luma_into(&half[0], 0..15, 0..20, &mut got);
+        let want = 0.25 * (v(6, 4) + v(7, 4) + v(6, 5) + v(7, 5));
+        assert!(
+            (got[2 * 20 + 3] - want).abs() < 2e-5,
+            "{} vs {want}",
+            got[2 * 20 + 3]
+        );
+        for x in [0.0, 7.3, 21.0, 39.5] {
+            for a in 0..2 {
+                let full = warp.axis(a).at(x);
+                let halfway = hw[0].axis(a).at((x - 0.5) / 2.0);
+                assert!((halfway - (full - 0.5) / 2.0).abs() < 1e-12);
+            }
+        }
+        assert_eq!((hwin.x0, hwin.y0, hwin.width, hwin.height), (1, 1, 17, 13));
+        // A linear ramp on the half grid comes back as the same ramp on the full grid.
+        let ramp_h: Vec<f32> = (0..hwin.len())
+            .map(|i| {
+                let (x, y) = (
+                    (hwin.x0 + i % hwin.width) as f32,
+                    (hwin.y0 + i / hwin.width) as f32,
+                );
+                0.3 * (2.0 * x + 0.5) + 0.1 * (2.0 * y + 0.5)
+            })
+            .collect();
+        let up = upsample_half(&ramp_h, hwin, win);
+        for j in 1..win.height - 1 {
+            for i in 1..win.width - 1 {
+                let (x, y) = ((win.x0 + i) as f32, (win.y0 + j) as f32);
+                let got = up[j * win.width + i];
+                assert!(
+                    (got - (0.3 * x + 0.1 * y)).abs() < 1e-4,
+                    "({x}, {y}): {got}"
+                );
+            }
+        }
+    }
+
+    /// The band energy is the 2-D convolution it stands for (interior pixels, against explicit
+    /// kernels), and a band of rows computed on its own (with its halo) gives what the whole
+    /// window gives for those rows.
+    #[test]
+    fn band_energy_is_its_convolution_and_bands_agree() {
+        let (w, h) = (48usize, 44usize);
+        let img: Vec<f32> = (0..w * h)
+            .map(|i| (((i * 7919) % 251) as f32 / 251.0).powi(2))
+            .collect();
+        let all = band_energy(&img, 0, h, w, 0..h);
+        // Kernels: binomial 5 (σ = 1) and the chain of boxes 5, 7, 7.
+        let b5 = [1.0f64, 4.0, 6.0, 4.0, 1.0].map(|v| v / 16.0);
+        let mut k = vec![1.0f64];
+        for r in BAND_BOXES {
+            let n = 2 * r + 1;
+            let mut next = vec![0.0; k.len() + n - 1];
+            for (i, &a) in k.iter().enumerate() {
+                for j in 0..n {
+                    next[i + j] += a / n as f64;
+                }
+            }
+            k = next;
+        }
+        let (s1, s2) = (2isize, (k.len() / 2) as isize);
+        let px = |x: isize, y: isize| img[y as usize * w + x as usize] as f64;
+        for y in s2 as usize..h - s2 as usize {
+            for x in s2 as usize..w - s2 as usize {
+                let (x, y) = (x as isize, y as isize);
+                let mut g1 = 0.0;
+                for dy in -s1..=s1 {
+                    for dx in -s1..=s1 {
+                        g1 += b5[(dy + s1) as usize] * b5[(dx + s1) as usize] * px(x + dx, y + dy);
+                    }
+                }
+                let mut g2 = 0.0;
+                for dy in -s2..=s2 {
+                    for dx in -s2..=s2 {
+                        g2 += k[(dy + s2) as usize] * k[(dx + s2) as usize] * px(x + dx, y + dy);
+                    }
+                }
+                let want = ((g1 - g2) * (g1 - g2)) as f32;
+                let got = all[y as usize * w + x as usize];
+                assert!(
+                    (got - want).abs() < 1e-5 * (1.0 + want),
+                    "({x}, {y}): {got} vs {want}"
+                );
+            }
+        }
+        // Rows 10..20 from a luma band 10 − 8 .. 20 + 8 only.
+        let s = FocusMeasure::BandEnergy.support();
+        let (ly0, ly1) = (10 - s, 20 + s);
+        let band = band_energy(&img[ly0 * w..ly1 * w], ly0, h, w, 10..20);
+        // Equal up to the running sums' rounding (they start at other rows).
+        for (b, a) in band.iter().zip(&all[10 * w..20 * w]) {
+            assert!((b - a).abs() <= 1e-4 * a.max(1e-3), "{b} vs {a}");
+        }
+        assert!(band_energy(&[0.4; 48 * 44], 0, h, w, 0..h)
+            .iter()
+            .all(|&v| v.abs() < 1e-12));
     }
 
     proptest::proptest! {
@@ -1277,6 +1623,7 @@ mod tests {
                 FocusMeasure::Sml,
                 FocusMeasure::SmlSmoothed,
                 FocusMeasure::SmlNoiseCorrected,
+                FocusMeasure::BandEnergy,
                 FocusMeasure::Tenengrad,
                 FocusMeasure::Variance,
             ]),

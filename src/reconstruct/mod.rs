@@ -274,6 +274,20 @@ pub struct DirectParams {
     /// its say, and the map is smoothed again. A weighted mean is pulled by confident noise
     /// peaks; this makes the fill a robust (M-) estimate of the surface's depth.
     pub robust_passes: usize,
+    /// A second, coarser focus measure run beside `measure`, at half resolution: where its
+    /// peak is the more prominent (its confidence × `coarse_gain` above the fine one's), its
+    /// depth and confidence are taken. Texture whose finest scale is lost in noise (the
+    /// tabletop's wall near the end of the sweep: its smoothed SML varies by 25 % over the
+    /// stack, its band energy 11×) still has contrast a few pixels up; fine texture (HCI, the
+    /// outdoor facade at 5 m, whose blur changes by under a pixel per step) keeps the fine
+    /// measure's precision. Band energy at half resolution, gain 0.4, by measurement (1024×768,
+    /// 17 frames; beyond 5 % / median): slanted plane 3.4 → 1.9 % / 0.58 → 0.55 %, tabletop
+    /// 31.1 → 25.1 % / 1.21 → 1.13 %, outdoor 23.4 → 23.4 % / 1.59 → 1.59 %, HCI antinous
+    /// MSE×100 34.9 → 34.9, BadPix 27.5 → 27.5 %, for about +90 ms; at full resolution it
+    /// gave 1.7 %, 22.5 % and 24.0 % for +220 ms (+41 %). Gains 0.3 / 0.6 / 0.8 at half
+    /// resolution: tabletop 25.4 / 25.4 / 25.9 %.
+    pub coarse_measure: Option<FocusMeasure>,
+    pub coarse_gain: f32,
 }
 
 impl Default for DirectParams {
@@ -288,6 +302,8 @@ impl Default for DirectParams {
             confidence_power: 2.0,
             allfocus_confidence: [0.25, 0.65],
             robust_passes: 1,
+            coarse_measure: Some(FocusMeasure::BandEnergy),
+            coarse_gain: 0.4,
         }
     }
 }
@@ -492,7 +508,24 @@ fn run_direct(
     grads.extend(state.update_all(&frames, &warps, p.measure, p.window_radius));
     timer.lap("focus_measure");
     progress("peak", 0, 1);
-    let (raw, conf) = state.finish(&dioptres, p.peak_fit);
+    let (mut raw, mut conf) = state.finish(&dioptres, p.peak_fit);
+    if let Some(m2) = p.coarse_measure.filter(|&m| m != p.measure) {
+        // At half resolution (a quarter of the cost), its window half as wide.
+        let (half, half_warps, hwin) = direct::half_resolution(&frames, &warps, win);
+        let mut coarse = direct::FocusState::new(hwin);
+        coarse.update_all(&half, &half_warps, m2, p.window_radius.div_ceil(2));
+        let (d2, c2) = coarse.finish(&dioptres, p.peak_fit);
+        drop(coarse);
+        let (d2, c2) = (
+            direct::upsample_half(&d2, hwin, win),
+            direct::upsample_half(&c2, hwin, win),
+        );
+        for ((d, c), (&d2, &c2)) in raw.iter_mut().zip(conf.iter_mut()).zip(d2.iter().zip(&c2)) {
+            if c2 * p.coarse_gain > *c {
+                (*d, *c) = (d2, c2 * p.coarse_gain);
+            }
+        }
+    }
     timer.lap("peak_refinement");
     progress("regularise", 0, 1);
     let (dio, af_dio) = if p.regularise {
