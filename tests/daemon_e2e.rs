@@ -456,7 +456,7 @@ fn tabletop_capture_end_to_end_matches_the_scene_depth() {
          {median_tex:.4} over {n_tex} textured px"
     );
     assert!(n_all > w * h / 2, "only {n_all} valid depths");
-    // Measured through the daemon with the photo cards: median AbsRel 0.0130 (all) / 0.0052
+    // Measured through the daemon with the photo cards: median AbsRel 0.0126 (all) / 0.0053
     // (textured); 0.0155 / 0.0053 with the fine focus measure alone (no coarse band energy
     // beside it), 0.030 / 0.0082 before the end-of-sweep peak fit and the robust smoothing
     // (the wall sits between the last two frames). The textured bound is the reconstruction

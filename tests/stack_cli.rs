@@ -368,3 +368,72 @@ fn stack_init_makes_an_order_only_or_a_metric_stack_from_bare_frames() {
     eprintln!("metric: median AbsRel {:.2} %", 100.0 * med);
     assert!(med < 0.03, "{med}");
 }
+
+/// 16-bit frames stay 16-bit through `stack init` and `reconstruct`; a folder with an odd frame
+/// and no camera fields gets every problem in one answer.
+#[test]
+fn stack_init_keeps_16_bit_frames_and_names_every_problem_at_once() {
+    use focusd::reconstruct::synth::{focus_sweep, render, slanted_plane, SynthSpec};
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("photos16");
+    std::fs::create_dir(&dir).unwrap();
+    let (w, h) = (96usize, 64usize);
+    let spec = SynthSpec {
+        width: w,
+        height: h,
+        channels: 1,
+        focal_length_mm: 25.0,
+        f_number: 1.6,
+        pixel_pitch_um: 12.0,
+        focus_distances_m: focus_sweep(0.5, 2.5, 6),
+        seed: 3,
+        uniform_blur: false,
+        noise: 0.002,
+    };
+    let s = render(&spec, slanted_plane(w, h, 0.6, 2.0));
+    for (i, img) in s.source.frames.iter().enumerate() {
+        let deep = Image::from_f32(w, h, 1, &img.to_f32(), 16).unwrap();
+        imageio::write_png(&dir.join(format!("f{i}.png")), &deep).unwrap();
+    }
+    let odd = Image::from_u8(w + 2, h, 3, vec![9; (w + 2) * h * 3]).unwrap();
+    imageio::write_png(&dir.join("odd.png"), &odd).unwrap();
+    let d = dir.to_str().unwrap();
+    let o = focusd().args(["stack", "init", d]).output().unwrap();
+    let text = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(2), "{text}");
+    for needle in [
+        "--pixel-pitch-um",
+        "--f-number",
+        "odd.png",
+        "98x64",
+        "--exclude",
+    ] {
+        assert!(text.contains(needle), "{needle}: {text}");
+    }
+    let camera = [
+        "--pixel-pitch-um",
+        "12",
+        "--focal-length-mm",
+        "25",
+        "--f-number",
+        "1.6",
+        "--exclude",
+        "odd.png",
+        "--sweep",
+        "near-to-far",
+    ];
+    let o = focusd()
+        .args(["stack", "init", d])
+        .args(camera)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let out = tmp.path().join("out16");
+    let o = focusd()
+        .args(["reconstruct", d, "--out", out.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let af = image::open(out.join("allfocus.png")).unwrap();
+    assert_eq!(af.color(), image::ColorType::L16);
+}

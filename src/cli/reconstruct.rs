@@ -46,9 +46,10 @@ pub struct ReconstructArgs {
     /// Focus measure of the direct path.
     #[arg(long, value_enum, default_value_t = defaults().direct.measure)]
     pub focus_measure: FocusMeasure,
-    /// A coarser focus measure run beside it; where its peak is the more prominent (confidence
-    /// × --coarse-gain), its depth is taken.
-    #[arg(long, value_enum, default_value_t = FocusMeasure::BandEnergy)]
+    /// A coarser focus measure run beside it, at half resolution; where its peak is the more
+    /// prominent (confidence × --coarse-gain), its depth is taken (the fine measure itself: off).
+    #[arg(long, value_enum,
+          default_value_t = defaults().direct.coarse_measure.unwrap_or(FocusMeasure::BandEnergy))]
     pub coarse_measure: FocusMeasure,
     /// Run the fine focus measure alone (no --coarse-measure).
     #[arg(long)]

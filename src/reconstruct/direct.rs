@@ -613,12 +613,13 @@ fn band_energy(
 /// Frames, warps and window at half resolution (2×2 means of the luma, 16-bit grey), for a
 /// coarse focus measure at a quarter of the cost. Half-grid pixel i covers full pixels 2i and
 /// 2i + 1: full coordinate x = 2·x_h + ½, so a warp's centre maps to (c − ½)/2 and its shift
-/// halves.
+/// halves. The half window holds every half pixel that bilinear sampling of the full window
+/// reads. `None` for no frames.
 pub fn half_resolution(
     frames: &[Image],
     warps: &[Warp],
     win: Window,
-) -> (Vec<Image>, Vec<Warp>, Window) {
+) -> Option<(Vec<Image>, Vec<Warp>, Window)> {
     let half = frames
         .par_iter()
         .map(|img| {
@@ -627,16 +628,16 @@ pub fn half_resolution(
             let mut luma = vec![0f32; w * h];
             Warp::IDENTITY.luma_into(img, 0..h, 0..w, &mut luma);
             let at = |x: usize, y: usize| luma[y.min(h - 1) * w + x.min(w - 1)];
-            let px: Vec<f32> = (0..hw * hh)
+            let px: Vec<u16> = (0..hw * hh)
                 .map(|i| {
                     let (x, y) = (2 * (i % hw), 2 * (i / hw));
-                    0.25 * (at(x, y) + at(x + 1, y) + at(x, y + 1) + at(x + 1, y + 1))
+                    let v = 0.25 * (at(x, y) + at(x + 1, y) + at(x, y + 1) + at(x + 1, y + 1));
+                    (v.clamp(0.0, 1.0) * 65535.0).round() as u16
                 })
                 .collect();
-            Image::from_f32(hw, hh, 1, &px, 16)
+            Image::from_u16(hw, hh, 1, px)
         })
-        .collect::<Option<Vec<Image>>>()
-        .unwrap_or_default();
+        .collect::<Option<Vec<Image>>>()?;
     let warps = warps
         .iter()
         .map(|wp| Warp {
@@ -645,52 +646,75 @@ pub fn half_resolution(
             shift_px: wp.shift_px.map(|t| t / 2.0),
         })
         .collect();
-    let (hw, hh) = half.first().map_or((0, 0), |i| (i.width, i.height));
-    let (x0, y0) = (
-        (win.x0 / 2).min(hw.saturating_sub(1)),
-        (win.y0 / 2).min(hh.saturating_sub(1)),
-    );
-    let x1 = (win.x0 + win.width)
-        .div_ceil(2)
-        .clamp(x0 + 1, hw.max(x0 + 1));
-    let y1 = (win.y0 + win.height)
-        .div_ceil(2)
-        .clamp(y0 + 1, hh.max(y0 + 1));
+    let (hw, hh) = half.first().map(|i| (i.width, i.height))?;
+    // Full x reads half (x − ½)/2: its floor for the first column, its ceiling for the last.
+    let span = |o: usize, n: usize, len: usize| {
+        let lo = (o.saturating_sub(1) / 2).min(len - 1);
+        let hi = ((o + n + 2) / 2).clamp(lo + 1, len);
+        (lo, hi - lo)
+    };
+    let ((x0, width), (y0, height)) = (span(win.x0, win.width, hw), span(win.y0, win.height, hh));
     let hwin = Window {
         x0,
         y0,
-        width: x1 - x0,
-        height: y1 - y0,
+        width,
+        height,
     };
-    (half, warps, hwin)
+    Some((half, warps, hwin))
 }
 
-/// A half-resolution map over `hwin` (see [`half_resolution`]) sampled bilinearly at every
-/// pixel of the full-resolution window `win`.
-pub fn upsample_half(map: &[f32], hwin: Window, win: Window) -> Vec<f32> {
+/// Depth and confidence over the half window `hwin` (see [`half_resolution`]) at every pixel
+/// of the full window `win`: the confidence is the least of the four bilinear taps', and the
+/// depth their bilinear mean weighted by confidence too, so a tap without confidence (a peak
+/// not bracketed, a featureless patch) lends its depth to no pixel.
+pub fn upsample_half(
+    depth: &[f32],
+    confidence: &[f32],
+    hwin: Window,
+    win: Window,
+) -> (Vec<f32>, Vec<f32>) {
     let (hw, hh) = (hwin.width, hwin.height);
-    let mut out = vec![0f32; win.len()];
-    if hw == 0 || hh == 0 || map.len() < hw * hh {
-        return out;
+    let mut d_out = vec![f32::NAN; win.len()];
+    let mut c_out = vec![0f32; win.len()];
+    if hw == 0 || hh == 0 || depth.len() < hw * hh || confidence.len() < hw * hh {
+        return (d_out, c_out);
     }
     let coord = |p: usize, o: usize, n: usize| -> (usize, usize, f32) {
         let c = ((p as f32 - 0.5) / 2.0 - o as f32).clamp(0.0, (n - 1) as f32);
         let i0 = c.floor() as usize;
         (i0, (i0 + 1).min(n - 1), c - i0 as f32)
     };
-    out.par_chunks_mut(win.width)
+    d_out
+        .par_chunks_mut(win.width)
+        .zip(c_out.par_chunks_mut(win.width))
         .enumerate()
-        .for_each(|(j, row)| {
+        .for_each(|(j, (drow, crow))| {
             let (y0, y1, ty) = coord(win.y0 + j, hwin.y0, hh);
-            for (i, o) in row.iter_mut().enumerate() {
+            for (i, (d, c)) in drow.iter_mut().zip(crow.iter_mut()).enumerate() {
                 let (x0, x1, tx) = coord(win.x0 + i, hwin.x0, hw);
-                let v = |x: usize, y: usize| map[y * hw + x];
-                let top = v(x0, y0) + tx * (v(x1, y0) - v(x0, y0));
-                let bot = v(x0, y1) + tx * (v(x1, y1) - v(x0, y1));
-                *o = top + ty * (bot - top);
+                let taps = [
+                    (y0 * hw + x0, (1.0 - tx) * (1.0 - ty)),
+                    (y0 * hw + x1, tx * (1.0 - ty)),
+                    (y1 * hw + x0, (1.0 - tx) * ty),
+                    (y1 * hw + x1, tx * ty),
+                ];
+                let (mut sw, mut sd, mut cmin) = (0f32, 0f32, f32::INFINITY);
+                for (k, wt) in taps {
+                    let (dk, ck) = (depth[k], confidence[k].max(0.0));
+                    if wt > 0.0 {
+                        cmin = cmin.min(ck);
+                    }
+                    if dk.is_finite() && wt * ck > 0.0 {
+                        sw += wt * ck;
+                        sd += wt * ck * dk;
+                    }
+                }
+                if sw > 0.0 {
+                    (*d, *c) = (sd / sw, cmin);
+                }
             }
         });
-    out
+    (d_out, c_out)
 }
 
 /// Running box sum of radius `r` along a row, replicating the border samples.
@@ -1503,7 +1527,7 @@ mod tests {
             width: 33,
             height: 25,
         };
-        let (half, hw, hwin) = half_resolution(&[img], &[warp], win);
+        let (half, hw, hwin) = half_resolution(&[img], &[warp], win).unwrap();
         assert_eq!((half[0].width, half[0].height), (20, 15));
         let v = |x: usize, y: usize| data[y * w + x] as f32 / 65535.0;
         let mut got = vec![0f32; 20 * 15];
@@ -1521,8 +1545,9 @@ mod tests {
                 assert!((halfway - (full - 0.5) / 2.0).abs() < 1e-12);
             }
         }
-        assert_eq!((hwin.x0, hwin.y0, hwin.width, hwin.height), (1, 1, 17, 13));
-        // A linear ramp on the half grid comes back as the same ramp on the full grid.
+        assert_eq!((hwin.x0, hwin.y0, hwin.width, hwin.height), (1, 0, 18, 14));
+        // A linear ramp on the half grid comes back as the same ramp on the full grid, up to
+        // its edges; a tap without confidence lends nothing.
         let ramp_h: Vec<f32> = (0..hwin.len())
             .map(|i| {
                 let (x, y) = (
@@ -1532,17 +1557,29 @@ mod tests {
                 0.3 * (2.0 * x + 0.5) + 0.1 * (2.0 * y + 0.5)
             })
             .collect();
-        let up = upsample_half(&ramp_h, hwin, win);
-        for j in 1..win.height - 1 {
-            for i in 1..win.width - 1 {
+        let conf = vec![0.5f32; hwin.len()];
+        let (up, c) = upsample_half(&ramp_h, &conf, hwin, win);
+        for j in 0..win.height {
+            for i in 0..win.width {
                 let (x, y) = ((win.x0 + i) as f32, (win.y0 + j) as f32);
                 let got = up[j * win.width + i];
                 assert!(
                     (got - (0.3 * x + 0.1 * y)).abs() < 1e-4,
                     "({x}, {y}): {got}"
                 );
+                assert_eq!(c[j * win.width + i], 0.5);
             }
         }
+        let (mut conf, mut depth) = (conf, ramp_h.clone());
+        let k = 5 * hwin.width + 6;
+        (conf[k], depth[k]) = (0.0, 1e6);
+        let (up, c) = upsample_half(&depth, &conf, hwin, win);
+        assert!(
+            up.iter().all(|&d| d < 100.0),
+            "the unconfident tap's depth leaked"
+        );
+        let zero = c.iter().filter(|&&v| v == 0.0).count();
+        assert!((1..=16).contains(&zero), "{zero}");
     }
 
     /// The band energy is the 2-D convolution it stands for (interior pixels, against explicit

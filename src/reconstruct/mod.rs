@@ -282,11 +282,12 @@ pub struct DirectParams {
     /// outdoor facade at 5 m, whose blur changes by under a pixel per step) keeps the fine
     /// measure's precision. Band energy at half resolution, gain 0.4, by measurement (1024×768,
     /// 17 frames; beyond 5 % / median): slanted plane 3.4 → 1.9 % / 0.58 → 0.55 %, tabletop
-    /// 31.1 → 25.1 % / 1.21 → 1.13 %, outdoor 23.4 → 23.4 % / 1.59 → 1.59 %, HCI antinous
-    /// MSE×100 34.9 → 34.9, BadPix 27.5 → 27.5 %, for about +90 ms; at full resolution it
+    /// 31.1 → 24.8 % / 1.21 → 1.10 %, outdoor 23.4 → 23.4 % / 1.59 → 1.59 %, HCI antinous
+    /// MSE×100 34.9 → 34.9, BadPix 27.5 → 27.5 %, for +75–130 ms (criterion, two runs); at full resolution it
     /// gave 1.7 %, 22.5 % and 24.0 % for +220 ms (+41 %). Gains 0.3 / 0.6 / 0.8 at half
-    /// resolution: tabletop 25.4 / 25.4 / 25.9 %.
+    /// resolution: tabletop 25.4 / 25.4 / 25.9 %. `None`, or the fine measure itself: off.
     pub coarse_measure: Option<FocusMeasure>,
+    /// Weight of the coarse measure's confidence against the fine one's (see above).
     pub coarse_gain: f32,
 }
 
@@ -511,18 +512,17 @@ fn run_direct(
     let (mut raw, mut conf) = state.finish(&dioptres, p.peak_fit);
     if let Some(m2) = p.coarse_measure.filter(|&m| m != p.measure) {
         // At half resolution (a quarter of the cost), its window half as wide.
-        let (half, half_warps, hwin) = direct::half_resolution(&frames, &warps, win);
-        let mut coarse = direct::FocusState::new(hwin);
-        coarse.update_all(&half, &half_warps, m2, p.window_radius.div_ceil(2));
-        let (d2, c2) = coarse.finish(&dioptres, p.peak_fit);
-        drop(coarse);
-        let (d2, c2) = (
-            direct::upsample_half(&d2, hwin, win),
-            direct::upsample_half(&c2, hwin, win),
-        );
-        for ((d, c), (&d2, &c2)) in raw.iter_mut().zip(conf.iter_mut()).zip(d2.iter().zip(&c2)) {
-            if c2 * p.coarse_gain > *c {
-                (*d, *c) = (d2, c2 * p.coarse_gain);
+        if let Some((half, half_warps, hwin)) = direct::half_resolution(&frames, &warps, win) {
+            let mut coarse = direct::FocusState::new(hwin);
+            coarse.update_all(&half, &half_warps, m2, p.window_radius.div_ceil(2));
+            let (d2, c2) = coarse.finish(&dioptres, p.peak_fit);
+            drop(coarse);
+            let (d2, c2) = direct::upsample_half(&d2, &c2, hwin, win);
+            let pairs = raw.iter_mut().zip(conf.iter_mut()).zip(d2.iter().zip(&c2));
+            for ((d, c), (&d2, &c2)) in pairs {
+                if d2.is_finite() && c2 * p.coarse_gain > *c {
+                    (*d, *c) = (d2, c2 * p.coarse_gain);
+                }
             }
         }
     }
