@@ -302,7 +302,7 @@ pub fn run(args: ReconstructArgs) -> anyhow::Result<ExitCode> {
     let roi_box = params.roi;
     // Order-only: depth in focus-index units; a cloud (relative units) only on request.
     let index_map = src.geometry.focus_index_map(&out.depth_m);
-    let cloud_depth = match &index_map {
+    let cloud_depth: Option<std::borrow::Cow<[f32]>> = match &index_map {
         Some(k) => args.relative_cloud.then(|| {
             // One unit in front of the nearest frame's focus index, so every depth is positive
             // (the end fit stays within half a step of the sweep).
@@ -312,9 +312,12 @@ pub fn run(args: ReconstructArgs) -> anyhow::Result<ExitCode> {
                 .iter()
                 .filter_map(|f| f.focus_index)
                 .fold(f64::INFINITY, f64::min) as f32;
-            k.iter().map(|&v| v - first + 1.0).collect::<Vec<f32>>()
+            k.iter()
+                .map(|&v| v - first + 1.0)
+                .collect::<Vec<f32>>()
+                .into()
         }),
-        None => Some(out.depth_m.clone()),
+        None => Some(out.depth_m.as_slice().into()),
     };
     let points = match &cloud_depth {
         Some(depth) => fuse::point_cloud(

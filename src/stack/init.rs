@@ -603,15 +603,19 @@ mod tests {
         }
     }
 
+    fn short(tag: exif::Tag, v: u16) -> exif::Field {
+        exif::Field {
+            tag,
+            ifd_num: exif::In::PRIMARY,
+            value: exif::Value::Short(vec![v]),
+        }
+    }
+
     #[test]
     fn exif_gives_focal_length_f_number_distance_and_pitch() {
         use exif::Tag;
         let dir = tempfile::tempdir().unwrap();
-        let unit = exif::Field {
-            tag: Tag::FocalPlaneResolutionUnit,
-            ifd_num: exif::In::PRIMARY,
-            value: exif::Value::Short(vec![4]),
-        };
+        let unit = short(Tag::FocalPlaneResolutionUnit, 4);
         let full_width = exif::Field {
             tag: Tag::PixelXDimension,
             ifd_num: exif::In::PRIMARY,
@@ -637,11 +641,7 @@ mod tests {
         // 35 mm equivalent only: 4 mm, 28 mm equivalent, 3000×4000 px.
         let bytes = jpeg_with_exif(&[
             rational(Tag::FocalLength, 4, 1),
-            exif::Field {
-                tag: Tag::FocalLengthIn35mmFilm,
-                ifd_num: exif::In::PRIMARY,
-                value: exif::Value::Short(vec![28]),
-            },
+            short(Tag::FocalLengthIn35mmFilm, 28),
         ]);
         std::fs::write(&path, bytes).unwrap();
         let e = read_exif(&path, 3000, 4000);
@@ -652,11 +652,7 @@ mod tests {
         // SubjectDistance "infinity" is no distance; the orientation is read.
         let bytes = jpeg_with_exif(&[
             rational(Tag::SubjectDistance, u32::MAX, 1),
-            exif::Field {
-                tag: Tag::Orientation,
-                ifd_num: exif::In::PRIMARY,
-                value: exif::Value::Short(vec![3]),
-            },
+            short(Tag::Orientation, 3),
         ]);
         std::fs::write(&path, bytes).unwrap();
         let e = read_exif(&path, 8, 6);
