@@ -21,6 +21,14 @@ pub struct CalibrationPoint {
     pub focus_distance_m: f64,
 }
 
+/// Image magnification at a lens position (relative: captures use ratios of two positions).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct BreathingPoint {
+    pub lens_position_steps: i64,
+    pub magnification: f64,
+}
+
 /// Lens calibration: `lens_position_steps ↔ focus_distance_m`, strictly monotonic, interpolated
 /// in dioptres by a monotone cubic (Fritsch–Carlson). For a focusing lens the sensor distance
 /// is linear in the steps and the dioptres nearly so (1/z = δ/(f(f + δ)) for a lens moved δ from
@@ -34,6 +42,8 @@ pub struct Calibration {
     /// dD/dsteps at each point (Fritsch–Carlson tangents).
     #[serde(skip)]
     tangents: Vec<f64>,
+    /// Measured breathing (`focusd calibrate`), sorted by lens position; empty: the thin lens.
+    breathing: Vec<BreathingPoint>,
 }
 
 /// Monotone cubic tangents (Fritsch–Carlson, with the shape-preserving three-point ends).
@@ -104,7 +114,59 @@ impl Calibration {
             .collect();
         let y: Vec<f64> = points.iter().map(|p| 1.0 / p.focus_distance_m).collect();
         let tangents = pchip_tangents(&x, &y);
-        Ok(Self { points, tangents })
+        Ok(Self {
+            points,
+            tangents,
+            breathing: Vec::new(),
+        })
+    }
+
+    /// With measured breathing: at least two points, distinct positions, positive finite
+    /// magnifications.
+    pub fn with_breathing(
+        mut self,
+        mut breathing: Vec<BreathingPoint>,
+    ) -> Result<Self, AcquireError> {
+        if breathing.is_empty() {
+            return Ok(self);
+        }
+        breathing.sort_by_key(|b| b.lens_position_steps);
+        let bad = breathing.len() < 2
+            || breathing
+                .windows(2)
+                .any(|w| w[0].lens_position_steps == w[1].lens_position_steps)
+            || breathing
+                .iter()
+                .any(|b| !(b.magnification.is_finite() && b.magnification > 0.0));
+        if bad {
+            return Err(AcquireError::Calibration(
+                "breathing: at least 2 points at distinct lens positions with positive, finite \
+                 magnifications"
+                    .into(),
+            ));
+        }
+        self.breathing = breathing;
+        Ok(self)
+    }
+
+    /// Measured magnification at a lens position (linear between the points, the end values
+    /// beyond them); None without measured breathing.
+    pub fn magnification_at(&self, lens_position_steps: i64) -> Option<f64> {
+        let b = &self.breathing;
+        let (first, last) = (b.first()?, b.last()?);
+        if lens_position_steps <= first.lens_position_steps {
+            return Some(first.magnification);
+        }
+        if lens_position_steps >= last.lens_position_steps {
+            return Some(last.magnification);
+        }
+        b.windows(2).find_map(|w| {
+            let (p0, p1) = (w[0].lens_position_steps, w[1].lens_position_steps);
+            (lens_position_steps >= p0 && lens_position_steps <= p1).then(|| {
+                let t = (lens_position_steps - p0) as f64 / (p1 - p0) as f64;
+                w[0].magnification + t * (w[1].magnification - w[0].magnification)
+            })
+        })
     }
 
     pub fn points(&self) -> &[CalibrationPoint] {
@@ -164,6 +226,24 @@ impl Calibration {
         Err(AcquireError::Plan(format!(
             "no calibration segment holds {focus_distance_m} m"
         )))
+    }
+
+    /// Focus distance at a fractional lens position (a fitted best focus), inside the
+    /// calibrated positions.
+    pub fn focus_at(&self, lens_position_steps: f64) -> Result<f64, AcquireError> {
+        let first = self.points[0].lens_position_steps as f64;
+        let last = self.points[self.points.len() - 1].lens_position_steps as f64;
+        if !(lens_position_steps >= first && lens_position_steps <= last) {
+            return Err(AcquireError::Plan(format!(
+                "lens position {lens_position_steps} is outside the calibrated {first} … {last} steps"
+            )));
+        }
+        let k = self
+            .points
+            .windows(2)
+            .position(|w| lens_position_steps <= w[1].lens_position_steps as f64)
+            .unwrap_or(self.points.len() - 2);
+        Ok(1.0 / self.dioptres_on(k, lens_position_steps))
     }
 
     /// Focus distance at a lens position (inside the calibrated positions).

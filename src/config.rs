@@ -115,6 +115,10 @@ pub struct CaptureConfig {
 #[serde(deny_unknown_fields)]
 pub struct CalibrationConfig {
     pub points: Vec<CalibrationPoint>,
+    /// A file written by `focusd calibrate`; when set it wins over `points`, and its measured
+    /// breathing gives each captured frame its `scale`.
+    #[serde(default)]
+    pub file: PathBuf,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -258,8 +262,19 @@ impl Config {
         Ok(())
     }
 
-    /// The validated lens calibration.
+    /// The validated lens calibration: `calibration.file` where set, else the inline points.
     pub fn calibration(&self) -> Result<Calibration, ConfigError> {
+        let file = &self.calibration.file;
+        if !file.as_os_str().is_empty() {
+            let invalid = |reason: String| ConfigError::Invalid {
+                key: "calibration.file".into(),
+                reason: format!("{}: {reason}", file.display()),
+            };
+            let text = std::fs::read_to_string(file).map_err(|e| invalid(e.to_string()))?;
+            return crate::calibrate::CalibrationFile::from_toml(&text)
+                .and_then(|f| f.calibration())
+                .map_err(invalid);
+        }
         Calibration::new(self.calibration.points.clone()).map_err(|e| ConfigError::Invalid {
             key: "calibration.points".into(),
             reason: e.to_string(),

@@ -6,6 +6,7 @@
 //! plain buffers out, no tokio, HTTP or hardware.
 
 pub mod acquire;
+pub mod calibrate;
 pub mod camera;
 pub mod config;
 pub mod detect;

@@ -18,6 +18,7 @@ struct Server {
     _dir: tempfile::TempDir,
     /// Held so queued jobs stay queued (no orchestrator in these tests).
     _queue: mpsc::Receiver<Job>,
+    _sweeps: mpsc::Receiver<focusd::service::calibration::SweepJob>,
 }
 
 fn start(token: &str, queue_capacity: usize) -> Server {
@@ -46,6 +47,7 @@ fn start_with(token: &str, queue_capacity: usize, server_env: &[(&str, &str)]) -
     let store = Arc::new(Store::open(dir.path()).unwrap());
     let (tx, rx) = mpsc::channel(queue_capacity);
     let (_dev_tx, dev_rx) = watch::channel(DeviceState::default());
+    let (calibration, sweeps) = focusd::service::calibration::Session::new();
     let state = AppState::new(Inner {
         config,
         store,
@@ -53,6 +55,7 @@ fn start_with(token: &str, queue_capacity: usize, server_env: &[(&str, &str)]) -
         metrics: Arc::new(Metrics::new()),
         queue: tx,
         device: dev_rx,
+        calibration,
     });
     let listener = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
     let addr = listener.local_addr().unwrap();
@@ -76,6 +79,7 @@ fn start_with(token: &str, queue_capacity: usize, server_env: &[(&str, &str)]) -
         addr,
         _dir: dir,
         _queue: rx,
+        _sweeps: sweeps,
     }
 }
 
@@ -542,4 +546,65 @@ fn slow_clients_are_cut_off_and_connections_are_capped() {
     let (reply, _) = read_until_closed(&mut third, Duration::from_secs(20));
     assert!(reply.starts_with("HTTP/1.1 200"), "{reply}");
     drop(idle);
+}
+
+fn send(s: &Server, method: &str, path: &str, body: &str) -> Reply {
+    http(
+        s,
+        method,
+        path,
+        &[("Content-Type", "application/json")],
+        body.as_bytes(),
+    )
+}
+
+#[test]
+fn calibration_sweeps_one_at_a_time_and_refuses_bad_input_and_early_fits() {
+    let s = start("", 4);
+    let v = get(&s, "/v1/calibrations").json();
+    assert_eq!(v["points"], serde_json::json!([]));
+    assert!(v["sweeping"].is_null());
+    // Nothing measured: the fit is refused with the reason.
+    let r = send(&s, "POST", "/v1/calibrations/fit", "");
+    assert_eq!(r.status, 422, "{}", r.body);
+    assert!(r.body.contains("at least 4"), "{}", r.body);
+    // Bad sweep requests name the field.
+    for (body, field) in [
+        ("", "distance_m"),
+        (r#"{"distance_m": -1}"#, "distance_m"),
+        (r#"{"distance_m": 1e9}"#, "distance_m"),
+        (r#"{"distance_m": "far"}"#, "distance_m"),
+        (r#"{"distance": 1.0}"#, "distance"),
+        ("[1.0]", "body"),
+    ] {
+        let r = send(&s, "POST", "/v1/calibrations", body);
+        assert_eq!(r.status, 400, "{body}: {}", r.body);
+        assert_eq!(r.json()["error"]["field"], field, "{body}: {}", r.body);
+    }
+    let r = send(
+        &s,
+        "POST",
+        "/v1/calibrations/fit",
+        r#"{"max_residual_percent": 0}"#,
+    );
+    assert_eq!(r.status, 400, "{}", r.body);
+    // A sweep is queued (no orchestrator here: it stays running); everything else waits.
+    let r = send(&s, "POST", "/v1/calibrations", r#"{"distance_m": 1.2}"#);
+    assert_eq!(r.status, 202, "{}", r.body);
+    assert_eq!(r.json()["sweeping"], 1.2);
+    let r = send(&s, "POST", "/v1/calibrations", r#"{"distance_m": 2.0}"#);
+    assert_eq!(r.status, 409, "{}", r.body);
+    assert!(r.body.contains("1.2 m is running"), "{}", r.body);
+    assert_eq!(send(&s, "DELETE", "/v1/calibrations", "").status, 409);
+    assert_eq!(send(&s, "POST", "/v1/calibrations/fit", "").status, 409);
+    assert_eq!(get(&s, "/v1/calibrations").json()["sweeping"], 1.2);
+    // A form post (what a foreign page can send) is no calibration.
+    let r = http(
+        &s,
+        "POST",
+        "/v1/calibrations",
+        &[("Content-Type", "text/plain")],
+        br#"{"distance_m": 1.0}"#,
+    );
+    assert_eq!(r.status, 415, "{}", r.body);
 }

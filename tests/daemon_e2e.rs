@@ -1366,3 +1366,318 @@ fn schemathesis_finds_no_contract_violation() {
     let (s, _, b) = http(d.addr, "GET", "/healthz", None).unwrap();
     assert_eq!(s, 200, "{}", String::from_utf8_lossy(&b));
 }
+
+/// Run `focusd calibrate` (or `calibrate check`) against a rig, placing the target through the
+/// rig's control channel whenever the command asks for it; returns (exit code, stdout).
+fn run_calibrate(
+    rig: &mut Rig,
+    ip: Ipv4Addr,
+    args: &[&str],
+    env: &[(&str, &str)],
+) -> (i32, String) {
+    let mut child = Command::new(bin("focusd"))
+        .arg("calibrate")
+        .args(args)
+        .env("FOCUSD__SERVO__PORT", &rig.link)
+        .env("FOCUSD__CAMERA__DEVICE", ip.to_string())
+        // The rig renders each new position on demand (a real camera answers in ms).
+        .env("FOCUSD__CAMERA__FRAME_TIMEOUT_MS", "30000")
+        .env("FOCUSD__SERVO__MOVE_TIMEOUT_MS", "120000")
+        .envs(env.iter().copied())
+        .stdin(Stdio::piped())
+        .stdout(Stdio::piped())
+        .spawn()
+        .expect("spawn focusd calibrate");
+    let mut stdin = child.stdin.take().unwrap();
+    let stdout = child.stdout.take().unwrap();
+    let (tx, lines) = mpsc::channel();
+    std::thread::spawn(move || {
+        for line in BufReader::new(stdout).lines().map_while(Result::ok) {
+            if tx.send(line).is_err() {
+                break;
+            }
+        }
+    });
+    let mut out = String::new();
+    let until = Instant::now() + Duration::from_secs(900);
+    loop {
+        match lines.recv_timeout(Duration::from_secs(1)) {
+            Ok(line) => {
+                eprintln!("calibrate: {line}");
+                if let Some(rest) = line.strip_prefix("place the target at ") {
+                    let z = rest.split_whitespace().next().unwrap();
+                    rig.command(&format!("target {z}"));
+                    writeln!(stdin).unwrap();
+                    stdin.flush().unwrap();
+                }
+                out.push_str(&line);
+                out.push('\n');
+            }
+            Err(mpsc::RecvTimeoutError::Disconnected) => break,
+            Err(mpsc::RecvTimeoutError::Timeout) => {
+                assert!(Instant::now() < until, "calibrate hung; said:\n{out}");
+            }
+        }
+    }
+    let status = child.wait().unwrap();
+    (status.code().unwrap_or(-1), out)
+}
+
+/// Capture the slanted plane through a daemon and return its median AbsRel against the scene's
+/// exact depth at the reference frame, for a lens of focal length `f_mm`, `steps_per_mm` and
+/// `breathing` (what the rig truly has), and the manifest's frames.
+fn slanted_plane_abs_rel(
+    d: &Daemon,
+    f_mm: f64,
+    steps_per_mm: f64,
+    breathing: f64,
+) -> (f64, Vec<toml::Value>) {
+    let (w, h) = (512usize, 384usize);
+    let (status, v) = d.trigger(&json!({"frames": 17, "focus_near_m": 0.55, "focus_far_m": 3.3}));
+    assert_eq!(status, 202, "{v}");
+    let id = v["id"].as_str().unwrap().to_string();
+    let done = d.wait(&id, Duration::from_secs(600), is_final);
+    assert_eq!(done["state"], "done", "{done}\nlog:\n{}", d.log_text());
+    let base = format!("/v1/captures/{id}");
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("depth.pfm");
+    std::fs::write(&p, get_bytes(d, &format!("{base}/depth.pfm"))).unwrap();
+    let depth = focusd::imageio::read_depth_m(&p).unwrap();
+    assert_eq!((depth.width, depth.height), (w, h));
+    let manifest = String::from_utf8(get_bytes(d, &format!("{base}/stack.toml"))).unwrap();
+    let stack: toml::Value = toml::from_str(&manifest).unwrap();
+    let frames = stack["frames"].as_array().unwrap().clone();
+    // The reference is the farthest-focused frame: the fewest steps.
+    let far_steps = frames
+        .iter()
+        .map(|f| f["lens_position_steps"].as_integer().unwrap())
+        .min()
+        .unwrap();
+    let path = repo("sim/scenes/slanted_plane.toml");
+    let scene = focusd_sim::scene::Scene::load(&path)
+        .unwrap()
+        .with_focal_length_mm(f_mm, path.parent().unwrap())
+        .unwrap();
+    let cam = focusd_sim::render::LensCamera::new(&scene, Some(w as u32), Some(h as u32));
+    let f = cam.focal_length_m;
+    let s_ref = f + far_steps as f64 / steps_per_mm / 1000.0;
+    // The rig's lens breathes `breathing` of the thin lens about infinity: its image scale at
+    // s_ref is a pinhole's at f + breathing·(s_ref − f).
+    let (_, truth) = focusd_sim::render::Renderer::new(&scene, cam, 1)
+        .render_pinhole(f + breathing * (s_ref - f), 1);
+    let mut rel: Vec<f64> = (0..w * h)
+        .filter(|&i| depth.data[i].is_finite() && truth[i].is_finite() && truth[i] > 0.0)
+        .map(|i| ((depth.data[i] - truth[i]) / truth[i]).abs() as f64)
+        .collect();
+    assert!(rel.len() > w * h / 2, "only {} valid depths", rel.len());
+    rel.sort_by(f64::total_cmp);
+    (rel[rel.len() / 2], frames)
+}
+
+#[test]
+fn calibrate_makes_an_off_nominal_rig_as_accurate_as_a_true_one() {
+    let _serial = one_at_a_time();
+    let ip = Ipv4Addr::new(127, 0, 0, 94);
+    let Some(_lo) = focusd_sim::loopback::LoopbackAddress::acquire_or_skip(ip) else {
+        return;
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let small = ["--sensor", "512x384", "--samples", "16"];
+    // The lens is 25.4 mm where its label (the config) says 25 mm, the servo moves 1030 steps/mm
+    // where the shipped table assumes 1000, and the lens breathes 60 % of the thin lens.
+    let (f_true, k_true, b_true) = (25.4, 1030.0, 0.6);
+    let mut off_args = small.to_vec();
+    off_args.extend([
+        "--focal-length-mm",
+        "25.4",
+        "--steps-per-mm",
+        "1030",
+        "--breathing-factor",
+        "0.6",
+    ]);
+    let mut rig = Rig::start(ip, dir.path(), "slanted_plane.toml", &off_args);
+    let nominal = [
+        ("FOCUSD__CAMERA__FRAME_TIMEOUT_MS", "30000"),
+        ("FOCUSD__SERVO__MOVE_TIMEOUT_MS", "120000"),
+        ("FOCUSD__CAMERA__FOCAL_LENGTH_MM", "25"),
+    ];
+
+    // 1. The shipped (nominal) table on this rig.
+    let d = Daemon::start(&rig, ip, &dir.path().join("nominal"), 18796, &nominal);
+    let (abs_rel_nominal, frames) = slanted_plane_abs_rel(&d, f_true, k_true, b_true);
+    assert!(frames.iter().all(|f| f.get("scale").is_none()));
+
+    // 2a. Calibrate through REST on the running daemon at 4 distances (0.4–2.5 m).
+    for z in ["0.4", "0.8", "1.5", "2.5"] {
+        rig.command(&format!("target {z}"));
+        let body = json!({ "distance_m": z.parse::<f64>().unwrap() });
+        let (status, _, b) = http(d.addr, "POST", "/v1/calibrations", Some(&body)).unwrap();
+        assert_eq!(status, 202, "{}", String::from_utf8_lossy(&b));
+        let until = Instant::now() + Duration::from_secs(300);
+        loop {
+            let (_, _, b) = http(d.addr, "GET", "/v1/calibrations", None).unwrap();
+            let v: Value = serde_json::from_slice(&b).unwrap();
+            if v["sweeping"].is_null() {
+                assert_eq!(v["failures"], json!([]), "{v}");
+                break;
+            }
+            assert!(Instant::now() < until, "sweep at {z} m stuck: {v}");
+            std::thread::sleep(Duration::from_millis(300));
+        }
+    }
+    let (status, _, b) = http(d.addr, "POST", "/v1/calibrations/fit", Some(&json!({}))).unwrap();
+    assert_eq!(status, 200, "{}", String::from_utf8_lossy(&b));
+    let fit: Value = serde_json::from_slice(&b).unwrap();
+    eprintln!("REST fit: {fit}");
+    assert_eq!(fit["active"], false, "{fit}");
+    assert_eq!(fit["fit"]["points"].as_array().unwrap().len(), 4, "{fit}");
+    let rest_file = PathBuf::from(fit["file"].as_str().unwrap());
+    assert!(rest_file.starts_with(dir.path().join("nominal")), "{fit}");
+    // Gracefully: the camera is released at once for the calibration.
+    let mut d = d;
+    assert_eq!(d.stop("-TERM"), Some(0));
+
+    // 2. Calibrate at 5 distances over 0.35–3 m.
+    let cal_path = dir.path().join("calibration.toml");
+    let cal_arg = cal_path.display().to_string();
+    let config = repo("config/focusd.toml").display().to_string();
+    let (code, out) = run_calibrate(
+        &mut rig,
+        ip,
+        &[
+            "--config",
+            &config,
+            "--distances",
+            "0.35,0.6,1.0,1.7,3.0",
+            "--out",
+            &cal_arg,
+        ],
+        &[],
+    );
+    assert_eq!(code, 0, "{out}");
+    assert!(
+        out.contains("residual") && out.contains("breathing: magnification"),
+        "{out}"
+    );
+    let file =
+        focusd::calibrate::CalibrationFile::from_toml(&std::fs::read_to_string(&cal_path).unwrap())
+            .unwrap();
+    assert_eq!(file.measured.len(), 5);
+    let cal = file.calibration().unwrap();
+    // The calibrated focus distance against the true lens at every lens position of the
+    // working range (0.35–3.3 m: the capture below goes to 3.3 m).
+    let true_focus = |p: f64| {
+        let f = f_true / 1000.0;
+        let s = f + p / k_true / 1000.0;
+        f * s / (s - f)
+    };
+    let position_of = |z: f64| {
+        let f = f_true / 1000.0;
+        (f * z / (z - f) - f) * 1000.0 * k_true
+    };
+    let mut worst = 0f64;
+    for p in position_of(3.3).ceil() as i64..=position_of(0.35) as i64 {
+        let z = cal.focus_for(p).unwrap();
+        worst = worst.max(((z - true_focus(p as f64)) / true_focus(p as f64)).abs());
+    }
+    eprintln!(
+        "calibrated focus distance: worst error {:.4} % over 0.35–3.3 m",
+        100.0 * worst
+    );
+    assert!(
+        worst <= 0.003,
+        "calibrated focus off by {:.3} %",
+        100.0 * worst
+    );
+    // The REST calibration (4 points, 0.4–2.5 m) over 0.4–3.3 m.
+    let rest = focusd::calibrate::CalibrationFile::from_toml(
+        &std::fs::read_to_string(&rest_file).unwrap(),
+    )
+    .unwrap()
+    .calibration()
+    .unwrap();
+    let mut worst_rest = 0f64;
+    for p in position_of(3.3).ceil() as i64..=position_of(0.4) as i64 {
+        let z = rest.focus_for(p).unwrap();
+        worst_rest = worst_rest.max(((z - true_focus(p as f64)) / true_focus(p as f64)).abs());
+    }
+    eprintln!(
+        "REST-calibrated focus distance: worst error {:.4} % over 0.4–3.3 m",
+        100.0 * worst_rest
+    );
+    assert!(
+        worst_rest <= 0.003,
+        "REST calibration off by {:.3} %",
+        100.0 * worst_rest
+    );
+    // Breathing: the magnification over the travel, against the truth (60 % of the thin lens).
+    let m = |p: i64| cal.magnification_at(p).unwrap();
+    let thin = |p: f64| 1.0 + b_true * (p / k_true / f_true);
+    let measured = m(2000) / m(200);
+    let truth = thin(2000.0) / thin(200.0);
+    eprintln!("breathing 200 → 2000 steps: measured ×{measured:.5}, true ×{truth:.5}");
+    assert!(
+        ((measured - 1.0) / (truth - 1.0) - 1.0).abs() < 0.3,
+        "breathing ×{measured} against ×{truth}"
+    );
+
+    // `calibrate check` with the new file at a distance not calibrated at.
+    let cal_env = [("FOCUSD__CALIBRATION__FILE", cal_arg.as_str())];
+    let (code, out) = run_calibrate(
+        &mut rig,
+        ip,
+        &[
+            "check",
+            "--config",
+            &config,
+            "--distance-m",
+            "1.3",
+            "--tolerance-percent",
+            "0.3",
+        ],
+        &cal_env,
+    );
+    assert_eq!(code, 0, "{out}");
+    assert!(out.contains("within"), "{out}");
+    // And with the nominal table it fails: the lens is not what its label says.
+    let (code, out) = run_calibrate(
+        &mut rig,
+        ip,
+        &["check", "--config", &config, "--distance-m", "1.3", "--yes"],
+        &[],
+    );
+    assert_eq!(code, 1, "{out}");
+    assert!(out.contains("OUTSIDE"), "{out}");
+
+    // 3. The calibrated file on the same rig, looking at the scene again: frames carry the
+    // measured scale.
+    rig.command("target off");
+    let mut env = nominal.to_vec();
+    env.extend(cal_env);
+    let d = Daemon::start(&rig, ip, &dir.path().join("calibrated"), 18797, &env);
+    let (abs_rel_calibrated, frames) = slanted_plane_abs_rel(&d, f_true, k_true, b_true);
+    assert!(frames.iter().all(|f| f["scale"].as_float().is_some()));
+    let mut d = d;
+    assert_eq!(d.stop("-TERM"), Some(0));
+    drop(rig);
+
+    // 4. The same capture on a rig whose true parameters are the config's.
+    let rig = Rig::start(ip, dir.path(), "slanted_plane.toml", &small);
+    let d = Daemon::start(&rig, ip, &dir.path().join("true"), 18798, &nominal);
+    let (abs_rel_true, _) = slanted_plane_abs_rel(&d, 25.0, 1000.0, 1.0);
+    eprintln!(
+        "slanted plane median AbsRel: nominal table on the off rig {:.3} %, calibrated {:.3} %, \
+         true rig {:.3} %",
+        100.0 * abs_rel_nominal,
+        100.0 * abs_rel_calibrated,
+        100.0 * abs_rel_true
+    );
+    assert!(
+        (abs_rel_calibrated - abs_rel_true).abs() <= 0.002,
+        "calibrated {abs_rel_calibrated:.4} against true {abs_rel_true:.4}"
+    );
+    assert!(
+        abs_rel_nominal > 0.03,
+        "the nominal table was not off: {abs_rel_nominal}"
+    );
+}

@@ -126,8 +126,8 @@ const RENDER_CACHE_VERSION: u32 = 1;
 
 /// Sensor size and ROI `(x, y, w, h)` of a frame request.
 type FrameGeometry = ((u32, u32), (u32, u32, u32, u32));
-/// Key of one render: lens position, sensor size, ROI.
-type RenderKey = (i64, u32, u32, u32, u32);
+/// Key of one render: scene generation, lens position, ROI.
+type RenderKey = (u64, i64, u32, u32, u32, u32);
 /// Key of one noise-free finished frame: the render key plus exposure, gain raw, pixel format.
 type FrameKey = (RenderKey, u32, u32, u32);
 
@@ -141,7 +141,8 @@ struct Cache {
 
 /// What rendering needs, shared by the fill callback and the background renders.
 struct Core {
-    scene: Arc<Scene>,
+    /// The scene rendered now; `set_scene` replaces it (a calibration target, say).
+    scene: Mutex<SceneSlot>,
     config: SimCameraConfig,
     cache: Mutex<Cache>,
     stats: SimStats,
@@ -150,8 +151,16 @@ struct Core {
     geometry: Mutex<FrameGeometry>,
     /// Render keys being rendered in the background.
     pending: Mutex<std::collections::HashSet<RenderKey>>,
-    /// What every on-disk render of this camera depends on besides the frame geometry and
-    /// lens position (None without a disk cache): computed once.
+}
+
+/// The current scene, its generation (part of every render key, so that a render of the
+/// scene before a swap is never served after it) and its disk-cache key.
+#[derive(Clone)]
+struct SceneSlot {
+    generation: u64,
+    scene: Arc<Scene>,
+    /// What every on-disk render of this scene depends on besides the frame geometry and lens
+    /// position (None without a disk cache).
     disk_key: Option<String>,
 }
 
@@ -234,8 +243,9 @@ struct Request {
     roi: (u32, u32, u32, u32),
 }
 
-fn render_key(req: &Request) -> RenderKey {
+fn render_key(generation: u64, req: &Request) -> RenderKey {
     (
+        generation,
         req.lens_position_steps,
         req.roi.0,
         req.roi.1,
@@ -245,16 +255,25 @@ fn render_key(req: &Request) -> RenderKey {
 }
 
 impl Core {
+    /// The scene rendered now.
+    fn slot(&self) -> SceneSlot {
+        match self.scene.lock() {
+            Ok(s) => s.clone(),
+            Err(e) => e.into_inner().clone(),
+        }
+    }
+
     /// Radiance of the ROI at the lens position, rendered once per key.
     fn radiance(&self, req: &Request) -> Arc<Radiance> {
-        let key = render_key(req);
+        let slot = self.slot();
+        let key = render_key(slot.generation, req);
         if let Ok(cache) = self.cache.lock() {
             if let Some(r) = cache.radiance.get(&key) {
                 self.stats.cache_hits.fetch_add(1, Ordering::Relaxed);
                 return r.clone();
             }
         }
-        let disk = self.disk_path(req);
+        let disk = self.disk_path(&slot, req);
         let r = match disk.as_deref().and_then(read_radiance) {
             Some(r) => {
                 self.stats.disk_hits.fetch_add(1, Ordering::Relaxed);
@@ -267,7 +286,7 @@ impl Core {
                     ));
                 }
                 let r = render_roi(
-                    &self.scene,
+                    &slot.scene,
                     &self.config,
                     req.lens_position_steps,
                     req.sensor,
@@ -298,11 +317,11 @@ impl Core {
     }
 
     /// The on-disk cache file of a render: a hash of everything the render depends on.
-    fn disk_path(&self, req: &Request) -> Option<std::path::PathBuf> {
+    fn disk_path(&self, slot: &SceneSlot, req: &Request) -> Option<std::path::PathBuf> {
         let dir = self.config.render_cache_dir.as_ref()?;
         let key = format!(
             "{}|{:?}|{:?}|{}",
-            self.disk_key.as_ref()?,
+            slot.disk_key.as_ref()?,
             req.sensor,
             req.roi,
             req.lens_position_steps,
@@ -326,7 +345,7 @@ impl Core {
             sensor,
             roi,
         };
-        let key = render_key(&req);
+        let key = render_key(self.slot().generation, &req);
         if let Ok(cache) = self.cache.lock() {
             if cache.radiance.contains_key(&key) {
                 return true;
@@ -388,7 +407,13 @@ impl FillState {
         format: SimFormat,
         frame_id: u64,
     ) -> Arc<Vec<u8>> {
-        let key: FrameKey = (render_key(req), exposure_us, gain_raw, pixel_format);
+        let slot = self.core.slot();
+        let key: FrameKey = (
+            render_key(slot.generation, req),
+            exposure_us,
+            gain_raw,
+            pixel_format,
+        );
         if !self.core.config.noise {
             if let Ok(cache) = self.core.cache.lock() {
                 if let Some(f) = cache.frames.get(&key) {
@@ -404,7 +429,7 @@ impl FillState {
         };
         let bytes = Arc::new(sensor_bytes(
             &radiance,
-            &self.core.scene.file.sensor,
+            &slot.scene.file.sensor,
             exposure,
             format,
             self.core.config.noise,
@@ -696,8 +721,11 @@ impl SimCamera {
             lens,
             fake: fake_ptr,
             core: Arc::new(Core {
-                disk_key: disk_key(&scene, &config),
-                scene,
+                scene: Mutex::new(SceneSlot {
+                    generation: 0,
+                    disk_key: disk_key(&scene, &config),
+                    scene,
+                }),
                 geometry: Mutex::new(((sw, sh), (0, 0, sw, sh))),
                 config,
                 cache: Mutex::new(Cache::default()),
@@ -754,6 +782,20 @@ impl SimCamera {
     /// client's control packets and heartbeats, does not spend seconds in a render. It renders
     /// the geometry (sensor, ROI) of the last frame request: the first frame after an ROI
     /// change, and free-run frames taken while the lens moves, still render on that thread.
+    /// Render `scene` from now on (the control channel's `target`): the frames of the old one
+    /// leave the memory cache, and a render of it still running is never served.
+    pub fn set_scene(&self, scene: Arc<Scene>) {
+        let core = &self.state.core;
+        if let Ok(mut slot) = core.scene.lock() {
+            slot.generation += 1;
+            slot.disk_key = disk_key(&scene, &core.config);
+            slot.scene = scene;
+        }
+        if let Ok(mut cache) = core.cache.lock() {
+            *cache = Cache::default();
+        }
+    }
+
     pub fn prefetcher(&self) -> Prefetcher {
         Prefetcher(Arc::clone(&self.state.core))
     }

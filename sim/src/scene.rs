@@ -329,6 +329,56 @@ impl Scene {
         Self::compile(file, base)
     }
 
+    /// A calibration target: this scene's camera, sensor and light looking at one
+    /// fronto-parallel plane at `distance_m` that fills the view, textured with noise whose
+    /// grain is about three pixels of the scene's sensor at any distance (a user puts up a
+    /// larger print farther away).
+    pub fn target_plane(&self, distance_m: f64) -> Result<Scene, SceneError> {
+        let c = &self.file.camera;
+        let f_m = c.focal_length_mm / 1000.0;
+        if !(distance_m.is_finite() && distance_m > 2.0 * f_m) {
+            return Err(SceneError::Invalid(format!(
+                "target distance {distance_m} m: must be finite and beyond twice the focal length"
+            )));
+        }
+        let half_w = distance_m * c.sensor_width_mm / 2.0 / c.focal_length_mm;
+        let half_h = half_w * c.height_px as f64 / c.width_px as f64;
+        let pixel_m = 2.0 * half_w / c.width_px as f64;
+        let mut file = self.file.clone();
+        file.name = format!("{}_target_{distance_m}m", self.file.name);
+        file.description = format!("calibration target at {distance_m} m");
+        file.objects = vec![ObjectSpec::Quad {
+            center: [0.0, 0.0, distance_m],
+            u: [1.5 * half_w, 0.0, 0.0],
+            v: [0.0, 1.5 * half_h, 0.0],
+            texture: TextureSpec::Noise {
+                scale_m: 3.0 * pixel_m,
+                a: [0.05, 0.05, 0.05],
+                b: [0.95, 0.93, 0.9],
+                octaves: 3,
+                contrast: 1.8,
+                seed: 7,
+            },
+        }];
+        // The stack range only has to be valid: a target is swept by its user, not rendered as
+        // a stack.
+        file.stack.focus_near_m = file.stack.focus_near_m.max(2.0 * f_m);
+        file.stack.focus_far_m = file.stack.focus_far_m.max(file.stack.focus_near_m);
+        Scene::compile(file, Path::new("."))
+    }
+
+    /// This scene seen through a lens of another focal length (a lens that is not what its
+    /// label says): same sensor, so the field of view follows.
+    pub fn with_focal_length_mm(
+        &self,
+        focal_length_mm: f64,
+        base_dir: &Path,
+    ) -> Result<Scene, SceneError> {
+        let mut file = self.file.clone();
+        file.camera.focal_length_mm = focal_length_mm;
+        Scene::compile(file, base_dir)
+    }
+
     /// Validate and compile; relative texture paths resolve against `base_dir`.
     pub fn compile(file: SceneFile, base_dir: &Path) -> Result<Self, SceneError> {
         let c = &file.camera;

@@ -4,6 +4,7 @@ use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
 
+mod calibrate;
 mod camera;
 mod demo;
 mod detect;
@@ -42,6 +43,9 @@ enum Command {
     Detect(detect::DetectArgs),
     /// Talk to a GenICam camera (bench tool; prints JSON).
     Camera(camera::CameraArgs),
+    /// Calibrate the lens on the rig (focus distance and breathing against lens position)
+    /// from sweeps over a target at known distances; `check` tests one distance.
+    Calibrate(calibrate::CalibrateArgs),
     /// Run the daemon: REST API, capture orchestration, storage (systemd service).
     Serve(serve::ServeArgs),
     /// The main job on the simulated rig: rig + daemon, one capture over REST, results in
@@ -74,6 +78,7 @@ pub fn run() -> ExitCode {
         Command::Servo(args) => servo::run(args),
         Command::Detect(args) => detect::run(args),
         Command::Camera(args) => camera::run(args),
+        Command::Calibrate(args) => calibrate::run(args),
         Command::Demo(args) => demo::run(args),
         Command::Serve(_) => unreachable_serve(),
     };

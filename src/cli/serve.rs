@@ -95,7 +95,7 @@ pub fn run(args: ServeArgs, config: Config) -> anyhow::Result<ExitCode> {
 }
 
 /// The camera driver's settings from `[camera]`.
-fn camera_config(config: &Config) -> Result<CameraConfig, String> {
+pub(super) fn camera_config(config: &Config) -> Result<CameraConfig, String> {
     let c = &config.camera;
     let device = c.device.trim();
     let selector = if device.is_empty() {
@@ -204,6 +204,7 @@ async fn serve(
     tokio::spawn(watch_devices(devices.clone(), device_tx));
 
     let (queue_tx, queue_rx) = mpsc::channel(config.server.queue_capacity.max(1));
+    let (calibration, calibration_rx) = focusd::service::calibration::Session::new();
     let listen = config.server.listen;
     let state = AppState::new(Inner {
         config,
@@ -212,11 +213,13 @@ async fn serve(
         metrics: Arc::new(Metrics::new()),
         queue: queue_tx,
         device: device_rx.clone(),
+        calibration,
     });
     let orchestrator = tokio::spawn(orchestrator::run(
         state.clone(),
         devices.clone(),
         queue_rx,
+        calibration_rx,
         requeue,
     ));
 

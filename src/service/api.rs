@@ -18,7 +18,7 @@ use serde_json::json;
 use tokio::sync::{mpsc, watch};
 use tokio_stream::{Stream, StreamExt};
 
-use super::events::{Bus, Event};
+use super::events::{Bus, BusEvent, Event};
 use super::metrics::Metrics;
 use super::request;
 use crate::config::Config;
@@ -54,6 +54,8 @@ pub struct Inner {
     pub metrics: Arc<Metrics>,
     pub queue: mpsc::Sender<Job>,
     pub device: watch::Receiver<DeviceState>,
+    /// The lens calibration in progress (`/v1/calibrations`).
+    pub calibration: super::calibration::Session,
 }
 
 impl AppState {
@@ -134,6 +136,28 @@ pub const ROUTES: &[Route] = &[
         "/v1/captures/{id}/targets/{n}/cloud.ply",
         "Point cloud of target n",
     ),
+    r(
+        "get",
+        "/v1/calibrations",
+        "The lens calibration in progress: points measured, failed sweeps, the sweep running",
+    ),
+    r(
+        "post",
+        "/v1/calibrations",
+        "Sweep the lens over the target now in place at distance_m (202; progress as \
+         `calibration` events; 409 while a sweep runs)",
+    ),
+    r(
+        "post",
+        "/v1/calibrations/fit",
+        "Fit the points measured: the file (written to calibration.file, else \
+         <data_dir>/calibration.toml), each point's residual, the predicted error; 422 refused",
+    ),
+    r(
+        "delete",
+        "/v1/calibrations",
+        "Forget the points measured (409 while a sweep runs)",
+    ),
 ];
 
 fn method_router(route: &Route) -> MethodRouter<AppState> {
@@ -151,6 +175,10 @@ fn method_router(route: &Route) -> MethodRouter<AppState> {
         ("get", "/v1/captures/{id}/{file}") => get(get_result),
         ("get", "/v1/captures/{id}/frames/{frame}") => get(get_frame),
         ("get", "/v1/captures/{id}/targets/{n}/cloud.ply") => get(get_target_cloud),
+        ("get", "/v1/calibrations") => get(get_calibration),
+        ("post", "/v1/calibrations") => post(start_sweep),
+        ("post", "/v1/calibrations/fit") => post(fit_calibration),
+        ("delete", "/v1/calibrations") => delete(clear_calibration),
         _ => get(|| async { ApiError::new(StatusCode::NOT_FOUND, "no such route") }),
     }
 }
@@ -443,16 +471,21 @@ async fn events(
 /// The bus as server-sent events: `progress` for each event, and `lagged` (with the count
 /// missed and where to re-read the state) when this subscriber fell behind the bus.
 fn sse_events(
-    rx: tokio::sync::broadcast::Receiver<Event>,
+    rx: tokio::sync::broadcast::Receiver<BusEvent>,
 ) -> impl Stream<Item = Result<SseEvent, Infallible>> {
     use tokio_stream::wrappers::errors::BroadcastStreamRecvError;
     tokio_stream::wrappers::BroadcastStream::new(rx).map(
-        |e: Result<Event, BroadcastStreamRecvError>| {
+        |e: Result<BusEvent, BroadcastStreamRecvError>| {
+            let unserialisable = |_| SseEvent::default().comment("unserialisable event");
             Ok(match e {
-                Ok(e) => SseEvent::default()
+                Ok(BusEvent::Progress(e)) => SseEvent::default()
                     .event("progress")
                     .json_data(&e)
-                    .unwrap_or_else(|_| SseEvent::default().comment("unserialisable event")),
+                    .unwrap_or_else(unserialisable),
+                Ok(BusEvent::Calibration(e)) => SseEvent::default()
+                    .event("calibration")
+                    .json_data(&e)
+                    .unwrap_or_else(unserialisable),
                 // A client too slow for the bus missed events: tell it to re-read the list.
                 Err(BroadcastStreamRecvError::Lagged(n)) => SseEvent::default()
                     .event("lagged")
@@ -610,6 +643,182 @@ async fn create_capture(
         error: None,
     });
     Ok(accepted(&st, rec, StatusCode::ACCEPTED))
+}
+
+/// A body that, when not empty, says it is JSON and is an object of optional numbers named in
+/// `fields` (anything else is a 400 naming the field).
+fn number_fields(
+    headers: &HeaderMap,
+    body: Result<Bytes, BytesRejection>,
+    fields: &[&str],
+) -> Result<Vec<Option<f64>>, ApiError> {
+    let body = body.map_err(|e| ApiError::new(e.status(), e.body_text()))?;
+    if body.iter().all(u8::is_ascii_whitespace) {
+        return Ok(vec![None; fields.len()]);
+    }
+    if !is_json(headers) {
+        return Err(ApiError::field(
+            StatusCode::UNSUPPORTED_MEDIA_TYPE,
+            "Content-Type",
+            "send the JSON body with Content-Type: application/json",
+        ));
+    }
+    let bad = |field: &str, m: String| ApiError::field(StatusCode::BAD_REQUEST, field, m);
+    let value: serde_json::Value =
+        serde_json::from_slice(&body).map_err(|e| bad("body", e.to_string()))?;
+    let serde_json::Value::Object(map) = value else {
+        return Err(bad("body", "expected a JSON object".into()));
+    };
+    if let Some(k) = map.keys().find(|k| !fields.contains(&k.as_str())) {
+        return Err(bad(
+            k,
+            format!("unknown field; expected one of {}", fields.join(", ")),
+        ));
+    }
+    fields
+        .iter()
+        .map(|f| match map.get(*f) {
+            None | Some(serde_json::Value::Null) => Ok(None),
+            Some(v) => v
+                .as_f64()
+                .map(Some)
+                .ok_or_else(|| bad(f, format!("{v}: expected a number"))),
+        })
+        .collect()
+}
+
+/// Target distances a sweep accepts (m); the OpenAPI document says the same.
+pub const CALIBRATION_DISTANCE_M: (f64, f64) = (0.05, 1000.0);
+
+async fn get_calibration(State(st): State<AppState>) -> Json<serde_json::Value> {
+    Json(json!(st.0.calibration.snapshot()))
+}
+
+async fn start_sweep(
+    State(st): State<AppState>,
+    headers: HeaderMap,
+    body: Result<Bytes, BytesRejection>,
+) -> Result<Response, ApiError> {
+    let fields = number_fields(&headers, body, &["distance_m"])?;
+    let (lo, hi) = CALIBRATION_DISTANCE_M;
+    let z = fields[0].ok_or_else(|| {
+        ApiError::field(
+            StatusCode::BAD_REQUEST,
+            "distance_m",
+            "the target's distance from the lens (m) is required",
+        )
+    })?;
+    if !(z.is_finite() && (lo..=hi).contains(&z)) {
+        return Err(ApiError::field(
+            StatusCode::BAD_REQUEST,
+            "distance_m",
+            format!("{z}: a target distance is {lo} … {hi} m"),
+        ));
+    }
+    st.0.calibration.start(z).map_err(|e| {
+        ApiError::new(
+            match e {
+                super::calibration::SessionError::Busy(_) => StatusCode::CONFLICT,
+                super::calibration::SessionError::Closed => StatusCode::SERVICE_UNAVAILABLE,
+            },
+            e.to_string(),
+        )
+    })?;
+    st.0.events
+        .publish_calibration(super::events::CalibrationEvent {
+            stage: "queued".into(),
+            distance_m: Some(z),
+            frames_done: 0,
+            lens_position_steps: None,
+            sharpness: None,
+            error: None,
+        });
+    Ok((
+        StatusCode::ACCEPTED,
+        Json(json!(st.0.calibration.snapshot())),
+    )
+        .into_response())
+}
+
+async fn fit_calibration(
+    State(st): State<AppState>,
+    headers: HeaderMap,
+    body: Result<Bytes, BytesRejection>,
+) -> Result<Response, ApiError> {
+    let fields = number_fields(&headers, body, &["max_residual_percent"])?;
+    let max = fields[0].unwrap_or(crate::calibrate::MAX_RESIDUAL_PERCENT);
+    if !(max.is_finite() && (0.01..=100.0).contains(&max)) {
+        return Err(ApiError::field(
+            StatusCode::BAD_REQUEST,
+            "max_residual_percent",
+            format!("{max}: 0.01 … 100"),
+        ));
+    }
+    let (file, summary) = st.0.calibration.fit(max).map_err(|e| match e {
+        super::calibration::FitError::Busy(b) => ApiError::new(StatusCode::CONFLICT, b.to_string()),
+        super::calibration::FitError::Refused(_) => {
+            ApiError::new(StatusCode::UNPROCESSABLE_ENTITY, e.to_string())
+        }
+    })?;
+    let configured = &st.0.config.calibration.file;
+    let path = if configured.as_os_str().is_empty() {
+        st.0.config.storage.data_dir.join("calibration.toml")
+    } else {
+        configured.clone()
+    };
+    let text = format!(
+        "# focusd lens calibration: written by POST /v1/calibrations/fit from {} target \
+         distance(s).\n{}",
+        summary.points.len(),
+        file.to_toml()
+    );
+    let tmp = path.with_extension("toml.tmp");
+    let written = async {
+        tokio::fs::write(&tmp, text).await?;
+        tokio::fs::rename(&tmp, &path).await
+    }
+    .await;
+    if let Err(e) = written {
+        return Err(ApiError::new(
+            StatusCode::INTERNAL_SERVER_ERROR,
+            format!("writing {}: {e} (the points are kept)", path.display()),
+        ));
+    }
+    st.0.events
+        .publish_calibration(super::events::CalibrationEvent {
+            stage: "fitted".into(),
+            distance_m: None,
+            frames_done: 0,
+            lens_position_steps: None,
+            sharpness: None,
+            error: None,
+        });
+    // Captures read calibration.file each time: a file written there is in use at once.
+    let active = !configured.as_os_str().is_empty();
+    Ok(Json(json!({
+        "file": path.display().to_string(),
+        "active": active,
+        "note": if active { "in use from the next capture" }
+                else { "set calibration.file to this path and restart focusd to use it" },
+        "fit": summary,
+    }))
+    .into_response())
+}
+
+async fn clear_calibration(State(st): State<AppState>) -> Result<StatusCode, ApiError> {
+    st.0.calibration
+        .clear()
+        .map_err(|e| ApiError::new(StatusCode::CONFLICT, e.to_string()))?;
+    st.0.events
+        .publish_calibration(super::events::CalibrationEvent {
+            stage: "cleared".into(),
+            distance_m: None,
+            frames_done: 0,
+            lens_position_steps: None,
+            sharpness: None,
+            error: None,
+        });
+    Ok(StatusCode::NO_CONTENT)
 }
 
 /// `Content-Type: application/json` (parameters such as `charset` allowed).
@@ -859,14 +1068,14 @@ mod tests {
     async fn a_subscriber_that_falls_behind_is_told_how_much_it_missed_and_to_resync() {
         let (tx, rx) = tokio::sync::broadcast::channel(2);
         for k in 0..5 {
-            tx.send(Event {
+            tx.send(BusEvent::Progress(Event {
                 capture: CaptureId::new(),
                 state: CaptureState::Acquiring,
                 stage: "acquiring".into(),
                 frames_done: k,
                 frames_total: 5,
                 error: None,
-            })
+            }))
             .unwrap();
         }
         // The sender gone, the stream ends after what the bus still holds.

@@ -17,9 +17,33 @@ pub struct Event {
     pub error: Option<String>,
 }
 
+/// Progress of a calibration sweep (`POST /v1/calibrations`).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct CalibrationEvent {
+    /// `queued`, `sweeping` (one per frame), `measured`, `failed`, `fitted` or `cleared`.
+    pub stage: String,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub distance_m: Option<f64>,
+    pub frames_done: u32,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub lens_position_steps: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub sharpness: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub error: Option<String>,
+}
+
+/// What the bus carries: capture progress (SSE `progress`) or calibration progress (SSE
+/// `calibration`).
+#[derive(Debug, Clone, PartialEq)]
+pub enum BusEvent {
+    Progress(Event),
+    Calibration(CalibrationEvent),
+}
+
 /// A lossy broadcast bus: slow subscribers miss events rather than stall captures.
 #[derive(Debug, Clone)]
-pub struct Bus(broadcast::Sender<Event>);
+pub struct Bus(broadcast::Sender<BusEvent>);
 
 impl Bus {
     pub fn new(capacity: usize) -> Self {
@@ -27,9 +51,13 @@ impl Bus {
     }
     pub fn publish(&self, event: Event) {
         // No subscriber is not an error.
-        let _ = self.0.send(event);
+        let _ = self.0.send(BusEvent::Progress(event));
     }
-    pub fn subscribe(&self) -> broadcast::Receiver<Event> {
+    pub fn publish_calibration(&self, event: CalibrationEvent) {
+        // No subscriber is not an error.
+        let _ = self.0.send(BusEvent::Calibration(event));
+    }
+    pub fn subscribe(&self) -> broadcast::Receiver<BusEvent> {
         self.0.subscribe()
     }
 }

@@ -1,6 +1,7 @@
 //! The daemon's async, networked layer: REST API, events, metrics, capture orchestration.
 
 pub mod api;
+pub mod calibration;
 pub mod events;
 pub mod metrics;
 pub mod openapi;

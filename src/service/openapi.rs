@@ -2,7 +2,7 @@
 
 use serde_json::{json, Map, Value};
 
-use super::api::{Route, INDEX_PATTERN, RESULTS};
+use super::api::{Route, CALIBRATION_DISTANCE_M, INDEX_PATTERN, RESULTS};
 
 /// Capture ids in their one spelling: lowercase, hyphenated (what `CaptureId` prints and
 /// parses).
@@ -51,8 +51,23 @@ pub fn document(routes: &[Route]) -> Value {
                 "default": {"description": "JSON error", "content": {"application/json": {"schema": {"$ref": "#/components/schemas/Error"}}}}
             }
         });
-        let answers: &[(&str, &str)] = match r.method {
-            "post" => &[
+        let answers: &[(&str, &str)] = match (r.method, r.path) {
+            ("post", "/v1/calibrations") => &[
+                ("202", "Accepted: the sweep is queued"),
+                ("409", "A sweep is running"),
+                ("415", "The body is not declared application/json"),
+            ],
+            ("post", "/v1/calibrations/fit") => &[
+                ("200", "The calibration file written and the fit"),
+                ("409", "A sweep is running"),
+                ("415", "The body is not declared application/json"),
+                (
+                    "422",
+                    "Refused: too few points, not monotonic, residuals too large",
+                ),
+            ],
+            ("delete", "/v1/calibrations") => &[("204", "Cleared"), ("409", "A sweep is running")],
+            ("post", _) => &[
                 ("202", "Accepted: queued (Location: the capture)"),
                 (
                     "200",
@@ -64,7 +79,7 @@ pub fn document(routes: &[Route]) -> Value {
                     "The queue is full; nothing was created (Retry-After: seconds)",
                 ),
             ],
-            "delete" => &[
+            ("delete", _) => &[
                 (
                     "202",
                     "Cancelling: the capture is now cancelled and its work stops",
@@ -83,8 +98,14 @@ pub fn document(routes: &[Route]) -> Value {
         if !params.is_empty() {
             op["parameters"] = Value::Array(params);
         }
-        if r.method == "post" {
-            op["requestBody"] = json!({"required": false, "content": {"application/json": {"schema": {"$ref": "#/components/schemas/CaptureRequest"}}}});
+        let body = match (r.method, r.path) {
+            ("post", "/v1/captures") => Some(("CaptureRequest", false)),
+            ("post", "/v1/calibrations") => Some(("SweepRequest", true)),
+            ("post", "/v1/calibrations/fit") => Some(("FitRequest", false)),
+            _ => None,
+        };
+        if let Some((schema, required)) = body {
+            op["requestBody"] = json!({"required": required, "content": {"application/json": {"schema": {"$ref": format!("#/components/schemas/{schema}")}}}});
         }
         let entry = paths.entry(r.path.to_string()).or_insert_with(|| json!({}));
         entry[r.method] = op;
@@ -116,6 +137,16 @@ pub fn document(routes: &[Route]) -> Value {
             "schemas": {
                 "Error": {"type": "object", "properties": {"error": {"type": "object", "properties": {
                     "status": {"type": "integer"}, "message": {"type": "string"}, "field": {"type": "string"}}}}},
+                "SweepRequest": {"type": "object", "additionalProperties": false,
+                    "required": ["distance_m"],
+                    "description": "the target is in place, square to the camera, at distance_m from the lens",
+                    "properties": {
+                        "distance_m": {"type": "number", "minimum": CALIBRATION_DISTANCE_M.0, "maximum": CALIBRATION_DISTANCE_M.1}
+                    }},
+                "FitRequest": {"type": "object", "additionalProperties": false,
+                    "properties": {
+                        "max_residual_percent": {"nullable": true, "type": "number", "minimum": 0.01, "maximum": 100}
+                    }},
                 "CaptureRequest": {"type": "object", "additionalProperties": false,
                     "description": "a focus range (frames, focus_near_m, focus_far_m, spacing) or lens_positions_steps, not both (null counts as absent)",
                     "allOf": focus_exclusive,

@@ -233,6 +233,7 @@ pub async fn run(
     state: AppState,
     devices: Arc<Devices>,
     mut queue: mpsc::Receiver<Job>,
+    mut calibrations: mpsc::Receiver<super::calibration::SweepJob>,
     requeue: Vec<CaptureId>,
 ) {
     let pool = Arc::new(Semaphore::new(state.inner().config.server.workers.max(1)));
@@ -251,7 +252,18 @@ pub async fn run(
             .instrument(span),
         );
     }
-    while let Some(job) = queue.recv().await {
+    loop {
+        // Calibration sweeps and acquisitions take turns on the devices, never both at once.
+        let job = tokio::select! {
+            job = queue.recv() => job,
+            Some(sweep) = calibrations.recv() => {
+                super::calibration::run_job(&state, &devices, sweep)
+                    .instrument(tracing::info_span!("calibration", distance_m = sweep.distance_m))
+                    .await;
+                continue;
+            }
+        };
+        let Some(job) = job else { break };
         let id = job.id;
         let span = tracing::info_span!("capture", %id);
         match acquire_stack(&state, &devices, &job)
@@ -489,6 +501,7 @@ async fn acquire_stack(
         );
     }
     let _ = store.write_file(id, "camera.json", json!(during).to_string().as_bytes());
+    set_measured_scales(&cal, &mut manifest_frames);
     let c = &inner.config.camera;
     let manifest = Manifest {
         schema: crate::stack::SCHEMA_VERSION,
@@ -542,6 +555,31 @@ async fn acquire_stack(
         timings,
         detections,
     }))
+}
+
+/// With measured breathing (`focusd calibrate`), each frame's `scale`: its magnification over
+/// the reference's (the farthest-focused frame, as `stack` takes it). Without, the frames keep
+/// none and the stack falls back on the thin lens.
+fn set_measured_scales(cal: &acquire::Calibration, frames: &mut [FrameManifest]) {
+    let farthest = frames
+        .iter()
+        .filter_map(|f| Some((f.focus_distance_m?, f.lens_position_steps?)))
+        .max_by(|a, b| a.0.total_cmp(&b.0));
+    let Some(m_ref) = farthest.and_then(|(_, p)| cal.magnification_at(p)) else {
+        return;
+    };
+    let scales: Option<Vec<f64>> = frames
+        .iter()
+        .map(|f| {
+            cal.magnification_at(f.lens_position_steps?)
+                .map(|m| m / m_ref)
+        })
+        .collect();
+    if let Some(scales) = scales {
+        for (f, s) in frames.iter_mut().zip(scales) {
+            f.scale = Some(s);
+        }
+    }
 }
 
 /// Reconstruct a complete stack in the bounded pool. The reconstruction runs as a child

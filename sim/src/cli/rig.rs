@@ -2,7 +2,9 @@
 //! a simulated GigE Vision camera whose frames show the scene through the simulated lens.
 //!
 //! Control channel (one command a line on stdin, one JSON reply a line on stdout):
-//! `lens STEPS` sets the lens position (without `--servo-link`), `loss RATIO` the GVSP
+//! `lens STEPS` sets the lens position (without `--servo-link`), `target METRES` puts a
+//! calibration target (a textured fronto-parallel plane filling the view) at that distance in
+//! place of the scene and `target off` brings the scene back, `loss RATIO` the GVSP
 //! packet-loss ratio, `servo-disconnect MS` unplugs the simulated servo for a while, `stats`
 //! prints the counters, `quit` exits. The first stdout line is `{"event":"ready",...}`.
 //! Like `focusd-sim servo`, it stops at the end of stdin (unless `--ignore-stdin`) and on
@@ -42,9 +44,14 @@ pub struct RigArgs {
     /// Fixed lens position (motor steps from the infinity stop) until a `lens` command.
     #[arg(long, default_value_t = 0, allow_negative_numbers = true)]
     lens_position: i64,
-    /// Lens travel: steps per millimetre of lens-to-sensor distance.
+    /// Lens travel: steps per millimetre of lens-to-sensor distance (the true value: a config
+    /// may say otherwise, as a servo's datasheet may).
     #[arg(long, default_value_t = 1000.0)]
     steps_per_mm: f64,
+    /// True focal length of the simulated lens (default: the scene's); a lens is seldom
+    /// exactly what its label says, and `focusd calibrate` has to find out.
+    #[arg(long)]
+    focal_length_mm: Option<f64>,
     /// Sensor size `WxH` in pixels (default: the scene's camera); the field of view stays.
     #[arg(long, value_parser = parse_size)]
     sensor: Option<(u32, u32)>,
@@ -116,7 +123,15 @@ fn reply(value: serde_json::Value) {
 }
 
 pub fn run(args: RigArgs) -> anyhow::Result<ExitCode> {
-    let scene = match Scene::load(&args.scene) {
+    let base_dir = args
+        .scene
+        .parent()
+        .map(std::path::Path::to_path_buf)
+        .unwrap_or_default();
+    let scene = match Scene::load(&args.scene).and_then(|s| match args.focal_length_mm {
+        Some(f) => s.with_focal_length_mm(f, &base_dir),
+        None => Ok(s),
+    }) {
         Ok(s) => Arc::new(s),
         Err(err) => {
             eprintln!("error: {err}");
@@ -233,6 +248,24 @@ pub fn run(args: RigArgs) -> anyhow::Result<ExitCode> {
                                          "focus_distance_m": focus(steps)}));
                 }
                 Err(e) => reply(json!({"ok": false, "error": format!("lens {v:?}: {e}")})),
+            },
+            (Some("target"), Some("off")) => {
+                camera.set_scene(scene.clone());
+                reply(json!({"ok": true, "target": null, "scene": scene.file.name}));
+            }
+            (Some("target"), Some(v)) => match v
+                .parse::<f64>()
+                .map_err(|e| format!("target {v:?}: {e}"))
+                .and_then(|z| scene.target_plane(z).map_err(|e| e.to_string()))
+            {
+                Ok(target) => {
+                    let z = target.file.objects.len();
+                    camera.set_scene(Arc::new(target));
+                    reply(
+                        json!({"ok": true, "target_distance_m": v.parse::<f64>().ok(), "objects": z}),
+                    );
+                }
+                Err(e) => reply(json!({"ok": false, "error": e})),
             },
             (Some("loss"), Some(v)) => {
                 match v
