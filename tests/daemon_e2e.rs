@@ -1507,7 +1507,25 @@ fn calibrate_makes_an_off_nominal_rig_as_accurate_as_a_true_one() {
     let (abs_rel_nominal, frames) = slanted_plane_abs_rel(&d, f_true, k_true, b_true);
     assert!(frames.iter().all(|f| f.get("scale").is_none()));
 
-    // 2a. Calibrate through REST on the running daemon at 4 distances (0.4–2.5 m).
+    // 2a. Calibrate through REST on the running daemon at 4 distances (0.4–2.5 m), watching
+    // the event stream.
+    let events = {
+        let mut sse = TcpStream::connect(d.addr).unwrap();
+        write!(
+            sse,
+            "GET /v1/events HTTP/1.1\r\nHost: 127.0.0.1\r\nAccept: text/event-stream\r\n\r\n"
+        )
+        .unwrap();
+        let (tx, rx) = mpsc::channel::<String>();
+        std::thread::spawn(move || {
+            for line in BufReader::new(sse).lines().map_while(Result::ok) {
+                if line.starts_with("data:") && tx.send(line).is_err() {
+                    break;
+                }
+            }
+        });
+        rx
+    };
     for z in ["0.4", "0.8", "1.5", "2.5"] {
         rig.command(&format!("target {z}"));
         let body = json!({ "distance_m": z.parse::<f64>().unwrap() });
@@ -1525,6 +1543,18 @@ fn calibrate_makes_an_off_nominal_rig_as_accurate_as_a_true_one() {
             std::thread::sleep(Duration::from_millis(300));
         }
     }
+    // Every sweep reported its frames and its result on the event stream.
+    let seen: Vec<Value> = events
+        .try_iter()
+        .filter_map(|l| serde_json::from_str(l.trim_start_matches("data:").trim()).ok())
+        .filter(|v: &Value| v.get("capture").is_none())
+        .collect();
+    let stage = |name: &str| seen.iter().filter(|v| v["stage"] == name).count();
+    assert_eq!(stage("measured"), 4, "{seen:?}");
+    assert!(stage("sweeping") >= 4 * 20, "{seen:?}");
+    assert!(seen
+        .iter()
+        .any(|v| v["stage"] == "sweeping" && v["sharpness"].as_f64().is_some()));
     let (status, _, b) = http(d.addr, "POST", "/v1/calibrations/fit", Some(&json!({}))).unwrap();
     assert_eq!(status, 200, "{}", String::from_utf8_lossy(&b));
     let fit: Value = serde_json::from_slice(&b).unwrap();
