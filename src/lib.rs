@@ -2,7 +2,7 @@
 //!
 //! The data flows one way, one module per stage:
 //! acquire (`servo`, `camera`) → (`detect` ∥ `reconstruct`) → `fuse` → `store` → `service`.
-//! `stack`, `imageio`, `optics`, `ply`, `reconstruct` and `detect` are pure: plain buffers in,
+//! `stack`, `imageio`, `optics`, `ply`, `calibrate`, `reconstruct` and `detect` are pure: plain buffers in,
 //! plain buffers out, no tokio, HTTP or hardware.
 
 pub mod acquire;
