@@ -248,22 +248,7 @@ impl Calibration {
 
     /// Focus distance at a lens position (inside the calibrated positions).
     pub fn focus_for(&self, lens_position_steps: i64) -> Result<f64, AcquireError> {
-        let first = self.points[0].lens_position_steps;
-        let last = self.points[self.points.len() - 1].lens_position_steps;
-        if lens_position_steps < first || lens_position_steps > last {
-            return Err(AcquireError::Plan(format!(
-                "lens position {lens_position_steps} is outside the calibrated {first} … {last} steps"
-            )));
-        }
-        for (k, w) in self.points.windows(2).enumerate() {
-            let (s0, s1) = (w[0].lens_position_steps, w[1].lens_position_steps);
-            if lens_position_steps >= s0 && lens_position_steps <= s1 {
-                return Ok(1.0 / self.dioptres_on(k, lens_position_steps as f64));
-            }
-        }
-        Err(AcquireError::Plan(format!(
-            "no calibration segment holds {lens_position_steps} steps"
-        )))
+        self.focus_at(lens_position_steps as f64)
     }
 }
 

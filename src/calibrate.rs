@@ -24,8 +24,11 @@ use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
 use crate::acquire::{BreathingPoint, Calibration, CalibrationPoint};
-use crate::imageio::Image;
+use crate::reconstruct::disparity::box_filter;
 use crate::reconstruct::register::{self, RegisterParams, Registration, Warp};
+
+/// Target distances a sweep accepts (m, inclusive), on the CLI and over REST.
+pub const TARGET_DISTANCE_M: (f64, f64) = (0.05, 1000.0);
 
 /// Fewest target distances a calibration accepts: three determine the model exactly, a fourth
 /// gives the residual that says whether it holds.
@@ -50,41 +53,24 @@ pub enum CalibrateError {
     Invalid(String),
 }
 
-/// Sharpness of a frame: the mean squared band-pass (3×3 box minus 7×7 box) of its luma over
-/// the central 70 % of each axis, divided by the squared mean luma (an exposure or vignetting
-/// drift then changes nothing). Defocus removes the band first, so it peaks at best focus.
-pub fn sharpness(image: &Image) -> f64 {
-    let (w, h) = (image.width, image.height);
-    if w < 16 || h < 16 {
+/// Sharpness of a frame's luma: the mean squared band-pass (3×3 box minus 7×7 box) over the
+/// central 70 % of each axis, divided by the squared mean luma (an exposure or vignetting drift
+/// then changes nothing). Defocus removes the band first, so it peaks at best focus.
+pub fn band_energy(luma: &[f32], w: usize, h: usize) -> f64 {
+    if w < 16 || h < 16 || luma.len() != w * h {
         return 0.0;
     }
-    let mut luma = vec![0f32; w * h];
-    Warp::IDENTITY.luma_into(image, 0..h, 0..w, &mut luma);
-    band_energy(&luma, w, h)
-}
-
-/// [`sharpness`] of a luma plane.
-pub fn band_energy(luma: &[f32], w: usize, h: usize) -> f64 {
     let (x0, x1) = (w * 15 / 100, w - w * 15 / 100);
     let (y0, y1) = (h * 15 / 100, h - h * 15 / 100);
-    let box_mean = |x: usize, y: usize, r: usize| {
-        let (xa, xb) = (x.saturating_sub(r), (x + r).min(w - 1));
-        let (ya, yb) = (y.saturating_sub(r), (y + r).min(h - 1));
-        let mut s = 0f64;
-        for yy in ya..=yb {
-            for v in &luma[yy * w + xa..=yy * w + xb] {
-                s += *v as f64;
-            }
-        }
-        s / ((xb - xa + 1) * (yb - ya + 1)) as f64
-    };
+    let (fine, coarse) = (box_filter(luma, w, h, 1), box_filter(luma, w, h, 3));
     let (mut e, mut m, mut n) = (0f64, 0f64, 0f64);
-    // Every second pixel each way: the band is 3 px and wider, a quarter of the cost.
+    // Every second pixel each way: the band is 3 px and wider.
     for y in (y0..y1).step_by(2) {
         for x in (x0..x1).step_by(2) {
-            let d = box_mean(x, y, 1) - box_mean(x, y, 3);
+            let i = y * w + x;
+            let d = fine[i] as f64 / 9.0 - coarse[i] as f64 / 49.0;
             e += d * d;
-            m += luma[y * w + x] as f64;
+            m += luma[i] as f64;
             n += 1.0;
         }
     }
@@ -587,13 +573,13 @@ pub struct BreathingSweep {
 /// Register a sweep's frames near its peak to its sharpest (`reference_steps`): the scale of
 /// each trusted one, about the image centre.
 pub fn measure_breathing(
-    frames: &[BreathingFrame],
+    frames: Vec<BreathingFrame>,
     width: usize,
     height: usize,
     reference_steps: i64,
 ) -> Option<BreathingSweep> {
-    let mut frames: Vec<&BreathingFrame> = frames
-        .iter()
+    let mut frames: Vec<BreathingFrame> = frames
+        .into_iter()
         .filter(|f| f.luma.len() == width * height)
         .collect();
     frames.sort_by_key(|f| f.lens_position_steps);
@@ -609,20 +595,21 @@ pub fn measure_breathing(
         mode: Registration::Image,
         ..RegisterParams::default()
     };
+    let positions: Vec<i64> = frames.iter().map(|f| f.lens_position_steps).collect();
     let reg = register::estimate(
-        frames.iter().map(|f| f.luma.clone()).collect(),
+        frames.into_iter().map(|f| f.luma).collect(),
         width,
         height,
         &optics,
         reference,
         &params,
     );
-    let log_scale: Vec<(i64, f64)> = frames
+    let log_scale: Vec<(i64, f64)> = positions
         .iter()
         .zip(&reg.frames)
         .enumerate()
         .filter(|(k, (_, r))| *k != reference && r.source == "image" && r.scale > 0.0)
-        .map(|(_, (f, r))| (f.lens_position_steps, r.scale.ln()))
+        .map(|(_, (&p, r))| (p, r.scale.ln()))
         .collect();
     (!log_scale.is_empty()).then_some(BreathingSweep {
         reference_steps,
@@ -828,6 +815,16 @@ impl CalibrationFile {
 
     pub fn to_toml(&self) -> String {
         toml::to_string_pretty(self).unwrap_or_default()
+    }
+
+    /// The file's text: a comment naming what wrote it, then [`Self::to_toml`].
+    pub fn document(&self, written_by: &str) -> String {
+        format!(
+            "# focusd lens calibration: written by {written_by} from {} target distance(s).\n\
+             # Use it with calibration.file (it wins over calibration.points).\n{}",
+            self.measured.len(),
+            self.to_toml()
+        )
     }
 
     /// The calibration captures use: the points and the breathing.

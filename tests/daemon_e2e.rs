@@ -1605,11 +1605,17 @@ fn calibrate_makes_an_off_nominal_rig_as_accurate_as_a_true_one() {
         let f = f_true / 1000.0;
         (f * z / (z - f) - f) * 1000.0 * k_true
     };
-    let mut worst = 0f64;
-    for p in position_of(3.3).ceil() as i64..=position_of(0.35) as i64 {
-        let z = cal.focus_for(p).unwrap();
-        worst = worst.max(((z - true_focus(p as f64)) / true_focus(p as f64)).abs());
-    }
+    // Worst relative error of a calibration against the true lens, every position from 3.3 m
+    // to `near_m`.
+    let worst_error = |cal: &focusd::acquire::Calibration, near_m: f64| {
+        (position_of(3.3).ceil() as i64..=position_of(near_m) as i64)
+            .map(|p| {
+                let truth = true_focus(p as f64);
+                ((cal.focus_for(p).unwrap() - truth) / truth).abs()
+            })
+            .fold(0f64, f64::max)
+    };
+    let worst = worst_error(&cal, 0.35);
     eprintln!(
         "calibrated focus distance: worst error {:.4} % over 0.35–3.3 m",
         100.0 * worst
@@ -1626,11 +1632,7 @@ fn calibrate_makes_an_off_nominal_rig_as_accurate_as_a_true_one() {
     .unwrap()
     .calibration()
     .unwrap();
-    let mut worst_rest = 0f64;
-    for p in position_of(3.3).ceil() as i64..=position_of(0.4) as i64 {
-        let z = rest.focus_for(p).unwrap();
-        worst_rest = worst_rest.max(((z - true_focus(p as f64)) / true_focus(p as f64)).abs());
-    }
+    let worst_rest = worst_error(&rest, 0.4);
     eprintln!(
         "REST-calibrated focus distance: worst error {:.4} % over 0.4–3.3 m",
         100.0 * worst_rest

@@ -7,7 +7,7 @@ use std::process::ExitCode;
 use std::time::Duration;
 
 use anyhow::Context;
-use focusd::calibrate::{build_file, MeasuredPoint, MAX_RESIDUAL_PERCENT};
+use focusd::calibrate::{build_file, MeasuredPoint, MAX_RESIDUAL_PERCENT, TARGET_DISTANCE_M};
 use focusd::camera::Camera;
 use focusd::config::Config;
 use focusd::service::calibration::{self, SweepReport};
@@ -104,10 +104,11 @@ async fn ask() -> anyhow::Result<Option<String>> {
 }
 
 fn valid_distance(z: f64) -> Result<f64, String> {
-    if z.is_finite() && z > 0.05 && z < 1000.0 {
+    let (lo, hi) = TARGET_DISTANCE_M;
+    if z.is_finite() && (lo..=hi).contains(&z) {
         Ok(z)
     } else {
-        Err(format!("{z} m: a target distance is 0.05 … 1000 m"))
+        Err(format!("{z} m: a target distance is {lo} … {hi} m"))
     }
 }
 
@@ -308,13 +309,7 @@ async fn calibrate(config: Config, args: CalibrateArgs) -> anyhow::Result<ExitCo
             "breathing: not measured (registration trusted no frame); captures keep the thin lens",
         ),
     }
-    let text = format!(
-        "# focusd lens calibration: written by `focusd calibrate` from {} target distance(s).\n\
-         # Use it with calibration.file = \"{}\" (it wins over calibration.points).\n{}",
-        summary.points.len(),
-        args.out.display(),
-        file.to_toml()
-    );
+    let text = file.document("`focusd calibrate`");
     let tmp = args.out.with_extension("toml.tmp");
     std::fs::write(&tmp, text)
         .and_then(|()| std::fs::rename(&tmp, &args.out))

@@ -68,7 +68,8 @@ pub struct Disparity {
     pub log: serde_json::Value,
 }
 
-fn box_filter(src: &[f32], w: usize, h: usize, r: usize) -> Vec<f32> {
+/// Box sums of radius `r` (edges replicated).
+pub(crate) fn box_filter(src: &[f32], w: usize, h: usize, r: usize) -> Vec<f32> {
     let mut t = vec![0f32; w * h];
     t.par_chunks_mut(w)
         .zip(src.par_chunks(w))

@@ -687,9 +687,6 @@ fn number_fields(
         .collect()
 }
 
-/// Target distances a sweep accepts (m); the OpenAPI document says the same.
-pub const CALIBRATION_DISTANCE_M: (f64, f64) = (0.05, 1000.0);
-
 async fn get_calibration(State(st): State<AppState>) -> Json<serde_json::Value> {
     Json(json!(st.0.calibration.snapshot()))
 }
@@ -700,7 +697,7 @@ async fn start_sweep(
     body: Result<Bytes, BytesRejection>,
 ) -> Result<Response, ApiError> {
     let fields = number_fields(&headers, body, &["distance_m"])?;
-    let (lo, hi) = CALIBRATION_DISTANCE_M;
+    let (lo, hi) = crate::calibrate::TARGET_DISTANCE_M;
     let z = fields[0].ok_or_else(|| {
         ApiError::field(
             StatusCode::BAD_REQUEST,
@@ -726,12 +723,8 @@ async fn start_sweep(
     })?;
     st.0.events
         .publish_calibration(super::events::CalibrationEvent {
-            stage: "queued".into(),
             distance_m: Some(z),
-            frames_done: 0,
-            lens_position_steps: None,
-            sharpness: None,
-            error: None,
+            ..super::events::CalibrationEvent::new("queued")
         });
     Ok((
         StatusCode::ACCEPTED,
@@ -766,12 +759,7 @@ async fn fit_calibration(
     } else {
         configured.clone()
     };
-    let text = format!(
-        "# focusd lens calibration: written by POST /v1/calibrations/fit from {} target \
-         distance(s).\n{}",
-        summary.points.len(),
-        file.to_toml()
-    );
+    let text = file.document("POST /v1/calibrations/fit");
     let tmp = path.with_extension("toml.tmp");
     let written = async {
         tokio::fs::write(&tmp, text).await?;
@@ -785,14 +773,7 @@ async fn fit_calibration(
         ));
     }
     st.0.events
-        .publish_calibration(super::events::CalibrationEvent {
-            stage: "fitted".into(),
-            distance_m: None,
-            frames_done: 0,
-            lens_position_steps: None,
-            sharpness: None,
-            error: None,
-        });
+        .publish_calibration(super::events::CalibrationEvent::new("fitted"));
     // Captures read calibration.file each time: a file written there is in use at once.
     let active = !configured.as_os_str().is_empty();
     Ok(Json(json!({
@@ -810,14 +791,7 @@ async fn clear_calibration(State(st): State<AppState>) -> Result<StatusCode, Api
         .clear()
         .map_err(|e| ApiError::new(StatusCode::CONFLICT, e.to_string()))?;
     st.0.events
-        .publish_calibration(super::events::CalibrationEvent {
-            stage: "cleared".into(),
-            distance_m: None,
-            frames_done: 0,
-            lens_position_steps: None,
-            sharpness: None,
-            error: None,
-        });
+        .publish_calibration(super::events::CalibrationEvent::new("cleared"));
     Ok(StatusCode::NO_CONTENT)
 }
 

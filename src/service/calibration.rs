@@ -151,7 +151,7 @@ pub async fn sweep(
     let frames: Vec<BreathingFrame> = kept.into_iter().map(|(_, f)| f).collect();
     let breathing = match reference {
         Some(r) => tokio::task::spawn_blocking(move || {
-            calibrate::measure_breathing(&frames, size.0, size.1, r)
+            calibrate::measure_breathing(frames, size.0, size.1, r)
         })
         .await
         .ok()
@@ -189,10 +189,13 @@ pub struct SessionState {
     pub failures: Vec<Failure>,
     /// The lens travel the sweeps covered.
     pub travel_steps: Option<(i64, i64)>,
-    /// Sweeps whose frames gave the breathing.
-    pub breathing_sweeps: usize,
-    #[serde(skip)]
+    /// Sweeps whose frames gave the breathing (shown as their count, `breathing_sweeps`).
+    #[serde(rename = "breathing_sweeps", serialize_with = "count")]
     breathing: Vec<BreathingSweep>,
+}
+
+fn count<S: serde::Serializer>(v: &[BreathingSweep], s: S) -> Result<S::Ok, S::Error> {
+    s.serialize_u64(v.len() as u64)
 }
 
 /// The REST calibration: one sweep at a time, points kept until cleared (also across a failed
@@ -278,7 +281,6 @@ impl Session {
                 });
                 if let Some(b) = &r.breathing {
                     st.breathing.push(b.clone());
-                    st.breathing_sweeps = st.breathing.len();
                 }
             }
             Err(e) => st.failures.push(Failure {
@@ -320,12 +322,8 @@ pub async fn run_job(state: &AppState, devices: &Devices, job: SweepJob) {
     let inner = state.inner();
     let bus = &inner.events;
     let event = |stage: &str| CalibrationEvent {
-        stage: stage.into(),
         distance_m: Some(job.distance_m),
-        frames_done: 0,
-        lens_position_steps: None,
-        sharpness: None,
-        error: None,
+        ..CalibrationEvent::new(stage)
     };
     bus.publish_calibration(event("sweeping"));
     let mut travel = None;

@@ -33,6 +33,20 @@ pub struct CalibrationEvent {
     pub error: Option<String>,
 }
 
+impl CalibrationEvent {
+    /// An event of `stage` with nothing else to say.
+    pub fn new(stage: &str) -> Self {
+        CalibrationEvent {
+            stage: stage.into(),
+            distance_m: None,
+            frames_done: 0,
+            lens_position_steps: None,
+            sharpness: None,
+            error: None,
+        }
+    }
+}
+
 /// What the bus carries: capture progress (SSE `progress`) or calibration progress (SSE
 /// `calibration`).
 #[derive(Debug, Clone, PartialEq)]

@@ -2,7 +2,8 @@
 
 use serde_json::{json, Map, Value};
 
-use super::api::{Route, CALIBRATION_DISTANCE_M, INDEX_PATTERN, RESULTS};
+use super::api::{Route, INDEX_PATTERN, RESULTS};
+use crate::calibrate::TARGET_DISTANCE_M;
 
 /// Capture ids in their one spelling: lowercase, hyphenated (what `CaptureId` prints and
 /// parses).
@@ -141,7 +142,7 @@ pub fn document(routes: &[Route]) -> Value {
                     "required": ["distance_m"],
                     "description": "the target is in place, square to the camera, at distance_m from the lens",
                     "properties": {
-                        "distance_m": {"type": "number", "minimum": CALIBRATION_DISTANCE_M.0, "maximum": CALIBRATION_DISTANCE_M.1}
+                        "distance_m": {"type": "number", "minimum": TARGET_DISTANCE_M.0, "maximum": TARGET_DISTANCE_M.1}
                     }},
                 "FitRequest": {"type": "object", "additionalProperties": false,
                     "properties": {
