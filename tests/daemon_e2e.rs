@@ -1649,7 +1649,7 @@ fn calibrate_makes_an_off_nominal_rig_as_accurate_as_a_true_one() {
     let truth = thin(2000.0) / thin(200.0);
     eprintln!("breathing 200 → 2000 steps: measured ×{measured:.5}, true ×{truth:.5}");
     assert!(
-        ((measured - 1.0) / (truth - 1.0) - 1.0).abs() < 0.3,
+        ((measured - 1.0) / (truth - 1.0) - 1.0).abs() < 0.05,
         "breathing ×{measured} against ×{truth}"
     );
 

@@ -260,7 +260,8 @@ pub enum Registration {
 }
 
 /// Parameters of [`estimate`].
-#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct RegisterParams {
     pub mode: Registration,
     /// The finest pyramid level used is the coarsest that keeps at least this many pixels
@@ -366,6 +367,9 @@ struct Level {
     /// levels; on large ones the quarter with the strongest gradient (they carry the geometry;
     /// flat pixels only add noise and time).
     sel: Vec<[u32; 2]>,
+    /// Cubic B-spline coefficients of the luma, for reading it where it moves (see
+    /// `spline_at`).
+    coef: Vec<f32>,
 }
 
 /// Luma pyramid: level 0 is the frame, each next level a [1 3 3 1]/8 decimation by 2 (level-l
@@ -381,15 +385,23 @@ fn pyramid(luma: Vec<f32>, w: usize, h: usize, finest: usize, levels: usize) -> 
             cur = (Vec::new(), 0, 0);
         }
         // Levels finer than the finest one used are only a step on the way down.
-        let (px, sel) = if l < finest {
-            (Vec::new(), Vec::new())
+        let (px, sel, coef) = if l < finest {
+            (Vec::new(), Vec::new(), Vec::new())
         } else {
             let (gx, gy, lap) = gradients(&img, w, h);
             let px: Vec<[f32; 4]> = (0..w * h).map(|i| [img[i], gx[i], gy[i], lap[i]]).collect();
             let sel = select_pixels(&gx, &gy, w, h);
-            (px, sel)
+            let mut coef = img;
+            spline_prefilter(&mut coef, w, h);
+            (px, sel, coef)
         };
-        out.push(Level { w, h, px, sel });
+        out.push(Level {
+            w,
+            h,
+            px,
+            sel,
+            coef,
+        });
     }
     out
 }
@@ -487,6 +499,91 @@ fn bilinear3(v: &[[f32; 4]], w: usize, x: f64, y: f64) -> [f32; 3] {
         *o = top + ty * (bot - top);
     }
     o
+}
+
+/// Turn samples into cubic B-spline coefficients in place (the recursive filter of Unser,
+/// IEEE Signal Process. Mag. 1999, mirror boundaries), rows then columns.
+fn spline_prefilter(img: &mut [f32], w: usize, h: usize) {
+    let z = 3f64.sqrt() - 2.0;
+    // Causal start: the mirrored signal's sum of z^k c[k], truncated where z^k < 1e-9.
+    let horizon = (1e-9f64.ln() / z.abs().ln()).ceil() as usize;
+    let line = |c: &mut [f64]| {
+        let n = c.len();
+        if n < 2 {
+            return;
+        }
+        let (mut zk, mut sum) = (1.0, 0.0);
+        for v in c.iter_mut() {
+            *v *= 6.0;
+        }
+        for v in c.iter().take(horizon) {
+            sum += zk * v;
+            zk *= z;
+        }
+        c[0] = sum;
+        for k in 1..n {
+            c[k] += z * c[k - 1];
+        }
+        c[n - 1] = z / (z * z - 1.0) * (c[n - 1] + z * c[n - 2]);
+        for k in (0..n - 1).rev() {
+            c[k] = z * (c[k + 1] - c[k]);
+        }
+    };
+    let mut buf = vec![0f64; w.max(h)];
+    for row in img.chunks_exact_mut(w) {
+        let c = &mut buf[..w];
+        for (c, &v) in c.iter_mut().zip(row.iter()) {
+            *c = v as f64;
+        }
+        line(c);
+        for (v, &c) in row.iter_mut().zip(c.iter()) {
+            *v = c as f32;
+        }
+    }
+    for x in 0..w {
+        let c = &mut buf[..h];
+        for (k, c) in c.iter_mut().enumerate() {
+            *c = img[k * w + x] as f64;
+        }
+        line(c);
+        for (k, &c) in c.iter().enumerate() {
+            img[k * w + x] = c as f32;
+        }
+    }
+}
+
+/// Cubic B-spline read of a level's luma at (x, y) from its coefficients (indices clamped at
+/// the border). Unlike bilinear or Catmull-Rom reads, whose slope at a sample is the central
+/// difference (a sub-pixel move of a texture at ω rad/px appears sin ω / ω as large), the
+/// spline moves a texture by nearly what it is asked to (3 sin ω / (ω (2 + cos ω)): 0.994 at
+/// ω = 1 against 0.84). The difference matters for neighbour steps that move the frame's
+/// corner by less than a pixel: there the fractional offset grows steadily from the centre,
+/// and a read that undershoots it is read back as too large a magnification (+5 % of a 0.11 %
+/// step on a random texture with bilinear reads).
+#[inline]
+fn spline_at(coef: &[f32], w: usize, h: usize, x: f64, y: f64) -> f32 {
+    let weights = |t: f32| {
+        let (t2, t3) = (t * t, t * t * t);
+        let u = 1.0 - t;
+        [
+            u * u * u / 6.0,
+            (4.0 - 6.0 * t2 + 3.0 * t3) / 6.0,
+            (1.0 + 3.0 * t + 3.0 * t2 - 3.0 * t3) / 6.0,
+            t3 / 6.0,
+        ]
+    };
+    let (x0, y0) = (x.floor(), y.floor());
+    let (wx, wy) = (weights((x - x0) as f32), weights((y - y0) as f32));
+    let (x0, y0) = (x0 as isize, y0 as isize);
+    let clamp = |v: isize, n: usize| v.clamp(0, n as isize - 1) as usize;
+    let cols = [0, 1, 2, 3].map(|k| clamp(x0 - 1 + k as isize, w));
+    let mut v = 0f32;
+    for (ky, &wyk) in wy.iter().enumerate() {
+        let row = &coef[clamp(y0 - 1 + ky as isize, h) * w..];
+        let r: f32 = cols.iter().zip(&wx).map(|(&c, &wk)| wk * row[c]).sum();
+        v += wyk * r;
+    }
+    v
 }
 
 /// Result of aligning one frame pair.
@@ -631,7 +728,10 @@ fn accumulate(
             continue;
         }
         let [a, _, _, la] = tl.px[yi as usize * tl.w + xi as usize];
-        let [mv, bx, by] = bilinear3(&ml.px, ml.w, mx, my);
+        // The gradients only steer Gauss-Newton; the value sets where it converges, so it is
+        // read with the spline.
+        let [_, bx, by] = bilinear3(&ml.px, ml.w, mx, my);
+        let mv = spline_at(&ml.coef, ml.w, ml.h, mx, my);
         let (ux, uy) = ((dx / corner) as f32, (dy / corner) as f32);
         let blur = (m.blur[0] + m.blur[1] * ux as f64 + m.blur[2] * uy as f64) as f32;
         let r = mv - m.gain as f32 * a - m.offset as f32 - blur * la;
@@ -1185,6 +1285,45 @@ mod tests {
             assert!(matches!(f.source, "optics" | "optics_agrees"), "{f:?}");
             assert!(f.note.is_some());
             assert!((f.scale - o.scale).abs() < 1e-12 && f.shift_px == [0.0, 0.0]);
+        }
+    }
+
+    #[test]
+    fn sub_pixel_neighbour_steps_are_not_read_as_extra_magnification() {
+        // Steps of 0.15 % move the 512×384 frame's corner by 0.48 px: the fractional offset of
+        // every read then grows steadily from the centre outwards, where an interpolation that
+        // undershoots sub-pixel moves (bilinear: the 4-frame chain read 5 % too large) biases
+        // the scale. Stack-wide breathing of this size is what a calibration sweep measures.
+        let (w, h) = (512, 384);
+        let c = [(w as f64 - 1.0) / 2.0, (h as f64 - 1.0) / 2.0];
+        let n = 5;
+        let truth: Vec<(f64, f64)> = (0..n)
+            .map(|i| (1.0 + 0.0015 * (n - 1 - i) as f64, 1.0 + 0.25 * i as f64))
+            .collect();
+        let frames: Vec<Image> = truth
+            .iter()
+            .map(|&(s, sigma)| textured_frame(w, h, &Warp::scaling(s, c), sigma, 5))
+            .collect();
+        let optics: Vec<Warp> = truth.iter().map(|&(s, _)| Warp::scaling(s, c)).collect();
+        let params = RegisterParams {
+            mode: Registration::Image,
+            ..RegisterParams::default()
+        };
+        let reg = estimate(
+            frames.iter().map(luma).collect(),
+            w,
+            h,
+            &optics,
+            n - 1,
+            &params,
+        );
+        for (i, (f, &(s, _))) in reg.frames.iter().zip(&truth).enumerate() {
+            assert!(
+                (f.scale - s).abs() < 1.5e-5,
+                "frame {i}: scale {} vs {s} ({:+.2} % of the step to the reference)",
+                f.scale,
+                100.0 * ((f.scale - 1.0) / (s - 1.0) - 1.0)
+            );
         }
     }
 }
