@@ -80,7 +80,7 @@ pub fn pixel_region(b: [f32; 4], width: usize, height: usize) -> Option<PixelBox
 }
 
 /// Depth statistics of a target's region (valid depths only).
-#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct DepthStats {
     pub median: f32,
     pub min: f32,

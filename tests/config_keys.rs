@@ -107,6 +107,15 @@ fn every_config_key_named_in_a_message_exists() {
         }
     }
     keys.insert("runtime.ort_library".into()); // optional in a model config, absent from ours
+                                               // The capture request's `reconstruct` object (REST field paths beside the config's
+                                               // `reconstruct` section): a reconstruction job's fields.
+    let job = focusd::products::ReconstructJob::default();
+    collect(
+        "reconstruct",
+        &toml::Value::try_from(&job).unwrap(),
+        &mut keys,
+    );
+    keys.insert("reconstruct.params.method".into());
     let sections: BTreeSet<String> = keys
         .iter()
         .map(|k| k.split('.').next().unwrap().to_string())

@@ -606,6 +606,113 @@ fn restart_mid_capture_marks_the_capture_failed_with_the_reason() {
     );
 }
 
+/// A capture's `reconstruct` settings travel typed to the products (job.json, report.json),
+/// the reconstruction's steps reach the event stream as it goes, and bad settings are refused
+/// naming the field before anything is captured.
+#[test]
+fn capture_settings_reach_the_products_and_steps_stream_as_events() {
+    let _serial = one_at_a_time();
+    let ip = Ipv4Addr::new(127, 0, 0, 95);
+    let Some(_lo) = focusd_sim::loopback::LoopbackAddress::acquire_or_skip(ip) else {
+        return;
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let rig = small_rig(ip, dir.path(), &[]);
+    let d = Daemon::start(&rig, ip, &dir.path().join("data"), 18799, &[]);
+    // Refusals name the field: 400 for a name or type, 422 for a range.
+    let bad = json!({"frames": 5, "reconstruct": {"params": {"direct": {"radius": 3}}}});
+    let (status, v) = d.trigger(&bad);
+    assert_eq!(status, 400, "{v}");
+    assert_eq!(
+        v["error"]["field"], "reconstruct.params.direct.radius",
+        "{v}"
+    );
+    let bad = json!({"frames": 5, "reconstruct": {"params": {"lightfield": {"iterations": 5000}}}});
+    let (status, v) = d.trigger(&bad);
+    assert_eq!(status, 422, "{v}");
+    assert_eq!(
+        v["error"]["field"], "reconstruct.params.lightfield.iterations",
+        "{v}"
+    );
+    let (_, _, b) = http(d.addr, "GET", "/v1/captures", None).unwrap();
+    let list: Value = serde_json::from_slice(&b).unwrap();
+    assert_eq!(
+        list["captures"],
+        json!([]),
+        "refusals created nothing: {list}"
+    );
+
+    let events = {
+        let mut sse = TcpStream::connect(d.addr).unwrap();
+        write!(
+            sse,
+            "GET /v1/events HTTP/1.1\r\nHost: 127.0.0.1\r\nAccept: text/event-stream\r\n\r\n"
+        )
+        .unwrap();
+        let (tx, rx) = mpsc::channel::<String>();
+        std::thread::spawn(move || {
+            for line in BufReader::new(sse).lines().map_while(Result::ok) {
+                if line.starts_with("data:") && tx.send(line).is_err() {
+                    break;
+                }
+            }
+        });
+        rx
+    };
+    let body = json!({"frames": 5, "focus_near_m": 0.35, "focus_far_m": 1.5,
+                      "outputs": ["depth", "cloud"],
+                      "reconstruct": {"params": {"direct": {"window_radius": 3},
+                                                 "registration": {"mode": "optics"}},
+                                      "min_confidence": 0.45}});
+    let (status, v) = d.trigger(&body);
+    assert_eq!(status, 202, "{v}");
+    let id = v["id"].as_str().unwrap().to_string();
+    let done = d.wait(&id, Duration::from_secs(120), is_final);
+    assert_eq!(done["state"], "done", "{done}\nlog:\n{}", d.log_text());
+    let job: Value =
+        serde_json::from_slice(&get_bytes(&d, &format!("/v1/captures/{id}/job.json"))).unwrap();
+    assert_eq!(job["params"]["direct"]["window_radius"], 3, "{job}");
+    assert_eq!(job["params"]["registration"]["mode"], "optics", "{job}");
+    assert_eq!(job["outputs"], json!(["depth", "cloud"]), "{job}");
+    let report: Value =
+        serde_json::from_slice(&get_bytes(&d, &format!("/v1/captures/{id}/report.json"))).unwrap();
+    assert_eq!(report["parameters"]["direct"]["window_radius"], 3);
+    assert_eq!(report["cloud"]["min_confidence"], 0.45);
+    // Not asked for: no all-in-focus image, no targets.
+    for f in ["allfocus.png", "targets.json"] {
+        let (s, _, _) = http(d.addr, "GET", &format!("/v1/captures/{id}/{f}"), None).unwrap();
+        assert_eq!(s, 404, "{f}");
+    }
+    get_bytes(&d, &format!("/v1/captures/{id}/cloud.ply"));
+    // The reconstruction's own steps, in order, on the event stream.
+    let mut steps: Vec<String> = Vec::new();
+    let until = Instant::now() + Duration::from_secs(10);
+    while Instant::now() < until {
+        let Ok(line) = events.recv_timeout(Duration::from_millis(200)) else {
+            if steps.iter().any(|s| s == "regularise") {
+                break;
+            }
+            continue;
+        };
+        let e: Value = serde_json::from_str(line.trim_start_matches("data:").trim()).unwrap();
+        if e["capture"] == id.as_str() {
+            if let Some(name) = e["step"]["name"].as_str() {
+                assert_eq!(e["stage"], "reconstructing", "{e}");
+                assert!(
+                    e["step"]["done"].as_u64() <= e["step"]["total"].as_u64(),
+                    "{e}"
+                );
+                if steps.last().map(String::as_str) != Some(name) {
+                    steps.push(name.to_string());
+                }
+            }
+        }
+    }
+    for s in ["load frames", "focus measure", "regularise"] {
+        assert!(steps.iter().any(|x| x == s), "no {s:?} step in {steps:?}");
+    }
+}
+
 #[test]
 fn servo_unplugged_mid_capture_retries_or_fails_cleanly() {
     let _serial = one_at_a_time();

@@ -437,3 +437,118 @@ fn stack_init_keeps_16_bit_frames_and_names_every_problem_at_once() {
     let af = image::open(out.join("allfocus.png")).unwrap();
     assert_eq!(af.color(), image::ColorType::L16);
 }
+
+#[test]
+fn reconstruct_runs_a_job_file_and_streams_json_progress() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("photos");
+    std::fs::create_dir(&dir).unwrap();
+    bare_frames(&dir);
+    let d = dir.to_str().unwrap();
+    let init = focusd()
+        .args([
+            "stack",
+            "init",
+            d,
+            "--pixel-pitch-um",
+            "12",
+            "--focal-length-mm",
+            "25",
+        ])
+        .args([
+            "--f-number",
+            "1.6",
+            "--focus-near-m",
+            "0.5",
+            "--focus-far-m",
+            "2.5",
+        ])
+        .output()
+        .unwrap();
+    assert!(init.status.success(), "{init:?}");
+    let job = tmp.path().join("job.json");
+    std::fs::write(
+        &job,
+        r#"{"params": {"direct": {"window_radius": 3}}, "min_confidence": 0.4,
+            "targets": "depth", "outputs": ["depth", "targets"]}"#,
+    )
+    .unwrap();
+    let out = tmp.path().join("out");
+    let run = |job: &Path| {
+        focusd()
+            .args(["reconstruct", d, "--out", out.to_str().unwrap(), "--job"])
+            .arg(job)
+            .args(["--progress", "json"])
+            .output()
+            .unwrap()
+    };
+    let o = run(&job);
+    let stdout = String::from_utf8_lossy(&o.stdout).into_owned();
+    assert!(
+        o.status.success(),
+        "{stdout}{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    // Every stdout line is an event: progress through the stages, then done.
+    let events: Vec<serde_json::Value> = stdout
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap_or_else(|e| panic!("{l:?}: {e}")))
+        .collect();
+    let stages: std::collections::BTreeSet<&str> = events
+        .iter()
+        .filter(|e| e["event"] == "progress")
+        .filter_map(|e| e["stage"].as_str())
+        .collect();
+    assert!(
+        stages.contains("load frames") && stages.contains("focus measure"),
+        "{stages:?}"
+    );
+    let last = events.last().unwrap();
+    assert_eq!(last["event"], "done", "{last}");
+    // The job's settings were used, and only its outputs written.
+    let report: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("report.json")).unwrap()).unwrap();
+    assert_eq!(report["parameters"]["direct"]["window_radius"], 3);
+    assert_eq!(report["cloud"]["min_confidence"], 0.4);
+    assert!(out.join("depth_m.pfm").is_file() && out.join("targets.json").is_file());
+    assert!(!out.join("allfocus.png").exists() && !out.join("cloud.ply").exists());
+    let targets = focusd::products::TargetsDoc::load(&out.join("targets.json")).unwrap();
+    assert_eq!(targets.source, focusd::products::TargetOrigin::Depth);
+
+    // A value out of range: exit 2, the error event names the field.
+    std::fs::write(&job, r#"{"params": {"direct": {"window_radius": 0}}}"#).unwrap();
+    let o = run(&job);
+    assert_eq!(o.status.code(), Some(2));
+    let stdout = String::from_utf8_lossy(&o.stdout).into_owned();
+    let last: serde_json::Value = serde_json::from_str(stdout.lines().last().unwrap()).unwrap();
+    assert_eq!(last["event"], "error");
+    assert_eq!(last["input"], true);
+    assert!(
+        last["message"]
+            .as_str()
+            .unwrap()
+            .contains("params.direct.window_radius"),
+        "{last}"
+    );
+    // An unknown field: the same.
+    std::fs::write(&job, r#"{"params": {"direct": {"radius": 3}}}"#).unwrap();
+    let o = run(&job);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&o.stdout).contains("radius"));
+    // The flags say it in their own words; --job and a flag it replaces do not mix.
+    let o = focusd()
+        .args(["reconstruct", d, "--out", out.to_str().unwrap()])
+        .args(["--window-radius", "0"])
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("--window-radius"));
+    let o = focusd()
+        .args(["reconstruct", d, "--out", out.to_str().unwrap(), "--job"])
+        .arg(&job)
+        .args(["--method", "lightfield"])
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("--method"));
+}

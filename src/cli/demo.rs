@@ -364,11 +364,9 @@ pub fn run(args: DemoArgs) -> anyhow::Result<ExitCode> {
     for name in RESULTS {
         files.push(download(addr, &location, name, &args.out.join(name))?);
     }
-    let targets: Value = serde_json::from_slice(&std::fs::read(args.out.join("targets.json"))?)?;
-    let list = targets["targets"].as_array().cloned().unwrap_or_default();
-    for n in 0..list.len() {
-        let rel = format!("targets/{n}/cloud.ply");
-        files.push(download(addr, &location, &rel, &args.out.join(&rel))?);
+    let targets = focusd::products::TargetsDoc::load(&args.out.join("targets.json"))?;
+    for rel in targets.targets.iter().filter_map(|t| t.cloud.as_ref()) {
+        files.push(download(addr, &location, rel, &args.out.join(rel))?);
     }
     let manifest = focusd::stack::Manifest::from_toml(&std::fs::read_to_string(
         args.out.join(focusd::stack::MANIFEST_FILE),
@@ -399,27 +397,20 @@ pub fn run(args: DemoArgs) -> anyhow::Result<ExitCode> {
     for line in depth_summary(&depth.data, &report) {
         println!("{line}");
     }
-    println!(
-        "targets ({}): {}",
-        targets["source"].as_str().unwrap_or("?"),
-        list.len()
-    );
-    for t in &list {
-        let b: Vec<String> = t["box"]
-            .as_array()
-            .map(|a| {
-                a.iter()
-                    .map(|v| format!("{:.0}", v.as_f64().unwrap_or(0.0)))
-                    .collect()
-            })
-            .unwrap_or_default();
+    let source = match targets.source {
+        focusd::products::TargetOrigin::Detector => "detector",
+        focusd::products::TargetOrigin::Depth => "depth",
+    };
+    println!("targets ({source}): {}", targets.targets.len());
+    for t in &targets.targets {
+        let b: Vec<String> = t.bbox.iter().map(|v| format!("{v:.0}")).collect();
         println!(
             "  #{} {:<10} box [{}]  depth {:.3} m (median), {} points",
-            t["n"],
-            t["class"].as_str().unwrap_or("?"),
+            t.n.unwrap_or_default(),
+            t.class,
             b.join(", "),
-            t["depth_m"]["median"].as_f64().unwrap_or(f64::NAN),
-            t["points"]
+            t.depth_m.map_or(f32::NAN, |d| d.median),
+            t.points.unwrap_or_default()
         );
     }
     if let Some(tm) = capture["timings"].as_object() {

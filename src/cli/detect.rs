@@ -17,6 +17,7 @@ use focusd::detect::depth_targets::{depth_targets, DepthTargetParams};
 use focusd::detect::merge::MergeParams;
 use focusd::detect::{BoxXyxy, DetectError, Detector, Family};
 use focusd::imageio::{self, read_image};
+use focusd::products::{AlternativeRecord, TargetOrigin, TargetRecord, TargetsDoc};
 use focusd::stack::Stack;
 
 use super::EXIT_INVALID_INPUT;
@@ -329,29 +330,6 @@ fn bench(
 }
 
 #[derive(Serialize)]
-struct TargetOut {
-    class: String,
-    class_id: usize,
-    best_score: f32,
-    #[serde(rename = "box")]
-    bbox: BoxXyxy,
-    frames: Vec<usize>,
-    sharpest_frame: usize,
-    sharpest_file: PathBuf,
-    members: Vec<focusd::detect::merge::Member>,
-    /// Weaker labels the detector gave the same object.
-    alternatives: Vec<AlternativeOut>,
-}
-
-#[derive(Serialize)]
-struct AlternativeOut {
-    class: String,
-    class_id: usize,
-    best_score: f32,
-    frames: Vec<usize>,
-}
-
-#[derive(Serialize)]
 struct StackOut<T> {
     stack: PathBuf,
     /// "detector" or "depth" (class-agnostic).
@@ -375,42 +353,37 @@ fn stack_targets(args: &DetectOptions, stack: &Stack, config: ModelConfig) -> an
         cross_class_iou: args.cross_class_iou,
         ..MergeParams::default()
     };
-    let targets: Vec<TargetOut> = detector
+    let targets: Vec<TargetRecord> = detector
         .detect_stack(stack, &params)
         .map_err(detect_err)?
         .into_iter()
-        .map(|t| TargetOut {
-            class: detector.class_name(t.class_id),
-            class_id: t.class_id,
-            best_score: t.best_score,
-            bbox: t.bbox,
-            sharpest_file: stack
-                .frames
-                .get(t.sharpest_frame)
-                .map(|f| f.path.clone())
-                .unwrap_or_default(),
-            frames: t.frames,
-            sharpest_frame: t.sharpest_frame,
-            members: t.members,
+        .map(|t| TargetRecord {
+            best_score: Some(t.best_score),
+            sharpest_file: stack.frames.get(t.sharpest_frame).map(|f| f.path.clone()),
+            sharpest_frame: Some(t.sharpest_frame),
             alternatives: t
                 .alternatives
                 .into_iter()
-                .map(|a| AlternativeOut {
+                .map(|a| AlternativeRecord {
                     class: detector.class_name(a.class_id),
                     class_id: a.class_id,
                     best_score: a.best_score,
                     frames: a.frames,
                 })
                 .collect(),
+            frames: t.frames,
+            members: t.members,
+            ..TargetRecord::new(detector.class_name(t.class_id), Some(t.class_id), t.bbox)
         })
         .collect();
     if args.json {
-        let out = StackOut {
-            stack: stack.dir.clone(),
-            source: "detector",
+        let out = TargetsDoc {
+            source: TargetOrigin::Detector,
             note: None,
-            reference_frame: stack.reference,
-            frame_count: stack.frames.len(),
+            stack: Some(stack.dir.clone()),
+            reference_frame: Some(stack.reference),
+            frame_count: Some(stack.frames.len()),
+            class_filter: Vec::new(),
             targets,
         };
         println!("{}", serde_json::to_string_pretty(&out)?);
@@ -425,10 +398,10 @@ fn stack_targets(args: &DetectOptions, stack: &Stack, config: ModelConfig) -> an
             println!(
                 "{:<16} {:.3}  {}  frames {:?}, sharpest {}",
                 t.class,
-                t.best_score,
+                t.best_score.unwrap_or(f32::NAN),
                 fmt_box(&t.bbox),
                 t.frames,
-                t.sharpest_frame
+                t.sharpest_frame.unwrap_or_default()
             );
         }
     }

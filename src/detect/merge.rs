@@ -54,7 +54,7 @@ impl Default for MergeParams {
 }
 
 /// One detection that joined a target, in reference-frame pixels.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, serde::Deserialize)]
 pub struct Member {
     pub frame: usize,
     pub score: f32,

@@ -19,7 +19,8 @@ use serde::Serialize;
 use super::lightfield::LightField;
 
 /// Parameters of the disparity stage.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct DisparityParams {
     /// Block radius of the matching term (1 → 3×3, 2 → 5×5).
     pub block_radius: usize,

@@ -30,7 +30,8 @@ use super::{
 };
 
 /// Parameters of the light-field reconstruction.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct LightfieldParams {
     /// A: the light field has A×A views.
     pub views_per_side: usize,

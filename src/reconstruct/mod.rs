@@ -238,7 +238,7 @@ impl FrameSource for MemorySource {
 }
 
 /// Which reconstruction to run.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, clap::ValueEnum)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, serde::Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "snake_case")]
 pub enum Method {
     Direct,
@@ -246,7 +246,8 @@ pub enum Method {
 }
 
 /// Parameters of the direct path.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct DirectParams {
     pub measure: FocusMeasure,
     /// Focus-measure window radius (window = 2r+1 square).
@@ -310,7 +311,8 @@ impl Default for DirectParams {
 }
 
 /// All parameters.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct Params {
     pub method: Method,
     pub direct: DirectParams,
@@ -486,19 +488,25 @@ fn run_direct(
     let dioptres = g.dioptres();
     let mut timer = Timer::new();
     let mut state = direct::FocusState::new(win);
-    let mut frames = Vec::with_capacity(n);
     let mut grads = Vec::with_capacity(n);
-    let mut load_s = 0.0;
-    // Frames are decoded one at a time and kept as integers (needed again for eq. 13); the
-    // focus measure then runs band by band through all of them.
-    for k in 0..n {
-        progress("load frames", k, n);
-        let t = Instant::now();
-        let img = src.load(k)?;
-        check_frame(g, k, &img)?;
-        load_s += t.elapsed().as_secs_f64();
-        frames.push(img);
-    }
+    // Frames are decoded in parallel (PNG decoding is most of a stored stack's load) and kept
+    // as integers (needed again for eq. 13); the focus measure then runs band by band
+    // through all of them.
+    progress("load frames", 0, n);
+    let t = Instant::now();
+    let frames = {
+        use rayon::prelude::*;
+        (0..n)
+            .into_par_iter()
+            .map(|k| {
+                let img = src.load(k)?;
+                check_frame(g, k, &img)?;
+                Ok(img)
+            })
+            .collect::<Result<Vec<Image>, ReconstructError>>()?
+    };
+    let load_s = t.elapsed().as_secs_f64();
+    progress("load frames", n, n);
     timer.lap("load_frames");
     progress("register", 0, 1);
     let (registered, registration) = register_frames(g, &frames, &params.registration);

@@ -6,7 +6,8 @@ use rayon::prelude::*;
 use serde::Serialize;
 
 /// Parameters of the NL-means filter.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct NlMeansParams {
     /// Patch radius (patch = 2r+1 square).
     pub patch_radius: usize,

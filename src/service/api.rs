@@ -124,7 +124,7 @@ pub const ROUTES: &[Route] = &[
         "/v1/captures/{id}/{file}",
         "A result, under the names `focusd reconstruct` writes: depth_m.pfm, depth_mm.png, \
          depth_preview.png, confidence.png, allfocus.png, cloud.ply, targets.json, report.json, \
-         stack.toml (depth.pfm and depth.png: aliases of depth_m.pfm and depth_mm.png)",
+         stack.toml, job.json (the reconstruction job, as `focusd reconstruct --job` reads it; depth.pfm and depth.png: aliases of depth_m.pfm and depth_mm.png)",
     ),
     r(
         "get",
@@ -551,6 +551,7 @@ fn view(st: &AppState, rec: CaptureRecord) -> CaptureView {
             "cloud": format!("{base}/cloud.ply"),
             "targets": format!("{base}/targets.json"),
             "stack": format!("{base}/stack.toml"),
+            "job": format!("{base}/job.json"),
         }),
     }
 }
@@ -641,6 +642,7 @@ async fn create_capture(
         frames_done: 0,
         frames_total,
         error: None,
+        step: None,
     });
     Ok(accepted(&st, rec, StatusCode::ACCEPTED))
 }
@@ -920,6 +922,7 @@ async fn delete_capture(
             frames_done: rec.frames_done,
             frames_total: rec.frames_total,
             error: Some("cancelled by request".into()),
+            step: None,
         });
         Ok((
             StatusCode::ACCEPTED,
@@ -943,6 +946,7 @@ pub(crate) const RESULTS: &[(&str, &str, &str)] = &[
     ("cloud.ply", "cloud.ply", "application/octet-stream"),
     ("targets.json", "targets.json", "application/json"),
     ("stack.toml", "stack.toml", "application/toml"),
+    ("job.json", "job.json", "application/json"),
 ];
 
 fn result_file(name: &str) -> Option<(&'static str, &'static str)> {
@@ -1049,6 +1053,7 @@ mod tests {
                 frames_done: k,
                 frames_total: 5,
                 error: None,
+                step: None,
             }))
             .unwrap();
         }

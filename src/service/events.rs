@@ -15,6 +15,17 @@ pub struct Event {
     pub frames_total: u32,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub error: Option<String>,
+    /// While reconstructing: the step the reconstruction is at, and how far through it.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub step: Option<Step>,
+}
+
+/// A reconstruction step's progress (`focus measure` 5 of 17).
+#[derive(Debug, Clone, PartialEq, Serialize, serde::Deserialize)]
+pub struct Step {
+    pub name: String,
+    pub done: u32,
+    pub total: u32,
 }
 
 /// Progress of a calibration sweep (`POST /v1/calibrations`).

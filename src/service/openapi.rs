@@ -161,10 +161,82 @@ pub fn document(routes: &[Route]) -> Value {
                     "gain_db": {"nullable": true, "type": "number", "minimum": 0, "maximum": 48},
                     "method": {"nullable": true, "type": "string", "enum": ["direct", "lightfield", null]},
                     "targets": {"nullable": true, "type": "array", "items": {"type": "string", "minLength": 1, "maxLength": 64}},
-                    "outputs": {"nullable": true, "type": "array", "items": {"type": "string", "enum": ["depth", "allfocus", "cloud", "targets"]}}
+                    "outputs": {"nullable": true, "type": "array", "items": {"type": "string", "enum": ["depth", "allfocus", "cloud", "targets"]}},
+                    "reconstruct": reconstruct_schema()
                 }}
             }
         },
         "security": [{"bearer": []}, {}]
+    })
+}
+
+/// The capture request's `reconstruct` object: `params` is the library's [`Params`], its
+/// schema read off the defaults (every field optional, no field unknown), so that it follows
+/// the code; `min_confidence` the cloud's threshold. Ranges the schema cannot hold are checked
+/// by the server (422 naming the field).
+fn reconstruct_schema() -> Value {
+    use crate::reconstruct::register::Registration;
+    use crate::reconstruct::{FocusMeasure, Method, Params, PeakFit};
+    fn names<T: clap::ValueEnum + serde::Serialize>() -> Value {
+        T::value_variants()
+            .iter()
+            .filter_map(|v| serde_json::to_value(v).ok())
+            .collect()
+    }
+    // Fields whose default says nothing of their type (None) or that take named values.
+    let special = |path: &str| -> Option<Value> {
+        Some(match path {
+            "method" => json!({"type": "string", "enum": names::<Method>()}),
+            "registration.mode" => json!({"type": "string", "enum": names::<Registration>()}),
+            "direct.measure" => json!({"type": "string", "enum": names::<FocusMeasure>()}),
+            "direct.coarse_measure" => {
+                json!({"nullable": true, "type": "string", "enum": names::<FocusMeasure>()})
+            }
+            "direct.peak_fit" => json!({"type": "string", "enum": names::<PeakFit>()}),
+            "roi" => json!({"nullable": true, "type": "array", "minItems": 4, "maxItems": 4,
+                            "description": "[x0, y0, x1, y1) in reference pixels",
+                            "items": {"type": "integer", "minimum": 0}}),
+            "lightfield.view_spacing" => json!({"nullable": true, "type": "number",
+                                                "exclusiveMinimum": true, "minimum": 0}),
+            _ => return None,
+        })
+    };
+    fn walk(v: &Value, path: &str, special: &dyn Fn(&str) -> Option<Value>) -> Value {
+        if let Some(s) = special(path) {
+            return s;
+        }
+        match v {
+            Value::Object(m) => {
+                let props: Map<String, Value> = m
+                    .iter()
+                    .map(|(k, v)| {
+                        let p = if path.is_empty() {
+                            k.clone()
+                        } else {
+                            format!("{path}.{k}")
+                        };
+                        (k.clone(), walk(v, &p, special))
+                    })
+                    .collect();
+                json!({"type": "object", "additionalProperties": false, "properties": props})
+            }
+            Value::Array(a) => json!({"type": "array", "minItems": a.len(), "maxItems": a.len(),
+                                      "items": a.first().map_or(json!({}), |x| walk(x, path, special))}),
+            Value::Bool(_) => json!({"type": "boolean"}),
+            Value::Number(n) if n.is_u64() => json!({"type": "integer", "minimum": 0}),
+            Value::Number(_) => json!({"type": "number"}),
+            Value::String(_) => json!({"type": "string"}),
+            Value::Null => json!({}),
+        }
+    }
+    let defaults = serde_json::to_value(Params::default()).unwrap_or_default();
+    json!({
+        "nullable": true, "type": "object", "additionalProperties": false,
+        "description": "the reconstruction's settings, as `focusd reconstruct --job` reads them \
+                        (absent fields: the config's and the library's defaults)",
+        "properties": {
+            "params": walk(&defaults, "", &special),
+            "min_confidence": {"nullable": true, "type": "number", "minimum": 0, "maximum": 1}
+        }
     })
 }

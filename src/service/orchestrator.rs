@@ -11,13 +11,16 @@ use tokio::sync::{mpsc, Mutex, Semaphore};
 use tracing::Instrument;
 
 use super::api::{AppState, Job};
-use super::events::Event;
+use super::events::{Event, Step};
 use super::metrics::Metrics;
 use super::request::Output;
 use crate::acquire;
 use crate::camera::{Camera, CameraConfig};
 use crate::detect::merge::{merge, FrameDetections, MergeParams, Target};
 use crate::detect::Detector;
+use crate::products::{
+    AlternativeRecord, ReconstructJob, TargetOrigin, TargetRecord, TargetsDoc, TargetsSource,
+};
 use crate::servo::ServoHandle;
 use crate::stack::{CameraManifest, FrameManifest, Manifest};
 use crate::store::{CaptureId, CaptureState, StoreError};
@@ -58,6 +61,9 @@ impl Devices {
 
 /// A stack on disk, ready for the pool.
 struct Acquired {
+    /// The reconstruction the request asked for (None: a capture re-run after a restart, whose
+    /// job is read back from its directory).
+    job: Option<ReconstructJob>,
     timings: Timings,
     /// `detections.json` (targets merged from the per-frame detections), when a detector ran.
     detections: Option<std::path::PathBuf>,
@@ -162,34 +168,37 @@ fn write_detections(
     targets: Vec<Target>,
 ) -> Result<std::path::PathBuf, String> {
     let name = |c: usize| d.class_name(c);
-    let targets: Vec<serde_json::Value> = targets
-        .into_iter()
-        .map(|t| {
-            json!({
-                "class": name(t.class_id),
-                "class_id": t.class_id,
-                "best_score": t.best_score,
-                "box": t.bbox,
-                "frames": t.frames,
-                "sharpest_frame": t.sharpest_frame,
-                "alternatives": t.alternatives.iter().map(|a| json!({
-                    "class": name(a.class_id),
-                    "class_id": a.class_id,
-                    "best_score": a.best_score,
-                    "frames": a.frames,
-                })).collect::<Vec<_>>(),
+    let doc = TargetsDoc {
+        source: TargetOrigin::Detector,
+        note: None,
+        stack: None,
+        reference_frame: Some(stack.reference),
+        frame_count: Some(stack.frames.len()),
+        class_filter: Vec::new(),
+        targets: targets
+            .into_iter()
+            .map(|t| TargetRecord {
+                best_score: Some(t.best_score),
+                frames: t.frames,
+                sharpest_frame: Some(t.sharpest_frame),
+                alternatives: t
+                    .alternatives
+                    .iter()
+                    .map(|a| AlternativeRecord {
+                        class: name(a.class_id),
+                        class_id: a.class_id,
+                        best_score: a.best_score,
+                        frames: a.frames.clone(),
+                    })
+                    .collect(),
+                ..TargetRecord::new(name(t.class_id), Some(t.class_id), t.bbox)
             })
-        })
-        .collect();
-    let doc = json!({
-        "source": "detector",
-        "reference_frame": stack.reference,
-        "frame_count": stack.frames.len(),
-        "targets": targets,
-    });
+            .collect(),
+    };
+    let doc = serde_json::to_string(&doc).map_err(|e| format!("encoding detections.json: {e}"))?;
     let store = &state.inner().store;
     store
-        .write_file(id, "detections.json", doc.to_string().as_bytes())
+        .write_file(id, "detections.json", doc.as_bytes())
         .map_err(|e| format!("storing detections.json: {e}"))?;
     Ok(store.capture_dir(id).join("detections.json"))
 }
@@ -239,6 +248,7 @@ pub async fn run(
     let pool = Arc::new(Semaphore::new(state.inner().config.server.workers.max(1)));
     for id in requeue {
         let acquired = Acquired {
+            job: None,
             timings: Timings::default(),
             detections: None,
         };
@@ -320,6 +330,7 @@ fn publish(
         frames_done: done,
         frames_total: total,
         error,
+        step: None,
     });
 }
 
@@ -420,7 +431,7 @@ async fn acquire_stack(
     let camera_before = camera.stats();
     let mut manifest_frames = Vec::with_capacity(frames.len());
     let mut pending = Vec::new();
-    let want_targets = job.plan.outputs.contains(&Output::Targets);
+    let want_targets = job.plan.job.wants(Output::Targets);
     let mut size = (0u32, 0u32);
     for (k, f) in frames.iter().enumerate() {
         if cancelled(state, id) {
@@ -538,6 +549,8 @@ async fn acquire_stack(
         .await
         .map_err(|e| format!("detection failed (the stack is kept): {e}"))?;
     timings.total_s = t0.elapsed().as_secs_f64();
+    // The job beside the stack: a re-run after a restart does what was asked.
+    write_job(state, id, &job.plan.job)?;
     store
         .set_state(id, CaptureState::Processing, None)
         .map_err(|e| e.to_string())?;
@@ -552,6 +565,7 @@ async fn acquire_stack(
         None,
     );
     Ok(Some(Acquired {
+        job: Some(job.plan.job.clone()),
         timings,
         detections,
     }))
@@ -592,10 +606,6 @@ async fn process(
     acquired: Acquired,
     detector: Option<Arc<std::sync::Mutex<Detector>>>,
 ) {
-    let Acquired {
-        mut timings,
-        detections,
-    } = acquired;
     let Ok(_permit) = pool.acquire_owned().await else {
         return;
     };
@@ -608,46 +618,31 @@ async fn process(
         Ok(e) => e,
         Err(e) => return fail(&state, id, &format!("cannot find the focusd binary: {e}")),
     };
-    let request: serde_json::Value = inner
-        .store
-        .get(id)
-        .ok()
-        .and_then(|r| serde_json::from_str(&r.request).ok())
-        .unwrap_or(serde_json::Value::Null);
-    let method = request["method"]
-        .as_str()
-        .map(str::to_string)
-        .unwrap_or_else(|| inner.config.reconstruct.method.clone());
+    let Acquired {
+        job,
+        mut timings,
+        detections,
+    } = acquired;
+    let mut job = match job.map_or_else(|| stored_job(&state, id), Ok) {
+        Ok(j) => j,
+        Err(e) => return fail(&state, id, &e),
+    };
     // The frames stay counted through the stages after acquisition.
     let (frames_done, frames_total) = inner
         .store
         .get(id)
         .map(|r| (r.frames_done, r.frames_total))
         .unwrap_or((0, 0));
-    let classes: Vec<String> = request["targets"]
-        .as_array()
-        .map(|a| {
-            a.iter()
-                .filter_map(|c| c.as_str().map(str::to_string))
-                .collect()
-        })
-        .unwrap_or_default();
-    // `outputs` (absent: all): what the client asked to keep.
-    let wanted = |o: &str| {
-        request["outputs"]
-            .as_array()
-            .is_none_or(|a| a.iter().any(|v| v.as_str() == Some(o)))
-    };
-    // `--targets`: none when not asked for; the uplink's targets, merged while acquiring or
-    // (re-run after a restart) detected here on the stored frames; without a model `depth`,
-    // class-agnostic targets from the reconstruction.
-    let targets_arg: Option<std::ffi::OsString> = if !wanted("targets") {
+    // Targets: none when not asked for; the uplink's targets, merged while acquiring or
+    // (re-run after a restart) detected here on the stored frames; without a model,
+    // class-agnostic targets from the reconstruction's depth.
+    job.targets = if !job.wants(Output::Targets) {
         None
     } else if let Some(path) = detections {
-        Some(path.into_os_string())
+        Some(TargetsSource::File(path))
     } else if let Some(det) = detector {
         let t = Instant::now();
-        let _ = inner.store.set_progress(id, frames_done, "detecting");
+        progress_stage(&state, id, "detecting", frames_done);
         publish(
             &state,
             id,
@@ -663,14 +658,17 @@ async fn process(
         timings.total_s += timings.detect_s;
         inner.metrics.observe("detect", timings.detect_s);
         match r {
-            Ok(Ok(path)) => Some(path.into_os_string()),
+            Ok(Ok(path)) => Some(TargetsSource::File(path)),
             Ok(Err(e)) => return fail(&state, id, &format!("detection failed: {e}")),
             Err(e) => return fail(&state, id, &format!("detection task: {e}")),
         }
     } else {
-        Some("depth".into())
+        Some(TargetsSource::Depth)
     };
-    let _ = inner.store.set_progress(id, frames_done, "reconstructing");
+    if let Err(e) = write_job(&state, id, &job) {
+        return fail(&state, id, &e);
+    }
+    progress_stage(&state, id, "reconstructing", frames_done);
     publish(
         &state,
         id,
@@ -686,17 +684,13 @@ async fn process(
         .arg(&dir)
         .arg("--out")
         .arg(&dir)
-        .arg("--method")
-        .arg(&method)
-        .arg("--registration")
-        .arg(&inner.config.reconstruct.registration)
+        .arg("--job")
+        .arg(dir.join("job.json"))
+        .args(["--progress", "json"])
+        .stdin(std::process::Stdio::null())
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
         .kill_on_drop(true);
-    if let Some(targets) = &targets_arg {
-        cmd.arg("--targets").arg(targets);
-    }
-    if !classes.is_empty() {
-        cmd.arg("--target-classes").arg(classes.join(","));
-    }
     // The child dies with the daemon (a `kill -9` of focusd must not leave a writer in the
     // capture directory that a restarted daemon would race).
     // SAFETY: the closure runs in the forked child before exec and only calls prctl(2),
@@ -709,9 +703,10 @@ async fn process(
             Ok(())
         });
     }
+    let counts = (frames_done, frames_total);
     // A DELETE while reconstructing stops the work: dropping the child's future kills it.
     let out = tokio::select! {
-        out = cmd.output() => out,
+        out = run_child(&state, id, cmd, counts) => out,
         () = wait_cancelled(&state, id) => {
             tracing::info!("reconstruction stopped: the capture was cancelled");
             return;
@@ -720,28 +715,16 @@ async fn process(
     timings.reconstruct_s = t.elapsed().as_secs_f64();
     inner.metrics.observe("reconstruct", timings.reconstruct_s);
     match out {
-        Ok(o) if o.status.success() => {
-            // The reconstruction writes everything; drop what was not asked for (retention).
-            for (output, files) in [
-                (
-                    "depth",
-                    &["depth_m.pfm", "depth_mm.png", "depth_preview.png"][..],
-                ),
-                ("allfocus", &["allfocus.png"][..]),
-                ("cloud", &["cloud.ply"][..]),
-            ] {
-                if !wanted(output) {
-                    for f in files {
-                        let _ = std::fs::remove_file(dir.join(f));
-                    }
-                }
-            }
+        Ok(Child::Done) => {
             timings.total_s += timings.reconstruct_s;
             inner.metrics.observe("total", timings.total_s);
-            let _ =
+            if let Err(e) =
                 inner
                     .store
-                    .write_file(id, "timings.json", json!(timings).to_string().as_bytes());
+                    .write_file(id, "timings.json", json!(timings).to_string().as_bytes())
+            {
+                tracing::warn!(error = %e, "timings.json not stored (the products are)");
+            }
             match inner.store.set_state(id, CaptureState::Done, None) {
                 Ok(()) => {}
                 Err(StoreError::Transition { from, .. }) => {
@@ -753,7 +736,7 @@ async fn process(
                     return;
                 }
             }
-            let _ = inner.store.set_progress(id, frames_done, "done");
+            progress_stage(&state, id, "done", frames_done);
             Metrics::inc(&inner.metrics.captures_done);
             publish(
                 &state,
@@ -772,21 +755,144 @@ async fn process(
                 tracing::warn!(error = %e, "retention");
             }
         }
-        Ok(o) => fail(&state, id, &child_failure("reconstruction", &o)),
+        Ok(Child::Failed(reason)) => fail(&state, id, &reason),
         Err(e) => fail(&state, id, &format!("cannot run the reconstruction: {e}")),
     }
 }
 
-/// The reason a child stage failed: its exit status and last line of stderr.
-fn child_failure(stage: &str, o: &std::process::Output) -> String {
-    let stderr = String::from_utf8_lossy(&o.stderr);
-    let last = stderr
+/// Record a capture's stage; a store that cannot take it is logged, and the capture goes on
+/// (its state transitions, checked elsewhere, are what matter).
+fn progress_stage(state: &AppState, id: CaptureId, stage: &str, frames_done: u32) {
+    if let Err(e) = state.inner().store.set_progress(id, frames_done, stage) {
+        tracing::warn!(error = %e, stage, "progress not stored");
+    }
+}
+
+/// Store a capture's reconstruction job as `job.json` (what its child reads).
+fn write_job(state: &AppState, id: CaptureId, job: &ReconstructJob) -> Result<(), String> {
+    let text = serde_json::to_vec_pretty(job).map_err(|e| format!("encoding job.json: {e}"))?;
+    state
+        .inner()
+        .store
+        .write_file(id, "job.json", &text)
+        .map(|_| ())
+        .map_err(|e| format!("storing job.json: {e}"))
+}
+
+/// The job of a capture re-run after a restart: its `job.json`, else (a capture stored by an
+/// older focusd) its request planned again against the config.
+fn stored_job(state: &AppState, id: CaptureId) -> Result<ReconstructJob, String> {
+    let inner = state.inner();
+    let path = inner.store.capture_dir(id).join("job.json");
+    if let Ok(bytes) = std::fs::read(&path) {
+        return serde_json::from_slice(&bytes)
+            .map_err(|e| format!("{} is not a reconstruction job: {e}", path.display()));
+    }
+    let rec = inner.store.get(id).map_err(|e| e.to_string())?;
+    let req = super::request::parse(rec.request.as_bytes())
+        .map_err(|e| format!("the stored request: {}: {}", e.field, e.message))?;
+    let plan = req
+        .plan(&inner.config)
+        .map_err(|e| format!("the stored request: {}: {}", e.field, e.message))?;
+    Ok(plan.job)
+}
+
+/// How a reconstruction child ended.
+enum Child {
+    Done,
+    /// Why it failed, in its own words where it said them.
+    Failed(String),
+}
+
+/// One line of the child's `--progress json` stream.
+#[derive(serde::Deserialize)]
+#[serde(tag = "event", rename_all = "snake_case")]
+enum ChildLine {
+    Progress {
+        stage: String,
+        done: u32,
+        total: u32,
+    },
+    Done {},
+    Error {
+        message: String,
+    },
+}
+
+/// Run the reconstruction child, relaying its progress to the event stream step by step.
+async fn run_child(
+    state: &AppState,
+    id: CaptureId,
+    mut cmd: tokio::process::Command,
+    (frames_done, frames_total): (u32, u32),
+) -> std::io::Result<Child> {
+    use tokio::io::{AsyncBufReadExt, AsyncReadExt};
+    let mut child = cmd.spawn()?;
+    // Stderr (its log lines) is read beside, so a chatty child never blocks on a full pipe.
+    let stderr = child.stderr.take().map(|mut e| {
+        tokio::spawn(async move {
+            let mut text = String::new();
+            match e.read_to_string(&mut text).await {
+                Ok(_) => text,
+                Err(err) => format!("(stderr unreadable: {err})"),
+            }
+        })
+    });
+    let (mut done, mut error) = (false, None);
+    if let Some(out) = child.stdout.take() {
+        let mut lines = tokio::io::BufReader::new(out).lines();
+        let mut last: Option<(String, u32)> = None;
+        while let Some(line) = lines.next_line().await? {
+            match serde_json::from_str::<ChildLine>(&line) {
+                Ok(ChildLine::Progress {
+                    stage,
+                    done: k,
+                    total,
+                }) => {
+                    // One event per step and per tenth of it: enough to watch, not a flood.
+                    let tenth = (k * 10).checked_div(total).unwrap_or(0);
+                    if last.as_ref() == Some(&(stage.clone(), tenth)) {
+                        continue;
+                    }
+                    last = Some((stage.clone(), tenth));
+                    state.inner().events.publish(Event {
+                        capture: id,
+                        state: CaptureState::Processing,
+                        stage: "reconstructing".into(),
+                        frames_done,
+                        frames_total,
+                        error: None,
+                        step: Some(Step {
+                            name: stage,
+                            done: k,
+                            total,
+                        }),
+                    });
+                }
+                Ok(ChildLine::Done {}) => done = true,
+                Ok(ChildLine::Error { message }) => error = Some(message),
+                Err(_) => tracing::debug!(%line, "reconstruction child: not a progress line"),
+            }
+        }
+    }
+    let status = child.wait().await?;
+    let log = match stderr {
+        Some(h) => h.await.unwrap_or_default(),
+        None => String::new(),
+    };
+    if status.success() && done {
+        return Ok(Child::Done);
+    }
+    let last_log = log
         .lines()
         .rev()
         .map(str::trim)
         .find(|l| !l.is_empty())
         .unwrap_or("no output");
-    format!("{stage} failed ({}): {last}", o.status)
+    Ok(Child::Failed(match error {
+        Some(m) => format!("reconstruction failed: {m}"),
+        None => format!("reconstruction failed ({status}): {last_log}"),
+    }))
 }
 
 fn now_ms() -> i64 {

@@ -4,6 +4,8 @@ use serde::{Deserialize, Serialize};
 
 use crate::acquire::{FocusRequest, Spacing, MAX_FRAMES};
 use crate::config::Config;
+use crate::products::ReconstructJob;
+use crate::reconstruct::Params;
 
 /// A request error that names the offending field.
 #[derive(Debug, Clone, PartialEq)]
@@ -31,16 +33,22 @@ pub struct CaptureRequest {
     pub targets: Option<Vec<String>>,
     /// Which results to produce; absent: all.
     pub outputs: Option<Vec<Output>>,
+    /// Reconstruction settings (see [`ReconstructRequest`]).
+    pub reconstruct: Option<ReconstructRequest>,
 }
 
 /// Result files a capture may produce.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum Output {
-    Depth,
-    Allfocus,
-    Cloud,
-    Targets,
+pub use crate::products::Product as Output;
+
+/// A capture's reconstruction settings: a partial [`ReconstructJob`] (`params`: any of the
+/// method's, registration's and stages' parameters, as in `focusd reconstruct --job`;
+/// `min_confidence`). Absent fields take the config's and the library's defaults; targets and
+/// outputs are the request's own fields.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ReconstructRequest {
+    pub params: Option<serde_json::Map<String, serde_json::Value>>,
+    pub min_confidence: Option<f32>,
 }
 
 /// A request with the config's defaults filled in and every value checked.
@@ -49,9 +57,40 @@ pub struct CapturePlan {
     pub focus: FocusRequest,
     pub exposure_us: f64,
     pub gain_db: f64,
-    pub method: String,
-    pub targets: Vec<String>,
-    pub outputs: Vec<Output>,
+    /// The reconstruction, complete but for its targets' source (known once acquired).
+    pub job: ReconstructJob,
+}
+
+/// `base` with the request's parameters laid on top; a field of the wrong type or name is
+/// named (`reconstruct.params.direct.window_radius`).
+fn params_over(
+    base: &Params,
+    over: &serde_json::Map<String, serde_json::Value>,
+) -> Result<Params, FieldError> {
+    let mut merged = serde_json::to_value(base)
+        .map_err(|e| err("reconstruct", format!("the defaults do not encode: {e}")))?;
+    merge_json(&mut merged, &serde_json::Value::Object(over.clone()));
+    serde_path_to_error::deserialize(merged).map_err(|e| {
+        let path = format!("reconstruct.params.{}", e.path());
+        in_words(&path, e.into_inner())
+    })
+}
+
+/// `base` with `over`'s fields laid on top, objects merged field by field.
+fn merge_json(base: &mut serde_json::Value, over: &serde_json::Value) {
+    match (base, over) {
+        (serde_json::Value::Object(b), serde_json::Value::Object(o)) => {
+            for (k, v) in o {
+                match b.get_mut(k) {
+                    Some(slot) => merge_json(slot, v),
+                    None => {
+                        b.insert(k.clone(), v.clone());
+                    }
+                }
+            }
+        }
+        (b, o) => *b = o.clone(),
+    }
 }
 
 fn err(field: &str, message: impl Into<String>) -> FieldError {
@@ -92,6 +131,10 @@ pub fn parse(body: &[u8]) -> Result<CaptureRequest, FieldError> {
     })?;
     // Nothing but whitespace may follow the object (`{"frames": 5} x` is not a request).
     de.end().map_err(|e| in_words(".", e))?;
+    // The reconstruction's parameters, typed now (their ranges are checked by `plan`).
+    if let Some(over) = req.reconstruct.as_ref().and_then(|r| r.params.as_ref()) {
+        params_over(&Params::default(), over)?;
+    }
     Ok(req)
 }
 
@@ -113,6 +156,19 @@ fn in_words(path: &str, inner: serde_json::Error) -> FieldError {
     }
     if let Some(name) = what.strip_prefix("unknown field `") {
         let name = name.split('`').next().unwrap_or("");
+        if path.contains('.') {
+            // Inside an object: serde's message lists that object's fields.
+            return err(
+                path,
+                format!(
+                    "unknown field \"{name}\"{}",
+                    what.split_once('`')
+                        .and_then(|(_, r)| r.split_once(", "))
+                        .map(|(_, r)| format!("; {r}"))
+                        .unwrap_or_default()
+                ),
+            );
+        }
         return err(
             name,
             format!(
@@ -126,7 +182,7 @@ fn in_words(path: &str, inner: serde_json::Error) -> FieldError {
 }
 
 /// The request's fields, for the unknown-field message.
-const FIELDS: [&str; 10] = [
+const FIELDS: [&str; 11] = [
     "frames",
     "focus_near_m",
     "focus_far_m",
@@ -137,6 +193,7 @@ const FIELDS: [&str; 10] = [
     "method",
     "targets",
     "outputs",
+    "reconstruct",
 ];
 
 /// serde_json's syntax messages, said plainly.
@@ -272,14 +329,8 @@ impl CaptureRequest {
                 format!("class name {t:?} must be 1 … 64 characters"),
             ));
         }
-        let outputs = self.outputs.clone().unwrap_or_else(|| {
-            vec![
-                Output::Depth,
-                Output::Allfocus,
-                Output::Cloud,
-                Output::Targets,
-            ]
-        });
+        let outputs = self.outputs.clone().unwrap_or_else(|| Output::ALL.to_vec());
+        let job = self.job(cfg, &method, targets, outputs)?;
         // Check the focus plan against the calibration now, so the client hears of it at once.
         let cal = cfg
             .calibration()
@@ -299,10 +350,55 @@ impl CaptureRequest {
             focus,
             exposure_us,
             gain_db,
-            method,
-            targets,
-            outputs,
+            job,
         })
+    }
+
+    /// The reconstruction job: the config's method and registration, the request's settings
+    /// laid over them, checked; a bad value names its field (`reconstruct.params.direct.…`).
+    fn job(
+        &self,
+        cfg: &Config,
+        method: &str,
+        target_classes: Vec<String>,
+        outputs: Vec<Output>,
+    ) -> Result<ReconstructJob, FieldError> {
+        let config_err = |what: &str, e: serde_json::Error| {
+            err(what, format!("the config's value is not usable: {e}"))
+        };
+        let mut params = Params {
+            method: serde_json::from_value(serde_json::Value::String(method.into()))
+                .map_err(|e| err("method", e.to_string()))?,
+            ..Params::default()
+        };
+        params.registration.mode = serde_json::from_value(serde_json::Value::String(
+            cfg.reconstruct.registration.clone(),
+        ))
+        .map_err(|e| config_err("reconstruct.registration", e))?;
+        let over = self.reconstruct.clone().unwrap_or_default();
+        if let Some(o) = &over.params {
+            params = params_over(&params, o)?;
+            if o.contains_key("method") && self.method.is_some() {
+                return Err(err(
+                    "reconstruct.params.method",
+                    "give the method once: here or as the request's method",
+                ));
+            }
+        }
+        let mut job = ReconstructJob {
+            params,
+            target_classes,
+            outputs,
+            ..ReconstructJob::default()
+        };
+        if let Some(c) = over.min_confidence {
+            job.min_confidence = c;
+        }
+        job.validate().map_err(|e| {
+            let field = format!("reconstruct.{}", e.field);
+            err(&field, e.problem)
+        })?;
+        Ok(job)
     }
 }
 
@@ -373,7 +469,10 @@ mod tests {
     fn defaults_and_ranges() {
         let cfg = cfg();
         let plan = CaptureRequest::default().plan(&cfg).unwrap();
-        assert_eq!(plan.method, cfg.reconstruct.method);
+        assert_eq!(
+            serde_json::to_value(plan.job.params.method).unwrap(),
+            cfg.reconstruct.method.as_str()
+        );
         let bad = |json: &[u8]| parse(json).unwrap().plan(&cfg).unwrap_err().field;
         assert_eq!(bad(br#"{"frames": 2}"#), "frames");
         assert_eq!(bad(br#"{"exposure_us": 0}"#), "exposure_us");
@@ -407,5 +506,58 @@ mod tests {
         assert!(targets("é".repeat(64)).is_ok());
         assert_eq!(targets("é".repeat(65)).unwrap_err().field, "targets");
         assert_eq!(targets(String::new()).unwrap_err().field, "targets");
+    }
+
+    #[test]
+    fn reconstruction_settings_reach_the_job_and_bad_ones_are_named() {
+        let cfg = cfg();
+        let body = br#"{"method": "direct", "targets": ["cup"], "outputs": ["depth", "cloud"],
+                        "reconstruct": {"params": {"direct": {"window_radius": 3},
+                                                   "registration": {"iterations": 6}},
+                                        "min_confidence": 0.5}}"#;
+        let job = parse(body).unwrap().plan(&cfg).unwrap().job;
+        assert_eq!(job.params.direct.window_radius, 3);
+        assert_eq!(job.params.registration.iterations, 6);
+        // The fields not given keep the config's and the library's values.
+        let defaults = Params::default();
+        assert_eq!(job.params.direct.coarse_gain, defaults.direct.coarse_gain);
+        assert_eq!(
+            serde_json::to_value(job.params.registration.mode).unwrap(),
+            cfg.reconstruct.registration.as_str()
+        );
+        assert_eq!(job.min_confidence, 0.5);
+        assert_eq!(job.target_classes, ["cup"]);
+        assert_eq!(job.outputs, [Output::Depth, Output::Cloud]);
+        // Wrong types and names: 400 at parse, naming the nested field.
+        let e = parse(br#"{"reconstruct": {"params": {"direct": {"window_radius": "x"}}}}"#)
+            .unwrap_err();
+        assert_eq!(e.field, "reconstruct.params.direct.window_radius", "{e:?}");
+        assert!(e.message.contains("whole number"), "{e:?}");
+        let e = parse(br#"{"reconstruct": {"params": {"direct": {"gain": 1}}}}"#).unwrap_err();
+        assert_eq!(e.field, "reconstruct.params.direct.gain", "{e:?}");
+        assert!(
+            e.message.contains("\"gain\"") && e.message.contains("coarse_gain"),
+            "{e:?}"
+        );
+        let e = parse(br#"{"reconstruct": {"threshold": 1}}"#).unwrap_err();
+        assert!(e.field.starts_with("reconstruct"), "{e:?}");
+        // Out of range: refused by the plan, naming the field.
+        let bad = |json: &[u8]| parse(json).unwrap().plan(&cfg).unwrap_err().field;
+        assert_eq!(
+            bad(br#"{"reconstruct": {"params": {"direct": {"window_radius": 0}}}}"#),
+            "reconstruct.params.direct.window_radius"
+        );
+        assert_eq!(
+            bad(br#"{"reconstruct": {"params": {"disparity": {"tv_iterations": 1000000000}}}}"#),
+            "reconstruct.params.disparity.tv_iterations"
+        );
+        assert_eq!(
+            bad(br#"{"reconstruct": {"min_confidence": 2}}"#),
+            "reconstruct.min_confidence"
+        );
+        assert_eq!(
+            bad(br#"{"method": "direct", "reconstruct": {"params": {"method": "lightfield"}}}"#),
+            "reconstruct.params.method"
+        );
     }
 }
