@@ -7,6 +7,14 @@
 //! `direct_17x1024x768_rgb_robust0` the cost of the robust passes of the depth smoothing.
 //! Run: `cargo bench --bench reconstruct` (`-- direct` etc. to filter).
 
+// Test code: a panic (unwrap, expect) is the failure report, and killing a child that may
+// have exited already needs no answer.
+#![allow(
+    clippy::unwrap_used,
+    clippy::expect_used,
+    clippy::let_underscore_must_use
+)]
+
 use criterion::{criterion_group, criterion_main, Criterion};
 use focusd::fuse::{point_cloud, Pinhole};
 use focusd::reconstruct::register::Registration;

@@ -243,12 +243,18 @@ pub fn write_file_atomic(path: &Path, bytes: &[u8]) -> Result<(), ImageIoError> 
         std::fs::rename(&tmp, path)?;
         if let Ok(d) = std::fs::File::open(dir) {
             // Directory fsync is best effort (not supported on every filesystem).
-            let _ = d.sync_all();
+            if let Err(e) = d.sync_all() {
+                tracing::debug!(error = %e, dir = %dir.display(), "directory fsync not supported");
+            }
         }
         Ok(())
     })();
     if result.is_err() {
-        let _ = std::fs::remove_file(&tmp);
+        if let Err(e) = std::fs::remove_file(&tmp) {
+            if e.kind() != std::io::ErrorKind::NotFound {
+                tracing::warn!(error = %e, file = %tmp.display(), "a temporary file is left behind");
+            }
+        }
     }
     result.map_err(io_err(path))
 }

@@ -220,7 +220,8 @@ fn lock_data_dir(root: &Path) -> Result<std::fs::File, StoreError> {
         Ok(()) => {}
         Err(std::fs::TryLockError::WouldBlock) => {
             let mut text = String::new();
-            let _ = file.read_to_string(&mut text);
+            // Unreadable: the holder's pid is then unknown, which the error says.
+            file.read_to_string(&mut text).ok();
             return Err(StoreError::Locked {
                 path: root.to_path_buf(),
                 holder: text.trim().parse().ok(),
@@ -342,7 +343,9 @@ impl Store {
         });
         if let Err(e) = inserted {
             // No row, no directory (a full disk must not leave orphans behind).
-            let _ = std::fs::remove_dir_all(&dir);
+            if let Err(e) = std::fs::remove_dir_all(&dir) {
+                tracing::warn!(error = %e, dir = %dir.display(), "an unindexed capture directory is left behind (removed at the next start)");
+            }
             // A request with the same key inserted between our look-up and our insert (the
             // key is UNIQUE, so one wins): answer with its capture, as for any repeat.
             if let Some(key) = idempotency_key {
@@ -1079,9 +1082,11 @@ mod tests {
 
     impl Drop for SmallDisk {
         fn drop(&mut self) {
-            let _ = std::process::Command::new("umount")
+            // Best effort: a mount left behind goes with the machine.
+            std::process::Command::new("umount")
                 .arg(self.0.path())
-                .status();
+                .status()
+                .ok();
         }
     }
 

@@ -2,6 +2,14 @@
 //! rendering the scene at the simulated lens position). Each test runs its own rig on its own
 //! 127.0.0.X address, added to `lo` first (needs root, as in CI).
 
+// Test code: a panic (unwrap, expect) is the failure report, and killing a child that may
+// have exited already needs no answer.
+#![allow(
+    clippy::unwrap_used,
+    clippy::expect_used,
+    clippy::let_underscore_must_use
+)]
+
 use std::io::{BufRead, BufReader, Write};
 use std::net::Ipv4Addr;
 use std::path::{Path, PathBuf};

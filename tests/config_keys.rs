@@ -3,6 +3,14 @@
 //! stack manifest (`stack.toml`), in a detector's model config or in a simulator scene. A message that names a key
 //! the user cannot find sends them looking for nothing at 3 a.m.
 
+// Test code: a panic (unwrap, expect) is the failure report, and killing a child that may
+// have exited already needs no answer.
+#![allow(
+    clippy::unwrap_used,
+    clippy::expect_used,
+    clippy::let_underscore_must_use
+)]
+
 use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
 

@@ -2,6 +2,14 @@
 //! with the results beside it under `focusd reconstruct`'s names, it re-runs, it says what the
 //! cloud kept; and a daemon that cannot start is reported at once, with its reason.
 
+// Test code: a panic (unwrap, expect) is the failure report, and killing a child that may
+// have exited already needs no answer.
+#![allow(
+    clippy::unwrap_used,
+    clippy::expect_used,
+    clippy::let_underscore_must_use
+)]
+
 use std::net::{Ipv4Addr, TcpListener};
 use std::path::{Path, PathBuf};
 use std::process::Command;

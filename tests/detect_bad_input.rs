@@ -1,6 +1,14 @@
 //! Bad input to `focusd detect`: clear messages and exit status 2 (1 for a missing ONNX Runtime
 //! library, which is the installation's fault), never a panic.
 
+// Test code: a panic (unwrap, expect) is the failure report, and killing a child that may
+// have exited already needs no answer.
+#![allow(
+    clippy::unwrap_used,
+    clippy::expect_used,
+    clippy::let_underscore_must_use
+)]
+
 #[path = "models/common.rs"]
 mod common;
 

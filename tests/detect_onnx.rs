@@ -2,6 +2,14 @@
 //! weights built by tests/models/make_models.py, against detections that script computes
 //! independently (numpy, float64) from the same weights: boxes and scores to 1e-4.
 
+// Test code: a panic (unwrap, expect) is the failure report, and killing a child that may
+// have exited already needs no answer.
+#![allow(
+    clippy::unwrap_used,
+    clippy::expect_used,
+    clippy::let_underscore_must_use
+)]
+
 #[path = "models/common.rs"]
 mod common;
 

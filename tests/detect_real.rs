@@ -1,6 +1,14 @@
 //! The shared COCO detectors (yolox_nano, FastestDet) on the shared photos, through the example
 //! configs in config/detectors/. Skips with a message when the data or ONNX Runtime is absent.
 
+// Test code: a panic (unwrap, expect) is the failure report, and killing a child that may
+// have exited already needs no answer.
+#![allow(
+    clippy::unwrap_used,
+    clippy::expect_used,
+    clippy::let_underscore_must_use
+)]
+
 #[path = "models/common.rs"]
 mod common;
 

@@ -2,6 +2,14 @@
 //! from a real photo (each frame = the photo magnified about the principal point by its
 //! `scale`, all but one slightly blurred), and the class-agnostic depth fallback.
 
+// Test code: a panic (unwrap, expect) is the failure report, and killing a child that may
+// have exited already needs no answer.
+#![allow(
+    clippy::unwrap_used,
+    clippy::expect_used,
+    clippy::let_underscore_must_use
+)]
+
 #[path = "models/common.rs"]
 mod common;
 

@@ -4,6 +4,14 @@
 //! Full-size measurement (the closing note's numbers):
 //! `FOCUSD_HCI_OUT=/tmp/hci cargo test --release --test reconstruct_hci -- --ignored --nocapture`
 
+// Test code: a panic (unwrap, expect) is the failure report, and killing a child that may
+// have exited already needs no answer.
+#![allow(
+    clippy::unwrap_used,
+    clippy::expect_used,
+    clippy::let_underscore_must_use
+)]
+
 use std::path::{Path, PathBuf};
 use std::process::Command;
 

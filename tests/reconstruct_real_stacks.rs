@@ -5,6 +5,14 @@
 //! depth grows from the bottom rows (the near keys) to the top. Skipped, with a message, where
 //! the shared data is absent.
 
+// Test code: a panic (unwrap, expect) is the failure report, and killing a child that may
+// have exited already needs no answer.
+#![allow(
+    clippy::unwrap_used,
+    clippy::expect_used,
+    clippy::let_underscore_must_use
+)]
+
 use std::path::{Path, PathBuf};
 use std::process::Command;
 

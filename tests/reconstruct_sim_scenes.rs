@@ -4,6 +4,14 @@
 //! a change that brings back the reference-frame bias, the noise-driven picks or the
 //! interpolation blur fails here.
 
+// Test code: a panic (unwrap, expect) is the failure report, and killing a child that may
+// have exited already needs no answer.
+#![allow(
+    clippy::unwrap_used,
+    clippy::expect_used,
+    clippy::let_underscore_must_use
+)]
+
 use std::path::{Path, PathBuf};
 use std::process::Command;
 

@@ -1,6 +1,14 @@
 //! Per-stage wall times on synthetic stacks (a diagnostic, not a timed assertion):
 //! `cargo test --release --test reconstruct_stages -- --ignored --nocapture`
 
+// Test code: a panic (unwrap, expect) is the failure report, and killing a child that may
+// have exited already needs no answer.
+#![allow(
+    clippy::unwrap_used,
+    clippy::expect_used,
+    clippy::let_underscore_must_use
+)]
+
 use focusd::reconstruct::{self, synth, Method, Params};
 
 /// Process CPU time (user + system) in seconds, from /proc/self/stat.

@@ -1,5 +1,13 @@
 //! `focusd servo` through the public CLI, against the simulated controller on a real pty.
 
+// Test code: a panic (unwrap, expect) is the failure report, and killing a child that may
+// have exited already needs no answer.
+#![allow(
+    clippy::unwrap_used,
+    clippy::expect_used,
+    clippy::let_underscore_must_use
+)]
+
 use std::path::Path;
 use std::process::Command;
 

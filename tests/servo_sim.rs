@@ -1,6 +1,14 @@
 //! Host driver ↔ simulated controller over a real pseudo-terminal: noise, drops, unplug, reset,
 //! stall, garbage and a foreign firmware. Run with `--nocapture` to see the counters.
 
+// Test code: a panic (unwrap, expect) is the failure report, and killing a child that may
+// have exited already needs no answer.
+#![allow(
+    clippy::unwrap_used,
+    clippy::expect_used,
+    clippy::let_underscore_must_use
+)]
+
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 

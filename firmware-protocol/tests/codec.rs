@@ -1,14 +1,22 @@
 //! Property tests of the codec: round trips, arbitrary input, resynchronisation, split reads.
 
+// Test code: a panic (unwrap, expect) is the failure report, and killing a child that may
+// have exited already needs no answer.
+#![allow(
+    clippy::unwrap_used,
+    clippy::expect_used,
+    clippy::let_underscore_must_use
+)]
+
 use firmware_protocol::*;
 use proptest::prelude::*;
 
 fn arb_move_result() -> impl Strategy<Value = MoveResult> {
-    (0u8..5).prop_map(|c| MoveResult::from_u8(c).expect("0..5 are valid"))
+    (0u8..5).prop_filter_map("0..5 are valid", MoveResult::from_u8)
 }
 
 fn arb_nak_reason() -> impl Strategy<Value = NakReason> {
-    (1u8..9).prop_map(|c| NakReason::from_u8(c).expect("1..9 are valid"))
+    (1u8..9).prop_filter_map("1..9 are valid", NakReason::from_u8)
 }
 
 fn arb_message() -> impl Strategy<Value = Message> {

@@ -4,6 +4,14 @@
 //! returns must re-encode to a frame that decodes to the same bytes, and a good frame after a
 //! delimiter must always come out intact.
 
+// Test code: a panic (unwrap, expect) is the failure report, and killing a child that may
+// have exited already needs no answer.
+#![allow(
+    clippy::unwrap_used,
+    clippy::expect_used,
+    clippy::let_underscore_must_use
+)]
+
 use firmware_protocol::{Frame, FrameDecoder, Message, MoveDone, MoveResult, MoveTo};
 
 /// xorshift64*: deterministic, dependency-free, and good enough to spread inputs.

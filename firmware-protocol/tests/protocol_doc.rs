@@ -2,6 +2,14 @@
 //! encoder. If this test fails after a protocol change, regenerate with
 //! `FOCUSD_BLESS=1 cargo test -p firmware-protocol --test protocol_doc` and review the diff.
 
+// Test code: a panic (unwrap, expect) is the failure report, and killing a child that may
+// have exited already needs no answer.
+#![allow(
+    clippy::unwrap_used,
+    clippy::expect_used,
+    clippy::let_underscore_must_use
+)]
+
 use firmware_protocol::schema::{Direction, MESSAGE_TABLE};
 use firmware_protocol::*;
 

@@ -295,7 +295,12 @@ impl Core {
                 self.stats.renders.fetch_add(1, Ordering::Relaxed);
                 if let Some(path) = &disk {
                     // A cache that cannot be written only costs the next run a render.
-                    let _ = write_radiance(path, &r);
+                    if let Err(e) = write_radiance(path, &r) {
+                        eprintln!(
+                            "focusd-sim: render cache {} not written: {e}",
+                            path.display()
+                        );
+                    }
                 }
                 Arc::new(r)
             }

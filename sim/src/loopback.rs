@@ -69,9 +69,12 @@ impl LoopbackAddress {
 impl Drop for LoopbackAddress {
     fn drop(&mut self) {
         if self.added {
-            let _ = Command::new("ip")
+            let removed = Command::new("ip")
                 .args(["addr", "del", &format!("{}/32", self.ip), "dev", "lo"])
                 .output();
+            if !removed.is_ok_and(|o| o.status.success()) {
+                eprintln!("focusd-sim: could not remove {}/32 from lo", self.ip);
+            }
         }
     }
 }

@@ -197,14 +197,16 @@ pub fn publish_link(link: &Path, target: &Path) -> Result<(), PtyError> {
     let mut tmp = link.as_os_str().to_owned();
     tmp.push(format!(".tmp{}", std::process::id()));
     let tmp = PathBuf::from(tmp);
-    let _ = std::fs::remove_file(&tmp);
+    // A leftover from a run that died between its symlink and its rename, if any.
+    std::fs::remove_file(&tmp).ok();
     let link_err = |source| PtyError::Link {
         path: link.to_path_buf(),
         source,
     };
     std::os::unix::fs::symlink(target, &tmp).map_err(link_err)?;
     std::fs::rename(&tmp, link).map_err(|e| {
-        let _ = std::fs::remove_file(&tmp);
+        // The rename's error is the one to report; the temporary link goes with it if it can.
+        std::fs::remove_file(&tmp).ok();
         link_err(e)
     })
 }
@@ -213,7 +215,9 @@ pub fn publish_link(link: &Path, target: &Path) -> Result<(), PtyError> {
 pub fn unpublish_link(link: &Path, target: &Path) {
     if let Ok(dest) = std::fs::read_link(link) {
         if dest == target {
-            let _ = std::fs::remove_file(link);
+            if let Err(e) = std::fs::remove_file(link) {
+                eprintln!("focusd-sim: {} not removed: {e}", link.display());
+            }
         }
     }
 }

@@ -495,8 +495,13 @@ impl Camera {
     /// Stop acquisition and release the camera; waits for the thread (up to `timeout`).
     pub async fn close(self, timeout: Duration) {
         let (tx, rx) = oneshot::channel();
-        if self.tx.send(Request::Shutdown(tx)).is_ok() {
-            let _ = tokio::time::timeout(timeout, rx).await;
+        if self.tx.send(Request::Shutdown(tx)).is_ok()
+            && tokio::time::timeout(timeout, rx).await.is_err()
+        {
+            tracing::warn!(
+                ?timeout,
+                "the camera thread did not stop in time; left to exit"
+            );
         }
     }
 
@@ -504,7 +509,8 @@ impl Camera {
     pub fn close_blocking(self) {
         let (tx, rx) = oneshot::channel();
         if self.tx.send(Request::Shutdown(tx)).is_ok() {
-            let _ = rx.blocking_recv();
+            // Err: the thread ended before answering; it is gone either way.
+            rx.blocking_recv().ok();
         }
     }
 }

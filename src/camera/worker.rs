@@ -26,7 +26,7 @@ const IDLE_TICK: Duration = Duration::from_millis(200);
 fn init_aravis() {
     static INIT: OnceLock<()> = OnceLock::new();
     INIT.get_or_init(|| {
-        let _ = aravis::Aravis::initialize();
+        aravis::Aravis::initialize().ok();
     });
 }
 
@@ -80,7 +80,9 @@ impl Connection {
     /// Stop the stream; on a lost camera skip the commands (they would only time out).
     fn stop(&mut self) {
         if self.acquiring && !self.lost.load(Ordering::Relaxed) {
-            let _ = self.camera.stop_acquisition();
+            if let Err(e) = self.camera.stop_acquisition() {
+                tracing::debug!(error = %e, "AcquisitionStop refused; the stream stops anyway");
+            }
         }
         self.acquiring = false;
         self.stream.set_emit_signals(false);
@@ -130,6 +132,11 @@ impl Worker {
         }
     }
 
+    /// Tell the subscribers (none listening is fine: events are for whoever watches).
+    fn emit(&self, event: CameraEvent) {
+        self.events.send(event).ok();
+    }
+
     pub(super) fn run(
         mut self,
         rx: mpsc::Receiver<Request>,
@@ -138,7 +145,7 @@ impl Worker {
         init_aravis();
         match self.connect() {
             Ok(s) => {
-                let _ = self.events.send(CameraEvent::Connected {
+                self.emit(CameraEvent::Connected {
                     device: self.config.device.to_string(),
                 });
                 if ready.send(Ok(s)).is_err() {
@@ -146,30 +153,30 @@ impl Worker {
                 }
             }
             Err(e) => {
-                let _ = ready.send(Err(e));
+                ready.send(Err(e)).ok();
                 return;
             }
         }
         loop {
             match rx.recv_timeout(IDLE_TICK) {
                 Ok(Request::Capture(reply)) => {
-                    let _ = reply.send(self.capture(true));
+                    reply.send(self.capture(true)).ok();
                 }
                 Ok(Request::Next(reply)) => {
-                    let _ = reply.send(self.capture(false));
+                    reply.send(self.capture(false)).ok();
                 }
                 Ok(Request::Settings(reply)) => {
                     let r = self
                         .ensure_connected()
                         .and_then(|_| self.read_back_current());
-                    let _ = reply.send(r);
+                    reply.send(r).ok();
                 }
                 Ok(Request::Configure(config, reply)) => {
-                    let _ = reply.send(self.reconfigure(*config));
+                    reply.send(self.reconfigure(*config)).ok();
                 }
                 Ok(Request::Shutdown(done)) => {
                     self.drop_connection();
-                    let _ = done.send(());
+                    done.send(()).ok();
                     return;
                 }
                 Err(mpsc::RecvTimeoutError::Timeout) => self.idle(),
@@ -205,7 +212,7 @@ impl Worker {
         }
         self.drop_connection();
         self.counters.disconnects.fetch_add(1, Ordering::Relaxed);
-        let _ = self.events.send(CameraEvent::Disconnected { reason });
+        self.emit(CameraEvent::Disconnected { reason });
         self.lost_since = Some(Instant::now());
         self.backoff = Duration::from_millis(self.config.reconnect.initial_backoff_ms);
         self.next_try = Instant::now();
@@ -222,7 +229,7 @@ impl Worker {
                     .map_or(0, |t| t.elapsed().as_millis() as u64);
                 self.counters.reconnects.fetch_add(1, Ordering::Relaxed);
                 tracing::info!(device = %self.config.device, attempts = self.tries, after_ms, "camera reconnected");
-                let _ = self.events.send(CameraEvent::Reconnected {
+                self.emit(CameraEvent::Reconnected {
                     attempts: self.tries,
                     after_ms,
                 });
@@ -505,7 +512,9 @@ fn local_address_towards(ip: Ipv4Addr) -> std::io::Result<Ipv4Addr> {
 /// Apply the configuration; features the camera lacks are errors only when asked for.
 fn configure(camera: &aravis::Camera, config: &CameraConfig) -> Result<(), CameraError> {
     // Formats and ROI change the payload: never while acquiring.
-    let _ = camera.stop_acquisition();
+    if let Err(e) = camera.stop_acquisition() {
+        tracing::debug!(error = %e, "AcquisitionStop before configuring (not acquiring)");
+    }
     if let Some(f) = config.pixel_format {
         camera
             .set_pixel_format(aravis::PixelFormat::from_raw(f.pfnc()))
@@ -518,7 +527,9 @@ fn configure(camera: &aravis::Camera, config: &CameraConfig) -> Result<(), Camer
     }
     if let Some(e) = config.exposure_us {
         if camera.is_exposure_auto_available().unwrap_or(false) {
-            let _ = camera.set_exposure_time_auto(aravis::Auto::Off);
+            if let Err(e) = camera.set_exposure_time_auto(aravis::Auto::Off) {
+                tracing::warn!(error = %e, "ExposureAuto could not be turned off");
+            }
         }
         camera
             .set_exposure_time(e)
@@ -526,7 +537,9 @@ fn configure(camera: &aravis::Camera, config: &CameraConfig) -> Result<(), Camer
     }
     if let Some(g) = config.gain_db {
         if camera.is_gain_auto_available().unwrap_or(false) {
-            let _ = camera.set_gain_auto(aravis::Auto::Off);
+            if let Err(e) = camera.set_gain_auto(aravis::Auto::Off) {
+                tracing::warn!(error = %e, "GainAuto could not be turned off");
+            }
         }
         camera.set_gain(g).map_err(glib_err("Gain"))?;
     }

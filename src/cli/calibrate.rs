@@ -86,8 +86,7 @@ fn parse_travel(s: &str) -> Result<(i64, i64), String> {
 fn say(line: impl std::fmt::Display) {
     let mut out = std::io::stdout().lock();
     // A closed stdout only loses the display.
-    let _ = writeln!(out, "{line}");
-    let _ = out.flush();
+    writeln!(out, "{line}").and_then(|()| out.flush()).ok();
 }
 
 /// One line from stdin; None at its end.

@@ -89,8 +89,9 @@ struct Guard(Option<Child>);
 impl Drop for Guard {
     fn drop(&mut self) {
         if let Some(mut c) = self.0.take() {
-            let _ = c.kill();
-            let _ = c.wait();
+            // It may have exited already: then there is nothing to kill.
+            c.kill().ok();
+            c.wait().ok();
         }
     }
 }
@@ -700,10 +701,13 @@ fn stop(mut guard: Guard, grace: Duration) {
     let Some(mut child) = guard.0.take() else {
         return;
     };
-    let _ = Command::new("kill")
+    if let Err(e) = Command::new("kill")
         .arg("-TERM")
         .arg(child.id().to_string())
-        .status();
+        .status()
+    {
+        tracing::warn!(error = %e, "kill -TERM could not run; killing instead");
+    }
     let until = Instant::now() + grace;
     while Instant::now() < until {
         if let Ok(Some(_)) = child.try_wait() {
@@ -711,6 +715,6 @@ fn stop(mut guard: Guard, grace: Duration) {
         }
         std::thread::sleep(Duration::from_millis(50));
     }
-    let _ = child.kill();
-    let _ = child.wait();
+    child.kill().ok();
+    child.wait().ok();
 }

@@ -111,9 +111,9 @@ fn init_logging(filter: &str, json: bool) {
         .with_ansi(ansi)
         .with_writer(std::io::stderr);
     // A second initialisation (never expected in the binary) is harmless: keep the first.
-    let _ = if json {
-        builder.json().try_init()
+    if json {
+        builder.json().try_init().ok();
     } else {
-        builder.try_init()
-    };
+        builder.try_init().ok();
+    }
 }

@@ -234,7 +234,9 @@ async fn serve(
             loop {
                 tick.tick().await;
                 // A ping proves the runtime still schedules tasks.
-                let _ = systemd::notify("WATCHDOG=1");
+                if let Err(e) = systemd::notify("WATCHDOG=1") {
+                    tracing::warn!(error = %e, "watchdog ping not sent");
+                }
             }
         });
     }
@@ -247,12 +249,13 @@ async fn serve(
     };
     let server = server::run(listener, api::router(state.clone()), limits, async move {
         shutdown_signal().await;
-        let _ = stop_tx.send(true);
+        // Err: the select below has finished already; nobody waits for the word.
+        stop_tx.send(true).ok();
     });
     tokio::select! {
         () = server => {}
         _ = async {
-            let _ = stop_rx.wait_for(|s| *s).await;
+            stop_rx.wait_for(|s| *s).await.ok();
             tokio::time::sleep(Duration::from_secs(3)).await;
         } => tracing::info!("connections still open after 3 s; closing them"),
     }
@@ -260,18 +263,27 @@ async fn serve(
     // Stop: no capture is left unmarked. Acquisitions in flight are failed (their stacks are
     // incomplete); queued ones never started; reconstructions left `processing` re-run at the
     // next start (their stacks are complete).
-    let _ = systemd::notify("STOPPING=1");
+    if let Err(e) = systemd::notify("STOPPING=1") {
+        tracing::warn!(error = %e, "STOPPING=1 not sent to systemd");
+    }
     tracing::info!("shutting down");
     orchestrator.abort();
     for rec in all_captures(&store) {
         if rec.state == CaptureState::Acquiring {
-            let _ = store.set_state(
+            if let Err(e) = store.set_state(
                 rec.id,
                 CaptureState::Failed,
                 Some("focusd stopped during acquisition; the stack is incomplete"),
-            );
+            ) {
+                // The next start fails it with the same reason (it finds it acquiring).
+                tracing::warn!(error = %e, id = %rec.id, "not marked failed at stop");
+            }
         } else if rec.state == CaptureState::Processing {
-            let _ = store.set_progress(rec.id, rec.frames_done, "interrupted; re-run at start");
+            if let Err(e) =
+                store.set_progress(rec.id, rec.frames_done, "interrupted; re-run at start")
+            {
+                tracing::warn!(error = %e, id = %rec.id, "progress not stored at stop");
+            }
         }
     }
     fail_queued(&store, "focusd stopped before the capture started");
@@ -299,7 +311,9 @@ fn all_captures(store: &Store) -> Vec<focusd::store::CaptureRecord> {
 fn fail_queued(store: &Store, reason: &str) {
     for rec in all_captures(store) {
         if rec.state == CaptureState::Queued {
-            let _ = store.set_state(rec.id, CaptureState::Failed, Some(reason));
+            if let Err(e) = store.set_state(rec.id, CaptureState::Failed, Some(reason)) {
+                tracing::warn!(error = %e, id = %rec.id, reason, "queued capture not marked failed");
+            }
         }
     }
 }
@@ -439,7 +453,9 @@ fn c(name: &str, help: &str, value: u64) -> (String, String, u64) {
 async fn notify_ready(mut rx: watch::Receiver<DeviceState>) {
     if rx.wait_for(|s| s.ready).await.is_ok() {
         tracing::info!("devices ready");
-        let _ = systemd::notify("READY=1\nSTATUS=devices ready");
+        if let Err(e) = systemd::notify("READY=1\nSTATUS=devices ready") {
+            tracing::warn!(error = %e, "READY=1 not sent to systemd");
+        }
     }
 }
 

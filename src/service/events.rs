@@ -76,11 +76,12 @@ impl Bus {
     }
     pub fn publish(&self, event: Event) {
         // No subscriber is not an error.
-        let _ = self.0.send(BusEvent::Progress(event));
+        // Err: nobody is subscribed; events are for whoever listens.
+        self.0.send(BusEvent::Progress(event)).ok();
     }
     pub fn publish_calibration(&self, event: CalibrationEvent) {
         // No subscriber is not an error.
-        let _ = self.0.send(BusEvent::Calibration(event));
+        self.0.send(BusEvent::Calibration(event)).ok();
     }
     pub fn subscribe(&self) -> broadcast::Receiver<BusEvent> {
         self.0.subscribe()

@@ -69,12 +69,14 @@ impl Metrics {
 
     /// Render, with extra device counters (name, help, value) appended.
     pub fn render(&self, extra: &[(&str, &str, u64)]) -> String {
+        // Writing to a String cannot fail (`.ok()` below).
         let mut out = String::new();
         let counter = |out: &mut String, name: &str, help: &str, v: u64| {
-            let _ = writeln!(
+            writeln!(
                 out,
                 "# HELP {name} {help}\n# TYPE {name} counter\n{name} {v}"
-            );
+            )
+            .ok();
         };
         counter(
             &mut out,
@@ -103,30 +105,34 @@ impl Metrics {
         for (name, help, v) in extra {
             counter(&mut out, name, help, *v);
         }
-        let _ = writeln!(out, "# HELP focusd_stage_seconds Duration of capture stages.\n# TYPE focusd_stage_seconds histogram");
+        writeln!(out, "# HELP focusd_stage_seconds Duration of capture stages.\n# TYPE focusd_stage_seconds histogram").ok();
         if let Ok(s) = self.stages.lock() {
             for (stage, h) in STAGES.iter().zip(s.iter()) {
                 for (b, c) in BUCKETS_S.iter().zip(&h.counts) {
-                    let _ = writeln!(
+                    writeln!(
                         out,
                         "focusd_stage_seconds_bucket{{stage=\"{stage}\",le=\"{b}\"}} {c}"
-                    );
+                    )
+                    .ok();
                 }
-                let _ = writeln!(
+                writeln!(
                     out,
                     "focusd_stage_seconds_bucket{{stage=\"{stage}\",le=\"+Inf\"}} {}",
                     h.n
-                );
-                let _ = writeln!(
+                )
+                .ok();
+                writeln!(
                     out,
                     "focusd_stage_seconds_sum{{stage=\"{stage}\"}} {}",
                     h.sum_s
-                );
-                let _ = writeln!(
+                )
+                .ok();
+                writeln!(
                     out,
                     "focusd_stage_seconds_count{{stage=\"{stage}\"}} {}",
                     h.n
-                );
+                )
+                .ok();
             }
         }
         out

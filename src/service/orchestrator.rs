@@ -488,7 +488,7 @@ async fn acquire_stack(
             gain_db: Some(frame.meta.gain_db),
         });
         let done = k as u32 + 1;
-        let _ = store.set_progress(id, done, "acquiring");
+        progress_stage(state, id, "acquiring", done);
         publish(
             state,
             id,
@@ -511,7 +511,9 @@ async fn acquire_stack(
             "capture survived camera trouble"
         );
     }
-    let _ = store.write_file(id, "camera.json", json!(during).to_string().as_bytes());
+    if let Err(e) = store.write_file(id, "camera.json", json!(during).to_string().as_bytes()) {
+        tracing::warn!(error = %e, "camera.json (the camera's counters) not stored; the stack is");
+    }
     set_measured_scales(&cal, &mut manifest_frames);
     let c = &inner.config.camera;
     let manifest = Manifest {
@@ -554,7 +556,7 @@ async fn acquire_stack(
     store
         .set_state(id, CaptureState::Processing, None)
         .map_err(|e| e.to_string())?;
-    let _ = store.set_progress(id, total, "queued for reconstruction");
+    progress_stage(state, id, "queued for reconstruction", total);
     publish(
         state,
         id,

@@ -54,7 +54,8 @@ pub async fn run(
             },
             () = &mut shutdown => break,
         };
-        let _ = stream.set_nodelay(true);
+        // Without TCP_NODELAY answers are only slower.
+        stream.set_nodelay(true).ok();
         let conn = hyper::server::conn::http1::Builder::new()
             .timer(TokioTimer::new())
             .header_read_timeout(limits.header_timeout)
@@ -62,7 +63,7 @@ pub async fn run(
         let conn = graceful.watch(conn);
         tokio::spawn(async move {
             // A client that goes away or times out ends its connection; nothing to report.
-            let _ = conn.await;
+            conn.await.ok();
             drop(permit);
         });
     }

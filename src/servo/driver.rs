@@ -168,7 +168,7 @@ impl ServoHandle {
 
     /// Asks the driver thread to stop the motor and exit.
     pub fn shutdown(&self) {
-        let _ = self.tx.send(Request::Shutdown);
+        self.tx.send(Request::Shutdown).ok();
     }
 }
 
@@ -236,13 +236,13 @@ impl Driver {
                     Ok(()) => {
                         self.backoff = self.cfg.backoff_initial;
                         if let Some(tx) = initial.take() {
-                            let _ = tx.send(Ok(()));
+                            tx.send(Ok(())).ok();
                         }
                     }
                     Err(e) => {
                         tracing::warn!(error = %e, port = %self.cfg.port, "servo connect failed");
                         if let Some(tx) = initial.take() {
-                            let _ = tx.send(Err(e));
+                            tx.send(Err(e)).ok();
                             break;
                         }
                         let link = if e.is_incompatible() {
@@ -271,7 +271,9 @@ impl Driver {
             self.execute(req);
         }
         if let Some(engine) = self.engine.as_mut() {
-            let _ = engine.stop();
+            if let Err(e) = engine.stop() {
+                tracing::warn!(error = %e, "Stop at driver shutdown failed");
+            }
         }
         for (_, req) in self.backlog.drain(..) {
             fail(req, ServoError::DriverGone);
@@ -509,20 +511,20 @@ impl Driver {
                     .and_then(|e| e.identity().copied())
                     .map(ControllerInfo::from)
                     .ok_or(ServoError::DriverGone);
-                let _ = reply.send(info);
+                reply.send(info).ok();
             }
             Request::Status(reply) => {
                 let r = self.status_now();
-                let _ = reply.send(r);
+                reply.send(r).ok();
             }
             Request::Stop(reply) => {
                 let r = self.stop_now();
-                let _ = reply.send(r);
+                reply.send(r).ok();
             }
             Request::Home(reply) => {
                 let (r, stops) = self.with_interrupts(|d, intr| d.home_now(intr));
                 self.answer_stops(stops);
-                let _ = reply.send(r);
+                reply.send(r).ok();
             }
             Request::MoveTo {
                 position_steps,
@@ -533,7 +535,7 @@ impl Driver {
                     d.move_now(position_steps, max_speed_steps_per_s, intr)
                 });
                 self.answer_stops(stops);
-                let _ = reply.send(r);
+                reply.send(r).ok();
             }
         }
     }
@@ -570,7 +572,7 @@ impl Driver {
         }
         let r = self.status_now();
         for s in stops {
-            let _ = s.send(r.clone());
+            s.send(r.clone()).ok();
         }
     }
 

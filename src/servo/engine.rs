@@ -394,7 +394,9 @@ impl<T: Transport> Engine<T> {
             let now = Instant::now();
             if now >= deadline {
                 // Do not leave the motor running after giving up on it.
-                let _ = self.stop();
+                if let Err(e) = self.stop() {
+                    tracing::warn!(error = %e, "Stop after a move timeout failed");
+                }
                 return Err(ServoError::MoveTimeout {
                     target_steps: match kind {
                         MotionKind::Move { target_steps } => target_steps,

@@ -83,7 +83,8 @@ pub(crate) fn control_lines(keep_after_eof: bool) -> ControlLines {
                 Err(_) => break,
             }
         }
-        let _ = tx.send(None);
+        // End of input; a reader that has gone needs no word of it.
+        tx.send(None).ok();
     });
     ControlLines {
         rx,

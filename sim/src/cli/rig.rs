@@ -118,8 +118,7 @@ fn parse_size(s: &str) -> Result<(u32, u32), String> {
 fn reply(value: serde_json::Value) {
     let mut out = std::io::stdout().lock();
     // A closed stdout only loses replies; the camera keeps serving.
-    let _ = writeln!(out, "{value}");
-    let _ = out.flush();
+    writeln!(out, "{value}").and_then(|()| out.flush()).ok();
 }
 
 pub fn run(args: RigArgs) -> anyhow::Result<ExitCode> {

@@ -335,7 +335,9 @@ impl SimServo {
     fn shutdown(&mut self) {
         self.handle.shared.stop.store(true, Ordering::Release);
         if let Some(t) = self.thread.take() {
-            let _ = t.join();
+            if t.join().is_err() {
+                eprintln!("focusd-sim: the servo thread panicked");
+            }
         }
     }
 }
