@@ -114,9 +114,10 @@ fn every_config_key_named_in_a_message_exists() {
             collect("", &toml::from_str(&text).unwrap(), &mut keys);
         }
     }
-    keys.insert("runtime.ort_library".into()); // optional in a model config, absent from ours
-                                               // The capture request's `reconstruct` object (REST field paths beside the config's
-                                               // `reconstruct` section): a reconstruction job's fields.
+    // Optional in a model config, absent from ours.
+    keys.insert("runtime.ort_library".into());
+    // The capture request's `reconstruct` object (REST field paths beside the config's
+    // `reconstruct` section): a reconstruction job's fields.
     let job = focusd::products::ReconstructJob::default();
     collect(
         "reconstruct",

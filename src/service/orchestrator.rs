@@ -432,9 +432,16 @@ async fn acquire_stack(
     let mut manifest_frames = Vec::with_capacity(frames.len());
     let mut pending = Vec::new();
     let want_targets = job.plan.job.wants(Output::Targets);
+    let mut writes = std::collections::VecDeque::new();
     let mut size = (0u32, 0u32);
     for (k, f) in frames.iter().enumerate() {
         if cancelled(state, id) {
+            // The frames in flight land before the capture's size is settled.
+            for h in writes {
+                if let Err(e) = stored(h).await {
+                    tracing::debug!(error = %e, "a frame of the cancelled capture not stored");
+                }
+            }
             return Ok(None);
         }
         let t_move = Instant::now();
@@ -470,14 +477,26 @@ async fn acquire_stack(
                 detect_frame(&det, file, &img)
             }));
         }
-        let t_store = Instant::now();
-        let png = crate::imageio::encode_png(&frame.image)
-            .map_err(|e| format!("frame {k}: encoding: {e}"))?;
-        store
-            .write_file(id, &name, &png)
-            .map_err(|e| format!("frame {k}: storing: {e}"))?;
-        timings.store_s += t_store.elapsed().as_secs_f64();
         size = (frame.image.width as u32, frame.image.height as u32);
+        // PNG encoding and the fsync'd write run on the blocking pool while the lens moves on;
+        // at most one frame waits behind the one being written (memory stays bounded, and a
+        // full disk stops the capture at the next frame).
+        let (st, file, img) = (state.clone(), name.clone(), frame.image);
+        writes.push_back(tokio::task::spawn_blocking(move || {
+            let t = Instant::now();
+            let png = crate::imageio::encode_png(&img)
+                .map_err(|e| format!("frame {k}: encoding: {e}"))?;
+            st.inner()
+                .store
+                .write_file(id, &file, &png)
+                .map_err(|e| format!("frame {k}: storing: {e}"))?;
+            Ok(t.elapsed().as_secs_f64())
+        }));
+        while writes.len() > 1 {
+            if let Some(h) = writes.pop_front() {
+                timings.store_s += stored(h).await?;
+            }
+        }
         manifest_frames.push(FrameManifest {
             file: name.into(),
             focus_distance_m: Some(f.focus_distance_m),
@@ -498,6 +517,10 @@ async fn acquire_stack(
             total,
             None,
         );
+    }
+    // Every frame on disk before the manifest that lists them.
+    for h in writes {
+        timings.store_s += stored(h).await?;
     }
     // What the camera went through during this capture: the reconnects it survived.
     let during = camera.stats().since(&camera_before);
@@ -571,6 +594,11 @@ async fn acquire_stack(
         timings,
         detections,
     }))
+}
+
+/// The seconds a frame's encode-and-write task took, or why it failed.
+async fn stored(h: tokio::task::JoinHandle<Result<f64, String>>) -> Result<f64, String> {
+    h.await.map_err(|e| format!("storing a frame: {e}"))?
 }
 
 /// With measured breathing (`focusd calibrate`), each frame's `scale`: its magnification over
