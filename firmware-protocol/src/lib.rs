@@ -8,6 +8,7 @@
 pub mod cobs;
 pub mod crc;
 pub mod frame;
+pub mod id;
 pub mod message;
 pub mod schema;
 

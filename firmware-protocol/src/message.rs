@@ -3,20 +3,7 @@
 //! Commands (host → controller) have ids 0x01–0x3F, replies 0x80–0xBF (reply id = command id |
 //! 0x80 where there is a dedicated reply), events (unsolicited, controller → host) 0xC0–0xFF.
 
-/// Message ids. Changing any of these or any payload layout changes [`crate::SCHEMA_HASH`].
-pub mod id {
-    pub const IDENTIFY: u8 = 0x01;
-    pub const HOME: u8 = 0x02;
-    pub const MOVE_TO: u8 = 0x03;
-    pub const STOP: u8 = 0x04;
-    pub const GET_STATUS: u8 = 0x05;
-    pub const IDENTIFY_REPLY: u8 = 0x81;
-    pub const STATUS: u8 = 0x85;
-    pub const ACK: u8 = 0x90;
-    pub const NAK: u8 = 0x91;
-    pub const MOVE_DONE: u8 = 0xC0;
-    pub const BOOTED: u8 = 0xC1;
-}
+pub use crate::id;
 
 /// Why the controller refused a command (payload of [`Message::Nak`]).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]

@@ -1,7 +1,7 @@
 //! The message table as data, and its hash: host and firmware built from different tables carry
 //! different [`SCHEMA_HASH`]es and refuse each other at Identify.
 
-use crate::message::id;
+use crate::id;
 
 /// Who sends a message.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

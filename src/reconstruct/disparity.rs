@@ -16,7 +16,7 @@
 use rayon::prelude::*;
 use serde::Serialize;
 
-use super::lightfield::LightField;
+use super::views::LightField;
 
 /// Parameters of the disparity stage.
 #[derive(Debug, Clone, PartialEq, Serialize, serde::Deserialize)]

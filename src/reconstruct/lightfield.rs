@@ -59,24 +59,7 @@ impl Default for LightfieldParams {
     }
 }
 
-/// A reconstructed light field (luma views, window size), views row-major on the grid.
-#[derive(Debug, Clone)]
-pub struct LightField {
-    pub views_per_side: usize,
-    pub width: usize,
-    pub height: usize,
-    /// View offsets (fraction of the aperture) along one side.
-    pub offsets: Vec<f32>,
-    /// Light share of each view (Σ = 1), see [`Geometry::weights`].
-    pub weights: Vec<f32>,
-    pub views: Vec<Vec<f32>>,
-}
-
-impl LightField {
-    pub fn grid_position(&self, k: usize) -> (usize, usize) {
-        (k / self.views_per_side, k % self.views_per_side)
-    }
-}
+pub use super::views::LightField;
 
 /// View offsets (aperture fractions), each view's share of the aperture, and frame slopes κ_i
 /// (px per aperture) of a stack.

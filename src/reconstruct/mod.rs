@@ -19,6 +19,7 @@ pub mod lightfield;
 pub mod nlmeans;
 pub mod register;
 pub mod synth;
+pub mod views;
 
 use std::time::Instant;
 

@@ -1,5 +1,5 @@
 //! The REST API (axum) under `/v1`, plus `/healthz`, `/readyz`, `/metrics`. The route table
-//! [`ROUTES`] is the single source of both the router and the OpenAPI document.
+//! [`ROUTES`] (in `routes.rs`) is the single source of both the router and the OpenAPI document.
 
 use std::convert::Infallible;
 use std::sync::Arc;
@@ -21,6 +21,8 @@ use tokio_stream::{Stream, StreamExt};
 use super::events::{Bus, BusEvent, Event};
 use super::metrics::Metrics;
 use super::request;
+use super::routes::RESULTS;
+pub use super::routes::{Route, ROUTES};
 use crate::config::Config;
 use crate::store::{CaptureId, CaptureRecord, CaptureState, Store, StoreError};
 
@@ -66,99 +68,6 @@ impl AppState {
         &self.0
     }
 }
-
-/// One route: method, path (axum syntax), summary.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct Route {
-    pub method: &'static str,
-    pub path: &'static str,
-    pub summary: &'static str,
-}
-
-const fn r(method: &'static str, path: &'static str, summary: &'static str) -> Route {
-    Route {
-        method,
-        path,
-        summary,
-    }
-}
-
-/// Every route the server answers.
-pub const ROUTES: &[Route] = &[
-    r("get", "/healthz", "Liveness: the process answers"),
-    r(
-        "get",
-        "/readyz",
-        "Readiness: servo connected and homed, camera open (503 otherwise)",
-    ),
-    r("get", "/metrics", "Prometheus metrics"),
-    r("get", "/v1/openapi.json", "This document"),
-    r("get", "/v1/device", "Servo and camera state"),
-    r(
-        "get",
-        "/v1/events",
-        "Server-sent events: progress of every capture",
-    ),
-    r(
-        "post",
-        "/v1/captures",
-        "Trigger a capture (202 with Location); honours Idempotency-Key",
-    ),
-    r(
-        "get",
-        "/v1/captures",
-        "List captures, newest first (limit, before)",
-    ),
-    r(
-        "get",
-        "/v1/captures/{id}",
-        "A capture's state, progress, timings and error",
-    ),
-    r(
-        "delete",
-        "/v1/captures/{id}",
-        "Cancel a running capture, or delete a finished one",
-    ),
-    r(
-        "get",
-        "/v1/captures/{id}/{file}",
-        "A result, under the names `focusd reconstruct` writes: depth_m.pfm, depth_mm.png, \
-         depth_preview.png, confidence.png, allfocus.png, cloud.ply, targets.json, report.json, \
-         stack.toml, job.json (the reconstruction job, as `focusd reconstruct --job` reads it; depth.pfm and depth.png: aliases of depth_m.pfm and depth_mm.png)",
-    ),
-    r(
-        "get",
-        "/v1/captures/{id}/frames/{frame}",
-        "Raw frame k as frames/{k}.png",
-    ),
-    r(
-        "get",
-        "/v1/captures/{id}/targets/{n}/cloud.ply",
-        "Point cloud of target n",
-    ),
-    r(
-        "get",
-        "/v1/calibrations",
-        "The lens calibration in progress: points measured, failed sweeps, the sweep running",
-    ),
-    r(
-        "post",
-        "/v1/calibrations",
-        "Sweep the lens over the target now in place at distance_m (202; progress as \
-         `calibration` events; 409 while a sweep runs)",
-    ),
-    r(
-        "post",
-        "/v1/calibrations/fit",
-        "Fit the points measured: the file (written to calibration.file, else \
-         <data_dir>/calibration.toml), each point's residual, the predicted error; 422 refused",
-    ),
-    r(
-        "delete",
-        "/v1/calibrations",
-        "Forget the points measured (409 while a sweep runs)",
-    ),
-];
 
 fn method_router(route: &Route) -> MethodRouter<AppState> {
     match (route.method, route.path) {
@@ -932,23 +841,6 @@ async fn delete_capture(
     }
 }
 
-/// Public result names (aliases included) → files in the capture directory, with content
-/// types; the OpenAPI document's `{file}` enum is this table's first column.
-pub(crate) const RESULTS: &[(&str, &str, &str)] = &[
-    ("depth_m.pfm", "depth_m.pfm", "image/x-portable-floatmap"),
-    ("depth.pfm", "depth_m.pfm", "image/x-portable-floatmap"),
-    ("depth_mm.png", "depth_mm.png", "image/png"),
-    ("depth.png", "depth_mm.png", "image/png"),
-    ("depth_preview.png", "depth_preview.png", "image/png"),
-    ("confidence.png", "confidence.png", "image/png"),
-    ("report.json", "report.json", "application/json"),
-    ("allfocus.png", "allfocus.png", "image/png"),
-    ("cloud.ply", "cloud.ply", "application/octet-stream"),
-    ("targets.json", "targets.json", "application/json"),
-    ("stack.toml", "stack.toml", "application/toml"),
-    ("job.json", "job.json", "application/json"),
-];
-
 fn result_file(name: &str) -> Option<(&'static str, &'static str)> {
     RESULTS
         .iter()
@@ -964,9 +856,6 @@ fn canonical_index(s: &str) -> Option<usize> {
         && (s.len() == 1 || !s.starts_with('0'));
     plain.then(|| s.parse().ok()).flatten()
 }
-
-/// The pattern [`canonical_index`] accepts (for the OpenAPI document).
-pub(crate) const INDEX_PATTERN: &str = "(0|[1-9][0-9]*)";
 
 async fn send_file(
     st: &AppState,

@@ -7,5 +7,6 @@ pub mod metrics;
 pub mod openapi;
 pub mod orchestrator;
 pub mod request;
+pub mod routes;
 pub mod server;
 pub mod systemd;

@@ -2,7 +2,7 @@
 
 use serde_json::{json, Map, Value};
 
-use super::api::{Route, INDEX_PATTERN, RESULTS};
+use super::routes::{Route, INDEX_PATTERN, RESULTS};
 use crate::calibrate::TARGET_DISTANCE_M;
 
 /// Capture ids in their one spelling: lowercase, hyphenated (what `CaptureId` prints and
