@@ -117,6 +117,7 @@ pub struct MoveTo {
 /// IdentifyReply payload. Its first 8 bytes are frozen across protocol versions so that a host
 /// can always tell which firmware it is talking to.
 #[derive(Debug, Clone, Copy, PartialEq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize))]
 pub struct Identity {
     pub firmware_version: [u8; 3],
     pub protocol_version: u8,

@@ -509,7 +509,6 @@ impl Driver {
                     .engine
                     .as_ref()
                     .and_then(|e| e.identity().copied())
-                    .map(ControllerInfo::from)
                     .ok_or(ServoError::DriverGone);
                 reply.send(info).ok();
             }

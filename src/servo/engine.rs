@@ -232,7 +232,7 @@ impl<T: Transport> Engine<T> {
         // A Booted event from before this session is not news.
         self.events
             .retain(|p| !matches!(p.message, Message::Booted { .. }));
-        Ok(identity.into())
+        Ok(identity)
     }
 
     fn boot_id(&self) -> u32 {

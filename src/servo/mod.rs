@@ -13,7 +13,7 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
 use std::time::Duration;
 
-use firmware_protocol::{Identity, NakReason, Status};
+use firmware_protocol::{NakReason, Status};
 use tokio::sync::{oneshot, watch};
 
 pub use driver::ServoHandle;
@@ -228,39 +228,9 @@ impl std::fmt::Display for LinkState {
     }
 }
 
-/// What the controller said about itself at Identify.
-#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
-pub struct ControllerInfo {
-    pub firmware_version: [u8; 3],
-    pub protocol_version: u8,
-    pub schema_hash: u32,
-    pub boot_id: u32,
-    pub min_position_steps: i32,
-    pub max_position_steps: i32,
-    pub steps_per_mm: f32,
-    pub max_speed_steps_per_s: u32,
-    pub acceleration_steps_per_s2: u32,
-    pub homing_speed_steps_per_s: u32,
-    pub settle_time_ms: u16,
-}
-
-impl From<Identity> for ControllerInfo {
-    fn from(i: Identity) -> Self {
-        Self {
-            firmware_version: i.firmware_version,
-            protocol_version: i.protocol_version,
-            schema_hash: i.schema_hash,
-            boot_id: i.boot_id,
-            min_position_steps: i.min_position_steps,
-            max_position_steps: i.max_position_steps,
-            steps_per_mm: i.steps_per_mm,
-            max_speed_steps_per_s: i.max_speed_steps_per_s,
-            acceleration_steps_per_s2: i.acceleration_steps_per_s2,
-            homing_speed_steps_per_s: i.homing_speed_steps_per_s,
-            settle_time_ms: i.settle_time_ms,
-        }
-    }
-}
+/// What the controller said about itself at Identify: the protocol's own `Identity` (its
+/// `serde` feature derives what the API reports), under the name the host uses.
+pub use firmware_protocol::Identity as ControllerInfo;
 
 /// A decoded GetStatus reply.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
