@@ -562,23 +562,17 @@ impl ProductsError {
     }
 }
 
-/// One target's fused cloud.
-#[derive(Debug, Clone)]
-pub struct TargetCloud {
-    pub points: Vec<ply::Point>,
-}
-
 /// A job's products, in memory.
 pub struct Products {
     pub job: ReconstructJob,
     pub output: reconstruct::Output,
     /// Depth in focus-index units (order-only stacks; written in place of metric depth).
     pub index_map: Option<Vec<f32>>,
-    /// The scene cloud (None: none is written, e.g. an order-only stack without
+    /// The scene cloud (None: none is written: not asked for, or an order-only stack without
     /// `relative_cloud`).
     pub cloud: Option<Vec<ply::Point>>,
-    /// The fused targets and their clouds (None: no targets asked for).
-    pub targets: Option<(TargetsDoc, Vec<TargetCloud>)>,
+    /// The fused targets and each one's cloud, in order (None: no targets asked for).
+    pub targets: Option<(TargetsDoc, Vec<Vec<ply::Point>>)>,
     /// The report (report.json) so far; `write` adds its own timings.
     pub report: serde_json::Value,
     started: Instant,
@@ -631,19 +625,11 @@ pub fn run(
         }),
         None => Some(out.depth_m.as_slice().into()),
     };
-    let cloud = cloud_depth.as_ref().map(|depth| {
-        fuse::point_cloud(
-            depth,
-            &out.confidence,
-            &out.allfocus,
-            out.channels,
-            out.width,
-            out.height,
-            &cam,
-            job.min_confidence,
-            job.params.roi,
-        )
-    });
+    // Not asked for: not made (a daemon capture may keep depth alone).
+    let cloud = cloud_depth
+        .as_ref()
+        .filter(|_| job.wants(Product::Cloud))
+        .map(|depth| cloud_of(&out, depth, &cam, job.min_confidence, job.params.roi));
     let targets = match (&job.targets, job.wants(Product::Targets)) {
         (Some(source), true) => Some(fuse_targets(source, job, &out, &cam)?),
         _ => None,
@@ -692,7 +678,7 @@ pub fn run(
             "min_confidence": (job.min_confidence as f64 * 1e6).round() / 1e6,
             "left_out_low_confidence": valid - confident,
             "left_out_fraction": (valid - confident) as f64 / valid.max(1) as f64,
-            "written": cloud.is_some() && job.wants(Product::Cloud),
+            "written": cloud.is_some(),
             "note": format!(
                 "{depth_name} stays dense; cloud.ply leaves out the pixels whose confidence is \
                  below min_confidence (and, with an ROI, those outside it)"
@@ -720,7 +706,7 @@ fn fuse_targets(
     job: &ReconstructJob,
     out: &reconstruct::Output,
     cam: &fuse::Pinhole,
-) -> Result<(TargetsDoc, Vec<TargetCloud>), ProductsError> {
+) -> Result<(TargetsDoc, Vec<Vec<ply::Point>>), ProductsError> {
     let (w, h) = (out.width, out.height);
     let mut doc = match source {
         TargetsSource::Depth => {
@@ -758,26 +744,38 @@ fn fuse_targets(
     for (n, t) in doc.targets.iter_mut().enumerate() {
         let region = fuse::pixel_region(t.bbox, w, h);
         let points = match region {
-            Some(r) => fuse::point_cloud(
-                &out.depth_m,
-                &out.confidence,
-                &out.allfocus,
-                out.channels,
-                w,
-                h,
-                cam,
-                job.min_confidence,
-                Some(r),
-            ),
+            Some(r) => cloud_of(out, &out.depth_m, cam, job.min_confidence, Some(r)),
             None => Vec::new(),
         };
         t.n = Some(n);
         t.points = Some(points.len());
         t.cloud = Some(format!("targets/{n}/cloud.ply"));
         t.depth_m = region.and_then(|r| fuse::depth_stats(&out.depth_m, w, r));
-        clouds.push(TargetCloud { points });
+        clouds.push(points);
     }
     Ok((doc, clouds))
+}
+
+/// The points of `depth` (the output's own or a relative one) with the output's confidence and
+/// colour, inside `region` if given (eqs. 14–15).
+fn cloud_of(
+    out: &reconstruct::Output,
+    depth: &[f32],
+    cam: &fuse::Pinhole,
+    min_confidence: f32,
+    region: Option<[usize; 4]>,
+) -> Vec<ply::Point> {
+    fuse::point_cloud(
+        depth,
+        &out.confidence,
+        &out.allfocus,
+        out.channels,
+        out.width,
+        out.height,
+        cam,
+        min_confidence,
+        region,
+    )
 }
 
 impl Products {
@@ -808,7 +806,7 @@ impl Products {
         if !job.wants(Product::Allfocus) {
             stale.push("allfocus.png");
         }
-        if !(job.wants(Product::Cloud) && self.cloud.is_some()) {
+        if self.cloud.is_none() {
             stale.push("cloud.ply");
         }
         if self.targets.is_none() {
@@ -887,7 +885,7 @@ impl Products {
             )?;
             imageio::write_png(&dir.join("allfocus.png"), &im).map_err(enc("allfocus.png"))?;
         }
-        if let (Some(points), true) = (&self.cloud, job.wants(Product::Cloud)) {
+        if let Some(points) = &self.cloud {
             imageio::write_file_atomic(&dir.join("cloud.ply"), &ply::encode(points))
                 .map_err(enc("cloud.ply"))?;
         }
@@ -901,7 +899,7 @@ impl Products {
                 let parent = path.parent().unwrap_or(dir);
                 std::fs::create_dir_all(parent)
                     .map_err(io(format!("creating {}", parent.display())))?;
-                imageio::write_file_atomic(&path, &ply::encode(&c.points)).map_err(enc(rel))?;
+                imageio::write_file_atomic(&path, &ply::encode(c)).map_err(enc(rel))?;
             }
             let text = serde_json::to_vec_pretty(doc).map_err(|e| ProductsError::Write {
                 what: "encoding targets.json".into(),

@@ -299,6 +299,25 @@ fn get_bytes(d: &Daemon, path: &str) -> Vec<u8> {
 }
 
 /// Small, fast captures for the robustness tests.
+/// The `data:` lines of `GET /v1/events`, as they arrive (subscribed before this returns).
+fn event_lines(addr: SocketAddr) -> mpsc::Receiver<String> {
+    let mut sse = TcpStream::connect(addr).unwrap();
+    write!(
+        sse,
+        "GET /v1/events HTTP/1.1\r\nHost: 127.0.0.1\r\nAccept: text/event-stream\r\n\r\n"
+    )
+    .unwrap();
+    let (tx, rx) = mpsc::channel::<String>();
+    std::thread::spawn(move || {
+        for line in BufReader::new(sse).lines().map_while(Result::ok) {
+            if line.starts_with("data:") && tx.send(line).is_err() {
+                break;
+            }
+        }
+    });
+    rx
+}
+
 fn small_rig(ip: Ipv4Addr, dir: &Path, extra: &[&str]) -> Rig {
     let mut args = vec!["--sensor", "256x192", "--samples", "16"];
     args.extend_from_slice(extra);
@@ -650,23 +669,7 @@ fn capture_settings_reach_the_products_and_steps_stream_as_events() {
         "refusals created nothing: {list}"
     );
 
-    let events = {
-        let mut sse = TcpStream::connect(d.addr).unwrap();
-        write!(
-            sse,
-            "GET /v1/events HTTP/1.1\r\nHost: 127.0.0.1\r\nAccept: text/event-stream\r\n\r\n"
-        )
-        .unwrap();
-        let (tx, rx) = mpsc::channel::<String>();
-        std::thread::spawn(move || {
-            for line in BufReader::new(sse).lines().map_while(Result::ok) {
-                if line.starts_with("data:") && tx.send(line).is_err() {
-                    break;
-                }
-            }
-        });
-        rx
-    };
+    let events = event_lines(d.addr);
     let body = json!({"frames": 5, "focus_near_m": 0.35, "focus_far_m": 1.5,
                       "outputs": ["depth", "cloud"],
                       "reconstruct": {"params": {"direct": {"window_radius": 3},
@@ -1624,23 +1627,7 @@ fn calibrate_makes_an_off_nominal_rig_as_accurate_as_a_true_one() {
 
     // 2a. Calibrate through REST on the running daemon at 4 distances (0.4–2.5 m), watching
     // the event stream.
-    let events = {
-        let mut sse = TcpStream::connect(d.addr).unwrap();
-        write!(
-            sse,
-            "GET /v1/events HTTP/1.1\r\nHost: 127.0.0.1\r\nAccept: text/event-stream\r\n\r\n"
-        )
-        .unwrap();
-        let (tx, rx) = mpsc::channel::<String>();
-        std::thread::spawn(move || {
-            for line in BufReader::new(sse).lines().map_while(Result::ok) {
-                if line.starts_with("data:") && tx.send(line).is_err() {
-                    break;
-                }
-            }
-        });
-        rx
-    };
+    let events = event_lines(d.addr);
     for z in ["0.4", "0.8", "1.5", "2.5"] {
         rig.command(&format!("target {z}"));
         let body = json!({ "distance_m": z.parse::<f64>().unwrap() });

@@ -485,15 +485,17 @@ fn gradients(img: &[f32], w: usize, h: usize) -> (Vec<f32>, Vec<f32>, Vec<f32>) 
     (gx, gy, lap)
 }
 
-/// Bilinear read of luma and gradients at (x, y), inside [0, w − 1) × [0, h − 1).
+/// Bilinear read of the gradients at (x, y), inside [0, w − 1) × [0, h − 1) (the luma itself is
+/// read with the spline, see `spline_at`).
 #[inline]
-fn bilinear3(v: &[[f32; 4]], w: usize, x: f64, y: f64) -> [f32; 3] {
+fn bilinear_gradient(v: &[[f32; 4]], w: usize, x: f64, y: f64) -> [f32; 2] {
     let (x0, y0) = (x.floor() as usize, y.floor() as usize);
     let (tx, ty) = ((x - x0 as f64) as f32, (y - y0 as f64) as f32);
     let i = y0 * w + x0;
     let (a, b, c, d) = (v[i], v[i + 1], v[i + w], v[i + w + 1]);
-    let mut o = [0f32; 3];
+    let mut o = [0f32; 2];
     for (k, o) in o.iter_mut().enumerate() {
+        let k = k + 1;
         let top = a[k] + tx * (b[k] - a[k]);
         let bot = c[k] + tx * (d[k] - c[k]);
         *o = top + ty * (bot - top);
@@ -730,7 +732,7 @@ fn accumulate(
         let [a, _, _, la] = tl.px[yi as usize * tl.w + xi as usize];
         // The gradients only steer Gauss-Newton; the value sets where it converges, so it is
         // read with the spline.
-        let [_, bx, by] = bilinear3(&ml.px, ml.w, mx, my);
+        let [bx, by] = bilinear_gradient(&ml.px, ml.w, mx, my);
         let mv = spline_at(&ml.coef, ml.w, ml.h, mx, my);
         let (ux, uy) = ((dx / corner) as f32, (dy / corner) as f32);
         let blur = (m.blur[0] + m.blur[1] * ux as f64 + m.blur[2] * uy as f64) as f32;

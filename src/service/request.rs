@@ -69,7 +69,9 @@ fn params_over(
 ) -> Result<Params, FieldError> {
     let mut merged = serde_json::to_value(base)
         .map_err(|e| err("reconstruct", format!("the defaults do not encode: {e}")))?;
-    merge_json(&mut merged, &serde_json::Value::Object(over.clone()));
+    if let serde_json::Value::Object(b) = &mut merged {
+        merge_json(b, over);
+    }
     serde_path_to_error::deserialize(merged).map_err(|e| {
         let path = format!("reconstruct.params.{}", e.path());
         in_words(&path, e.into_inner())
@@ -77,19 +79,17 @@ fn params_over(
 }
 
 /// `base` with `over`'s fields laid on top, objects merged field by field.
-fn merge_json(base: &mut serde_json::Value, over: &serde_json::Value) {
-    match (base, over) {
-        (serde_json::Value::Object(b), serde_json::Value::Object(o)) => {
-            for (k, v) in o {
-                match b.get_mut(k) {
-                    Some(slot) => merge_json(slot, v),
-                    None => {
-                        b.insert(k.clone(), v.clone());
-                    }
-                }
+fn merge_json(
+    base: &mut serde_json::Map<String, serde_json::Value>,
+    over: &serde_json::Map<String, serde_json::Value>,
+) {
+    for (k, v) in over {
+        match (base.get_mut(k), v) {
+            (Some(serde_json::Value::Object(b)), serde_json::Value::Object(o)) => merge_json(b, o),
+            _ => {
+                base.insert(k.clone(), v.clone());
             }
         }
-        (b, o) => *b = o.clone(),
     }
 }
 
@@ -375,8 +375,8 @@ impl CaptureRequest {
             cfg.reconstruct.registration.clone(),
         ))
         .map_err(|e| config_err("reconstruct.registration", e))?;
-        let over = self.reconstruct.clone().unwrap_or_default();
-        if let Some(o) = &over.params {
+        let over = self.reconstruct.as_ref();
+        if let Some(o) = over.and_then(|r| r.params.as_ref()) {
             params = params_over(&params, o)?;
             if o.contains_key("method") && self.method.is_some() {
                 return Err(err(
@@ -391,7 +391,7 @@ impl CaptureRequest {
             outputs,
             ..ReconstructJob::default()
         };
-        if let Some(c) = over.min_confidence {
+        if let Some(c) = over.and_then(|r| r.min_confidence) {
             job.min_confidence = c;
         }
         job.validate().map_err(|e| {
