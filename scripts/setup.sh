@@ -7,8 +7,10 @@ cd "$(dirname "$0")/.."
 
 as_root() { if [ "$(id -u)" -eq 0 ]; then "$@"; else sudo "$@"; fi; }
 
+# chromium, chromium-driver and a font: the web console's browser test (tests/console_browser.rs).
 APT_PACKAGES=(pkg-config build-essential ca-certificates python3 python3-venv iproute2 systemd
-  libaravis-dev aravis-tools-cli libusb-1.0-0-dev libglib2.0-dev)
+  libaravis-dev aravis-tools-cli libusb-1.0-0-dev libglib2.0-dev
+  chromium chromium-driver fonts-dejavu-core)
 missing=()
 for p in "${APT_PACKAGES[@]}"; do
   dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")

@@ -214,6 +214,64 @@ pub fn encode_png(img: &Image) -> Result<Vec<u8>, image::ImageError> {
     Ok(out)
 }
 
+/// A smaller 8-bit copy for a screen: each output pixel averages a `k × k` block, with `k`
+/// the smallest whole factor that brings the width to at most `max_width` (an integer box
+/// filter: no aliasing of fine texture into moiré, no resampling weights to get wrong).
+pub fn thumbnail(img: &Image, max_width: usize) -> Image {
+    let k = img.width.div_ceil(max_width.max(1)).max(1);
+    let (w, h, c) = (
+        (img.width / k).max(1),
+        (img.height / k).max(1),
+        img.channels,
+    );
+    let mut out = vec![0u8; w * h * c];
+    for y in 0..h {
+        for x in 0..w {
+            for ch in 0..c {
+                let mut sum = 0.0f32;
+                let mut n = 0u32;
+                for yy in (y * k)..((y + 1) * k).min(img.height) {
+                    for xx in (x * k)..((x + 1) * k).min(img.width) {
+                        sum += img.sample((yy * img.width + xx) * c + ch);
+                        n += 1;
+                    }
+                }
+                out[(y * w + x) * c + ch] = (sum / n.max(1) as f32 * 255.0).round() as u8;
+            }
+        }
+    }
+    Image {
+        width: w,
+        height: h,
+        channels: c,
+        data: PixelData::U8(out),
+    }
+}
+
+/// Encode an 8-bit image as JPEG (`quality` 1–100) into memory; 16-bit samples are scaled
+/// to 8 bits first.
+pub fn encode_jpeg(img: &Image, quality: u8) -> Result<Vec<u8>, image::ImageError> {
+    use image::codecs::jpeg::JpegEncoder;
+    use image::{ExtendedColorType, ImageEncoder};
+    let bytes: Vec<u8> = match &img.data {
+        PixelData::U8(d) => d.clone(),
+        PixelData::U16(d) => d.iter().map(|&v| (v >> 8) as u8).collect(),
+    };
+    let ty = if img.channels == 1 {
+        ExtendedColorType::L8
+    } else {
+        ExtendedColorType::Rgb8
+    };
+    let mut out = Vec::new();
+    JpegEncoder::new_with_quality(&mut out, quality.clamp(1, 100)).write_image(
+        &bytes,
+        img.width as u32,
+        img.height as u32,
+        ty,
+    )?;
+    Ok(out)
+}
+
 /// Write a PNG atomically.
 pub fn write_png(path: &Path, img: &Image) -> Result<(), ImageIoError> {
     let bytes = encode_png(img).map_err(|source| ImageIoError::Encode {
@@ -421,6 +479,28 @@ pub fn read_depth_m(path: &Path) -> Result<FloatMap, ImageIoError> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_thumbnail_averages_whole_blocks_and_fits_the_width() {
+        // 6×4 grey, varying along x: factor 2 (6 > 4), so 3×2 out, each the mean of a 2×2
+        // block.
+        let row = [0u8, 20, 100, 120, 200, 220];
+        let data: Vec<u8> = (0..24).map(|i| row[i % 6]).collect();
+        let img = Image::from_u8(6, 4, 1, data).unwrap();
+        let t = thumbnail(&img, 4);
+        assert_eq!((t.width, t.height, t.channels), (3, 2, 1));
+        let PixelData::U8(d) = &t.data else {
+            panic!("thumbnail is 8-bit")
+        };
+        assert_eq!(d, &vec![10, 110, 210, 10, 110, 210]);
+        // Already small enough: same size, 8-bit.
+        let same = thumbnail(&img, 100);
+        assert_eq!((same.width, same.height), (6, 4));
+        // A JPEG of it decodes to the same size.
+        let jpeg = encode_jpeg(&t, 90).unwrap();
+        let back = decode_image(&jpeg, Path::new("t.jpg")).unwrap();
+        assert_eq!((back.width, back.height), (3, 2));
+    }
 
     fn sample_map(channels: usize) -> FloatMap {
         let (width, height) = (5, 3);

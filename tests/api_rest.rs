@@ -64,6 +64,8 @@ fn start_with(token: &str, queue_capacity: usize, server_env: &[(&str, &str)]) -
         queue: tx,
         device: dev_rx,
         calibration,
+        // No camera task: previews answer 503.
+        preview: mpsc::channel(1).0,
     });
     let listener = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
     let addr = listener.local_addr().unwrap();
@@ -342,6 +344,55 @@ fn bearer_token_is_enforced() {
         b"",
     );
     assert_eq!(right.status, 200);
+}
+
+#[test]
+fn the_console_is_served_without_the_token_and_keeps_to_its_own_files() {
+    let s = start("s3cret", 4);
+    let page = get(&s, "/");
+    assert_eq!(page.status, 200, "{}", page.body);
+    let head = page.headers.to_ascii_lowercase();
+    assert!(head.contains("content-type: text/html"), "{head}");
+    assert!(
+        head.contains("content-security-policy: default-src 'self'"),
+        "{head}"
+    );
+    assert!(page.body.contains("/console/console.js"));
+    let js = get(&s, "/console/console.js");
+    assert_eq!(js.status, 200);
+    assert!(js
+        .headers
+        .to_ascii_lowercase()
+        .contains("content-type: text/javascript"));
+    let missing = get(&s, "/console/../config/focusd.toml");
+    assert_eq!(missing.status, 404, "{}", missing.body);
+    assert_eq!(
+        get(&s, "/console/secrets.txt").json()["error"]["field"],
+        "file"
+    );
+    // The data the console shows still needs the token.
+    assert_eq!(get(&s, "/v1/device").status, 401);
+    assert_eq!(get(&s, "/v1/device/preview.jpg").status, 401);
+}
+
+#[test]
+fn previews_and_thumbnails_refuse_bad_sizes_and_say_when_no_camera_answers() {
+    let s = start("", 4);
+    let none = get(&s, "/v1/device/preview.jpg");
+    assert_eq!(none.status, 503, "{}", none.body);
+    assert!(none.json()["error"]["message"]
+        .as_str()
+        .unwrap()
+        .contains("camera"));
+    for bad in ["max_width=3", "max_width=99999", "max_width=wide", "size=3"] {
+        let r = get(&s, &format!("/v1/device/preview.jpg?{bad}"));
+        assert_eq!(r.status, 400, "{bad}: {}", r.body);
+    }
+    let id = "0190d1b2-0000-7000-8000-000000000000";
+    let r = get(&s, &format!("/v1/captures/{id}/frames/0.png?max_width=2"));
+    assert_eq!(r.status, 400, "{}", r.body);
+    assert_eq!(r.json()["error"]["field"], "max_width");
+    assert_eq!(get(&s, &format!("/v1/captures/{id}/frames")).status, 404);
 }
 
 #[test]

@@ -60,7 +60,7 @@ pub struct DemoArgs {
     #[arg(long, default_value_t = 1800)]
     pub timeout_s: u64,
     /// Leave the daemon and the rig running after the capture (until Ctrl-C or SIGTERM), and
-    /// print its URL and a request that triggers another capture.
+    /// print the web console's URL and a request that triggers another capture.
     #[arg(long)]
     pub keep_running: bool,
 }
@@ -603,7 +603,9 @@ fn keep_running(
     serve: &mut Guard,
     log_path: &Path,
 ) -> anyhow::Result<()> {
-    println!("\nfocusd serve is running at http://{addr} (Ctrl-C stops it and the rig). Try:");
+    println!("\nfocusd serve is running at http://{addr} (Ctrl-C stops it and the rig).");
+    println!("  console: http://{addr}/  (open it in a browser: devices, captures, depth, cloud)");
+    println!("Or trigger from a shell:");
     println!(
         "  curl -s -X POST http://{addr}/v1/captures -H 'Content-Type: application/json' \\\n       -d '{req}'"
     );

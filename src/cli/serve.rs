@@ -205,6 +205,8 @@ async fn serve(
 
     let (queue_tx, queue_rx) = mpsc::channel(config.server.queue_capacity.max(1));
     let (calibration, calibration_rx) = focusd::service::calibration::Session::new();
+    let (preview, preview_rx) = mpsc::channel(1);
+    tokio::spawn(orchestrator::answer_previews(devices.clone(), preview_rx));
     let listen = config.server.listen;
     let state = AppState::new(Inner {
         config,
@@ -214,6 +216,7 @@ async fn serve(
         queue: queue_tx,
         device: device_rx.clone(),
         calibration,
+        preview,
     });
     let orchestrator = tokio::spawn(orchestrator::run(
         state.clone(),

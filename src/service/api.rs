@@ -15,7 +15,7 @@ use axum::routing::{delete, get, post, MethodRouter};
 use axum::{Json, Router};
 use serde::{Deserialize, Serialize};
 use serde_json::json;
-use tokio::sync::{mpsc, watch};
+use tokio::sync::{mpsc, oneshot, watch};
 use tokio_stream::{Stream, StreamExt};
 
 use super::events::{Bus, BusEvent, Event};
@@ -38,6 +38,21 @@ pub struct DeviceState {
     pub counters: Vec<(String, String, u64)>,
 }
 
+/// One preview frame asked of the task that owns the camera, answered on the oneshot.
+pub type PreviewReply = oneshot::Sender<Result<crate::imageio::Image, PreviewError>>;
+
+/// Why no preview frame came.
+#[derive(Debug, Clone, thiserror::Error)]
+pub enum PreviewError {
+    /// A capture or a calibration sweep holds the camera: a preview never disturbs it.
+    #[error("a capture or calibration sweep is using the camera; previews resume when it ends")]
+    Busy,
+    #[error("the camera is not connected")]
+    NoCamera,
+    #[error("camera: {0}")]
+    Camera(String),
+}
+
 /// A capture waiting for the orchestrator.
 #[derive(Debug, Clone)]
 pub struct Job {
@@ -58,6 +73,8 @@ pub struct Inner {
     pub device: watch::Receiver<DeviceState>,
     /// The lens calibration in progress (`/v1/calibrations`).
     pub calibration: super::calibration::Session,
+    /// Preview frames (`/v1/device/preview.jpg`), one asked at a time.
+    pub preview: mpsc::Sender<PreviewReply>,
 }
 
 impl AppState {
@@ -75,13 +92,17 @@ fn method_router(route: &Route) -> MethodRouter<AppState> {
         ("get", "/readyz") => get(readyz),
         ("get", "/metrics") => get(metrics),
         ("get", "/v1/openapi.json") => get(openapi),
+        ("get", "/") => get(console_index),
+        ("get", "/console/{file}") => get(console_asset),
         ("get", "/v1/device") => get(device),
+        ("get", "/v1/device/preview.jpg") => get(device_preview),
         ("get", "/v1/events") => get(events),
         ("post", "/v1/captures") => post(create_capture),
         ("get", "/v1/captures") => get(list_captures),
         ("get", "/v1/captures/{id}") => get(get_capture),
         ("delete", "/v1/captures/{id}") => delete(delete_capture),
         ("get", "/v1/captures/{id}/{file}") => get(get_result),
+        ("get", "/v1/captures/{id}/frames") => get(list_frames),
         ("get", "/v1/captures/{id}/frames/{frame}") => get(get_frame),
         ("get", "/v1/captures/{id}/targets/{n}/cloud.ply") => get(get_target_cloud),
         ("get", "/v1/calibrations") => get(get_calibration),
@@ -167,7 +188,9 @@ impl From<StoreError> for ApiError {
 
 async fn auth(State(st): State<AppState>, req: Request, next: Next) -> Response {
     let token = st.0.config.server.bearer_token.trim();
-    if token.is_empty() || req.uri().path() == "/healthz" {
+    // The console's page and files hold no data; what they show they fetch with the token.
+    let path = req.uri().path();
+    if token.is_empty() || path == "/healthz" || super::console::is_console_path(path) {
         return next.run(req).await;
     }
     // The scheme is case-insensitive (RFC 7235 §2.1).
@@ -365,6 +388,137 @@ async fn metrics(State(st): State<AppState>) -> Response {
 
 async fn openapi() -> Json<serde_json::Value> {
     Json(super::openapi::document(ROUTES))
+}
+
+/// The console's headers: its content type, the policy that keeps it to this daemon's own
+/// files, and no caching across daemon versions.
+fn console_file(content_type: &'static str, text: &'static str) -> Response {
+    (
+        [
+            (header::CONTENT_TYPE, content_type),
+            (
+                header::CONTENT_SECURITY_POLICY,
+                super::console::CONTENT_SECURITY_POLICY,
+            ),
+            (header::CACHE_CONTROL, "no-cache"),
+            (header::X_CONTENT_TYPE_OPTIONS, "nosniff"),
+        ],
+        text,
+    )
+        .into_response()
+}
+
+async fn console_index() -> Response {
+    console_file("text/html; charset=utf-8", super::console::INDEX_HTML)
+}
+
+async fn console_asset(Path(file): Path<String>) -> Result<Response, ApiError> {
+    let (ty, text) = super::console::asset(&file).ok_or_else(|| {
+        ApiError::field(
+            StatusCode::NOT_FOUND,
+            "file",
+            format!("the console has no file {file:?}"),
+        )
+    })?;
+    Ok(console_file(ty, text))
+}
+
+/// `max_width` of an image route: a smaller copy for a screen.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct SizeQuery {
+    max_width: Option<usize>,
+}
+
+/// The largest `max_width` served: larger asks get the full frame (routes that have one).
+const MAX_THUMBNAIL_WIDTH: usize = 4096;
+
+fn max_width(q: Result<Query<SizeQuery>, QueryRejection>) -> Result<Option<usize>, ApiError> {
+    let Query(q) = q.map_err(|e| ApiError::new(StatusCode::BAD_REQUEST, e.body_text()))?;
+    match q.max_width {
+        Some(w) if !(16..=MAX_THUMBNAIL_WIDTH).contains(&w) => Err(ApiError::field(
+            StatusCode::BAD_REQUEST,
+            "max_width",
+            format!("use 16 … {MAX_THUMBNAIL_WIDTH}"),
+        )),
+        w => Ok(w),
+    }
+}
+
+/// Encode on the blocking pool (a full-size frame takes tens of milliseconds).
+async fn encode_off_runtime(
+    img: crate::imageio::Image,
+    max_width: Option<usize>,
+    jpeg: bool,
+) -> Result<Vec<u8>, ApiError> {
+    tokio::task::spawn_blocking(move || {
+        let small = match max_width {
+            Some(w) if w < img.width => crate::imageio::thumbnail(&img, w),
+            _ => img,
+        };
+        if jpeg {
+            crate::imageio::encode_jpeg(&small, 85)
+        } else {
+            crate::imageio::encode_png(&small)
+        }
+    })
+    .await
+    .map_err(|e| ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, format!("encoder: {e}")))?
+    .map_err(|e| ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, format!("encoding: {e}")))
+}
+
+/// How long a preview may take: one exposure and transfer, with margin for a simulated
+/// camera that renders the frame.
+const PREVIEW_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(20);
+
+async fn device_preview(
+    State(st): State<AppState>,
+    q: Result<Query<SizeQuery>, QueryRejection>,
+) -> Result<Response, ApiError> {
+    let width = max_width(q)?.unwrap_or(640);
+    let (tx, rx) = oneshot::channel();
+    st.0.preview.try_send(tx).map_err(|e| match e {
+        mpsc::error::TrySendError::Full(_) => ApiError::new(
+            StatusCode::TOO_MANY_REQUESTS,
+            "a preview frame is being taken; ask again when it has come",
+        ),
+        mpsc::error::TrySendError::Closed(_) => {
+            ApiError::new(StatusCode::SERVICE_UNAVAILABLE, "no camera task is running")
+        }
+    })?;
+    let frame = match tokio::time::timeout(PREVIEW_TIMEOUT, rx).await {
+        Ok(Ok(Ok(img))) => img,
+        Ok(Ok(Err(e @ PreviewError::Busy))) => {
+            return Err(ApiError::new(StatusCode::CONFLICT, e.to_string()))
+        }
+        Ok(Ok(Err(e))) => {
+            return Err(ApiError::new(
+                StatusCode::SERVICE_UNAVAILABLE,
+                e.to_string(),
+            ))
+        }
+        Ok(Err(_)) => {
+            return Err(ApiError::new(
+                StatusCode::SERVICE_UNAVAILABLE,
+                "the camera task stopped",
+            ))
+        }
+        Err(_) => {
+            return Err(ApiError::new(
+                StatusCode::GATEWAY_TIMEOUT,
+                format!("no frame within {} s", PREVIEW_TIMEOUT.as_secs()),
+            ))
+        }
+    };
+    let bytes = encode_off_runtime(frame, Some(width), true).await?;
+    Ok((
+        [
+            (header::CONTENT_TYPE, "image/jpeg"),
+            (header::CACHE_CONTROL, "no-store"),
+        ],
+        Body::from(bytes),
+    )
+        .into_response())
 }
 
 async fn device(State(st): State<AppState>) -> Json<DeviceState> {
@@ -901,13 +1055,84 @@ async fn get_result(
 async fn get_frame(
     State(st): State<AppState>,
     Path((id, frame)): Path<(String, String)>,
+    q: Result<Query<SizeQuery>, QueryRejection>,
 ) -> Result<Response, ApiError> {
     let id = CaptureId::parse(&id)?;
     let k = frame
         .strip_suffix(".png")
         .and_then(canonical_index)
         .ok_or_else(|| ApiError::field(StatusCode::NOT_FOUND, "frame", "use frames/{k}.png"))?;
-    send_file(&st, id, &format!("frame_{k:02}.png"), "image/png").await
+    let name = format!("frame_{k:02}.png");
+    let Some(width) = max_width(q)? else {
+        return send_file(&st, id, &name, "image/png").await;
+    };
+    st.0.store.get(id)?;
+    let path = st.0.store.file_path(id, &name)?;
+    let img = tokio::task::spawn_blocking(move || crate::imageio::read_image(&path))
+        .await
+        .map_err(|e| ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, format!("decoder: {e}")))?
+        .map_err(|e| match e {
+            crate::imageio::ImageIoError::Io { source, .. }
+                if source.kind() == std::io::ErrorKind::NotFound =>
+            {
+                ApiError::new(
+                    StatusCode::NOT_FOUND,
+                    format!("frame {k} is not (yet) available for capture {id}"),
+                )
+            }
+            other => ApiError::new(StatusCode::SERVICE_UNAVAILABLE, other.to_string()),
+        })?;
+    let bytes = encode_off_runtime(img, Some(width), false).await?;
+    Ok(([(header::CONTENT_TYPE, "image/png")], Body::from(bytes)).into_response())
+}
+
+/// The stack's frames as its manifest lists them: where each was taken and its URL.
+async fn list_frames(
+    State(st): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<Json<serde_json::Value>, ApiError> {
+    let id = CaptureId::parse(&id)?;
+    st.0.store.get(id)?;
+    let path = st.0.store.file_path(id, "stack.toml")?;
+    let text = match tokio::fs::read_to_string(&path).await {
+        Ok(t) => t,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+            return Err(ApiError::new(
+                StatusCode::NOT_FOUND,
+                format!("capture {id} has no stack yet (its frames are listed once acquired)"),
+            ))
+        }
+        Err(e) => {
+            return Err(ApiError::new(
+                StatusCode::SERVICE_UNAVAILABLE,
+                format!("reading stack.toml: {e}"),
+            ))
+        }
+    };
+    let manifest = crate::stack::Manifest::from_toml(&text).map_err(|e| {
+        ApiError::new(
+            StatusCode::INTERNAL_SERVER_ERROR,
+            format!("stack.toml: {e}"),
+        )
+    })?;
+    let frames: Vec<serde_json::Value> = manifest
+        .frames
+        .iter()
+        .enumerate()
+        .map(|(k, f)| {
+            json!({
+                "index": k,
+                "url": format!("/v1/captures/{id}/frames/{k}.png"),
+                "focus_distance_m": f.focus_distance_m,
+                "focus_index": f.focus_index,
+                "lens_position_steps": f.lens_position_steps,
+                "scale": f.scale,
+                "exposure_us": f.exposure_us,
+                "gain_db": f.gain_db,
+            })
+        })
+        .collect();
+    Ok(Json(json!({ "frames": frames })))
 }
 
 async fn get_target_cloud(

@@ -2,6 +2,7 @@
 
 pub mod api;
 pub mod calibration;
+pub mod console;
 pub mod events;
 pub mod metrics;
 pub mod openapi;

@@ -20,6 +20,8 @@ pub fn document(routes: &[Route]) -> Value {
             .map(|name| {
                 let schema = match name {
                     "id" => json!({"type": "string", "format": "uuid", "pattern": ID_PATTERN}),
+                    "file" if r.path.starts_with("/console/") => json!({"type": "string",
+                        "enum": super::console::ASSETS.iter().map(|a| a.0).collect::<Vec<_>>()}),
                     "file" => json!({"type": "string",
                                      "enum": RESULTS.iter().map(|r| r.0).collect::<Vec<_>>()}),
                     "frame" => json!({"type": "string",
@@ -43,6 +45,11 @@ pub fn document(routes: &[Route]) -> Value {
                 json!({"name": "Idempotency-Key", "in": "header", "required": false,
                        "description": "A retry with the same key answers the capture the first request created",
                        "schema": {"type": "string", "minLength": 1, "maxLength": 200, "pattern": "^[\\x20-\\x7e]+$"}}),
+            ),
+            ("get", "/v1/device/preview.jpg" | "/v1/captures/{id}/frames/{frame}") => params.push(
+                json!({"name": "max_width", "in": "query", "required": false,
+                       "description": "A smaller copy at most this wide (a whole-factor box filter)",
+                       "schema": {"type": "integer", "minimum": 16, "maximum": 4096}}),
             ),
             _ => {}
         }
@@ -90,6 +97,11 @@ pub fn document(routes: &[Route]) -> Value {
                     "409",
                     "The capture finished while being cancelled; DELETE again to delete",
                 ),
+            ],
+            ("get", "/v1/device/preview.jpg") => &[
+                ("200", "A JPEG frame"),
+                ("409", "A capture or sweep is using the camera"),
+                ("429", "A preview is being taken"),
             ],
             _ => &[("200", "OK")],
         };

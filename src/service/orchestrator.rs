@@ -59,6 +59,31 @@ impl Devices {
     }
 }
 
+/// Answer preview requests one at a time, each with a fresh frame, only while no capture or
+/// sweep holds the camera (those lock it for their whole acquisition; a preview waits for
+/// nothing and takes nothing from them).
+pub async fn answer_previews(
+    devices: Arc<Devices>,
+    mut requests: mpsc::Receiver<super::api::PreviewReply>,
+) {
+    use super::api::PreviewError;
+    while let Some(reply) = requests.recv().await {
+        let answer = match devices.camera.try_lock() {
+            Err(_) => Err(PreviewError::Busy),
+            Ok(camera) => match camera.as_ref() {
+                None => Err(PreviewError::NoCamera),
+                Some(camera) => camera
+                    .capture()
+                    .await
+                    .map(|f| f.image)
+                    .map_err(|e| PreviewError::Camera(e.to_string())),
+            },
+        };
+        // The client may have hung up meanwhile: then nobody wants the frame.
+        reply.send(answer).ok();
+    }
+}
+
 /// A stack on disk, ready for the pool.
 struct Acquired {
     /// The reconstruction the request asked for (None: a capture re-run after a restart, whose

@@ -20,6 +20,16 @@ const fn r(method: &'static str, path: &'static str, summary: &'static str) -> R
 
 /// Every route the server answers.
 pub const ROUTES: &[Route] = &[
+    r(
+        "get",
+        "/",
+        "The web console (HTML; served without the token, which it asks for)",
+    ),
+    r(
+        "get",
+        "/console/{file}",
+        "The console's script and styles",
+    ),
     r("get", "/healthz", "Liveness: the process answers"),
     r(
         "get",
@@ -29,6 +39,12 @@ pub const ROUTES: &[Route] = &[
     r("get", "/metrics", "Prometheus metrics"),
     r("get", "/v1/openapi.json", "This document"),
     r("get", "/v1/device", "Servo and camera state"),
+    r(
+        "get",
+        "/v1/device/preview.jpg",
+        "One live frame, downscaled to max_width (default 640) as JPEG; 409 while a capture or \
+         sweep uses the camera (a preview never disturbs one), 429 while one is being taken",
+    ),
     r(
         "get",
         "/v1/events",
@@ -63,8 +79,13 @@ pub const ROUTES: &[Route] = &[
     ),
     r(
         "get",
+        "/v1/captures/{id}/frames",
+        "The stack's frames: index, URL, focus distance, lens position, exposure",
+    ),
+    r(
+        "get",
         "/v1/captures/{id}/frames/{frame}",
-        "Raw frame k as frames/{k}.png",
+        "Raw frame k as frames/{k}.png (max_width: a box-filtered, smaller 8-bit copy)",
     ),
     r(
         "get",
