@@ -481,6 +481,7 @@ async function openCapture(id) {
   showTimings(c.timings && Object.keys(c.timings).length ? c.timings : null);
   if (final && shownFinal === id) return; // its results are drawn already
   shownFinal = final ? id : null;
+  for (const u of thumbnailUrls.splice(0)) URL.revokeObjectURL(u);
   const base = '/v1/captures/' + id;
   const dl = $('downloads');
   dl.replaceChildren();
@@ -506,6 +507,8 @@ async function openCapture(id) {
 }
 
 let openGeneration = 0;
+/** The frame strip's object URLs, released when the page is drawn again. */
+const thumbnailUrls = [];
 
 async function showFrames(base, mine) {
   const strip = $('frames');
@@ -526,6 +529,7 @@ async function showFrames(base, mine) {
     strip.append(el('figure', {}, img, el('figcaption', {}, '#' + f.index + ' ' + where + ' ',
       downloadLink(f.url, 'frame_' + String(f.index).padStart(2, '0') + '.png', 'png'))));
     blobUrl(f.url + '?max_width=160').then((u) => {
+      thumbnailUrls.push(u);
       if (mine === openGeneration) img.src = u;
     }).catch(() => { img.alt = 'frame ' + f.index + ' unavailable'; });
   }
@@ -534,7 +538,8 @@ async function showFrames(base, mine) {
 async function showPicture(canvasId, path, mine) {
   const canvas = $(canvasId);
   try {
-    const img = await loadImage(await blobUrl(path));
+    const url = await blobUrl(path);
+    const img = await loadImage(url).finally(() => URL.revokeObjectURL(url));
     if (mine !== openGeneration) return null;
     canvas.width = img.naturalWidth;
     canvas.height = img.naturalHeight;
