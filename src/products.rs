@@ -589,8 +589,8 @@ pub fn run(
     job.validate()?;
     if stack.order_only && job.targets.is_some() && job.wants(Product::Targets) {
         return Err(ProductsError::Unsuitable(
-            "targets need metric depth, and this stack is order-only (focus_index): give focus \
-             distances (focusd stack init --focus-near-m/--focus-far-m)"
+            "targets need metric depth, and this stack is order-only (focus_index): give each \
+             frame's focus_distance_m"
                 .into(),
         ));
     }

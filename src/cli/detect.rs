@@ -40,7 +40,7 @@ struct DetectOptions {
     model: Option<PathBuf>,
     /// Decoder family of the model (never guessed from the output shape).
     #[arg(long, value_enum)]
-    family: Option<Family>,
+    family: Option<super::choice::Family>,
     /// Model input size: N (square) or WxH; default from the model's fixed input shape.
     #[arg(long, value_parser = parse_input_size)]
     input_size: Option<InputSize>,
@@ -198,12 +198,12 @@ fn model_config(args: &DetectOptions) -> anyhow::Result<Option<ModelConfig>> {
             let family = args
                 .family
                 .ok_or_else(|| bad("--model needs --family yolox|yolov5|yolov8|fastestdet"))?;
-            ModelConfig::new(model.clone(), family)
+            ModelConfig::new(model.clone(), family.into())
         }
         (None, None) => return Ok(None),
     };
     if let Some(f) = args.family {
-        cfg.family = f;
+        cfg.family = f.into();
     }
     if let Some(s) = args.input_size {
         cfg.input_size = Some(s);

@@ -6,6 +6,7 @@ use clap::{Parser, Subcommand};
 
 mod calibrate;
 mod camera;
+mod choice;
 mod demo;
 mod detect;
 mod http;

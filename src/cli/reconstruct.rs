@@ -6,11 +6,11 @@ use std::process::ExitCode;
 use std::time::Instant;
 
 use anyhow::Context;
-use focusd::products::{self, Product, ReconstructJob, TargetsSource};
-use focusd::reconstruct::register::Registration;
-use focusd::reconstruct::{self, FocusMeasure, Method, Params, PeakFit};
+use focusd::products::{self, ReconstructJob, TargetsSource};
+use focusd::reconstruct::{self, Params};
 use focusd::stack::Stack;
 
+use super::choice::{FocusMeasure, Method, Output, PeakFit, Registration};
 use super::EXIT_INVALID_INPUT;
 
 /// The library's defaults: the options below show and use these, so the CLI, the daemon (which
@@ -28,7 +28,7 @@ pub struct ReconstructArgs {
     #[arg(long)]
     pub out: PathBuf,
     /// Reconstruction method.
-    #[arg(long, value_enum, default_value_t = defaults().method)]
+    #[arg(long, value_enum, default_value_t = defaults().method.into())]
     pub method: Method,
     /// Light-field views per side (A×A views; 3, 5, 7 or 9).
     #[arg(long, default_value_t = defaults().lightfield.views_per_side)]
@@ -43,12 +43,12 @@ pub struct ReconstructArgs {
     #[arg(long)]
     pub view_spacing: Option<f64>,
     /// Focus measure of the direct path.
-    #[arg(long, value_enum, default_value_t = defaults().direct.measure)]
+    #[arg(long, value_enum, default_value_t = defaults().direct.measure.into())]
     pub focus_measure: FocusMeasure,
     /// A coarser focus measure run beside it, at half resolution; where its peak is the more
     /// prominent (confidence × --coarse-gain), its depth is taken (the fine measure itself: off).
     #[arg(long, value_enum,
-          default_value_t = defaults().direct.coarse_measure.unwrap_or(FocusMeasure::BandEnergy))]
+          default_value_t = defaults().direct.coarse_measure.map_or(FocusMeasure::BandEnergy, Into::into))]
     pub coarse_measure: FocusMeasure,
     /// Run the fine focus measure alone (no --coarse-measure).
     #[arg(long)]
@@ -60,7 +60,7 @@ pub struct ReconstructArgs {
     #[arg(long, default_value_t = defaults().direct.window_radius)]
     pub window_radius: usize,
     /// Sub-frame peak interpolation of the direct path.
-    #[arg(long, value_enum, default_value_t = defaults().direct.peak_fit)]
+    #[arg(long, value_enum, default_value_t = defaults().direct.peak_fit.into())]
     pub peak_fit: PeakFit,
     /// Skip the edge-aware regularisation (direct path; for comparisons).
     #[arg(long)]
@@ -125,8 +125,8 @@ pub struct ReconstructArgs {
     pub target_classes: Vec<String>,
     /// Products to write (comma-separated; confidence.png and report.json always are).
     #[arg(long, value_enum, value_delimiter = ',',
-          default_values_t = [OutputArg::Depth, OutputArg::Allfocus, OutputArg::Cloud, OutputArg::Targets])]
-    pub outputs: Vec<OutputArg>,
+          default_values_t = [Output::Depth, Output::Allfocus, Output::Cloud, Output::Targets])]
+    pub outputs: Vec<Output>,
     /// Order-only stacks (focus_index, no distances): also write cloud.ply in relative units
     /// (z = focus index − the nearest frame's + 1, x and y back-projected through the pinhole at
     /// that z; the shape is not metric, hence off unless asked for).
@@ -185,26 +185,6 @@ pub enum ProgressFormat {
     Json,
 }
 
-/// `--outputs`.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
-pub enum OutputArg {
-    Depth,
-    Allfocus,
-    Cloud,
-    Targets,
-}
-
-impl From<OutputArg> for Product {
-    fn from(o: OutputArg) -> Product {
-        match o {
-            OutputArg::Depth => Product::Depth,
-            OutputArg::Allfocus => Product::Allfocus,
-            OutputArg::Cloud => Product::Cloud,
-            OutputArg::Targets => Product::Targets,
-        }
-    }
-}
-
 fn parse_roi(s: &str) -> Result<[usize; 4], String> {
     let v: Vec<usize> = s
         .split(',')
@@ -261,16 +241,16 @@ fn print_registration(r: &reconstruct::register::StackRegistration) {
 /// The job the flags describe.
 fn job_from_args(args: &ReconstructArgs) -> ReconstructJob {
     let mut params = Params {
-        method: args.method,
+        method: args.method.into(),
         roi: args.roi,
         ..Params::default()
     };
     let d = &mut params.direct;
-    d.measure = args.focus_measure;
+    d.measure = args.focus_measure.into();
     d.window_radius = args.window_radius;
-    d.coarse_measure = (!args.no_coarse).then_some(args.coarse_measure);
+    d.coarse_measure = (!args.no_coarse).then_some(args.coarse_measure.into());
     d.coarse_gain = args.coarse_gain;
-    d.peak_fit = args.peak_fit;
+    d.peak_fit = args.peak_fit.into();
     d.regularise = !args.no_regularise;
     d.sigma_spatial_px = args.sigma_spatial;
     d.sigma_range = args.sigma_range;
@@ -292,7 +272,7 @@ fn job_from_args(args: &ReconstructArgs) -> ReconstructJob {
     params.disparity.beta = args.tv_beta;
     params.disparity.tv_iterations = args.tv_iterations;
     params.nlmeans.h_factor = args.nlmeans_h;
-    params.registration.mode = args.registration;
+    params.registration.mode = args.registration.into();
     ReconstructJob {
         params,
         min_confidence: args.min_confidence,

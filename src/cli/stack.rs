@@ -7,10 +7,21 @@ use focusd::reconstruct::register::{
     FrameRegistration, RegisterParams, Registration, StackRegistration,
 };
 use focusd::reconstruct::{register_frames, StackGeometry};
-use focusd::stack::init::{self, InitError, InitOptions, Spacing, Sweep};
+use focusd::stack::init::{self, InitError, InitOptions};
 use focusd::stack::{FrameCheck, Stack, StackError, MANIFEST_FILE};
 
+use super::choice::{self, Spacing};
 use super::EXIT_INVALID_INPUT;
+
+/// Which way the frames, in name order, sweep the focus (`--sweep`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum Sweep {
+    /// From the images (see `init::sweep_evidence`); name order as near → far where they do
+    /// not tell.
+    Auto,
+    NearToFar,
+    FarToNear,
+}
 
 /// Arguments of `focusd stack`.
 #[derive(Debug, clap::Args)]
@@ -31,7 +42,7 @@ enum StackCommand {
         /// Also register the frames by image (as `focusd reconstruct --registration MODE`
         /// would) and print each frame's measured scale, shift and residual.
         #[arg(long, value_enum)]
-        registration: Option<Registration>,
+        registration: Option<choice::Registration>,
     },
     /// Write `stack.toml` for a folder of photos: frames in name order, the camera from EXIF
     /// or the flags, focus distances from --focus-near-m/--focus-far-m or EXIF, else an
@@ -95,7 +106,7 @@ pub fn run(args: StackArgs) -> anyhow::Result<ExitCode> {
         } => match Stack::open_with(&dir, FrameCheck::Decode) {
             Ok(stack) => {
                 let reg = match registration {
-                    Some(mode) => Some(register(&stack, mode)?),
+                    Some(mode) => Some(register(&stack, mode.into())?),
                     None => None,
                 };
                 if json {
@@ -144,8 +155,27 @@ impl From<InitError> for InitFailure {
     fn from(e: InitError) -> Self {
         match e {
             InitError::Io { .. } => InitFailure::Other(e.into()),
-            _ => InitFailure::Input(e.to_string()),
+            e => InitFailure::Input(init_error_words(&e)),
         }
+    }
+}
+
+/// The flag that gives a `camera.*` field (`pixel_pitch_um` → `--pixel-pitch-um`).
+fn field_flag(field: &str) -> String {
+    format!("--{}", field.replace('_', "-"))
+}
+
+/// The library's error in the command line's words (its flags).
+fn init_error_words(e: &InitError) -> String {
+    match e {
+        InitError::Missing(fields) => {
+            let flags: Vec<String> = fields.iter().map(|f| field_flag(f)).collect();
+            format!("{e} ({})", flags.join(", "))
+        }
+        InitError::FocusRange { near_m, far_m } => {
+            format!("--focus-near-m {near_m} and --focus-far-m {far_m}: need 0 < near < far")
+        }
+        other => other.to_string(),
     }
 }
 
@@ -198,7 +228,7 @@ fn init_stack(a: &InitArgs) -> Result<(), InitFailure> {
         focal_length_mm: a.focal_length_mm,
         f_number: a.f_number,
         focus_m: a.focus_near_m.zip(a.focus_far_m).map(|(n, f)| [n, f]),
-        spacing: Some(a.spacing),
+        spacing: Some(a.spacing.into()),
         exclude: a.exclude.clone(),
     };
     let size = (w, h);
@@ -209,7 +239,10 @@ fn init_stack(a: &InitArgs) -> Result<(), InitFailure> {
     let mut draft = match init::draft(&files, size, &exif, &opts, far_to_near) {
         Ok(d) => Some(d),
         Err(InitError::Missing(m)) => {
-            missing = m;
+            missing = m
+                .iter()
+                .map(|f| format!("camera.{f} is not in the EXIF: give {}", field_flag(f)))
+                .collect();
             let placeholders = InitOptions {
                 pixel_pitch_um: Some(opts.pixel_pitch_um.unwrap_or(1.0)),
                 focal_length_mm: Some(opts.focal_length_mm.unwrap_or(1.0)),
@@ -219,13 +252,13 @@ fn init_stack(a: &InitArgs) -> Result<(), InitFailure> {
             match init::draft(&files, size, &exif, &placeholders, far_to_near) {
                 Ok(d) => Some(d),
                 Err(e) => {
-                    missing.push(e.to_string());
+                    missing.push(init_error_words(&e));
                     None
                 }
             }
         }
         Err(e) => {
-            missing.push(e.to_string());
+            missing.push(init_error_words(&e));
             None
         }
     };
@@ -309,6 +342,9 @@ fn init_stack(a: &InitArgs) -> Result<(), InitFailure> {
     let stack = Stack::open(&out)?;
     for line in &draft.provenance {
         println!("{line}");
+    }
+    if stack.order_only {
+        println!("(give --focus-near-m and --focus-far-m for metric depth)");
     }
     print!("{}", stack.summary());
     println!("wrote {}", manifest_path.display());

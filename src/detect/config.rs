@@ -12,7 +12,7 @@ use super::DetectError;
 
 /// Which exact decoder reads the model's output. Never guessed from the output shape: YOLOX and
 /// YOLOv5 outputs have the same shape but different meanings.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Family {
     /// Megvii YOLOX, raw head `[1, N, 5+C]` (N = anchors of strides 8, 16, 32): grid decode.

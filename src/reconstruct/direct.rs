@@ -23,7 +23,7 @@ use super::register::{taps, AxisMap, Tap, Warp};
 /// texture (slanted plane 1.1 %, tabletop 3.3 %, HCI
 /// antinous disparity MSE×100 34.6 / BadPix(0.07) 33 %), where Tenengrad, robust too, gives
 /// 0.8 %, 4.1 % and 49.3 / 49.7 %.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum FocusMeasure {
     /// Sum-modified-Laplacian (Nayar): Σ_window |2I − I₋ₓ − I₊ₓ| + |2I − I₋ᵧ − I₊ᵧ|.
@@ -48,6 +48,18 @@ pub enum FocusMeasure {
     Tenengrad,
     /// Local grey-level variance over the window.
     Variance,
+}
+
+impl FocusMeasure {
+    /// Every value (the OpenAPI document lists them).
+    pub const ALL: [Self; 6] = [
+        Self::Sml,
+        Self::SmlSmoothed,
+        Self::SmlNoiseCorrected,
+        Self::BandEnergy,
+        Self::Tenengrad,
+        Self::Variance,
+    ];
 }
 
 /// A window (sub-rectangle of the reference frame) to compute on.
@@ -1145,7 +1157,7 @@ fn end_offset(fit: PeakFit, f_end: f32, f_in: f32, h: f32, w2: f32) -> Option<f3
 }
 
 /// Sub-frame interpolation of the focus peak.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum PeakFit {
     /// Parabola through log focus measure (a Gaussian peak model).
@@ -1158,6 +1170,17 @@ pub enum PeakFit {
     Equiangular,
     /// No refinement: the best frame's dioptres.
     None,
+}
+
+impl PeakFit {
+    /// Every value (the OpenAPI document lists them).
+    pub const ALL: [Self; 5] = [
+        Self::Gaussian,
+        Self::Lorentzian,
+        Self::Parabola,
+        Self::Equiangular,
+        Self::None,
+    ];
 }
 
 /// Hermite step: 0 below `lo`, 1 above `hi`, smooth in between.

@@ -467,7 +467,7 @@ pub fn run_pipeline(
     let p = &params.lightfield;
     if p.views_per_side == 0 || p.views_per_side.is_multiple_of(2) {
         return Err(ReconstructError::Param(format!(
-            "--views must be odd (3, 5, 7, 9), got {}",
+            "lightfield.views_per_side must be odd (3, 5, 7, 9), got {}",
             p.views_per_side
         )));
     }

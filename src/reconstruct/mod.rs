@@ -239,11 +239,16 @@ impl FrameSource for MemorySource {
 }
 
 /// Which reconstruction to run.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, serde::Deserialize, clap::ValueEnum)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, serde::Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Method {
     Direct,
     Lightfield,
+}
+
+impl Method {
+    /// Every value (the OpenAPI document lists them).
+    pub const ALL: [Self; 2] = [Self::Direct, Self::Lightfield];
 }
 
 /// Parameters of the direct path.
@@ -451,8 +456,8 @@ pub fn reconstruct(
     if g.order_only && params.method == Method::Lightfield {
         return Err(ReconstructError::Param(
             "the light-field path needs each frame's focus distance (its refocus geometry is \
-             metric), and this stack is order-only (focus_index): use --method direct, or give \
-             focus_distance_m (e.g. focusd stack init --focus-near-m/--focus-far-m)"
+             metric), and this stack is order-only (focus_index): use the direct method, or \
+             give each frame's focus_distance_m"
                 .into(),
         ));
     }

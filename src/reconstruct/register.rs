@@ -237,17 +237,7 @@ impl Warp {
 }
 
 /// How frames are brought to the reference grid.
-#[derive(
-    Debug,
-    Clone,
-    Copy,
-    PartialEq,
-    Eq,
-    Default,
-    serde::Serialize,
-    serde::Deserialize,
-    clap::ValueEnum,
-)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Registration {
     /// The optics' prediction only: the manifest's `scale`, else the thin lens; no shift.
@@ -257,6 +247,11 @@ pub enum Registration {
     /// The image estimate where it is trustworthy, the optics' prediction elsewhere.
     #[default]
     Auto,
+}
+
+impl Registration {
+    /// Every value (the OpenAPI document lists them).
+    pub const ALL: [Self; 3] = [Self::Optics, Self::Image, Self::Auto];
 }
 
 /// Parameters of [`estimate`].

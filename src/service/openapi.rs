@@ -189,22 +189,21 @@ pub fn document(routes: &[Route]) -> Value {
 fn reconstruct_schema() -> Value {
     use crate::reconstruct::register::Registration;
     use crate::reconstruct::{FocusMeasure, Method, Params, PeakFit};
-    fn names<T: clap::ValueEnum + serde::Serialize>() -> Value {
-        T::value_variants()
-            .iter()
+    fn names<T: serde::Serialize>(all: &[T]) -> Value {
+        all.iter()
             .filter_map(|v| serde_json::to_value(v).ok())
             .collect()
     }
     // Fields whose default says nothing of their type (None) or that take named values.
     let special = |path: &str| -> Option<Value> {
         Some(match path {
-            "method" => json!({"type": "string", "enum": names::<Method>()}),
-            "registration.mode" => json!({"type": "string", "enum": names::<Registration>()}),
-            "direct.measure" => json!({"type": "string", "enum": names::<FocusMeasure>()}),
+            "method" => json!({"type": "string", "enum": names(&Method::ALL)}),
+            "registration.mode" => json!({"type": "string", "enum": names(&Registration::ALL)}),
+            "direct.measure" => json!({"type": "string", "enum": names(&FocusMeasure::ALL)}),
             "direct.coarse_measure" => {
-                json!({"nullable": true, "type": "string", "enum": names::<FocusMeasure>()})
+                json!({"nullable": true, "type": "string", "enum": names(&FocusMeasure::ALL)})
             }
-            "direct.peak_fit" => json!({"type": "string", "enum": names::<PeakFit>()}),
+            "direct.peak_fit" => json!({"type": "string", "enum": names(&PeakFit::ALL)}),
             "roi" => json!({"nullable": true, "type": "array", "minItems": 4, "maxItems": 4,
                             "description": "[x0, y0, x1, y1) in reference pixels",
                             "items": {"type": "integer", "minimum": 0}}),

@@ -26,31 +26,32 @@ pub enum InitError {
     },
     #[error("{dir}: no frames (files ending in .png, .jpg, .jpeg, .tif or .tiff)")]
     NoFrames { dir: PathBuf },
-    /// Camera fields that neither EXIF nor the caller gave, each with the flag that gives it.
-    #[error("cannot write the manifest: {}", .0.join("; "))]
-    Missing(Vec<String>),
-    #[error("{0}")]
-    Invalid(String),
+    /// Camera fields (`stack.toml`'s `camera.*` names) that neither EXIF nor the caller gave.
+    #[error("cannot write the manifest: {} not in the EXIF: give {}", names(.0), if .0.len() > 1 { "them" } else { "it" })]
+    Missing(Vec<&'static str>),
+    /// The focus range given is not 0 < near < far.
+    #[error("focus range {near_m} … {far_m} m: need 0 < near < far")]
+    FocusRange { near_m: f64, far_m: f64 },
 }
 
-/// How focus distances are spread over `--focus-near-m … --focus-far-m`.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, clap::ValueEnum)]
+/// `camera.a, camera.b`, with the verb's number.
+fn names(fields: &[&str]) -> String {
+    let list: Vec<String> = fields.iter().map(|f| format!("camera.{f}")).collect();
+    format!(
+        "{} {}",
+        list.join(", "),
+        if fields.len() > 1 { "are" } else { "is" }
+    )
+}
+
+/// How focus distances are spread over the focus range given.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Spacing {
     /// Evenly in dioptres: a lens or servo stepped evenly (the usual case).
     Dioptres,
     /// Evenly in metres: a camera moved along a rail in equal steps.
     Metres,
-}
-
-/// Which way the frames, in name order, sweep the focus.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, clap::ValueEnum)]
-#[serde(rename_all = "snake_case")]
-pub enum Sweep {
-    /// From the images (see [`sweep_evidence`]); name order as near → far where they do not tell.
-    Auto,
-    NearToFar,
-    FarToNear,
 }
 
 /// What the caller gives; `None` leaves the field to EXIF.
@@ -263,7 +264,7 @@ pub fn exif_fields(e: &exif::Exif, width_px: usize, height_px: usize) -> ExifFie
 
 /// Build the manifest for `files` (in `dir`, name order) of `width_px × height_px`, with
 /// `exif[i]` read from `files[i]`. `far_to_near` reverses the sweep: the last file is then
-/// the nearest focus. Every missing camera field is named at once, with its flag.
+/// the nearest focus. Every missing camera field is named at once.
 pub fn draft(
     files: &[String],
     (width_px, height_px): (usize, usize),
@@ -280,41 +281,33 @@ pub fn draft(
             .zip(files)
             .find_map(|(e, f)| get(e).map(|v| (v, f.as_str())))
     };
-    let mut field =
-        |name: &str, flag: &str, given: Option<f64>, from_exif: Option<(f64, &str)>| match (
-            given, from_exif,
-        ) {
-            (Some(v), _) => {
-                provenance.push(format!("camera.{name} = {v}: given ({flag})"));
-                v
-            }
-            (None, Some((v, file))) => {
-                provenance.push(format!("camera.{name} = {v}: from the EXIF of {file}"));
-                v
-            }
-            (None, None) => {
-                missing.push(format!("camera.{name} is not in the EXIF: give {flag}"));
-                f64::NAN
-            }
-        };
+    let mut field = |name: &'static str, given: Option<f64>, from_exif: Option<(f64, &str)>| match (
+        given, from_exif,
+    ) {
+        (Some(v), _) => {
+            provenance.push(format!("camera.{name} = {v}: given"));
+            v
+        }
+        (None, Some((v, file))) => {
+            provenance.push(format!("camera.{name} = {v}: from the EXIF of {file}"));
+            v
+        }
+        (None, None) => {
+            missing.push(name);
+            f64::NAN
+        }
+    };
     let pixel_pitch_um = field(
         "pixel_pitch_um",
-        "--pixel-pitch-um",
         opts.pixel_pitch_um,
         found(|e| e.pixel_pitch_um),
     );
     let focal_length_mm = field(
         "focal_length_mm",
-        "--focal-length-mm",
         opts.focal_length_mm,
         found(|e| e.focal_length_mm),
     );
-    let f_number = field(
-        "f_number",
-        "--f-number",
-        opts.f_number,
-        found(|e| e.f_number),
-    );
+    let f_number = field("f_number", opts.f_number, found(|e| e.f_number));
     if !missing.is_empty() {
         return Err(InitError::Missing(missing));
     }
@@ -330,9 +323,10 @@ pub fn draft(
     let focus: Vec<(Option<f64>, Option<f64>)> = match (opts.focus_m, exif_distances) {
         (Some([near, far]), _) => {
             if !(near > 0.0 && far > near && far.is_finite()) {
-                return Err(InitError::Invalid(format!(
-                    "--focus-near-m {near} and --focus-far-m {far}: need 0 < near < far"
-                )));
+                return Err(InitError::FocusRange {
+                    near_m: near,
+                    far_m: far,
+                });
             }
             let spacing = opts.spacing.unwrap_or(Spacing::Dioptres);
             provenance.push(format!(
@@ -360,8 +354,8 @@ pub fn draft(
         }
         (None, None) => {
             provenance.push(format!(
-                "order-only stack: no focus distance is known (give --focus-near-m and \
-                 --focus-far-m for metric depth); focus_index = place in the sweep, {}",
+                "order-only stack: no focus distance is known (a focus range gives metric \
+                 depth); focus_index = place in the sweep, {}",
                 sweep_words(far_to_near)
             ));
             (0..n).map(|i| (None, Some(place(i) as f64))).collect()
@@ -674,12 +668,17 @@ mod tests {
     }
 
     #[test]
-    fn draft_names_every_missing_field_with_its_flag() {
+    fn draft_names_every_missing_field_at_once() {
         let err = draft(&files(3), (8, 6), &[], &InitOptions::default(), false).unwrap_err();
-        let msg = err.to_string();
-        for flag in ["--pixel-pitch-um", "--focal-length-mm", "--f-number"] {
-            assert!(msg.contains(flag), "{msg}");
-        }
+        assert!(
+            matches!(&err, InitError::Missing(m) if m == &["pixel_pitch_um", "focal_length_mm", "f_number"]),
+            "{err:?}"
+        );
+        assert!(
+            err.to_string()
+                .contains("camera.f_number are not in the EXIF"),
+            "{err}"
+        );
         let exif = vec![
             ExifFields {
                 focal_length_mm: Some(4.0),
@@ -688,13 +687,14 @@ mod tests {
             };
             3
         ];
-        let msg = draft(&files(3), (8, 6), &exif, &InitOptions::default(), false)
-            .unwrap_err()
-            .to_string();
+        let err = draft(&files(3), (8, 6), &exif, &InitOptions::default(), false).unwrap_err();
         assert!(
-            msg.contains("--pixel-pitch-um") && !msg.contains("--f-number"),
-            "{msg}"
+            matches!(&err, InitError::Missing(m) if m == &["pixel_pitch_um"]),
+            "{err:?}"
         );
+        assert!(err
+            .to_string()
+            .contains("camera.pixel_pitch_um is not in the EXIF: give it"));
     }
 
     #[test]
