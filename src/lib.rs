@@ -21,5 +21,6 @@ pub mod products;
 pub mod reconstruct;
 pub mod service;
 pub mod servo;
+pub mod sim_rig;
 pub mod stack;
 pub mod store;

@@ -10,11 +10,9 @@
     clippy::let_underscore_must_use
 )]
 
-use std::io::{BufRead, BufReader, Write};
 use std::net::Ipv4Addr;
 use std::path::{Path, PathBuf};
-use std::process::{Child, ChildStdin, Command, Stdio};
-use std::sync::mpsc;
+use std::process::{Command, Stdio};
 use std::time::Duration;
 
 use focusd::camera::{
@@ -22,6 +20,7 @@ use focusd::camera::{
     TriggerMode,
 };
 use focusd::imageio::PixelData;
+use focusd::sim_rig::{RigOptions, SimRig};
 use serde_json::Value;
 
 fn sim_binary() -> PathBuf {
@@ -40,71 +39,22 @@ fn scene(name: &str) -> PathBuf {
         .join(name)
 }
 
-/// A running `focusd-sim rig`, driven through its stdin control channel; killed on drop.
-struct Rig {
-    child: Child,
-    stdin: ChildStdin,
-    lines: mpsc::Receiver<String>,
-}
+/// A running `focusd-sim rig` on the test plane (the library's harness).
+struct Rig(SimRig);
 
 impl Rig {
     fn start(ip: Ipv4Addr, extra: &[&str]) -> Rig {
-        let mut child = Command::new(sim_binary())
-            .args(["rig", "--scene"])
-            .arg(scene("test_plane.toml"))
-            .args(["--camera-ip", &ip.to_string(), "--exit-on-eof"])
-            .args(extra)
-            .stdin(Stdio::piped())
-            .stdout(Stdio::piped())
-            .spawn()
-            .expect("spawn focusd-sim rig");
-        let stdin = child.stdin.take().expect("rig stdin");
-        let stdout = child.stdout.take().expect("rig stdout");
-        let (tx, lines) = mpsc::channel();
-        std::thread::spawn(move || {
-            for line in BufReader::new(stdout).lines() {
-                let Ok(line) = line else { break };
-                if tx.send(line).is_err() {
-                    break;
-                }
-            }
-        });
-        let mut rig = Rig {
-            child,
-            stdin,
-            lines,
-        };
-        let ready = rig.read();
-        assert_eq!(ready["event"], "ready", "rig did not start: {ready}");
-        rig
-    }
-
-    fn read(&mut self) -> Value {
-        let line = self
-            .lines
-            .recv_timeout(Duration::from_secs(60))
-            .expect("rig reply");
-        serde_json::from_str(&line).unwrap_or_else(|e| panic!("rig said {line:?}: {e}"))
+        let opts =
+            RigOptions::new(sim_binary(), scene("test_plane.toml"), ip).args(extra.iter().copied());
+        Rig(SimRig::start(&opts).unwrap_or_else(|e| panic!("rig did not start: {e}")))
     }
 
     fn command(&mut self, line: &str) -> Value {
-        writeln!(self.stdin, "{line}").expect("write to rig");
-        self.stdin.flush().expect("flush rig stdin");
-        let reply = self.read();
-        assert_eq!(reply["ok"], true, "{line}: {reply}");
-        reply
+        self.0.command(line).unwrap_or_else(|e| panic!("rig: {e}"))
     }
 
     fn kill(mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-    }
-}
-
-impl Drop for Rig {
-    fn drop(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
+        self.0.kill();
     }
 }
 

@@ -14,10 +14,11 @@
 use std::io::{BufRead, BufReader, Read, Write};
 use std::net::{Ipv4Addr, SocketAddr, TcpStream};
 use std::path::{Path, PathBuf};
-use std::process::{Child, ChildStdin, Command, Stdio};
+use std::process::{Child, Command, Stdio};
 use std::sync::mpsc;
 use std::time::{Duration, Instant};
 
+use focusd::sim_rig::{RigOptions, SimRig};
 use serde_json::{json, Value};
 
 fn bin(name: &str) -> PathBuf {
@@ -42,76 +43,26 @@ fn repo(rel: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join(rel)
 }
 
-/// A running rig, driven through its stdin control channel.
+/// A running rig (the library's harness), with where its servo link is.
 struct Rig {
-    child: Child,
-    stdin: ChildStdin,
-    lines: mpsc::Receiver<String>,
-    ready: Value,
+    inner: SimRig,
     link: PathBuf,
 }
 
 impl Rig {
     fn start(ip: Ipv4Addr, dir: &Path, scene: &str, extra: &[&str]) -> Rig {
         let link = dir.join("servo.pty");
-        let mut child = Command::new(bin("focusd-sim"))
-            .args(["rig", "--scene"])
-            .arg(repo(&format!("sim/scenes/{scene}")))
-            .args([
-                "--camera-ip",
-                &ip.to_string(),
-                "--exit-on-eof",
-                "--servo-link",
-            ])
-            .arg(&link)
-            .args(extra)
-            .stdin(Stdio::piped())
-            .stdout(Stdio::piped())
-            .spawn()
-            .expect("spawn focusd-sim rig");
-        let stdin = child.stdin.take().unwrap();
-        let stdout = child.stdout.take().unwrap();
-        let (tx, lines) = mpsc::channel();
-        std::thread::spawn(move || {
-            for line in BufReader::new(stdout).lines().map_while(Result::ok) {
-                if tx.send(line).is_err() {
-                    break;
-                }
-            }
-        });
-        let mut rig = Rig {
-            child,
-            stdin,
-            lines,
-            ready: Value::Null,
-            link,
-        };
-        rig.ready = rig.read();
-        assert_eq!(rig.ready["event"], "ready", "rig: {}", rig.ready);
-        rig
-    }
-
-    fn read(&mut self) -> Value {
-        let line = self
-            .lines
-            .recv_timeout(Duration::from_secs(60))
-            .expect("rig reply");
-        serde_json::from_str(&line).unwrap_or_else(|e| panic!("rig said {line:?}: {e}"))
+        let opts = RigOptions::new(bin("focusd-sim"), repo(&format!("sim/scenes/{scene}")), ip)
+            .servo_link(&link)
+            .args(extra.iter().copied());
+        let inner = SimRig::start(&opts).unwrap_or_else(|e| panic!("rig: {e}"));
+        Rig { inner, link }
     }
 
     fn command(&mut self, line: &str) -> Value {
-        writeln!(self.stdin, "{line}").unwrap();
-        self.stdin.flush().unwrap();
-        let r = self.read();
-        assert_eq!(r["ok"], true, "{line}: {r}");
-        r
-    }
-}
-
-impl Drop for Rig {
-    fn drop(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
+        self.inner
+            .command(line)
+            .unwrap_or_else(|e| panic!("rig: {e}"))
     }
 }
 
@@ -132,25 +83,16 @@ impl Daemon {
         extra_env: &[(&str, &str)],
     ) -> Daemon {
         let addr = SocketAddr::from(([127, 0, 0, 1], port));
-        let r = &rig.ready;
         let mut env: Vec<(String, String)> = vec![
             ("FOCUSD__SERVER__LISTEN".into(), addr.to_string()),
             (
                 "FOCUSD__STORAGE__DATA_DIR".into(),
                 data.display().to_string(),
             ),
-            ("FOCUSD__SERVO__PORT".into(), rig.link.display().to_string()),
-            ("FOCUSD__CAMERA__DEVICE".into(), ip.to_string()),
-            (
-                "FOCUSD__CAMERA__PIXEL_PITCH_UM".into(),
-                r["pixel_pitch_um"].to_string(),
-            ),
-            (
-                "FOCUSD__CAMERA__FOCAL_LENGTH_MM".into(),
-                r["focal_length_mm"].to_string(),
-            ),
-            ("FOCUSD__CAMERA__F_NUMBER".into(), r["f_number"].to_string()),
         ];
+        // The servo link, the camera, and the lens the rig simulates.
+        assert_eq!(rig.inner.camera_ip(), ip);
+        env.extend(rig.inner.daemon_env());
         for (k, v) in extra_env {
             env.push((k.to_string(), v.to_string()));
         }

@@ -3,15 +3,16 @@
 //! `focusd serve` against it with the shipped config, triggers one capture over REST, waits,
 //! downloads the results into `--out` and prints a summary.
 
-use std::io::{BufRead, BufReader, Write};
+use std::io::Write;
 use std::net::{Ipv4Addr, SocketAddr};
 use std::path::{Path, PathBuf};
-use std::process::{Child, ChildStdin, Command, ExitCode, Stdio};
-use std::sync::mpsc;
+use std::process::{Child, Command, ExitCode, Stdio};
 use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context};
 use serde_json::{json, Value};
+
+use focusd::sim_rig::{sim_binary_beside, RigOptions, SimRig};
 
 use super::http;
 
@@ -96,18 +97,6 @@ impl Drop for Guard {
     }
 }
 
-/// The rig's control channel; closing it (drop) ends the rig. Give it a moment to exit by
-/// itself before its guard kills it.
-struct RigStdin(Option<ChildStdin>);
-
-impl Drop for RigStdin {
-    fn drop(&mut self) {
-        if self.0.take().is_some() {
-            std::thread::sleep(Duration::from_millis(300));
-        }
-    }
-}
-
 impl Guard {
     /// The child's exit status, if it has exited.
     fn exited(&mut self) -> Option<std::process::ExitStatus> {
@@ -129,10 +118,8 @@ fn daemon_exited(status: std::process::ExitStatus, log: &Path) -> anyhow::Error 
 /// The `focusd-sim` binary: beside this one (cargo's target dir), else on `PATH`.
 fn sim_binary() -> PathBuf {
     std::env::current_exe()
-        .ok()
-        .and_then(|e| e.parent().map(|d| d.join("focusd-sim")))
-        .filter(|p| p.is_file())
-        .unwrap_or_else(|| PathBuf::from("focusd-sim"))
+        .map(|e| sim_binary_beside(&e))
+        .unwrap_or_else(|_| PathBuf::from("focusd-sim"))
 }
 
 pub fn run(args: DemoArgs) -> anyhow::Result<ExitCode> {
@@ -160,70 +147,33 @@ pub fn run(args: DemoArgs) -> anyhow::Result<ExitCode> {
         "demo: starting the simulated rig ({})",
         args.scene.display()
     );
-    let mut rig_cmd = Command::new(sim_binary());
-    rig_cmd
-        .arg("rig")
-        .arg("--scene")
-        .arg(&args.scene)
-        .arg("--camera-ip")
-        .arg(args.camera_ip.to_string())
-        .arg("--servo-link")
-        .arg(&link)
-        .arg("--exit-on-eof")
-        .stdin(Stdio::piped())
-        .stdout(Stdio::piped());
+    let mut opts = RigOptions::new(sim_binary(), &args.scene, args.camera_ip).servo_link(&link);
     // Its own process group: a Ctrl-C at the terminal reaches the demo and the daemon, and the
     // rig ends by EOF on its control channel (removing an address it added), not by SIGINT.
-    std::os::unix::process::CommandExt::process_group(&mut rig_cmd, 0);
+    opts.own_process_group = true;
     if args.camera_ip != Ipv4Addr::LOCALHOST {
-        rig_cmd.arg("--add-address");
+        opts.args.push("--add-address".into());
     }
     if let Some(s) = args.samples {
-        rig_cmd.arg("--samples").arg(s.to_string());
+        opts = opts.args(["--samples".to_string(), s.to_string()]);
     }
     if let Some(s) = &args.sensor {
-        rig_cmd.arg("--sensor").arg(s);
+        opts = opts.args(["--sensor", s]);
     }
     // Renders are kept: the first run ray-traces every lens position, later runs of the same
     // scene and settings read them back.
     match args.render_cache.as_deref() {
         Some("none") => {}
-        Some(dir) => {
-            rig_cmd.arg("--render-cache").arg(dir);
-        }
+        Some(dir) => opts = opts.args(["--render-cache", dir]),
         None => {
-            rig_cmd
-                .arg("--render-cache")
-                .arg(args.out.join("render-cache"));
+            opts = opts.args([
+                std::ffi::OsString::from("--render-cache"),
+                args.out.join("render-cache").into_os_string(),
+            ])
         }
     }
-    let mut rig_child = rig_cmd
-        .spawn()
-        .context("starting focusd-sim (build the workspace: cargo build --release --workspace)")?;
-    let rig_stdin = rig_child.stdin.take();
-    let rig_stdout = rig_child.stdout.take().context("rig stdout")?;
-    let rig = Guard(Some(rig_child));
-    // Declared after the guard, so dropped before it on every path: the rig sees EOF and exits
-    // by itself (removing an address it added) before the guard would kill it.
-    let rig_stdin = RigStdin(rig_stdin);
-    let (tx, rx) = mpsc::channel::<String>();
-    std::thread::spawn(move || {
-        for line in BufReader::new(rig_stdout).lines().map_while(Result::ok) {
-            if tx.send(line).is_err() {
-                break;
-            }
-        }
-    });
-    let ready: Value = loop {
-        let line = rx
-            .recv_timeout(Duration::from_secs(120))
-            .context("the simulated rig did not start within 120 s")?;
-        if let Ok(v) = serde_json::from_str::<Value>(&line) {
-            if v["event"] == "ready" {
-                break v;
-            }
-        }
-    };
+    let rig = SimRig::start(&opts).context("the simulated rig did not start")?;
+    let ready = rig.ready().clone();
 
     // 2. The daemon, configured for the rig.
     let addr = SocketAddr::from(([127, 0, 0, 1], args.port));
@@ -236,12 +186,11 @@ pub fn run(args: DemoArgs) -> anyhow::Result<ExitCode> {
     if args.config.is_file() {
         serve_cmd.arg("--config").arg(&args.config);
     }
-    let f = |k: &str| ready[k].as_f64().map(|v| v.to_string());
     serve_cmd
         .env("FOCUSD__SERVER__LISTEN", addr.to_string())
         .env("FOCUSD__STORAGE__DATA_DIR", &data_dir)
-        .env("FOCUSD__SERVO__PORT", &link)
-        .env("FOCUSD__CAMERA__DEVICE", args.camera_ip.to_string())
+        // The servo link, the camera and the lens the rig simulates.
+        .envs(rig.daemon_env())
         // The simulated rig renders each new lens position while its servo holds the move open
         // (seconds per frame at full size): give moves and frames the time.
         .env("FOCUSD__CAMERA__FRAME_TIMEOUT_MS", "60000")
@@ -249,15 +198,6 @@ pub fn run(args: DemoArgs) -> anyhow::Result<ExitCode> {
         .stdin(Stdio::null())
         .stdout(log.try_clone()?)
         .stderr(log);
-    for (key, field) in [
-        ("FOCUSD__CAMERA__PIXEL_PITCH_UM", "pixel_pitch_um"),
-        ("FOCUSD__CAMERA__FOCAL_LENGTH_MM", "focal_length_mm"),
-        ("FOCUSD__CAMERA__F_NUMBER", "f_number"),
-    ] {
-        if let Some(v) = f(field) {
-            serve_cmd.env(key, v);
-        }
-    }
     if args.detector != "none" {
         match focusd::detect::config::ModelConfig::load(Path::new(&args.detector)) {
             Ok(m) if m.path.is_file() => {
@@ -461,8 +401,7 @@ pub fn run(args: DemoArgs) -> anyhow::Result<ExitCode> {
     }
     stop(serve, Duration::from_secs(10));
     // EOF on its control channel ends the rig (which then removes an address it added to lo).
-    drop(rig_stdin);
-    wait_exit(rig, Duration::from_secs(5));
+    drop(rig);
     Ok(ExitCode::SUCCESS)
 }
 
@@ -683,19 +622,6 @@ fn download(addr: SocketAddr, location: &str, name: &str, to: &Path) -> anyhow::
     let mut f = std::fs::File::create(to).with_context(|| format!("writing {}", to.display()))?;
     f.write_all(&r.body)?;
     Ok(to.to_path_buf())
-}
-
-/// Wait up to `grace` for the child to exit by itself, then stop it.
-fn wait_exit(mut guard: Guard, grace: Duration) {
-    let until = Instant::now() + grace;
-    while Instant::now() < until {
-        if guard.exited().is_some() {
-            guard.0 = None;
-            return;
-        }
-        std::thread::sleep(Duration::from_millis(50));
-    }
-    stop(guard, Duration::from_secs(2));
 }
 
 /// SIGTERM, then SIGKILL after `grace`.
