@@ -58,14 +58,14 @@ fn start_with(token: &str, queue_capacity: usize, server_env: &[(&str, &str)]) -
     let (calibration, sweeps) = focusd::service::calibration::Session::new();
     let state = AppState::new(Inner {
         config,
-        store,
+        store: focusd::service::db::Db::new(store),
         events: Bus::new(64),
         metrics: Arc::new(Metrics::new()),
         queue: tx,
         device: dev_rx,
         calibration,
         // No camera task: previews answer 503.
-        preview: mpsc::channel(1).0,
+        preview: api::Previews::new(mpsc::channel(1).0),
     });
     let listener = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
     let addr = listener.local_addr().unwrap();

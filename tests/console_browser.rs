@@ -414,12 +414,38 @@ fn the_console_shows_devices_triggers_a_capture_reads_depth_and_draws_the_cloud(
     b.screenshot(&shots.join("bad-trigger.png"));
 
     // A capture from the form reaches done on screen (from the event stream).
-    b.type_into("#trigger-form input[name=frames]", "3");
+    b.type_into("#trigger-form input[name=frames]", "4");
     b.click("#trigger-submit");
     let note = b.wait_text("#trigger-note", Duration::from_secs(10), |t| {
         t.starts_with("capture ")
     });
     let id = note.split_whitespace().nth(1).unwrap().to_string();
+    // While it acquires, the camera is the capture's: a preview is refused, never taken
+    // between its frames.
+    let state = |id: &str| -> Value {
+        let (s, b) = http(addr, "GET", &format!("/v1/captures/{id}"), None);
+        assert_eq!(s, 200);
+        serde_json::from_slice(&b).unwrap()
+    };
+    let until = Instant::now() + Duration::from_secs(120);
+    loop {
+        let v = state(&id);
+        if v["state"] == "acquiring" && v["progress"]["frame"].as_u64() >= Some(1) {
+            break;
+        }
+        assert!(
+            matches!(v["state"].as_str(), Some("queued" | "acquiring")),
+            "the capture left acquiring before a frame was seen: {v}"
+        );
+        assert!(Instant::now() < until, "not acquiring: {v}");
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    let (status, body) = http(addr, "GET", "/v1/device/preview.jpg?max_width=64", None);
+    let still = state(&id)["state"] == "acquiring";
+    eprintln!("a preview asked during the acquisition: {status} (still acquiring: {still})");
+    if still {
+        assert_eq!(status, 409, "{}", String::from_utf8_lossy(&body));
+    }
     assert_eq!(b.text("#trigger-form .err[data-for=frames]"), "");
     let row = format!("#captures tr[data-id=\"{id}\"] td.state");
     b.wait_text(&row, Duration::from_secs(300), |t| {
@@ -453,8 +479,8 @@ fn the_console_shows_devices_triggers_a_capture_reads_depth_and_draws_the_cloud(
     );
     // The pointer sat right of and above the centre.
     assert!(x > map.width / 2 && y < map.height / 2, "({x}, {y})");
-    // The frames strip has the three frames, with their focus distances.
-    let frames = b.wait_text("#frames", Duration::from_secs(10), |t| t.contains("#2"));
+    // The frames strip has the four frames, with their focus distances.
+    let frames = b.wait_text("#frames", Duration::from_secs(10), |t| t.contains("#3"));
     assert!(frames.contains(" m"), "{frames}");
 
     // The 3D view draws points: pixels other than the background.

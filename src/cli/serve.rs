@@ -210,13 +210,13 @@ async fn serve(
     let listen = config.server.listen;
     let state = AppState::new(Inner {
         config,
-        store: store.clone(),
+        store: focusd::service::db::Db::new(store.clone()),
         events: Bus::new(256),
         metrics: Arc::new(Metrics::new()),
         queue: queue_tx,
         device: device_rx.clone(),
         calibration,
-        preview,
+        preview: api::Previews::new(preview),
     });
     let orchestrator = tokio::spawn(orchestrator::run(
         state.clone(),

@@ -24,7 +24,7 @@ use super::request;
 use super::routes::RESULTS;
 pub use super::routes::{Route, ROUTES};
 use crate::config::Config;
-use crate::store::{CaptureId, CaptureRecord, CaptureState, Store, StoreError};
+use crate::store::{CaptureId, CaptureRecord, CaptureState, StoreError};
 
 /// What the device tasks report for `/v1/device` and `/readyz`.
 #[derive(Debug, Clone, Default, Serialize)]
@@ -40,6 +40,22 @@ pub struct DeviceState {
 
 /// One preview frame asked of the task that owns the camera, answered on the oneshot.
 pub type PreviewReply = oneshot::Sender<Result<crate::imageio::Image, PreviewError>>;
+
+/// The way to the camera task for previews: one preview at a time.
+pub struct Previews {
+    tx: mpsc::Sender<PreviewReply>,
+    one: tokio::sync::Semaphore,
+}
+
+impl Previews {
+    /// Previews asked on `tx` (answered by `orchestrator::answer_previews`).
+    pub fn new(tx: mpsc::Sender<PreviewReply>) -> Self {
+        Previews {
+            tx,
+            one: tokio::sync::Semaphore::new(1),
+        }
+    }
+}
 
 /// Why no preview frame came.
 #[derive(Debug, Clone, thiserror::Error)]
@@ -66,15 +82,16 @@ pub struct AppState(Arc<Inner>);
 
 pub struct Inner {
     pub config: Config,
-    pub store: Arc<Store>,
+    /// The capture store, its blocking calls kept off the runtime's threads.
+    pub store: super::db::Db,
     pub events: Bus,
     pub metrics: Arc<Metrics>,
     pub queue: mpsc::Sender<Job>,
     pub device: watch::Receiver<DeviceState>,
     /// The lens calibration in progress (`/v1/calibrations`).
     pub calibration: super::calibration::Session,
-    /// Preview frames (`/v1/device/preview.jpg`), one asked at a time.
-    pub preview: mpsc::Sender<PreviewReply>,
+    /// Preview frames (`/v1/device/preview.jpg`), one at a time.
+    pub preview: Previews,
 }
 
 impl AppState {
@@ -430,7 +447,8 @@ struct SizeQuery {
     max_width: Option<usize>,
 }
 
-/// The largest `max_width` served: larger asks get the full frame (routes that have one).
+/// The largest `max_width` accepted (a larger one is a 400; without `max_width`, the frame
+/// routes send the full frame).
 const MAX_THUMBNAIL_WIDTH: usize = 4096;
 
 fn max_width(q: Result<Query<SizeQuery>, QueryRejection>) -> Result<Option<usize>, ApiError> {
@@ -476,16 +494,18 @@ async fn device_preview(
     q: Result<Query<SizeQuery>, QueryRejection>,
 ) -> Result<Response, ApiError> {
     let width = max_width(q)?.unwrap_or(640);
-    let (tx, rx) = oneshot::channel();
-    st.0.preview.try_send(tx).map_err(|e| match e {
-        mpsc::error::TrySendError::Full(_) => ApiError::new(
+    let _one = st.0.preview.one.try_acquire().map_err(|_| {
+        ApiError::new(
             StatusCode::TOO_MANY_REQUESTS,
             "a preview frame is being taken; ask again when it has come",
-        ),
-        mpsc::error::TrySendError::Closed(_) => {
-            ApiError::new(StatusCode::SERVICE_UNAVAILABLE, "no camera task is running")
-        }
+        )
     })?;
+    let (tx, rx) = oneshot::channel();
+    st.0.preview
+        .tx
+        .send(tx)
+        .await
+        .map_err(|_| ApiError::new(StatusCode::SERVICE_UNAVAILABLE, "no camera task is running"))?;
     let frame = match tokio::time::timeout(PREVIEW_TIMEOUT, rx).await {
         Ok(Ok(Ok(img))) => img,
         Ok(Ok(Err(e @ PreviewError::Busy))) => {
@@ -940,7 +960,9 @@ async fn list_captures(
     let next = (records.len() == limit)
         .then(|| records.last().map(|r| r.id.to_string()))
         .flatten();
-    let items: Vec<CaptureView> = records.into_iter().map(|r| view(&st, r)).collect();
+    // view() reads each capture's timings and camera files.
+    let items: Vec<CaptureView> =
+        super::db::blocking(|| records.into_iter().map(|r| view(&st, r)).collect());
     Ok(Json(json!({"captures": items, "next_before": next})))
 }
 
@@ -949,7 +971,8 @@ async fn get_capture(
     Path(id): Path<String>,
 ) -> Result<Json<CaptureView>, ApiError> {
     let id = CaptureId::parse(&id)?;
-    Ok(Json(view(&st, st.0.store.get(id)?)))
+    let rec = st.0.store.get(id)?;
+    Ok(Json(super::db::blocking(|| view(&st, rec))))
 }
 
 async fn delete_capture(

@@ -3,6 +3,7 @@
 pub mod api;
 pub mod calibration;
 pub mod console;
+pub mod db;
 pub mod events;
 pub mod metrics;
 pub mod openapi;

@@ -11,6 +11,7 @@ use tokio::sync::{mpsc, Mutex, Semaphore};
 use tracing::Instrument;
 
 use super::api::{AppState, Job};
+use super::db::blocking;
 use super::events::{Event, Step};
 use super::metrics::Metrics;
 use super::request::Output;
@@ -68,6 +69,10 @@ pub async fn answer_previews(
 ) {
     use super::api::PreviewError;
     while let Some(reply) = requests.recv().await {
+        // Its client has gone: take no frame for nobody.
+        if reply.is_closed() {
+            continue;
+        }
         let answer = match devices.camera.try_lock() {
             Err(_) => Err(PreviewError::Busy),
             Ok(camera) => match camera.as_ref() {
@@ -142,8 +147,8 @@ async fn merge_detections(
         results.push(r);
     }
     let dir = state.inner().store.capture_dir(id);
-    let stack =
-        crate::stack::Stack::open(&dir).map_err(|e| format!("reading the stack back: {e}"))?;
+    let stack = blocking(|| crate::stack::Stack::open(&dir))
+        .map_err(|e| format!("reading the stack back: {e}"))?;
     let mut per_frame = Vec::with_capacity(results.len());
     for r in results {
         let Some(k) = stack
@@ -159,13 +164,13 @@ async fn merge_detections(
             ..r.detections
         });
     }
-    let path = {
+    let path = blocking(|| {
         let d = detector
             .lock()
             .map_err(|_| "the detector panicked".to_string())?;
         let params = merge_params(&d, &stack);
-        write_detections(state, id, &d, &stack, merge(&per_frame, &params))?
-    };
+        write_detections(state, id, &d, &stack, merge(&per_frame, &params))
+    })?;
     timings.detect_s = t.elapsed().as_secs_f64();
     state
         .inner()
@@ -678,7 +683,7 @@ async fn process(
         mut timings,
         detections,
     } = acquired;
-    let mut job = match job.map_or_else(|| stored_job(&state, id), Ok) {
+    let mut job = match job.map_or_else(|| blocking(|| stored_job(&state, id)), Ok) {
         Ok(j) => j,
         Err(e) => return fail(&state, id, &e),
     };

@@ -47,17 +47,25 @@ function askToken(why) {
     const dlg = $('auth');
     $('auth-error').textContent = why || '';
     $('auth-token').value = '';
-    const done = (ev) => {
-      ev.preventDefault();
-      sessionStorage.setItem(TOKEN_KEY, $('auth-token').value.trim());
-      $('auth-form').removeEventListener('submit', done);
-      dlg.close();
+    // Submitted, or dismissed (Esc): either way the waiting requests go on (a dismissed
+    // prompt leaves them to fail with the API's 401), and the next 401 asks again.
+    const finish = (submitted) => {
+      $('auth-form').removeEventListener('submit', onSubmit);
+      dlg.removeEventListener('close', onClose);
+      if (dlg.open) dlg.close();
       authPrompt = null;
       resolve();
       // What failed for want of the token is read again with it.
-      setTimeout(() => { refreshDevice(); route(); }, 0);
+      if (submitted) setTimeout(() => { refreshDevice(); route(); }, 0);
     };
-    $('auth-form').addEventListener('submit', done);
+    const onSubmit = (ev) => {
+      ev.preventDefault();
+      sessionStorage.setItem(TOKEN_KEY, $('auth-token').value.trim());
+      finish(true);
+    };
+    const onClose = () => finish(false);
+    $('auth-form').addEventListener('submit', onSubmit);
+    dlg.addEventListener('close', onClose);
     if (!dlg.open) dlg.showModal();
   });
   return authPrompt;
@@ -107,6 +115,8 @@ async function followEvents() {
       if (!resp.ok || !resp.body) throw new Error('events: ' + resp.status);
       setLink(true);
       backoff = 500;
+      // Events sent while the stream was down are gone: read the state again.
+      resync();
       const reader = resp.body.getReader();
       const dec = new TextDecoder();
       let buf = '';
@@ -140,6 +150,14 @@ async function followEvents() {
   }
 }
 
+function resync() {
+  refreshList();
+  if (currentView === 'capture' && shownCapture) {
+    shownFinal = null;
+    openCapture(shownCapture);
+  }
+}
+
 function dispatch(event, text) {
   let payload;
   try { payload = JSON.parse(text); } catch (_) { return; }
@@ -156,6 +174,7 @@ function setLink(up) {
 // ---------------------------------------------------------------- devices and preview
 
 let capturing = false;
+const acquiring = new Set();
 
 /** Rows of [label, value] into a two-column table. */
 function kvRows(table, pairs) {
@@ -199,6 +218,7 @@ function cameraRows(camera) {
 }
 
 async function refreshDevice() {
+  if (authPrompt) return; // asked for the token already
   try {
     const d = await getJson('/v1/device');
     const r = $('ready');
@@ -259,6 +279,12 @@ function fieldSlot(form, field) {
   return form.querySelector('.err[data-for="' + root + '"]');
 }
 
+/** The fields the browser could not read as numbers (a typo such as `1e`): named, not dropped. */
+function unreadable(form) {
+  return ['frames', 'focus_near_m', 'focus_far_m']
+    .filter((n) => form.querySelector('[name="' + n + '"]').validity.badInput);
+}
+
 function triggerBody(form) {
   const body = {};
   const fd = new FormData(form);
@@ -282,6 +308,14 @@ async function submitTrigger(ev) {
   const form = $('trigger-form');
   clearFieldErrors(form);
   $('trigger-note').textContent = '';
+  const bad = unreadable(form);
+  if (bad.length) {
+    for (const n of bad) {
+      fieldSlot(form, n).textContent = 'not a number';
+      form.querySelector('[name="' + n + '"]').classList.add('invalid');
+    }
+    return;
+  }
   const button = $('trigger-submit');
   button.disabled = true;
   try {
@@ -351,10 +385,14 @@ function captureRow(c) {
     }, final ? 'delete' : 'cancel')));
 }
 
+let listGeneration = 0;
+
 async function refreshList() {
+  const mine = ++listGeneration;
   const q = '/v1/captures?limit=' + PAGE + (pageBefore ? '&before=' + pageBefore : '');
   try {
     const page = await getJson(q);
+    if (mine !== listGeneration) return; // a newer read is on its way
     const body = $('captures').querySelector('tbody');
     body.replaceChildren();
     rows.clear();
@@ -367,17 +405,21 @@ async function refreshList() {
     olderBefore = page.next_before;
     $('page-older').disabled = !olderBefore;
     $('page-newest').disabled = !pageBefore;
-    capturing = page.captures.some((c) => c.state === 'acquiring');
+    acquiring.clear();
+    for (const c of page.captures) if (c.state === 'acquiring') acquiring.add(c.id);
+    capturing = acquiring.size > 0;
   } catch (e) {
     console.warn('captures:', e.message);
   }
 }
 
 function onProgress(event, e) {
-  if (event === 'lagged') { refreshList(); return; }
+  if (event === 'lagged') { resync(); return; }
   if (event !== 'progress') return;
-  // One capture acquires at a time: its events say when the camera is free again.
-  capturing = e.state === 'acquiring';
+  // Which captures hold the camera now (one at a time, but events of others interleave).
+  if (e.state === 'acquiring') acquiring.add(e.capture);
+  else acquiring.delete(e.capture);
+  capturing = acquiring.size > 0;
   const row = rows.get(e.capture);
   if (!row) {
     if (!pageBefore) refreshList();
@@ -460,13 +502,38 @@ function downloadLink(path, name, label = name) {
   }, label);
 }
 
+/** Empty the capture page's pictures, readout and cloud (another capture is coming). */
+function clearCapturePage() {
+  for (const id of ['allfocus', 'depth', 'confidence']) {
+    const c = $(id);
+    c.width = 1;
+    c.height = 1;
+  }
+  $('depth-bar').getContext('2d').clearRect(0, 0, $('depth-bar').width, $('depth-bar').height);
+  depthMap = null;
+  $('depth-readout').textContent = '';
+  $('targets-note').textContent = '';
+  $('frames').replaceChildren();
+  $('downloads').replaceChildren();
+  $('cloud-select').replaceChildren();
+  $('cloud-note').textContent = '';
+  viewer.count = 0;
+  drawCloud();
+  for (const u of thumbnailUrls.splice(0)) URL.revokeObjectURL(u);
+}
+
 async function openCapture(id) {
   const mine = ++openGeneration;
+  if (drawnCapture !== id) {
+    clearCapturePage();
+    drawnCapture = id;
+  }
   shownCapture = id;
   let c;
   try {
     c = await getJson('/v1/captures/' + id);
   } catch (e) {
+    if (mine !== openGeneration) return;
     $('cap-id').textContent = id;
     $('cap-error').textContent = e.message;
     return;
@@ -481,13 +548,15 @@ async function openCapture(id) {
   showTimings(c.timings && Object.keys(c.timings).length ? c.timings : null);
   if (final && shownFinal === id) return; // its results are drawn already
   shownFinal = final ? id : null;
-  for (const u of thumbnailUrls.splice(0)) URL.revokeObjectURL(u);
+  clearCapturePage();
   const base = '/v1/captures/' + id;
   const dl = $('downloads');
-  dl.replaceChildren();
   showFrames(base, mine);
   if (c.state !== 'done') {
-    dl.textContent = c.state === 'failed' ? 'no results: the capture failed' : 'results come when it is done';
+    dl.textContent = {
+      failed: 'no results: the capture failed',
+      cancelled: 'no results: the capture was cancelled',
+    }[c.state] || 'results come when it is done';
     return;
   }
   for (const name of RESULT_NAMES) dl.append(downloadLink(base + '/' + name, name));
@@ -507,19 +576,23 @@ async function openCapture(id) {
 }
 
 let openGeneration = 0;
+/** The capture whose page is drawn (null: none). */
+let drawnCapture = null;
 /** The frame strip's object URLs, released when the page is drawn again. */
 const thumbnailUrls = [];
 
 async function showFrames(base, mine) {
   const strip = $('frames');
-  strip.replaceChildren();
   let list;
   try {
     list = await getJson(base + '/frames');
   } catch (e) {
-    strip.textContent = e.message;
+    if (mine === openGeneration) strip.textContent = e.message;
     return;
   }
+  if (mine !== openGeneration) return;
+  strip.replaceChildren();
+  const imgs = [];
   for (const f of list.frames) {
     const img = el('img', { alt: 'frame ' + f.index });
     const where = [
@@ -528,10 +601,18 @@ async function showFrames(base, mine) {
     ].filter(Boolean).join(' · ');
     strip.append(el('figure', {}, img, el('figcaption', {}, '#' + f.index + ' ' + where + ' ',
       downloadLink(f.url, 'frame_' + String(f.index).padStart(2, '0') + '.png', 'png'))));
-    blobUrl(f.url + '?max_width=160').then((u) => {
+    imgs.push([img, f]);
+  }
+  // One thumbnail at a time: each is a full frame decoded by the daemon.
+  for (const [img, f] of imgs) {
+    try {
+      const u = await blobUrl(f.url + '?max_width=160');
+      if (mine !== openGeneration) { URL.revokeObjectURL(u); return; }
       thumbnailUrls.push(u);
-      if (mine === openGeneration) img.src = u;
-    }).catch(() => { img.alt = 'frame ' + f.index + ' unavailable'; });
+      img.src = u;
+    } catch (_) {
+      img.alt = 'frame ' + f.index + ' unavailable';
+    }
   }
 }
 
@@ -546,8 +627,10 @@ async function showPicture(canvasId, path, mine) {
     canvas.getContext('2d').drawImage(img, 0, 0);
     return canvas;
   } catch (e) {
-    canvas.width = 1;
-    canvas.height = 1;
+    if (mine === openGeneration) {
+      canvas.width = 1;
+      canvas.height = 1;
+    }
     return null;
   }
 }
@@ -652,7 +735,10 @@ async function showDepth(base, mine) {
     drawColourBar(lo, hi);
     readout.textContent = 'point at the depth map (' + fmt(lo, 2) + ' – ' + fmt(hi, 2) + ' m)';
   } catch (e) {
+    if (mine !== openGeneration) return;
     depthMap = null;
+    canvas.width = 1;
+    canvas.height = 1;
     readout.textContent = 'no depth map: ' + e.message;
   }
 }
@@ -696,16 +782,24 @@ function depthUnderPointer(ev) {
 /** focusd's binary PLY (float x y z, uchar r g b) → {positions, colours, count}. */
 function parsePly(buf) {
   const bytes = new Uint8Array(buf);
-  const head = new TextDecoder().decode(bytes.subarray(0, Math.min(bytes.length, 4096)));
-  const end = head.indexOf('end_header\n');
-  if (!head.startsWith('ply\n') || end < 0) throw new Error('not a PLY file');
+  // The header's end, found in the bytes (a comment need not be ASCII).
+  const marker = new TextEncoder().encode('end_header\n');
+  let endByte = -1;
+  for (let i = 0; i + marker.length <= Math.min(bytes.length, 1 << 16); i++) {
+    let k = 0;
+    while (k < marker.length && bytes[i + k] === marker[k]) k++;
+    if (k === marker.length) { endByte = i; break; }
+  }
+  if (endByte < 0) throw new Error('not a PLY file (no end_header)');
+  const head = new TextDecoder().decode(bytes.subarray(0, endByte));
+  if (!head.startsWith('ply\n')) throw new Error('not a PLY file');
   if (!head.includes('format binary_little_endian 1.0')) throw new Error('only binary little-endian PLY');
   const m = head.match(/element vertex (\d+)/);
   const count = m ? parseInt(m[1], 10) : 0;
-  const props = head.slice(0, end).split('\n').filter((l) => l.startsWith('property'));
+  const props = head.split('\n').filter((l) => l.startsWith('property'));
   const stride = props.reduce((s, p) => s + (p.includes('float') ? 4 : 1), 0);
   if (stride !== 15) throw new Error('unexpected PLY layout');
-  const view = new DataView(buf, end + 'end_header\n'.length);
+  const view = new DataView(buf, endByte + marker.length);
   const n = Math.min(count, Math.floor(view.byteLength / stride));
   const positions = new Float32Array(3 * n);
   const colours = new Uint8Array(3 * n);
@@ -860,7 +954,10 @@ function drawCloud() {
   gl.vertexAttribPointer(loc('colour'), 3, gl.UNSIGNED_BYTE, true, 0, 0);
   const u = (n) => gl.getUniformLocation(viewer.program, n);
   gl.uniformMatrix4fv(u('view_from_camera'), false, viewMatrix(canvas.width / canvas.height));
-  gl.uniform1f(u('point_size'), parseFloat($('cloud-size').value) * (window.devicePixelRatio || 1));
+  // In canvas pixels, shown at the canvas's CSS size: the slider's sizes are screen pixels
+  // at that scale.
+  const cssScale = canvas.width / Math.max(1, canvas.clientWidth || canvas.width);
+  gl.uniform1f(u('point_size'), parseFloat($('cloud-size').value) * cssScale);
   gl.uniform1i(u('by_depth'), $('cloud-colour').value === 'depth' ? 1 : 0);
   gl.uniform2f(u('z_range'), viewer.zRange[0], viewer.zRange[1]);
   gl.drawArrays(gl.POINTS, 0, viewer.count);
@@ -904,15 +1001,20 @@ function showCloud(cloud) {
 
 let cloudBase = null;
 
+let cloudGeneration = 0;
+
 async function loadCloud(path, mine) {
+  const pick = ++cloudGeneration;
+  const current = () => mine === openGeneration && pick === cloudGeneration;
   $('cloud-note').textContent = 'loading…';
   try {
     const resp = await api(path);
     if (!resp.ok) throw new Error((await errorOf(resp)).message);
     const cloud = parsePly(await resp.arrayBuffer());
-    if (mine !== openGeneration) return;
+    if (!current()) return;
     showCloud(cloud);
   } catch (e) {
+    if (!current()) return;
     viewer.count = 0;
     drawCloud();
     $('cloud-note').textContent = 'no cloud: ' + e.message;
