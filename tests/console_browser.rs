@@ -564,18 +564,24 @@ fn with_a_token_configured_the_console_asks_for_it_once_and_keeps_it_for_the_tab
             .as_bool()
             .unwrap()
     };
-    let until = Instant::now() + Duration::from_secs(10);
-    while !dialog_open() {
-        assert!(Instant::now() < until, "no token dialog");
-        std::thread::sleep(Duration::from_millis(100));
-    }
+    let wait_dialog = |what: &str| {
+        let until = Instant::now() + Duration::from_secs(10);
+        while !dialog_open() {
+            assert!(Instant::now() < until, "no token dialog {what}");
+            std::thread::sleep(Duration::from_millis(100));
+        }
+    };
+    wait_dialog("at first");
     // A wrong token is refused, and asked for again.
     b.type_into("#auth-token", "wrong");
     b.click("#auth-form button[type=submit]");
     b.wait_text("#auth-error", Duration::from_secs(10), |t| {
         t.contains("refused")
     });
-    assert!(dialog_open());
+    wait_dialog("after a wrong token");
+    // And it stays open (no stray close from the first prompt ends it).
+    std::thread::sleep(Duration::from_millis(500));
+    assert!(dialog_open(), "the dialog closed by itself");
     b.type_into("#auth-token", "s3cret-token");
     b.click("#auth-form button[type=submit]");
     b.wait_text("#ready", Duration::from_secs(10), |t| t == "not ready");

@@ -63,7 +63,9 @@ function askToken(why) {
       sessionStorage.setItem(TOKEN_KEY, $('auth-token').value.trim());
       finish(true);
     };
-    const onClose = () => finish(false);
+    // A `close` event queued by an earlier prompt's close() can arrive after this prompt has
+    // opened the dialog again: only a dialog that is really closed ends this one.
+    const onClose = () => { if (!dlg.open) finish(false); };
     $('auth-form').addEventListener('submit', onSubmit);
     dlg.addEventListener('close', onClose);
     if (!dlg.open) dlg.showModal();
