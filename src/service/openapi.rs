@@ -9,6 +9,10 @@ use crate::calibrate::TARGET_DISTANCE_M;
 /// parses).
 const ID_PATTERN: &str = "^[0-9a-f]{8}-[0-9a-f]{4}-[0-9a-f]{4}-[0-9a-f]{4}-[0-9a-f]{12}$";
 
+/// 2⁵³ − 1: the largest integer every JSON reader holds exactly. Larger ones are refused by
+/// the schema (a reader may round them to a float, which no count accepts).
+const MAX_EXACT_INTEGER: u64 = (1 << 53) - 1;
+
 /// Build the document for `routes`.
 pub fn document(routes: &[Route]) -> Value {
     let mut paths = Map::new();
@@ -206,7 +210,8 @@ fn reconstruct_schema() -> Value {
             "direct.peak_fit" => json!({"type": "string", "enum": names(&PeakFit::ALL)}),
             "roi" => json!({"nullable": true, "type": "array", "minItems": 4, "maxItems": 4,
                             "description": "[x0, y0, x1, y1) in reference pixels",
-                            "items": {"type": "integer", "minimum": 0}}),
+                            "items": {"type": "integer", "minimum": 0,
+                                      "maximum": MAX_EXACT_INTEGER}}),
             "lightfield.view_spacing" => json!({"nullable": true, "type": "number",
                                                 "exclusiveMinimum": true, "minimum": 0}),
             _ => return None,
@@ -234,7 +239,11 @@ fn reconstruct_schema() -> Value {
             Value::Array(a) => json!({"type": "array", "minItems": a.len(), "maxItems": a.len(),
                                       "items": a.first().map_or(json!({}), |x| walk(x, path, special))}),
             Value::Bool(_) => json!({"type": "boolean"}),
-            Value::Number(n) if n.is_u64() => json!({"type": "integer", "minimum": 0}),
+            // Counts and sizes (usize): the schema's ceiling is the largest integer a JSON
+            // number holds exactly; the server's own ranges (422) are tighter.
+            Value::Number(n) if n.is_u64() => {
+                json!({"type": "integer", "minimum": 0, "maximum": MAX_EXACT_INTEGER})
+            }
             Value::Number(_) => json!({"type": "number"}),
             Value::String(_) => json!({"type": "string"}),
             Value::Null => json!({}),
