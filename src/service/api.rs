@@ -1034,27 +1034,39 @@ fn canonical_index(s: &str) -> Option<usize> {
     plain.then(|| s.parse().ok()).flatten()
 }
 
+/// A file of a capture that exists: 404 with `missing` when the file is not there (yet),
+/// 503 when it cannot be read.
+async fn read_capture_file(
+    st: &AppState,
+    id: CaptureId,
+    name: &str,
+    missing: impl FnOnce() -> String,
+) -> Result<Vec<u8>, ApiError> {
+    st.0.store.get(id)?;
+    let path = st.0.store.file_path(id, name)?;
+    match tokio::fs::read(&path).await {
+        Ok(bytes) => Ok(bytes),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+            Err(ApiError::new(StatusCode::NOT_FOUND, missing()))
+        }
+        Err(e) => Err(ApiError::new(
+            StatusCode::SERVICE_UNAVAILABLE,
+            format!("reading {name}: {e}"),
+        )),
+    }
+}
+
 async fn send_file(
     st: &AppState,
     id: CaptureId,
     name: &str,
     content_type: &'static str,
 ) -> Result<Response, ApiError> {
-    st.0.store.get(id)?;
-    let path = st.0.store.file_path(id, name)?;
-    match tokio::fs::read(&path).await {
-        Ok(bytes) => {
-            Ok(([(header::CONTENT_TYPE, content_type)], Body::from(bytes)).into_response())
-        }
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Err(ApiError::new(
-            StatusCode::NOT_FOUND,
-            format!("{name} is not (yet) available for capture {id}"),
-        )),
-        Err(e) => Err(ApiError::new(
-            StatusCode::SERVICE_UNAVAILABLE,
-            format!("reading {name}: {e}"),
-        )),
-    }
+    let bytes = read_capture_file(st, id, name, || {
+        format!("{name} is not (yet) available for capture {id}")
+    })
+    .await?;
+    Ok(([(header::CONTENT_TYPE, content_type)], Body::from(bytes)).into_response())
 }
 
 async fn get_result(
@@ -1089,22 +1101,16 @@ async fn get_frame(
     let Some(width) = max_width(q)? else {
         return send_file(&st, id, &name, "image/png").await;
     };
-    st.0.store.get(id)?;
-    let path = st.0.store.file_path(id, &name)?;
-    let img = tokio::task::spawn_blocking(move || crate::imageio::read_image(&path))
-        .await
-        .map_err(|e| ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, format!("decoder: {e}")))?
-        .map_err(|e| match e {
-            crate::imageio::ImageIoError::Io { source, .. }
-                if source.kind() == std::io::ErrorKind::NotFound =>
-            {
-                ApiError::new(
-                    StatusCode::NOT_FOUND,
-                    format!("frame {k} is not (yet) available for capture {id}"),
-                )
-            }
-            other => ApiError::new(StatusCode::SERVICE_UNAVAILABLE, other.to_string()),
-        })?;
+    let bytes = read_capture_file(&st, id, &name, || {
+        format!("frame {k} is not (yet) available for capture {id}")
+    })
+    .await?;
+    let img = tokio::task::spawn_blocking(move || {
+        crate::imageio::decode_image(&bytes, std::path::Path::new(&name))
+    })
+    .await
+    .map_err(|e| ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, format!("decoder: {e}")))?
+    .map_err(|e| ApiError::new(StatusCode::SERVICE_UNAVAILABLE, e.to_string()))?;
     let bytes = encode_off_runtime(img, Some(width), false).await?;
     Ok(([(header::CONTENT_TYPE, "image/png")], Body::from(bytes)).into_response())
 }
@@ -1115,23 +1121,11 @@ async fn list_frames(
     Path(id): Path<String>,
 ) -> Result<Json<serde_json::Value>, ApiError> {
     let id = CaptureId::parse(&id)?;
-    st.0.store.get(id)?;
-    let path = st.0.store.file_path(id, "stack.toml")?;
-    let text = match tokio::fs::read_to_string(&path).await {
-        Ok(t) => t,
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
-            return Err(ApiError::new(
-                StatusCode::NOT_FOUND,
-                format!("capture {id} has no stack yet (its frames are listed once acquired)"),
-            ))
-        }
-        Err(e) => {
-            return Err(ApiError::new(
-                StatusCode::SERVICE_UNAVAILABLE,
-                format!("reading stack.toml: {e}"),
-            ))
-        }
-    };
+    let bytes = read_capture_file(&st, id, "stack.toml", || {
+        format!("capture {id} has no stack yet (its frames are listed once acquired)")
+    })
+    .await?;
+    let text = String::from_utf8_lossy(&bytes);
     let manifest = crate::stack::Manifest::from_toml(&text).map_err(|e| {
         ApiError::new(
             StatusCode::INTERNAL_SERVER_ERROR,

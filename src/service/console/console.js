@@ -415,6 +415,13 @@ async function refreshList() {
   }
 }
 
+/** An event's progress in words: frame k of N · stage · step d/t. */
+function progressWords(e) {
+  const step = e.step ? ' · ' + e.step.name + ' ' + e.step.done + '/' + e.step.total : '';
+  return (e.frames_total ? 'frame ' + e.frames_done + ' of ' + e.frames_total : '') +
+    (e.stage ? ' · ' + e.stage : '') + step;
+}
+
 function onProgress(event, e) {
   if (event === 'lagged') { resync(); return; }
   if (event !== 'progress') return;
@@ -426,11 +433,9 @@ function onProgress(event, e) {
   if (!row) {
     if (!pageBefore) refreshList();
   } else {
-    const step = e.step ? ' · ' + e.step.name + ' ' + e.step.done + '/' + e.step.total : '';
     row.querySelector('td.state').replaceChildren(stateCell(e.state));
     row.querySelector('td.progress').textContent =
-      (e.frames_total ? 'frame ' + e.frames_done + ' of ' + e.frames_total : '') +
-      (e.stage ? ' · ' + e.stage : '') + step + (e.error ? ' — ' + e.error : '');
+      progressWords(e) + (e.error ? ' — ' + e.error : '');
     if (FINAL.has(e.state)) refreshList();
   }
   if (currentView === 'capture' && shownCapture === e.capture) {
@@ -475,9 +480,7 @@ function showCaptureState(e) {
   st.textContent = e.state;
   st.className = 'pill ' + e.state;
   st.dataset.state = e.state;
-  const step = e.step ? ' · ' + e.step.name + ' ' + e.step.done + '/' + e.step.total : '';
-  $('cap-progress').textContent = (e.frames_total ? 'frame ' + e.frames_done + ' of ' + e.frames_total : '') +
-    (e.stage ? ' · ' + e.stage : '') + step;
+  $('cap-progress').textContent = progressWords(e);
   $('cap-error').textContent = e.error || '';
 }
 
