@@ -586,6 +586,14 @@ pub fn run(
     progress: Progress,
 ) -> Result<Products, ProductsError> {
     let started = Instant::now();
+    check(stack, job)?;
+    let src = StackSource::new(stack)?;
+    let out = reconstruct::reconstruct(&src, &job.params, progress)?;
+    assemble(stack, &src.geometry, job, out, started)
+}
+
+/// Whether `job` suits `stack`.
+fn check(stack: &Stack, job: &ReconstructJob) -> Result<(), ProductsError> {
     job.validate()?;
     if stack.order_only && job.targets.is_some() && job.wants(Product::Targets) {
         return Err(ProductsError::Unsuitable(
@@ -599,21 +607,106 @@ pub fn run(
             "a relative cloud is for order-only stacks; this one is metric".into(),
         ));
     }
-    let src = StackSource::new(stack)?;
-    let out = reconstruct::reconstruct(&src, &job.params, progress)?;
+    Ok(())
+}
+
+/// A direct-path job fed frame by frame while the stack is acquired (issue 13 §2): the same
+/// products as [`run`] on the stored stack, with the registration and focus measure done as
+/// the frames arrive, and the reconstruction finished as soon as the last one is in (before
+/// the targets, which only the fusion needs).
+pub struct Stream {
+    stack: Stack,
+    job: ReconstructJob,
+    geometry: reconstruct::StackGeometry,
+    direct: Option<reconstruct::stream::DirectStream>,
+    output: Option<reconstruct::Output>,
+    started: Instant,
+}
+
+impl Stream {
+    /// `stack`: the stack as it will be stored (its frames need not be on disk yet).
+    pub fn new(stack: Stack, job: &ReconstructJob) -> Result<Self, ProductsError> {
+        let started = Instant::now();
+        check(&stack, job)?;
+        let geometry = reconstruct::StackGeometry::from_stack(&stack)?;
+        let direct = reconstruct::stream::DirectStream::new(geometry.clone(), &job.params)?;
+        Ok(Stream {
+            stack,
+            job: job.clone(),
+            geometry,
+            direct: Some(direct),
+            output: None,
+            started,
+        })
+    }
+
+    /// Frame `k` of the stack (its near → far order); the last one finishes the
+    /// reconstruction.
+    pub fn push(
+        &mut self,
+        k: usize,
+        frame: Image,
+        progress: Progress,
+    ) -> Result<(), ProductsError> {
+        let Some(d) = self.direct.as_mut() else {
+            return Err(ReconstructError::Frame {
+                index: k,
+                what: "arrived after the stack was complete".into(),
+            }
+            .into());
+        };
+        d.push(k, frame)?;
+        if d.complete() {
+            if let Some(d) = self.direct.take() {
+                self.output = Some(d.finish(progress)?);
+            }
+        }
+        Ok(())
+    }
+
+    /// The products, with the targets known by now (the uplink's, merged while acquiring).
+    pub fn finish(
+        self,
+        targets: Option<TargetsSource>,
+        progress: Progress,
+    ) -> Result<Products, ProductsError> {
+        let mut job = self.job;
+        job.targets = targets;
+        check(&self.stack, &job)?;
+        let out = match (self.output, self.direct) {
+            (Some(out), _) => out,
+            (None, Some(d)) => d.finish(progress)?,
+            // A failed push took the stream and returned its error already.
+            (None, None) => {
+                return Err(ProductsError::Unsuitable(
+                    "the stream's reconstruction failed before".into(),
+                ))
+            }
+        };
+        assemble(&self.stack, &self.geometry, &job, out, self.started)
+    }
+}
+
+/// The products of a reconstruction: clouds, targets and the report.
+fn assemble(
+    stack: &Stack,
+    geometry: &reconstruct::StackGeometry,
+    job: &ReconstructJob,
+    out: reconstruct::Output,
+    started: Instant,
+) -> Result<Products, ProductsError> {
     let t_cloud = Instant::now();
     let cam = fuse::Pinhole {
-        focal_length_px: src.geometry.focal_length_px(),
-        principal_point_px: src.geometry.principal_point_px,
+        focal_length_px: geometry.focal_length_px(),
+        principal_point_px: geometry.principal_point_px,
     };
-    let index_map = src.geometry.focus_index_map(&out.depth_m);
+    let index_map = geometry.focus_index_map(&out.depth_m);
     // Order-only: depth in focus-index units; a cloud (relative units) only on request.
     let cloud_depth: Option<Cow<[f32]>> = match &index_map {
         Some(k) => job.relative_cloud.then(|| {
             // One unit in front of the nearest frame's focus index, so every depth is positive
             // (the end fit stays within half a step of the sweep).
-            let first = src
-                .geometry
+            let first = geometry
                 .frames
                 .iter()
                 .filter_map(|f| f.focus_index)
@@ -650,7 +743,7 @@ pub fn run(
     };
     let report = serde_json::json!({
         "stack": stack,
-        "geometry": src.geometry,
+        "geometry": geometry,
         "parameters": job.params,
         "job": job,
         "min_confidence": job.min_confidence,
@@ -834,60 +927,101 @@ impl Products {
         let image = |what: &str, r: Option<Image>| {
             r.ok_or_else(|| ProductsError::Unsuitable(format!("{what}: image buffer size")))
         };
+        let png = |what: &str, r: Option<Image>| -> Result<Vec<u8>, ProductsError> {
+            let im = image(what, r)?;
+            imageio::encode_png(&im).map_err(|e| {
+                enc(what)(ImageIoError::Encode {
+                    path: dir.join(what),
+                    source: e,
+                })
+            })
+        };
+        // Each file is encoded and written (fsync'd) on its own task: the encoders are most of
+        // the time, and they are independent.
+        type Encode<'a> = Box<dyn Fn() -> Result<Vec<u8>, ProductsError> + Send + Sync + 'a>;
+        let mut files: Vec<(&str, Encode)> = Vec::new();
+        let pfm = |data: &[f32]| {
+            imageio::encode_pfm(
+                &FloatMap {
+                    width: w,
+                    height: h,
+                    channels: 1,
+                    data: data.to_vec(),
+                },
+                imageio::Endian::Little,
+            )
+        };
         if job.wants(Product::Depth) {
-            let pfm = |data: &[f32]| FloatMap {
-                width: w,
-                height: h,
-                channels: 1,
-                data: data.to_vec(),
-            };
             if let Some(k) = &self.index_map {
-                imageio::write_pfm(&dir.join("depth_index.pfm"), &pfm(k))
-                    .map_err(enc("depth_index.pfm"))?;
+                files.push(("depth_index.pfm", Box::new(move || Ok(pfm(k)))));
             } else {
-                imageio::write_pfm(&dir.join("depth_m.pfm"), &pfm(&out.depth_m))
-                    .map_err(enc("depth_m.pfm"))?;
-                let mm: Vec<u16> = out
-                    .depth_m
-                    .iter()
-                    .map(|&d| {
-                        if d.is_finite() && d > 0.0 {
-                            (d * 1000.0).round().clamp(1.0, 65535.0) as u16
-                        } else {
-                            0
-                        }
-                    })
-                    .collect();
-                let im = image("depth_mm.png", Image::from_u16(w, h, 1, mm))?;
-                imageio::write_png(&dir.join("depth_mm.png"), &im).map_err(enc("depth_mm.png"))?;
+                files.push(("depth_m.pfm", Box::new(move || Ok(pfm(&out.depth_m)))));
+                files.push((
+                    "depth_mm.png",
+                    Box::new(move || {
+                        let mm: Vec<u16> = out
+                            .depth_m
+                            .iter()
+                            .map(|&d| {
+                                if d.is_finite() && d > 0.0 {
+                                    (d * 1000.0).round().clamp(1.0, 65535.0) as u16
+                                } else {
+                                    0
+                                }
+                            })
+                            .collect();
+                        png("depth_mm.png", Image::from_u16(w, h, 1, mm))
+                    }),
+                ));
             }
-            let (pw, ph, rgb) = match &self.index_map {
-                Some(k) => crate::preview::index_preview(k, w, h),
-                None => crate::preview::depth_preview(&out.depth_m, w, h),
-            };
-            let im = image("depth_preview.png", Image::from_u8(pw, ph, 3, rgb))?;
-            imageio::write_png(&dir.join("depth_preview.png"), &im)
-                .map_err(enc("depth_preview.png"))?;
+            let index_map = &self.index_map;
+            files.push((
+                "depth_preview.png",
+                Box::new(move || {
+                    let (pw, ph, rgb) = match index_map {
+                        Some(k) => crate::preview::index_preview(k, w, h),
+                        None => crate::preview::depth_preview(&out.depth_m, w, h),
+                    };
+                    png("depth_preview.png", Image::from_u8(pw, ph, 3, rgb))
+                }),
+            ));
         }
         // Always: it says how far to trust every other product.
-        let conf: Vec<u8> = out
-            .confidence
-            .iter()
-            .map(|&c| (c.clamp(0.0, 1.0) * 255.0).round() as u8)
-            .collect();
-        let im = image("confidence.png", Image::from_u8(w, h, 1, conf))?;
-        imageio::write_png(&dir.join("confidence.png"), &im).map_err(enc("confidence.png"))?;
+        files.push((
+            "confidence.png",
+            Box::new(move || {
+                let conf: Vec<u8> = out
+                    .confidence
+                    .iter()
+                    .map(|&c| (c.clamp(0.0, 1.0) * 255.0).round() as u8)
+                    .collect();
+                png("confidence.png", Image::from_u8(w, h, 1, conf))
+            }),
+        ));
         if job.wants(Product::Allfocus) {
-            let bits = if out.bit_depth == 16 { 16 } else { 8 };
-            let im = image(
+            files.push((
                 "allfocus.png",
-                Image::from_f32(w, h, out.channels, &out.allfocus, bits),
-            )?;
-            imageio::write_png(&dir.join("allfocus.png"), &im).map_err(enc("allfocus.png"))?;
+                Box::new(move || {
+                    let bits = if out.bit_depth == 16 { 16 } else { 8 };
+                    png(
+                        "allfocus.png",
+                        Image::from_f32(w, h, out.channels, &out.allfocus, bits),
+                    )
+                }),
+            ));
         }
         if let Some(points) = &self.cloud {
-            imageio::write_file_atomic(&dir.join("cloud.ply"), &ply::encode(points))
-                .map_err(enc("cloud.ply"))?;
+            files.push(("cloud.ply", Box::new(move || Ok(ply::encode(points)))));
+        }
+        {
+            use rayon::prelude::*;
+            files
+                .par_iter()
+                .map(|(name, encode)| {
+                    let bytes = encode()?;
+                    imageio::write_file_atomic(&dir.join(name), &bytes).map_err(enc(name))
+                })
+                .collect::<Result<Vec<()>, ProductsError>>()?;
         }
         if job.write_views {
             self.write_views(dir)?;

@@ -360,6 +360,9 @@ pub enum FrameCheck {
     Headers,
     /// Decode every frame fully (catches truncated or corrupt data).
     Decode,
+    /// Read nothing: the frames are not stored yet (the daemon reconstructs while it
+    /// acquires) and will have the manifest's size and this format.
+    Announced { bit_depth: u8, channels: usize },
 }
 
 impl Stack {
@@ -551,6 +554,10 @@ impl Stack {
                 FrameCheck::Decode => imageio::read_image(&f.path)
                     .map(|img| (img.width, img.height, img.bit_depth(), img.channels))
                     .map_err(|e| e.to_string()),
+                FrameCheck::Announced {
+                    bit_depth,
+                    channels,
+                } => Ok((expected.0, expected.1, bit_depth, channels)),
             };
             match header {
                 Err(reason) => problems.push(Problem::Unreadable { file, reason }),

@@ -10,6 +10,7 @@
 //! spans the view (a box standing on a table seen in front of a wall) joins that surface's
 //! region, which the border rule then drops; free-standing or occluding objects are found.
 
+use rayon::prelude::*;
 use serde::Serialize;
 
 use super::{BoxXyxy, DetectError};
@@ -60,43 +61,68 @@ pub struct DepthTarget {
     pub background_depth_m: f32,
 }
 
-/// Summed-area tables of the moments needed for a local plane fit.
+/// Summed-area tables of the moments needed for a local plane fit, over every `step`-th pixel
+/// of every `step`-th row: the fit window is hundreds of pixels wide, and a thousand samples
+/// fit its plane as well as all of them, at a fraction of the memory traffic.
 struct Moments {
+    step: usize,
+    /// Samples per row, plus one.
     w1: usize,
     tables: [Vec<f64>; 9], // n, x, y, xx, xy, yy, d, xd, yd
 }
 
 impl Moments {
-    fn new(depth: &[f32], use_px: &[bool], width: usize, height: usize) -> Self {
-        let w1 = width + 1;
-        let mut tables: [Vec<f64>; 9] = std::array::from_fn(|_| vec![0f64; w1 * (height + 1)]);
-        for y in 0..height {
-            let mut row = [0f64; 9];
-            for x in 0..width {
-                let i = y * width + x;
-                if use_px[i] {
-                    let (xf, yf, d) = (x as f64, y as f64, f64::from(depth[i]));
-                    let v = [1.0, xf, yf, xf * xf, xf * yf, yf * yf, d, xf * d, yf * d];
-                    for k in 0..9 {
-                        row[k] += v[k];
+    fn new(depth: &[f32], use_px: &[bool], width: usize, height: usize, step: usize) -> Self {
+        let step = step.max(1);
+        let (gw, gh) = (width.div_ceil(step), height.div_ceil(step));
+        let w1 = gw + 1;
+        // The nine tables are independent: one task each.
+        let table = |k: usize| {
+            let mut t = vec![0f64; w1 * (gh + 1)];
+            for gy in 0..gh {
+                let mut row = 0f64;
+                for gx in 0..gw {
+                    let (x, y) = (gx * step, gy * step);
+                    let i = y * width + x;
+                    if use_px[i] {
+                        let (xf, yf, d) = (x as f64, y as f64, f64::from(depth[i]));
+                        row += match k {
+                            0 => 1.0,
+                            1 => xf,
+                            2 => yf,
+                            3 => xf * xf,
+                            4 => xf * yf,
+                            5 => yf * yf,
+                            6 => d,
+                            7 => xf * d,
+                            _ => yf * d,
+                        };
                     }
-                }
-                let o = (y + 1) * w1 + x + 1;
-                for k in 0..9 {
-                    tables[k][o] = tables[k][o - w1] + row[k];
+                    let o = (gy + 1) * w1 + gx + 1;
+                    t[o] = t[o - w1] + row;
                 }
             }
-        }
-        Self { w1, tables }
+            t
+        };
+        let mut built: Vec<Vec<f64>> = (0..9).into_par_iter().map(table).collect();
+        let tables: [Vec<f64>; 9] = std::array::from_fn(|k| std::mem::take(&mut built[k]));
+        Self { step, w1, tables }
     }
 
-    /// Sums over the inclusive pixel rectangle [x0, x1] × [y0, y1].
+    /// Sums over the samples in the inclusive pixel rectangle [x0, x1] × [y0, y1].
     fn sums(&self, x0: usize, y0: usize, x1: usize, y1: usize) -> [f64; 9] {
+        let s = self.step;
+        // Samples gx·s with x0 ≤ gx·s ≤ x1: gx in [⌈x0/s⌉, ⌊x1/s⌋] (table columns g + 1).
+        let (gx0, gy0) = (x0.div_ceil(s), y0.div_ceil(s));
+        let (gx1, gy1) = (x1 / s + 1, y1 / s + 1);
+        if gx1 <= gx0 || gy1 <= gy0 {
+            return [0.0; 9];
+        }
         let (a, b, c, d) = (
-            y0 * self.w1 + x0,
-            y0 * self.w1 + x1 + 1,
-            (y1 + 1) * self.w1 + x0,
-            (y1 + 1) * self.w1 + x1 + 1,
+            gy0 * self.w1 + gx0,
+            gy0 * self.w1 + gx1,
+            gy1 * self.w1 + gx0,
+            gy1 * self.w1 + gx1,
         );
         std::array::from_fn(|k| {
             let t = &self.tables[k];
@@ -164,23 +190,30 @@ pub fn depth_targets(
         (n / 1000).max(4)
     };
 
+    // About 32 samples across the fit window's radius (every pixel for small windows).
+    let step = (radius / 32).max(1);
     let mut foreground = vec![false; n];
     let mut background = vec![f32::NAN; n];
     for _ in 0..p.iterations.max(1) {
         let use_px: Vec<bool> = (0..n).map(|i| valid[i] && !foreground[i]).collect();
-        let m = Moments::new(depth_m, &use_px, width, height);
-        for y in 0..height {
-            let (y0, y1) = (y.saturating_sub(radius), (y + radius).min(height - 1));
-            for x in 0..width {
-                let (x0, x1) = (x.saturating_sub(radius), (x + radius).min(width - 1));
-                let i = y * width + x;
-                let b = plane_at(m.sums(x0, y0, x1, y1), x as f64, y as f64) as f32;
-                background[i] = b;
-                foreground[i] = valid[i]
-                    && b.is_finite()
-                    && b - depth_m[i] > p.min_prominence_m.max(p.min_prominence_rel * b);
-            }
-        }
+        let m = Moments::new(depth_m, &use_px, width, height, step);
+        // Rows are independent (a plane fit per pixel from the moments): one row per task.
+        background
+            .par_chunks_mut(width)
+            .zip(foreground.par_chunks_mut(width))
+            .enumerate()
+            .for_each(|(y, (bg, fg))| {
+                let (y0, y1) = (y.saturating_sub(radius), (y + radius).min(height - 1));
+                for x in 0..width {
+                    let (x0, x1) = (x.saturating_sub(radius), (x + radius).min(width - 1));
+                    let i = y * width + x;
+                    let b = plane_at(m.sums(x0, y0, x1, y1), x as f64, y as f64) as f32;
+                    bg[x] = b;
+                    fg[x] = valid[i]
+                        && b.is_finite()
+                        && b - depth_m[i] > p.min_prominence_m.max(p.min_prominence_rel * b);
+                }
+            });
     }
 
     // 4-connected components of the foreground.

@@ -166,6 +166,8 @@ const COVERAGE_POWER: f32 = 2.0;
 pub struct FocusState {
     pub window: Window,
     frames_seen: usize,
+    /// The frame folded last (frames come one neighbour after the other, in either order).
+    last_k: Option<usize>,
     best_v: Vec<f32>,
     best_i: Vec<u16>,
     prev_v: Vec<f32>,
@@ -195,18 +197,32 @@ struct Band<'a> {
 }
 
 impl Band<'_> {
-    /// Argmax with both neighbours kept: the value after the best is filled in by the next frame.
-    fn fold(&mut self, k: usize, fm: &[f32]) {
+    /// Argmax with both neighbours kept. Frames come in either order, one neighbour after
+    /// the other (`last`: the frame folded before `k`, `k ∓ 1`): when a frame becomes the best,
+    /// the value of the frame before it is known (`last_v`) and the one after it is filled in
+    /// by the next frame.
+    fn fold(&mut self, k: usize, last: Option<usize>, fm: &[f32]) {
         let k16 = k as u16;
+        let ascending = last.is_none_or(|l| l < k);
+        let last16 = last.map(|l| l as u16);
         for (i, &f) in fm.iter().enumerate() {
-            if k > 0 && self.best_i[i] as usize == k - 1 {
-                self.next_v[i] = f;
+            if Some(self.best_i[i]) == last16 {
+                if ascending {
+                    self.next_v[i] = f;
+                } else {
+                    self.prev_v[i] = f;
+                }
             }
             if f > self.best_v[i] {
                 self.best_v[i] = f;
                 self.best_i[i] = k16;
-                self.prev_v[i] = self.last_v[i];
-                self.next_v[i] = f32::NAN;
+                if ascending {
+                    self.prev_v[i] = self.last_v[i];
+                    self.next_v[i] = f32::NAN;
+                } else {
+                    self.next_v[i] = self.last_v[i];
+                    self.prev_v[i] = f32::NAN;
+                }
             }
             self.last_v[i] = f;
             // NaN: the frame does not cover the pixel (no evidence either way).
@@ -634,31 +650,50 @@ pub fn half_resolution(
 ) -> Option<(Vec<Image>, Vec<Warp>, Window)> {
     let half = frames
         .par_iter()
-        .map(|img| {
-            let (w, h) = (img.width, img.height);
-            let (hw, hh) = ((w / 2).max(1), (h / 2).max(1));
-            let mut luma = vec![0f32; w * h];
-            Warp::IDENTITY.luma_into(img, 0..h, 0..w, &mut luma);
-            let at = |x: usize, y: usize| luma[y.min(h - 1) * w + x.min(w - 1)];
-            let px: Vec<u16> = (0..hw * hh)
-                .map(|i| {
-                    let (x, y) = (2 * (i % hw), 2 * (i / hw));
-                    let v = 0.25 * (at(x, y) + at(x + 1, y) + at(x, y + 1) + at(x + 1, y + 1));
-                    (v.clamp(0.0, 1.0) * 65535.0).round() as u16
-                })
-                .collect();
-            Image::from_u16(hw, hh, 1, px)
-        })
+        .map(half_frame)
         .collect::<Option<Vec<Image>>>()?;
-    let warps = warps
-        .iter()
-        .map(|wp| Warp {
-            scale: wp.scale,
-            principal_point_px: wp.principal_point_px.map(|c| (c - 0.5) / 2.0),
-            shift_px: wp.shift_px.map(|t| t / 2.0),
+    let warps = warps.iter().map(half_warp).collect();
+    let first = half.first()?;
+    let hwin = half_window(win, first.width, first.height)?;
+    Some((half, warps, hwin))
+}
+
+/// One frame at half resolution (see [`half_resolution`]).
+pub fn half_frame(img: &Image) -> Option<Image> {
+    let (w, h) = (img.width, img.height);
+    let (hw, hh) = half_size(w, h);
+    let mut luma = vec![0f32; w * h];
+    Warp::IDENTITY.luma_into(img, 0..h, 0..w, &mut luma);
+    let at = |x: usize, y: usize| luma[y.min(h - 1) * w + x.min(w - 1)];
+    let px: Vec<u16> = (0..hw * hh)
+        .map(|i| {
+            let (x, y) = (2 * (i % hw), 2 * (i / hw));
+            let v = 0.25 * (at(x, y) + at(x + 1, y) + at(x, y + 1) + at(x + 1, y + 1));
+            (v.clamp(0.0, 1.0) * 65535.0).round() as u16
         })
         .collect();
-    let (hw, hh) = half.first().map(|i| (i.width, i.height))?;
+    Image::from_u16(hw, hh, 1, px)
+}
+
+/// A warp on the half-resolution grid (see [`half_resolution`]).
+pub fn half_warp(wp: &Warp) -> Warp {
+    Warp {
+        scale: wp.scale,
+        principal_point_px: wp.principal_point_px.map(|c| (c - 0.5) / 2.0),
+        shift_px: wp.shift_px.map(|t| t / 2.0),
+    }
+}
+
+/// The size of a frame at half resolution (see [`half_resolution`]).
+pub fn half_size(width: usize, height: usize) -> (usize, usize) {
+    ((width / 2).max(1), (height / 2).max(1))
+}
+
+/// The half window over a half-resolution frame of `hw × hh` (see [`half_resolution`]).
+pub fn half_window(win: Window, hw: usize, hh: usize) -> Option<Window> {
+    if hw == 0 || hh == 0 {
+        return None;
+    }
     // Full x reads half (x − ½)/2: its floor for the first column, its ceiling for the last.
     let span = |o: usize, n: usize, len: usize| {
         let lo = (o.saturating_sub(1) / 2).min(len - 1);
@@ -666,13 +701,12 @@ pub fn half_resolution(
         (lo, hi - lo)
     };
     let ((x0, width), (y0, height)) = (span(win.x0, win.width, hw), span(win.y0, win.height, hh));
-    let hwin = Window {
+    Some(Window {
         x0,
         y0,
         width,
         height,
-    };
-    Some((half, warps, hwin))
+    })
 }
 
 /// Depth and confidence over the half window `hwin` (see [`half_resolution`]) at every pixel
@@ -761,6 +795,7 @@ impl FocusState {
         FocusState {
             window,
             frames_seen: 0,
+            last_k: None,
             best_v: vec![f32::NEG_INFINITY; n],
             best_i: vec![0; n],
             prev_v: vec![f32::NAN; n],
@@ -774,16 +809,9 @@ impl FocusState {
         }
     }
 
-    /// Fold all `frames` (near → far) at once, band by band: each band of rows runs through
-    /// every frame while its accumulators stay in cache; returns the average gradient of each
-    /// frame.
-    ///
-    /// The focus measure is computed on each frame's own pixel grid and only then carried to
-    /// the reference grid (bilinear on the window-summed measure, which is smooth). Resampling
-    /// the image first would low-pass every frame but the reference by a sub-pixel amount that
-    /// grows away from the principal point, and bias the argmax toward the reference (outdoor
-    /// facade at 5 m, 0.3 m steps: 67 % of its pixels picked the reference frame, against 26 %
-    /// when the measure is resampled).
+    /// Fold all `frames` (near → far) at once, far to near (the order the daemon acquires in:
+    /// the reference first, [`FocusState::update`]), then set the guide; returns the average
+    /// gradient of each frame.
     pub fn update_all(
         &mut self,
         frames: &[Image],
@@ -791,8 +819,43 @@ impl FocusState {
         measure: FocusMeasure,
         radius: usize,
     ) -> Vec<f64> {
-        debug_assert_eq!(self.frames_seen, 0);
-        self.frames_seen = frames.len();
+        let order: Vec<(usize, &Image, &Warp)> = frames
+            .iter()
+            .zip(warps)
+            .enumerate()
+            .rev()
+            .map(|(k, (f, w))| (k, f, w))
+            .collect();
+        let mut grads = self.update(&order, measure, radius);
+        grads.reverse();
+        self.set_guide(frames, warps);
+        grads
+    }
+
+    /// Fold `frames` (`(k, frame, warp)`, each the neighbour of the one before it and of the
+    /// last frame folded before this call) band by band: each band of rows runs through every
+    /// given frame while its accumulators stay in cache. One call with the whole stack, or one
+    /// per frame as frames arrive, fold the same values. Returns each given frame's average
+    /// gradient.
+    ///
+    /// The focus measure is computed on each frame's own pixel grid and only then carried to
+    /// the reference grid (bilinear on the window-summed measure, which is smooth). Resampling
+    /// the image first would low-pass every frame but the reference by a sub-pixel amount that
+    /// grows away from the principal point, and bias the argmax toward the reference (outdoor
+    /// facade at 5 m, 0.3 m steps: 67 % of its pixels picked the reference frame, against 26 %
+    /// when the measure is resampled).
+    pub fn update(
+        &mut self,
+        frames: &[(usize, &Image, &Warp)],
+        measure: FocusMeasure,
+        radius: usize,
+    ) -> Vec<f64> {
+        let seen_before = self.frames_seen;
+        let last_before = self.last_k;
+        self.frames_seen += frames.len();
+        if let Some(&(k, _, _)) = frames.last() {
+            self.last_k = Some(k);
+        }
         let win = self.window;
         let w = win.width;
         let chunk = BAND_ROWS * w;
@@ -806,22 +869,19 @@ impl FocusState {
             .zip(self.last_v.par_chunks_mut(chunk))
             .zip(self.sum_v.par_chunks_mut(chunk))
             .zip(self.min_v.par_chunks_mut(chunk))
-            .zip(self.guide.par_chunks_mut(chunk))
             .zip(self.best_aux.par_chunks_mut(chunk))
             .enumerate();
         let with_aux = measure == FocusMeasure::SmlNoiseCorrected;
         let col_taps: Vec<Vec<Tap>> = frames
             .iter()
-            .zip(warps)
-            .map(|(f, wp)| {
+            .map(|&(_, f, wp)| {
                 let cols = win.x0..win.x0 + w;
                 taps(cols, f.width, wp.axis(0))
             })
             .collect();
         let cover_x: Vec<Vec<bool>> = frames
             .iter()
-            .zip(warps)
-            .map(|(f, wp)| {
+            .map(|&(_, f, wp)| {
                 (win.x0..win.x0 + w)
                     .map(|x| wp.axis(0).covers(x, f.width))
                     .collect()
@@ -829,8 +889,7 @@ impl FocusState {
             .collect();
         let cover_y: Vec<Vec<bool>> = frames
             .iter()
-            .zip(warps)
-            .map(|(f, wp)| {
+            .map(|&(_, f, wp)| {
                 (win.y0..win.y0 + win.height)
                     .map(|y| wp.axis(1).covers(y, f.height))
                     .collect()
@@ -840,8 +899,11 @@ impl FocusState {
             .iter()
             .chain(&cover_y)
             .any(|c| c.iter().any(|&v| !v));
-        self.covered = partial.then(|| {
-            let mut count = vec![0u16; win.len()];
+        if partial || self.covered.is_some() {
+            // Frames folded before that covered everything count for every pixel.
+            let count = self
+                .covered
+                .get_or_insert_with(|| vec![seen_before as u16; win.len()]);
             for (cx, cy) in cover_x.iter().zip(&cover_y) {
                 for (row, &oy) in count.chunks_exact_mut(w).zip(cy) {
                     if oy {
@@ -851,16 +913,12 @@ impl FocusState {
                     }
                 }
             }
-            count
-        });
+        }
         let totals: Vec<f64> = bands
             .map(
                 |(
                     b,
-                    (
-                        (((((((best_v, best_i), prev_v), next_v), last_v), sum_v), min_v), guide),
-                        best_aux,
-                    ),
+                    (((((((best_v, best_i), prev_v), next_v), last_v), sum_v), min_v), best_aux),
                 )| {
                     let y0 = b * BAND_ROWS;
                     let y1 = y0 + best_v.len() / w;
@@ -877,21 +935,23 @@ impl FocusState {
                     };
                     let mut grads = vec![0f64; 2 * nf];
                     let mut scratch = MeasureScratch::default();
-                    for (k, (img, warp)) in frames.iter().zip(warps).enumerate() {
-                        (grads[2 * k], grads[2 * k + 1]) = measure_on_frame_grid(
+                    let mut last = last_before;
+                    for (j, &(k, img, warp)) in frames.iter().enumerate() {
+                        (grads[2 * j], grads[2 * j + 1]) = measure_on_frame_grid(
                             img,
                             warp,
                             measure,
                             radius,
                             win,
                             y0..y1,
-                            &col_taps[k],
-                            &cover_x[k],
+                            &col_taps[j],
+                            &cover_x[j],
                             &mut scratch,
                             &mut fm,
                             with_aux.then_some(aux.as_mut_slice()),
                         );
-                        band.fold(k, &fm);
+                        band.fold(k, last, &fm);
+                        last = Some(k);
                         // The uncorrected score where frame k just became the best.
                         if with_aux {
                             let new_best = best_aux.iter_mut().zip(band.best_i.iter()).zip(&aux);
@@ -901,18 +961,6 @@ impl FocusState {
                                 }
                             }
                         }
-                    }
-                    // Guide: registered luma of each pixel's sharpest frame.
-                    let mut px = [0f32; 3];
-                    for (j, g) in guide.iter_mut().enumerate() {
-                        let (x, y) = (win.x0 + j % w, win.y0 + y0 + j / w);
-                        let f = &frames[band.best_i[j] as usize];
-                        warps[band.best_i[j] as usize].sample_into(f, x, y, &mut px);
-                        *g = if f.channels == 1 {
-                            px[0]
-                        } else {
-                            0.2126 * px[0] + 0.7152 * px[1] + 0.0722 * px[2]
-                        };
                     }
                     grads
                 },
@@ -927,9 +975,37 @@ impl FocusState {
             .collect()
     }
 
+    /// Guide: the registered luma of each pixel's sharpest frame, once every frame is folded.
+    pub fn set_guide(&mut self, frames: &[Image], warps: &[Warp]) {
+        let win = self.window;
+        let w = win.width;
+        let best_i = &self.best_i;
+        self.guide
+            .par_chunks_mut(BAND_ROWS * w)
+            .enumerate()
+            .for_each(|(b, guide)| {
+                let mut px = [0f32; 3];
+                let y0 = b * BAND_ROWS;
+                for (j, g) in guide.iter_mut().enumerate() {
+                    let (x, y) = (win.x0 + j % w, win.y0 + y0 + j / w);
+                    let i = y0 * w + j;
+                    let k = best_i[i] as usize;
+                    let (Some(f), Some(wp)) = (frames.get(k), warps.get(k)) else {
+                        continue;
+                    };
+                    wp.sample_into(f, x, y, &mut px);
+                    *g = if f.channels == 1 {
+                        px[0]
+                    } else {
+                        0.2126 * px[0] + 0.7152 * px[1] + 0.0722 * px[2]
+                    };
+                }
+            });
+    }
+
     /// Fold already computed focus-measure values of frame `k` for the whole window.
     pub fn fold_values(&mut self, k: usize, fm: &[f32], luma: &[f32]) {
-        debug_assert_eq!(k, self.frames_seen);
+        let last = self.last_k.replace(k);
         self.frames_seen += 1;
         Band {
             best_v: &mut self.best_v,
@@ -940,7 +1016,7 @@ impl FocusState {
             sum_v: &mut self.sum_v,
             min_v: &mut self.min_v,
         }
-        .fold(k, fm);
+        .fold(k, last, fm);
         for ((g, &b), &l) in self.guide.iter_mut().zip(&self.best_i).zip(luma) {
             if b as usize == k {
                 *g = l;
@@ -1382,6 +1458,35 @@ pub fn regularise_many(
     results
 }
 
+/// Rows the domain transform's horizontal pass runs side by side.
+const ROWS: usize = 8;
+
+/// The horizontal recursion (left to right, then right to left) of `N` rows of width `w` at
+/// once; `wt[x]` weighs the step from x − 1 to x.
+fn horizontal_rows<const N: usize>(ra: &mut [f32], wt: &[f32], w: usize) {
+    let mut rows: [&mut [f32]; N] = {
+        let mut it = ra.chunks_exact_mut(w);
+        std::array::from_fn(|_| it.next().unwrap_or_default())
+    };
+    let wts: [&[f32]; N] = {
+        let mut it = wt.chunks_exact(w);
+        std::array::from_fn(|_| it.next().unwrap_or_default())
+    };
+    if rows.iter().any(|r| r.len() < w) || wts.iter().any(|t| t.len() < w) {
+        return;
+    }
+    for x in 1..w {
+        for (r, t) in rows.iter_mut().zip(&wts) {
+            r[x] += t[x] * (r[x - 1] - r[x]);
+        }
+    }
+    for x in (0..w - 1).rev() {
+        for (r, t) in rows.iter_mut().zip(&wts) {
+            r[x] += t[x + 1] * (r[x + 1] - r[x]);
+        }
+    }
+}
+
 /// In-place recursive domain-transform filtering of `planes`, all with the same edge weights.
 pub fn domain_transform(
     planes: &mut [&mut [f32]],
@@ -1430,15 +1535,18 @@ pub fn domain_transform(
         // Planes in parallel: each plane's vertical pass runs down its rows in sequence, so
         // this is what spreads that pass over the cores.
         planes.par_iter_mut().for_each(|a| {
-            // Horizontal pass, rows in parallel.
-            a.par_chunks_mut(w)
-                .zip(wh.par_chunks(w))
+            // Horizontal pass, rows in parallel, eight rows side by side: each row's recursion
+            // is a chain of dependent steps, and eight independent chains keep the core busy
+            // (1.5× faster than one row at a time).
+            a.par_chunks_mut(ROWS * w)
+                .zip(wh.par_chunks(ROWS * w))
                 .for_each(|(ra, wt)| {
-                    for x in 1..w {
-                        ra[x] += wt[x] * (ra[x - 1] - ra[x]);
-                    }
-                    for x in (0..w - 1).rev() {
-                        ra[x] += wt[x + 1] * (ra[x + 1] - ra[x]);
+                    if ra.len() == ROWS * w {
+                        horizontal_rows::<ROWS>(ra, wt, w);
+                    } else {
+                        for (r, t) in ra.chunks_exact_mut(w).zip(wt.chunks_exact(w)) {
+                            horizontal_rows::<1>(r, t, w);
+                        }
                     }
                 });
             // Vertical pass: rows in sequence, vectorised across columns.

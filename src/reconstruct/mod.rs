@@ -18,6 +18,7 @@ pub mod hci;
 pub mod lightfield;
 pub mod nlmeans;
 pub mod register;
+pub mod stream;
 pub mod synth;
 pub mod views;
 
@@ -440,7 +441,15 @@ pub fn reconstruct(
     params: &Params,
     progress: Progress,
 ) -> Result<Output, ReconstructError> {
-    let g = src.geometry();
+    let win = checked_window(src.geometry(), params)?;
+    match params.method {
+        Method::Direct => run_direct(src, params, win, progress),
+        Method::Lightfield => lightfield::run_pipeline(src, params, win, progress),
+    }
+}
+
+/// The window `params` reconstruct over this stack, once the stack suits them.
+fn checked_window(g: &StackGeometry, params: &Params) -> Result<Window, ReconstructError> {
     if g.frames.len() < 2 {
         return Err(ReconstructError::Param(
             "a stack needs at least 2 frames".into(),
@@ -461,10 +470,7 @@ pub fn reconstruct(
                 .into(),
         ));
     }
-    match params.method {
-        Method::Direct => run_direct(src, params, win, progress),
-        Method::Lightfield => lightfield::run_pipeline(src, params, win, progress),
-    }
+    Ok(win)
 }
 
 /// Load all frames (kept as decoded integers for the all-in-focus composition), checking
@@ -491,10 +497,7 @@ fn run_direct(
     let g = src.geometry();
     let p = &params.direct;
     let n = g.frames.len();
-    let dioptres = g.dioptres();
     let mut timer = Timer::new();
-    let mut state = direct::FocusState::new(win);
-    let mut grads = Vec::with_capacity(n);
     // Frames are decoded in parallel (PNG decoding is most of a stored stack's load) and kept
     // as integers (needed again for eq. 13); the focus measure then runs band by band
     // through all of them.
@@ -516,27 +519,76 @@ fn run_direct(
     timer.lap("load_frames");
     progress("register", 0, 1);
     let (registered, registration) = register_frames(g, &frames, &params.registration);
-    let g = &registered;
-    let warps = g.warps();
+    let warps = registered.warps();
     timer.lap("register");
     progress("focus measure", 0, 1);
-    grads.extend(state.update_all(&frames, &warps, p.measure, p.window_radius));
+    let mut state = direct::FocusState::new(win);
+    let grads = state.update_all(&frames, &warps, p.measure, p.window_radius);
+    let coarse = p.coarse_measure.filter(|&m| m != p.measure).and_then(|m2| {
+        // At half resolution (a quarter of the cost), its window half as wide.
+        let (half, half_warps, hwin) = direct::half_resolution(&frames, &warps, win)?;
+        let mut coarse = direct::FocusState::new(hwin);
+        coarse.update_all(&half, &half_warps, m2, p.window_radius.div_ceil(2));
+        Some(coarse)
+    });
     timer.lap("focus_measure");
+    let folded = Folded {
+        geometry: registered,
+        frames,
+        state,
+        coarse,
+        grads,
+        registration,
+    };
+    finish_direct(folded, params, win, timer, load_s, progress)
+}
+
+/// The direct path after every frame is folded (by [`run_direct`], or frame by frame by
+/// [`stream::DirectStream`]).
+struct Folded {
+    /// The stack's geometry with each frame's registered warp.
+    geometry: StackGeometry,
+    /// Near → far.
+    frames: Vec<Image>,
+    /// The focus measure, its guide set.
+    state: direct::FocusState,
+    /// The coarse measure at half resolution, if the parameters ask for one.
+    coarse: Option<direct::FocusState>,
+    grads: Vec<f64>,
+    registration: Option<register::StackRegistration>,
+}
+
+/// Peak, coarse fallback, regularisation and the outputs of the direct path.
+fn finish_direct(
+    folded: Folded,
+    params: &Params,
+    win: Window,
+    mut timer: Timer,
+    load_s: f64,
+    progress: Progress,
+) -> Result<Output, ReconstructError> {
+    let Folded {
+        geometry,
+        frames,
+        state,
+        coarse,
+        grads,
+        registration,
+    } = folded;
+    let g = &geometry;
+    let p = &params.direct;
+    let dioptres = g.dioptres();
     progress("peak", 0, 1);
     let (mut raw, mut conf) = state.finish(&dioptres, p.peak_fit);
-    if let Some(m2) = p.coarse_measure.filter(|&m| m != p.measure) {
-        // At half resolution (a quarter of the cost), its window half as wide.
-        if let Some((half, half_warps, hwin)) = direct::half_resolution(&frames, &warps, win) {
-            let mut coarse = direct::FocusState::new(hwin);
-            coarse.update_all(&half, &half_warps, m2, p.window_radius.div_ceil(2));
-            let (d2, c2) = coarse.finish(&dioptres, p.peak_fit);
-            drop(coarse);
-            let (d2, c2) = direct::upsample_half(&d2, &c2, hwin, win);
-            let pairs = raw.iter_mut().zip(conf.iter_mut()).zip(d2.iter().zip(&c2));
-            for ((d, c), (&d2, &c2)) in pairs {
-                if d2.is_finite() && c2 * p.coarse_gain > *c {
-                    (*d, *c) = (d2, c2 * p.coarse_gain);
-                }
+    if let Some(coarse) = coarse {
+        let hwin = coarse.window;
+        let (d2, c2) = coarse.finish(&dioptres, p.peak_fit);
+        drop(coarse);
+        let (d2, c2) = direct::upsample_half(&d2, &c2, hwin, win);
+        let pairs = raw.iter_mut().zip(conf.iter_mut()).zip(d2.iter().zip(&c2));
+        for ((d, c), (&d2, &c2)) in pairs {
+            if d2.is_finite() && c2 * p.coarse_gain > *c {
+                (*d, *c) = (d2, c2 * p.coarse_gain);
             }
         }
     }

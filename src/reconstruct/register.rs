@@ -907,58 +907,147 @@ pub fn estimate(
 ) -> StackRegistration {
     use rayon::prelude::*;
     let n = luma.len();
-    let c = optics
-        .get(reference)
-        .map(|w| w.principal_point_px)
-        .unwrap_or([0.0, 0.0]);
-    let mut coarsest = 0;
-    while (width.min(height) >> (coarsest + 1)) >= params.coarsest_side_px.max(8) {
-        coarsest += 1;
-    }
-    let mut finest = 0;
-    while finest < coarsest
-        && (width >> (finest + 1)) * (height >> (finest + 1)) >= params.finest_level_px
-    {
-        finest += 1;
-    }
-    let pyramids: Vec<Vec<Level>> = luma
-        .into_par_iter()
-        .map(|l| pyramid(l, width, height, finest, coarsest))
-        .collect();
-    // Step i: frame i's neighbour toward the reference → frame i.
-    let parent = |i: usize| if i < reference { i + 1 } else { i - 1 };
+    let mut chain = Chain::new(width, height, optics, reference, params);
+    let pyramids: Vec<Pyramid> = luma.into_par_iter().map(|l| chain.pyramid(l)).collect();
     let steps: Vec<Option<PairFit>> = (0..n)
         .into_par_iter()
         .map(|i| {
-            (i != reference && params.mode != Registration::Optics).then(|| {
-                let q = parent(i);
-                align_pair(
-                    &pyramids[q],
-                    &pyramids[i],
-                    c,
-                    optics[i].scale / optics[q].scale,
-                    params,
-                    finest,
-                    coarsest,
-                )
-            })
+            (i != reference)
+                .then(|| chain.align(i, &pyramids[chain.parent(i)], &pyramids[i]))
+                .flatten()
         })
         .collect();
-    let mut frames: Vec<Option<FrameRegistration>> = vec![None; n];
-    let mut warps: Vec<Warp> = vec![Warp::scaling(1.0, c); n];
     // Outward from the reference, so that each parent is done before its child.
-    let order = (reference..n).chain((0..reference).rev());
-    for i in order {
-        let optics_scale = optics[i].scale;
-        if i == reference {
-            warps[i] = Warp {
+    for i in chain.order() {
+        chain.link(i, steps[i].as_ref());
+    }
+    chain.finish()
+}
+
+/// A frame's luma pyramid, as [`Chain`] aligns it.
+pub struct Pyramid(Vec<Level>);
+
+/// Registration built frame by frame, outward from the reference ([`estimate`] runs it on a
+/// whole stack; the daemon feeds it frames as the camera delivers them, issue 13 §2): each
+/// frame is aligned to its parent (its neighbour toward the reference), which must already be
+/// linked.
+pub struct Chain {
+    width: usize,
+    height: usize,
+    optics: Vec<Warp>,
+    reference: usize,
+    params: RegisterParams,
+    /// The reference's principal point, the centre of every step's magnification.
+    c: [f64; 2],
+    finest: usize,
+    coarsest: usize,
+    warps: Vec<Option<Warp>>,
+    frames: Vec<Option<FrameRegistration>>,
+}
+
+impl Chain {
+    pub fn new(
+        width: usize,
+        height: usize,
+        optics: &[Warp],
+        reference: usize,
+        params: &RegisterParams,
+    ) -> Self {
+        let c = optics
+            .get(reference)
+            .map(|w| w.principal_point_px)
+            .unwrap_or([0.0, 0.0]);
+        let mut coarsest = 0;
+        while (width.min(height) >> (coarsest + 1)) >= params.coarsest_side_px.max(8) {
+            coarsest += 1;
+        }
+        let mut finest = 0;
+        while finest < coarsest
+            && (width >> (finest + 1)) * (height >> (finest + 1)) >= params.finest_level_px
+        {
+            finest += 1;
+        }
+        Chain {
+            width,
+            height,
+            optics: optics.to_vec(),
+            reference,
+            params: params.clone(),
+            c,
+            finest,
+            coarsest,
+            warps: vec![None; optics.len()],
+            frames: vec![None; optics.len()],
+        }
+    }
+
+    /// Frame `i`'s neighbour toward the reference.
+    pub fn parent(&self, i: usize) -> usize {
+        if i < self.reference {
+            i + 1
+        } else {
+            i.saturating_sub(1)
+        }
+    }
+
+    /// An order in which every parent comes before its children: the reference, then outward.
+    pub fn order(&self) -> impl Iterator<Item = usize> + use<> {
+        let (r, n) = (self.reference, self.optics.len());
+        (r..n).chain((0..r.min(n)).rev())
+    }
+
+    /// The pyramid [`Chain::align`] reads (the coarse-to-fine levels this frame size uses).
+    pub fn pyramid(&self, luma: Vec<f32>) -> Pyramid {
+        Pyramid(pyramid(
+            luma,
+            self.width,
+            self.height,
+            self.finest,
+            self.coarsest,
+        ))
+    }
+
+    /// The image step from frame `i`'s parent to frame `i`; None in `Optics` mode.
+    fn align(&self, i: usize, parent: &Pyramid, frame: &Pyramid) -> Option<PairFit> {
+        let q = self.parent(i);
+        (self.params.mode != Registration::Optics).then(|| {
+            align_pair(
+                &parent.0,
+                &frame.0,
+                self.c,
+                self.optics[i].scale / self.optics[q].scale,
+                &self.params,
+                self.finest,
+                self.coarsest,
+            )
+        })
+    }
+
+    /// Align frame `i` to its parent (linked already) and link it: its warp to the reference.
+    /// The reference's own pyramids are not read.
+    pub fn add(&mut self, i: usize, parent: Option<&Pyramid>, frame: &Pyramid) -> Warp {
+        let step = match parent {
+            Some(p) if i != self.reference => self.align(i, p, frame),
+            _ => None,
+        };
+        self.link(i, step.as_ref())
+    }
+
+    /// Frame `i`'s warp to the reference from the measured step (None: the optics'), chained
+    /// onto its parent's; returns the warp used.
+    fn link(&mut self, i: usize, step: Option<&PairFit>) -> Warp {
+        let (c, params, width, height) = (self.c, &self.params, self.width, self.height);
+        let optics_scale = self.optics[i].scale;
+        if i == self.reference {
+            let w = Warp {
                 scale: optics_scale,
                 principal_point_px: c,
-                shift_px: optics[i].shift_px,
+                shift_px: self.optics[i].shift_px,
             };
-            frames[i] = Some(FrameRegistration {
+            self.warps[i] = Some(w);
+            self.frames[i] = Some(FrameRegistration {
                 scale: optics_scale,
-                shift_px: optics[i].shift_px,
+                shift_px: self.optics[i].shift_px,
                 optics_scale,
                 source: "reference",
                 residual: 0.0,
@@ -966,11 +1055,11 @@ pub fn estimate(
                 uncertainty_px: 0.0,
                 note: None,
             });
-            continue;
+            return w;
         }
-        let q = parent(i);
-        let optics_step = Warp::scaling(optics_scale / optics[q].scale, c);
-        let (step, source, fit_info, note) = match &steps[i] {
+        let q = self.parent(i);
+        let optics_step = Warp::scaling(optics_scale / self.optics[q].scale, c);
+        let (step, source, fit_info, note) = match step {
             None => (optics_step, "optics", None, None),
             Some(f) => {
                 let why = trust(f, &optics_step, width, params);
@@ -992,18 +1081,20 @@ pub fn estimate(
                 }
             }
         };
-        warps[i] = warps[q].then(&step);
-        let mut used = warps[i];
+        let parent = self.warps[q].unwrap_or(Warp::scaling(1.0, c));
+        let chained = parent.then(&step);
+        self.warps[i] = Some(chained);
+        let mut used = chained;
         let (mut source, mut note) = (source, note);
-        let gap = max_displacement(&warps[i], &optics[i], width, height);
+        let gap = max_displacement(&chained, &self.optics[i], width, height);
         if params.mode == Registration::Auto && source == "image" && gap <= params.agree_px {
-            used = optics[i];
+            used = self.optics[i];
             source = "optics_agrees";
             note = Some(format!(
                 "the image estimate agrees with the optics within {gap:.2} px"
             ));
         }
-        frames[i] = Some(FrameRegistration {
+        self.frames[i] = Some(FrameRegistration {
             scale: used.scale,
             shift_px: used.shift_px,
             optics_scale,
@@ -1013,14 +1104,24 @@ pub fn estimate(
             uncertainty_px: fit_info.map_or(f64::NAN, |f| f.uncertainty_px),
             note,
         });
+        Warp {
+            scale: used.scale,
+            principal_point_px: c,
+            shift_px: used.shift_px,
+        }
     }
-    StackRegistration {
-        mode: params.mode,
-        frames: frames
-            .into_iter()
-            .zip(optics)
-            .map(|(f, o)| f.unwrap_or_else(|| FrameRegistration::optics(o)))
-            .collect(),
+
+    /// The stack's registration (a frame never linked keeps the optics' warp).
+    pub fn finish(self) -> StackRegistration {
+        StackRegistration {
+            mode: self.params.mode,
+            frames: self
+                .frames
+                .into_iter()
+                .zip(&self.optics)
+                .map(|(f, o)| f.unwrap_or_else(|| FrameRegistration::optics(o)))
+                .collect(),
+        }
     }
 }
 
