@@ -330,6 +330,41 @@ fn tabletop_capture_end_to_end_matches_the_scene_depth() {
         );
     }
 
+    // A direct-path capture reconstructs while the lens moves (issue 13 §2), and what it
+    // made equals `focusd reconstruct` of the stored stack with the stored job, bit for bit.
+    assert_eq!(done["timings"]["streamed"], true, "{done}");
+    let after = done["timings"]["after_last_frame_s"].as_f64().unwrap();
+    assert!(after > 0.0, "{done}");
+    let cdir = dir.path().join("data/captures").join(&id);
+    let again = dir.path().join("again");
+    let out = Command::new(bin("focusd"))
+        .arg("reconstruct")
+        .arg(&cdir)
+        .arg("--out")
+        .arg(&again)
+        .arg("--job")
+        .arg(cdir.join("job.json"))
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    for f in [
+        "depth_m.pfm",
+        "confidence.png",
+        "allfocus.png",
+        "cloud.ply",
+        "targets.json",
+    ] {
+        let (a, b) = (
+            std::fs::read(cdir.join(f)).unwrap(),
+            std::fs::read(again.join(f)).unwrap(),
+        );
+        assert!(a == b, "{f}: streamed and stored-stack products differ");
+    }
+
     // Every advertised result downloads; the cloud is a binary PLY.
     let base = format!("/v1/captures/{id}");
     let ply = get_bytes(&d, &format!("{base}/cloud.ply"));

@@ -11,4 +11,5 @@ pub mod orchestrator;
 pub mod request;
 pub mod routes;
 pub mod server;
+pub mod streaming;
 pub mod systemd;

@@ -15,6 +15,7 @@ use super::db::blocking;
 use super::events::{Event, Step};
 use super::metrics::Metrics;
 use super::request::Output;
+use super::streaming::{self, Ended, Streaming};
 use crate::acquire;
 use crate::camera::{Camera, CameraConfig};
 use crate::detect::merge::{merge, FrameDetections, MergeParams, Target};
@@ -97,6 +98,10 @@ struct Acquired {
     timings: Timings,
     /// `detections.json` (targets merged from the per-frame detections), when a detector ran.
     detections: Option<std::path::PathBuf>,
+    /// The reconstruction fed while acquiring (direct path, a pool slot free at the start).
+    stream: Option<Streaming>,
+    /// When the last frame arrived (None: re-run after a restart).
+    last_frame_at: Option<Instant>,
 }
 
 /// One frame's detections, computed beside the acquisition (frame index and scale are set
@@ -264,6 +269,10 @@ pub struct Timings {
     pub detect_busy_s: f64,
     pub reconstruct_s: f64,
     pub total_s: f64,
+    /// From the last frame's arrival to the products (what streaming shortens).
+    pub after_last_frame_s: f64,
+    /// Whether the reconstruction was fed frame by frame while acquiring.
+    pub streamed: bool,
 }
 
 /// Run captures one at a time until the queue closes. `requeue`: complete stacks left
@@ -281,6 +290,8 @@ pub async fn run(
             job: None,
             timings: Timings::default(),
             detections: None,
+            stream: None,
+            last_frame_at: None,
         };
         let (st, pool, det) = (state.clone(), pool.clone(), devices.detector.clone());
         let span = tracing::info_span!("capture", %id);
@@ -306,7 +317,7 @@ pub async fn run(
         let Some(job) = job else { break };
         let id = job.id;
         let span = tracing::info_span!("capture", %id);
-        match acquire_stack(&state, &devices, &job)
+        match acquire_stack(&state, &devices, &job, &pool)
             .instrument(span.clone())
             .await
         {
@@ -414,6 +425,7 @@ async fn acquire_stack(
     state: &AppState,
     devices: &Devices,
     job: &Job,
+    pool: &Arc<Semaphore>,
 ) -> Result<Option<Acquired>, String> {
     let inner = state.inner();
     let store = &inner.store;
@@ -459,12 +471,59 @@ async fn acquire_stack(
         devices.show_camera(camera);
     }
     let camera_before = camera.stats();
-    let mut manifest_frames = Vec::with_capacity(frames.len());
+    let c = &inner.config.camera;
+    let camera_manifest = CameraManifest {
+        width_px: 0,
+        height_px: 0,
+        pixel_pitch_um: c.pixel_pitch_um,
+        focal_length_mm: c.focal_length_mm,
+        f_number: c.f_number,
+        principal_point_px: None,
+    };
+    let frame_manifest =
+        |k: usize, f: &acquire::PlannedFrame, exposure_us, gain_db| FrameManifest {
+            file: format!("frame_{k:02}.png").into(),
+            focus_distance_m: Some(f.focus_distance_m),
+            focus_index: None,
+            scale: None,
+            lens_position_steps: Some(f.lens_position_steps),
+            exposure_us: Some(exposure_us),
+            gain_db: Some(gain_db),
+        };
+    // Direct-path captures reconstruct as the frames arrive, when the pool has a free slot
+    // now (otherwise from the stored stack once one frees up).
+    let stream = (job.plan.job.params.method == crate::reconstruct::Method::Direct)
+        .then(|| pool.clone().try_acquire_owned().ok())
+        .flatten()
+        .map(|permit| {
+            let mut planned: Vec<FrameManifest> = frames
+                .iter()
+                .enumerate()
+                .map(|(k, f)| frame_manifest(k, f, job.plan.exposure_us, job.plan.gain_db))
+                .collect();
+            set_measured_scales(&cal, &mut planned);
+            let plan = streaming::Plan {
+                id,
+                manifest: Manifest {
+                    schema: crate::stack::SCHEMA_VERSION,
+                    camera: camera_manifest.clone(),
+                    truth: None,
+                    frames: planned,
+                },
+                job: job.plan.job.clone(),
+                counts: (total, total),
+            };
+            Streaming::start(state, plan, permit)
+        });
+    let mut manifest_frames: Vec<Option<FrameManifest>> = vec![None; frames.len()];
     let mut pending = Vec::new();
     let want_targets = job.plan.job.wants(Output::Targets);
     let mut writes = std::collections::VecDeque::new();
     let mut size = (0u32, 0u32);
-    for (k, f) in frames.iter().enumerate() {
+    let mut last_frame_at = Instant::now();
+    // Far to near: the reference (the farthest-focused frame) first, so that a stream can
+    // register each frame to the one before it as it arrives.
+    for (done, (k, f)) in frames.iter().enumerate().rev().enumerate() {
         if cancelled(state, id) {
             // The frames in flight land before the capture's size is settled.
             for h in writes {
@@ -499,7 +558,11 @@ async fn acquire_stack(
         inner
             .metrics
             .observe("transfer", (grab_s - exposure_s).max(0.0));
+        last_frame_at = Instant::now();
         let name = format!("frame_{k:02}.png");
+        if let Some(s) = &stream {
+            s.frame(k, frame.image.clone());
+        }
         if let (Some(det), true) = (&devices.detector, want_targets) {
             // Uplink on this frame while the lens moves on to the next one.
             let (det, img, file) = (det.clone(), frame.image.clone(), name.clone());
@@ -527,16 +590,13 @@ async fn acquire_stack(
                 timings.store_s += stored(h).await?;
             }
         }
-        manifest_frames.push(FrameManifest {
-            file: name.into(),
-            focus_distance_m: Some(f.focus_distance_m),
-            focus_index: None,
-            scale: None,
-            lens_position_steps: Some(f.lens_position_steps),
-            exposure_us: Some(frame.meta.exposure_us),
-            gain_db: Some(frame.meta.gain_db),
-        });
-        let done = k as u32 + 1;
+        manifest_frames[k] = Some(frame_manifest(
+            k,
+            f,
+            frame.meta.exposure_us,
+            frame.meta.gain_db,
+        ));
+        let done = done as u32 + 1;
         progress_stage(state, id, "acquiring", done);
         publish(
             state,
@@ -567,17 +627,14 @@ async fn acquire_stack(
     if let Err(e) = store.write_file(id, "camera.json", json!(during).to_string().as_bytes()) {
         tracing::warn!(error = %e, "camera.json (the camera's counters) not stored; the stack is");
     }
+    let mut manifest_frames: Vec<FrameManifest> = manifest_frames.into_iter().flatten().collect();
     set_measured_scales(&cal, &mut manifest_frames);
-    let c = &inner.config.camera;
     let manifest = Manifest {
         schema: crate::stack::SCHEMA_VERSION,
         camera: CameraManifest {
             width_px: size.0,
             height_px: size.1,
-            pixel_pitch_um: c.pixel_pitch_um,
-            focal_length_mm: c.focal_length_mm,
-            f_number: c.f_number,
-            principal_point_px: None,
+            ..camera_manifest
         },
         truth: None,
         frames: manifest_frames,
@@ -623,6 +680,8 @@ async fn acquire_stack(
         job: Some(job.plan.job.clone()),
         timings,
         detections,
+        stream,
+        last_frame_at: Some(last_frame_at),
     }))
 }
 
@@ -666,23 +725,26 @@ async fn process(
     acquired: Acquired,
     detector: Option<Arc<std::sync::Mutex<Detector>>>,
 ) {
-    let Ok(_permit) = pool.acquire_owned().await else {
-        return;
-    };
+    let Acquired {
+        job,
+        mut timings,
+        detections,
+        stream,
+        last_frame_at,
+    } = acquired;
+    // A stream holds its own slot of the pool.
+    let mut permit = None;
+    if stream.is_none() {
+        let Ok(p) = pool.clone().acquire_owned().await else {
+            return;
+        };
+        permit = Some(p);
+    }
     let inner = state.inner();
     if cancelled(&state, id) {
         return;
     }
     let dir = inner.store.capture_dir(id);
-    let exe = match std::env::current_exe() {
-        Ok(e) => e,
-        Err(e) => return fail(&state, id, &format!("cannot find the focusd binary: {e}")),
-    };
-    let Acquired {
-        job,
-        mut timings,
-        detections,
-    } = acquired;
     let mut job = match job.map_or_else(|| blocking(|| stored_job(&state, id)), Ok) {
         Ok(j) => j,
         Err(e) => return fail(&state, id, &e),
@@ -739,6 +801,38 @@ async fn process(
         None,
     );
     let t = Instant::now();
+    let counts = (frames_done, frames_total);
+    if let Some(stream) = stream {
+        let ended = tokio::select! {
+            e = stream.finish(job.targets.clone()) => e,
+            () = wait_cancelled(&state, id) => {
+                tracing::info!("reconstruction stopped: the capture was cancelled");
+                return;
+            }
+        };
+        match ended {
+            Ended::Done => {
+                timings.streamed = true;
+                timings.reconstruct_s = t.elapsed().as_secs_f64();
+                return complete(&state, id, timings, last_frame_at, counts);
+            }
+            Ended::Invalid(reason) => {
+                return fail(&state, id, &format!("reconstruction failed: {reason}"));
+            }
+            Ended::Broken(reason) => {
+                tracing::warn!(%reason, "reconstruction while acquiring failed; reconstructing the stored stack");
+            }
+        }
+        let Ok(p) = pool.clone().acquire_owned().await else {
+            return;
+        };
+        permit = Some(p);
+    }
+    let _permit = permit;
+    let exe = match std::env::current_exe() {
+        Ok(e) => e,
+        Err(e) => return fail(&state, id, &format!("cannot find the focusd binary: {e}")),
+    };
     let mut cmd = tokio::process::Command::new(&exe);
     cmd.arg("reconstruct")
         .arg(&dir)
@@ -763,7 +857,6 @@ async fn process(
             Ok(())
         });
     }
-    let counts = (frames_done, frames_total);
     // A DELETE while reconstructing stops the work: dropping the child's future kills it.
     let out = tokio::select! {
         out = run_child(&state, id, cmd, counts) => out,
@@ -773,50 +866,61 @@ async fn process(
         }
     };
     timings.reconstruct_s = t.elapsed().as_secs_f64();
-    inner.metrics.observe("reconstruct", timings.reconstruct_s);
     match out {
-        Ok(Child::Done) => {
-            timings.total_s += timings.reconstruct_s;
-            inner.metrics.observe("total", timings.total_s);
-            if let Err(e) =
-                inner
-                    .store
-                    .write_file(id, "timings.json", json!(timings).to_string().as_bytes())
-            {
-                tracing::warn!(error = %e, "timings.json not stored (the products are)");
-            }
-            match inner.store.set_state(id, CaptureState::Done, None) {
-                Ok(()) => {}
-                Err(StoreError::Transition { from, .. }) => {
-                    tracing::info!(state = %from, "reconstruction finished after the capture ended; kept {from}");
-                    return;
-                }
-                Err(e) => {
-                    tracing::error!(error = %e, "could not record completion");
-                    return;
-                }
-            }
-            progress_stage(&state, id, "done", frames_done);
-            Metrics::inc(&inner.metrics.captures_done);
-            publish(
-                &state,
-                id,
-                CaptureState::Done,
-                "done",
-                frames_done,
-                frames_total,
-                None,
-            );
-            let c = &inner.config.storage;
-            if let Err(e) = inner
-                .store
-                .enforce_retention(c.retention_max_captures, c.retention_max_bytes)
-            {
-                tracing::warn!(error = %e, "retention");
-            }
-        }
+        Ok(Child::Done) => complete(&state, id, timings, last_frame_at, counts),
         Ok(Child::Failed(reason)) => fail(&state, id, &reason),
         Err(e) => fail(&state, id, &format!("cannot run the reconstruction: {e}")),
+    }
+}
+
+/// The products are written: record the timings and the capture done.
+fn complete(
+    state: &AppState,
+    id: CaptureId,
+    mut timings: Timings,
+    last_frame_at: Option<Instant>,
+    (frames_done, frames_total): (u32, u32),
+) {
+    let inner = state.inner();
+    inner.metrics.observe("reconstruct", timings.reconstruct_s);
+    timings.total_s += timings.reconstruct_s;
+    timings.after_last_frame_s = last_frame_at.map_or(0.0, |t| t.elapsed().as_secs_f64());
+    inner.metrics.observe("total", timings.total_s);
+    if let Err(e) =
+        inner
+            .store
+            .write_file(id, "timings.json", json!(timings).to_string().as_bytes())
+    {
+        tracing::warn!(error = %e, "timings.json not stored (the products are)");
+    }
+    match inner.store.set_state(id, CaptureState::Done, None) {
+        Ok(()) => {}
+        Err(StoreError::Transition { from, .. }) => {
+            tracing::info!(state = %from, "reconstruction finished after the capture ended; kept {from}");
+            return;
+        }
+        Err(e) => {
+            tracing::error!(error = %e, "could not record completion");
+            return;
+        }
+    }
+    progress_stage(state, id, "done", frames_done);
+    Metrics::inc(&inner.metrics.captures_done);
+    publish(
+        state,
+        id,
+        CaptureState::Done,
+        "done",
+        frames_done,
+        frames_total,
+        None,
+    );
+    let c = &inner.config.storage;
+    if let Err(e) = inner
+        .store
+        .enforce_retention(c.retention_max_captures, c.retention_max_bytes)
+    {
+        tracing::warn!(error = %e, "retention");
     }
 }
 
