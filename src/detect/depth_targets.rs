@@ -163,6 +163,11 @@ fn plane_at(s: [f64; 9], px: f64, py: f64) -> f64 {
     det3(a0) / det
 }
 
+/// Depth maps larger than this on their longer side are searched at a whole fraction of their
+/// size (every k-th pixel of every k-th row): targets are at least 0.1 % of the image, so a
+/// 1024-pixel working size keeps every one of them, with a ninth of the pixels at 2736×2192.
+const WORK_SIDE_PX: usize = 1024;
+
 /// Find regions of `depth_m` (row-major `width`×`height`, metres; NaN, ≤ 0 or inf = no depth)
 /// that stand out towards the camera. Sorted by area, largest first.
 pub fn depth_targets(
@@ -177,6 +182,43 @@ pub fn depth_targets(
             depth_m.len()
         )));
     }
+    let k = width.max(height).div_ceil(WORK_SIDE_PX);
+    if k <= 1 {
+        return depth_targets_at(depth_m, width, height, p);
+    }
+    // Point samples, not block means: a mean across a depth edge would make a ramp that joins
+    // an object to its background.
+    let (w, h) = (width.div_ceil(k), height.div_ceil(k));
+    let small: Vec<f32> = (0..w * h)
+        .map(|i| depth_m[(i / w) * k * width + (i % w) * k])
+        .collect();
+    let q = DepthTargetParams {
+        window_radius_px: p.window_radius_px / k,
+        min_area_px: p.min_area_px.div_ceil(k * k),
+        ..*p
+    };
+    let mut found = depth_targets_at(&small, w, h, &q)?;
+    for t in &mut found {
+        let [x0, y0, x1, y1] = t.bbox;
+        let s = k as f32;
+        t.bbox = [
+            x0 * s,
+            y0 * s,
+            (x1 * s).min(width as f32),
+            (y1 * s).min(height as f32),
+        ];
+        t.area_px *= k * k;
+    }
+    Ok(found)
+}
+
+/// [`depth_targets`] at the map's own size.
+fn depth_targets_at(
+    depth_m: &[f32],
+    width: usize,
+    height: usize,
+    p: &DepthTargetParams,
+) -> Result<Vec<DepthTarget>, DetectError> {
     let n = width * height;
     let valid: Vec<bool> = depth_m.iter().map(|d| d.is_finite() && *d > 0.0).collect();
     let radius = if p.window_radius_px > 0 {
@@ -334,6 +376,26 @@ mod tests {
         assert_eq!(boxes.len(), 2, "{t:#?}");
         assert!(boxes.contains(&[10.0, 10.0, 30.0, 30.0]), "{boxes:?}");
         assert!(boxes.contains(&[30.0, 10.0, 50.0, 30.0]), "{boxes:?}");
+    }
+
+    #[test]
+    fn a_large_map_is_searched_smaller_with_boxes_in_its_own_pixels() {
+        // The slanted table with its two boxes at 2880×2160 (searched at every third pixel).
+        let (w, h) = (96 * 30, 72 * 30);
+        let small = scene(96, 72);
+        let d: Vec<f32> = (0..w * h)
+            .map(|i| small[(i / w / 30) * 96 + (i % w) / 30])
+            .collect();
+        let t = depth_targets(&d, w, h, &DepthTargetParams::default()).unwrap();
+        assert_eq!(t.len(), 2, "{t:#?}");
+        let s = 30.0;
+        let want = [[10.0, 30.0, 30.0, 60.0], [60.0, 20.0, 70.0, 35.0]];
+        for (t, b) in t.iter().zip(want) {
+            for (got, edge) in t.bbox.iter().zip(b) {
+                assert!((got - edge * s).abs() <= 3.0, "{:?} vs {b:?}·30", t.bbox);
+            }
+        }
+        assert!((t[0].area_px as f32 - 600.0 * s * s).abs() < 0.02 * 600.0 * s * s);
     }
 
     #[test]
