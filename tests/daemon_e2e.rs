@@ -696,9 +696,21 @@ fn capture_settings_reach_the_products_and_steps_stream_as_events() {
             }
         }
     }
-    for s in ["load frames", "focus measure", "regularise"] {
+    // Streamed while acquiring (direct path): the frames are folded as they come, never
+    // loaded back; otherwise the stored stack is.
+    let streamed = done["timings"]["streamed"] == true;
+    let expected: &[&str] = if streamed {
+        &["focus measure", "regularise", "write"]
+    } else {
+        &["load frames", "focus measure", "regularise"]
+    };
+    for s in expected {
         assert!(steps.iter().any(|x| x == s), "no {s:?} step in {steps:?}");
     }
+    assert!(
+        streamed,
+        "a direct-path capture with the pool free streams: {done}"
+    );
 }
 
 #[test]

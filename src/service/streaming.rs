@@ -102,20 +102,22 @@ fn work(state: &AppState, plan: Plan, rx: &mpsc::Receiver<Msg>) -> Ended {
     // Plan index → the stack's near → far index.
     let mut index: Vec<usize> = Vec::new();
     let mut last: Option<(String, u32)> = None;
-    // The reconstruction's steps as events (the capture is `processing` by the time they are
-    // watched: the last steps run after the acquisition's own bookkeeping).
-    let mut progress = |stage: &str, done: usize, total: usize| {
+    let mut pushed = 0u32;
+    // The reconstruction's steps as events, under the capture's state as it stands (the
+    // folding runs while it acquires, the last steps as its acquisition settles).
+    let mut step = |stage: &str, done: usize, total: usize, frames: u32| {
         let (k, total) = (done as u32, total as u32);
         let tenth = (k * 10).checked_div(total).unwrap_or(0);
         if last.as_ref() == Some(&(stage.to_string(), tenth)) {
             return;
         }
         last = Some((stage.to_string(), tenth));
+        let now = state.inner().store.store().get(id).map(|r| r.state);
         state.inner().events.publish(Event {
             capture: id,
-            state: CaptureState::Processing,
+            state: now.unwrap_or(CaptureState::Processing),
             stage: "reconstructing".into(),
-            frames_done,
+            frames_done: frames.min(frames_done),
             frames_total,
             error: None,
             step: Some(Step {
@@ -125,7 +127,6 @@ fn work(state: &AppState, plan: Plan, rx: &mpsc::Receiver<Msg>) -> Ended {
             }),
         });
     };
-    let mut quiet = |_: &str, _: usize, _: usize| {};
     for msg in rx {
         match msg {
             Msg::Frame(k, image) => {
@@ -160,19 +161,33 @@ fn work(state: &AppState, plan: Plan, rx: &mpsc::Receiver<Msg>) -> Ended {
                 };
                 // The last frame finishes the reconstruction while the acquisition stores it
                 // and merges the detections.
-                if let Err(e) = s.push(i, image, &mut quiet) {
+                pushed += 1;
+                let n = index.len();
+                if pushed as usize == n {
+                    step("focus measure", n, n, pushed);
+                }
+                let mut progress = |stage: &str, done: usize, total: usize| {
+                    step(stage, done, total, pushed);
+                };
+                if let Err(e) = s.push(i, image, &mut progress) {
                     return ended(e);
+                }
+                if (pushed as usize) < n {
+                    step("focus measure", pushed as usize, n, pushed);
                 }
             }
             Msg::Finish(targets) => {
                 let Some(s) = stream.take() else {
                     return Ended::Broken("no frame arrived".into());
                 };
+                let mut progress = |stage: &str, done: usize, total: usize| {
+                    step(stage, done, total, frames_done);
+                };
                 let mut p = match s.finish(targets, &mut progress) {
                     Ok(p) => p,
                     Err(e) => return ended(e),
                 };
-                progress("write", 0, 1);
+                step("write", 0, 1, frames_done);
                 return match p.write(&dir) {
                     Ok(()) => Ended::Done,
                     Err(e) => ended(e),
