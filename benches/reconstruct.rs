@@ -5,6 +5,9 @@
 //! optics where they agree); `direct_17x1024x768_rgb_optics` skips it, so the pair gives the
 //! cost of registration by image (issue 11: at most 30 % on top), and
 //! `direct_17x1024x768_rgb_robust0` the cost of the robust passes of the depth smoothing.
+//! `stream_last_frame_*` time what the daemon does after a capture's last frame when it
+//! reconstructs while acquiring (issue 13 §2): sixteen frames are folded beforehand (setup,
+//! not timed), then the last frame is pushed and the reconstruction finished.
 //! Run: `cargo bench --bench reconstruct` (`-- direct` etc. to filter).
 
 // Test code: a panic (unwrap, expect) is the failure report, and killing a child that may
@@ -18,7 +21,8 @@
 use criterion::{criterion_group, criterion_main, Criterion};
 use focusd::fuse::{point_cloud, Pinhole};
 use focusd::reconstruct::register::Registration;
-use focusd::reconstruct::{self, synth, Method, Params};
+use focusd::reconstruct::stream::DirectStream;
+use focusd::reconstruct::{self, synth, FrameSource, Method, Params};
 
 fn run(s: &synth::Synth, params: &Params) -> usize {
     let out = reconstruct::reconstruct(&s.source, params, &mut |_, _, _| {}).expect("reconstruct");
@@ -41,6 +45,24 @@ fn run(s: &synth::Synth, params: &Params) -> usize {
     .len()
 }
 
+/// The stream of `s` with every frame but the nearest folded (far to near, as the daemon
+/// acquires), and that last frame.
+fn all_but_last(s: &synth::Synth) -> (DirectStream, focusd::imageio::Image) {
+    let g = s.source.geometry();
+    let mut st = DirectStream::new(g.clone(), &Params::default()).expect("stream");
+    for k in (1..g.frames.len()).rev() {
+        st.push(k, s.source.load(k).expect("frame")).expect("push");
+    }
+    (st, s.source.load(0).expect("frame"))
+}
+
+/// Push the last frame and finish: what is left after the acquisition.
+fn last_frame(st: DirectStream, last: focusd::imageio::Image) -> usize {
+    let mut st = st;
+    st.push(0, last).expect("push");
+    st.finish(&mut |_, _, _| {}).expect("finish").depth_m.len()
+}
+
 fn benches(c: &mut Criterion) {
     let mut g = c.benchmark_group("reconstruct");
     g.sample_size(10);
@@ -58,6 +80,13 @@ fn benches(c: &mut Criterion) {
     plain.direct.robust_passes = 0;
     g.bench_function("direct_17x1024x768_rgb_robust0", |b| {
         b.iter(|| run(&rgb, &plain))
+    });
+    g.bench_function("stream_last_frame_17x1024x768_rgb", |b| {
+        b.iter_batched(
+            || all_but_last(&rgb),
+            |(st, last)| last_frame(st, last),
+            criterion::BatchSize::PerIteration,
+        )
     });
     // The fine focus measure alone (no coarse band-energy measure beside it): its cost.
     let mut fine = Params::default();
@@ -77,6 +106,13 @@ fn benches(c: &mut Criterion) {
     let big = synth::timing_stack(2736, 2192, 1);
     g.bench_function("direct_17x2736x2192_mono8", |b| {
         b.iter(|| run(&big, &Params::default()))
+    });
+    g.bench_function("stream_last_frame_17x2736x2192_mono8", |b| {
+        b.iter_batched(
+            || all_but_last(&big),
+            |(st, last)| last_frame(st, last),
+            criterion::BatchSize::PerIteration,
+        )
     });
     g.finish();
     // Peak RSS of the whole bench process (includes the synthetic stacks themselves).
