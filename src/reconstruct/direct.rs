@@ -819,6 +819,20 @@ impl FocusState {
         measure: FocusMeasure,
         radius: usize,
     ) -> Vec<f64> {
+        let grads = self.fold_all(frames, warps, measure, radius);
+        self.set_guide(frames, warps);
+        grads
+    }
+
+    /// [`FocusState::update_all`] without the guide, for a measure whose peak alone is wanted
+    /// (the coarse one: its guide would be computed and never read).
+    pub fn fold_all(
+        &mut self,
+        frames: &[Image],
+        warps: &[Warp],
+        measure: FocusMeasure,
+        radius: usize,
+    ) -> Vec<f64> {
         let order: Vec<(usize, &Image, &Warp)> = frames
             .iter()
             .zip(warps)
@@ -828,7 +842,6 @@ impl FocusState {
             .collect();
         let mut grads = self.update(&order, measure, radius);
         grads.reverse();
-        self.set_guide(frames, warps);
         grads
     }
 

@@ -528,7 +528,7 @@ fn run_direct(
         // At half resolution (a quarter of the cost), its window half as wide.
         let (half, half_warps, hwin) = direct::half_resolution(&frames, &warps, win)?;
         let mut coarse = direct::FocusState::new(hwin);
-        coarse.update_all(&half, &half_warps, m2, p.window_radius.div_ceil(2));
+        coarse.fold_all(&half, &half_warps, m2, p.window_radius.div_ceil(2));
         Some(coarse)
     });
     timer.lap("focus_measure");
