@@ -127,25 +127,38 @@ fn compose_typed<T: Copy + Into<f32> + Sync>(
     out.par_chunks_mut(win.width * c)
         .enumerate()
         .for_each(|(y, row)| {
-            let sample = |k: usize, x: usize, ch: usize| -> f32 {
+            // Every channel of frame k at reference pixel (x, y), in one walk over the taps
+            // (each channel's sum in the same order as one at a time).
+            let sample = |k: usize, x: usize, px: &mut [f32; 4]| {
                 let d = data[k];
                 if identity[k] {
-                    let i = ((win.y0 + y) * iw + win.x0 + x) * c + ch;
-                    return d[i].into() * norm;
+                    let i = ((win.y0 + y) * iw + win.x0 + x) * c;
+                    for (p, v) in px.iter_mut().zip(&d[i..i + c]) {
+                        *p = (*v).into() * norm;
+                    }
+                    return;
                 }
                 let (sx, sy) = (&tx[k][x], &ty[k][y]);
-                let mut acc = 0f32;
+                let mut acc = [0f32; 4];
                 for (&yy, &wy) in sy.i.iter().zip(&sy.w) {
                     let base = yy * iw;
-                    let mut r = 0f32;
+                    let mut r = [0f32; 4];
                     for (&xx, &wx) in sx.i.iter().zip(&sx.w) {
-                        r += wx * d[(base + xx) * c + ch].into();
+                        let i = (base + xx) * c;
+                        for (rc, v) in r.iter_mut().zip(&d[i..i + c]) {
+                            *rc += wx * (*v).into();
+                        }
                     }
-                    acc += wy * r;
+                    for (a, rc) in acc.iter_mut().zip(&r).take(c) {
+                        *a += wy * rc;
+                    }
                 }
                 // Catmull-Rom overshoots a little at steps: keep the normalised range.
-                (acc * norm).clamp(0.0, 1.0)
+                for (p, a) in px.iter_mut().zip(&acc).take(c) {
+                    *p = (a * norm).clamp(0.0, 1.0);
+                }
             };
+            let (mut a, mut b) = ([0f32; 4], [0f32; 4]);
             for x in 0..win.width {
                 let d = dioptre_map[y * win.width + x];
                 let o = &mut row[x * c..(x + 1) * c];
@@ -161,13 +174,16 @@ fn compose_typed<T: Copy + Into<f32> + Sync>(
                     k = nearest_covering(k, t, warps.len(), reference, covers);
                     t = 0.0;
                 }
-                for (ch, v) in o.iter_mut().enumerate() {
-                    let a = sample(k, x, ch);
-                    *v = if t > 0.0 {
-                        a + t * (sample(k + 1, x, ch) - a)
-                    } else {
-                        a
-                    };
+                sample(k, x, &mut a);
+                if t > 0.0 {
+                    sample(k + 1, x, &mut b);
+                    for ((v, &a), &b) in o.iter_mut().zip(&a).zip(&b) {
+                        *v = a + t * (b - a);
+                    }
+                } else {
+                    for (v, &a) in o.iter_mut().zip(&a) {
+                        *v = a;
+                    }
                 }
             }
         });
