@@ -1534,6 +1534,9 @@ pub fn domain_transform(
         })
         .collect();
     let n = iterations.max(1) as i32;
+    // One pair of weight planes, refilled each iteration (fresh pages cost more than the fill).
+    let mut wh = vec![0f32; w * h];
+    let mut wv = vec![0f32; w * h];
     for it in 0..n {
         let sigma_i = sigma_s * 3f32.sqrt() * 2f32.powi(n - it - 1) / (4f32.powi(n) - 1.0).sqrt();
         let ln_a = -(2f32.sqrt()) / sigma_i;
@@ -1543,8 +1546,12 @@ pub fn domain_transform(
             .map(|q| (ln_a * (1.0 + k * q as f32 / Q as f32)).exp())
             .collect();
         let weight = |g: f32| lut[((g * Q as f32) as usize).min(Q)];
-        let wh: Vec<f32> = dh.par_iter().map(|&g| weight(g)).collect();
-        let wv: Vec<f32> = dv.par_iter().map(|&g| weight(g)).collect();
+        wh.par_iter_mut()
+            .zip(&dh)
+            .for_each(|(o, &g)| *o = weight(g));
+        wv.par_iter_mut()
+            .zip(&dv)
+            .for_each(|(o, &g)| *o = weight(g));
         // Planes in parallel: each plane's vertical pass runs down its rows in sequence, so
         // this is what spreads that pass over the cores.
         planes.par_iter_mut().for_each(|a| {
