@@ -1057,17 +1057,19 @@ impl FocusState {
         let n = self.frames_seen.max(1) as f32;
         // What a featureless pixel scores; a tenth of the typical peak at least, for measures
         // whose noise scores zero (a noise-corrected measure's minimum is mostly 0).
-        let floor = median(&self.min_v)
-            .max(0.1 * median(&self.best_v))
-            .max(1e-12);
+        // The two medians (copies and selections over every pixel) side by side.
+        let (min_median, best_median) =
+            rayon::join(|| median(&self.min_v), || median(&self.best_v));
+        let floor = min_median.max(0.1 * best_median).max(1e-12);
         let d: Vec<f32> = dioptres.iter().map(|&v| v as f32).collect();
         let last = d.len().saturating_sub(1);
         let e = 1e-3 * floor;
         // The focus curve's width near each end of the sweep, for peaks at an end frame.
-        let widths = [
-            self.curve_width_sq(&d, fit, e, 1..4.min(last)),
-            self.curve_width_sq(&d, fit, e, last.saturating_sub(3).max(1)..last),
-        ];
+        let (near_width, far_width) = rayon::join(
+            || self.curve_width_sq(&d, fit, e, 1..4.min(last)),
+            || self.curve_width_sq(&d, fit, e, last.saturating_sub(3).max(1)..last),
+        );
+        let widths = [near_width, far_width];
         let mut dio = vec![0f32; self.best_v.len()];
         let mut conf = vec![0f32; self.best_v.len()];
         dio.par_iter_mut()
@@ -1516,6 +1518,7 @@ pub fn domain_transform(
     let k = sigma_s / sigma_r.max(1e-6);
     // |ΔI| horizontally (at x, to x−1) and vertically (at y, to y−1).
     let dh: Vec<f32> = (0..w * h)
+        .into_par_iter()
         .map(|i| {
             if i % w == 0 {
                 0.0
@@ -1525,6 +1528,7 @@ pub fn domain_transform(
         })
         .collect();
     let dv: Vec<f32> = (0..w * h)
+        .into_par_iter()
         .map(|i| {
             if i < w {
                 0.0

@@ -579,12 +579,20 @@ fn finish_direct(
     let p = &params.direct;
     let dioptres = g.dioptres();
     progress("peak", 0, 1);
-    let (mut raw, mut conf) = state.finish(&dioptres, p.peak_fit);
-    if let Some(coarse) = coarse {
-        let hwin = coarse.window;
-        let (d2, c2) = coarse.finish(&dioptres, p.peak_fit);
-        drop(coarse);
-        let (d2, c2) = direct::upsample_half(&d2, &c2, hwin, win);
+    // The fine and the coarse peaks side by side (each is parallel inside, with sequential
+    // parts: medians, curve widths).
+    let ((mut raw, mut conf), coarse) = rayon::join(
+        || state.finish(&dioptres, p.peak_fit),
+        || {
+            coarse.map(|coarse| {
+                let hwin = coarse.window;
+                let (d2, c2) = coarse.finish(&dioptres, p.peak_fit);
+                drop(coarse);
+                direct::upsample_half(&d2, &c2, hwin, win)
+            })
+        },
+    );
+    if let Some((d2, c2)) = coarse {
         let pairs = raw.iter_mut().zip(conf.iter_mut()).zip(d2.iter().zip(&c2));
         for ((d, c), (&d2, &c2)) in pairs {
             if d2.is_finite() && c2 * p.coarse_gain > *c {
