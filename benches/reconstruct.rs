@@ -18,11 +18,13 @@
     clippy::let_underscore_must_use
 )]
 
-use criterion::{criterion_group, criterion_main, Criterion};
+use criterion::measurement::WallTime;
+use criterion::{criterion_group, criterion_main, BenchmarkGroup, Criterion};
 use focusd::fuse::{point_cloud, Pinhole};
+use focusd::imageio::Image;
 use focusd::reconstruct::register::Registration;
 use focusd::reconstruct::stream::DirectStream;
-use focusd::reconstruct::{self, synth, FrameSource, Method, Params};
+use focusd::reconstruct::{self, synth, FrameSource, Method, Params, ReconstructError};
 
 fn run(s: &synth::Synth, params: &Params) -> usize {
     let out = reconstruct::reconstruct(&s.source, params, &mut |_, _, _| {}).expect("reconstruct");
@@ -47,20 +49,35 @@ fn run(s: &synth::Synth, params: &Params) -> usize {
 
 /// The stream of `s` with every frame but the nearest folded (far to near, as the daemon
 /// acquires), and that last frame.
-fn all_but_last(s: &synth::Synth) -> (DirectStream, focusd::imageio::Image) {
+fn all_but_last(s: &synth::Synth) -> Result<(DirectStream, Image), ReconstructError> {
     let g = s.source.geometry();
-    let mut st = DirectStream::new(g.clone(), &Params::default()).expect("stream");
+    let mut st = DirectStream::new(g.clone(), &Params::default())?;
     for k in (1..g.frames.len()).rev() {
-        st.push(k, s.source.load(k).expect("frame")).expect("push");
+        st.push(k, s.source.load(k)?)?;
     }
-    (st, s.source.load(0).expect("frame"))
+    Ok((st, s.source.load(0)?))
 }
 
 /// Push the last frame and finish: what is left after the acquisition.
-fn last_frame(st: DirectStream, last: focusd::imageio::Image) -> usize {
-    let mut st = st;
-    st.push(0, last).expect("push");
-    st.finish(&mut |_, _, _| {}).expect("finish").depth_m.len()
+fn last_frame((mut st, last): (DirectStream, Image)) -> Result<usize, ReconstructError> {
+    st.push(0, last)?;
+    Ok(st.finish(&mut |_, _, _| {})?.depth_m.len())
+}
+
+/// `stream_last_frame_*`: the folding of the first frames is setup, not timed. One run first,
+/// so a stack the stream refuses is reported and its bench left out rather than timed.
+fn bench_last_frame(g: &mut BenchmarkGroup<'_, WallTime>, name: &str, s: &synth::Synth) {
+    if let Err(e) = all_but_last(s).and_then(last_frame) {
+        eprintln!("{name}: left out, the stream failed: {e}");
+        return;
+    }
+    g.bench_function(name, |b| {
+        b.iter_batched(
+            || all_but_last(s),
+            |st| st.and_then(last_frame),
+            criterion::BatchSize::PerIteration,
+        )
+    });
 }
 
 fn benches(c: &mut Criterion) {
@@ -81,13 +98,7 @@ fn benches(c: &mut Criterion) {
     g.bench_function("direct_17x1024x768_rgb_robust0", |b| {
         b.iter(|| run(&rgb, &plain))
     });
-    g.bench_function("stream_last_frame_17x1024x768_rgb", |b| {
-        b.iter_batched(
-            || all_but_last(&rgb),
-            |(st, last)| last_frame(st, last),
-            criterion::BatchSize::PerIteration,
-        )
-    });
+    bench_last_frame(&mut g, "stream_last_frame_17x1024x768_rgb", &rgb);
     // The fine focus measure alone (no coarse band-energy measure beside it): its cost.
     let mut fine = Params::default();
     fine.direct.coarse_measure = None;
@@ -107,13 +118,7 @@ fn benches(c: &mut Criterion) {
     g.bench_function("direct_17x2736x2192_mono8", |b| {
         b.iter(|| run(&big, &Params::default()))
     });
-    g.bench_function("stream_last_frame_17x2736x2192_mono8", |b| {
-        b.iter_batched(
-            || all_but_last(&big),
-            |(st, last)| last_frame(st, last),
-            criterion::BatchSize::PerIteration,
-        )
-    });
+    bench_last_frame(&mut g, "stream_last_frame_17x2736x2192_mono8", &big);
     g.finish();
     // Peak RSS of the whole bench process (includes the synthetic stacks themselves).
     if let Ok(st) = std::fs::read_to_string("/proc/self/status") {

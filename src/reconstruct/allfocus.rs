@@ -158,7 +158,8 @@ fn compose_typed<T: Copy + Into<f32> + Sync>(
                     *p = (a * norm).clamp(0.0, 1.0);
                 }
             };
-            let (mut a, mut b) = ([0f32; 4], [0f32; 4]);
+            // This pixel in frame k and in frame k + 1, every channel.
+            let (mut lo, mut hi) = ([0f32; 4], [0f32; 4]);
             for x in 0..win.width {
                 let d = dioptre_map[y * win.width + x];
                 let o = &mut row[x * c..(x + 1) * c];
@@ -174,14 +175,14 @@ fn compose_typed<T: Copy + Into<f32> + Sync>(
                     k = nearest_covering(k, t, warps.len(), reference, covers);
                     t = 0.0;
                 }
-                sample(k, x, &mut a);
+                sample(k, x, &mut lo);
                 if t > 0.0 {
-                    sample(k + 1, x, &mut b);
-                    for ((v, &a), &b) in o.iter_mut().zip(&a).zip(&b) {
+                    sample(k + 1, x, &mut hi);
+                    for ((v, &a), &b) in o.iter_mut().zip(&lo).zip(&hi) {
                         *v = a + t * (b - a);
                     }
                 } else {
-                    for (v, &a) in o.iter_mut().zip(&a) {
+                    for (v, &a) in o.iter_mut().zip(&lo) {
                         *v = a;
                     }
                 }
