@@ -186,10 +186,19 @@ impl Warp {
             }
         };
         if self.is_identity() {
+            // One loop per channel count (1 or 3, an `Image` invariant), over the row's
+            // samples as a slice: no per-pixel branch or index check.
             for (row, y) in out.chunks_exact_mut(w).zip(rows) {
-                let base = y * iw;
-                for (o, x) in row.iter_mut().zip(cols.clone()) {
-                    *o = luma(base + x);
+                let src = &d[(y * iw + cols.start) * c..(y * iw + cols.end) * c];
+                if c == 1 {
+                    for (o, &v) in row.iter_mut().zip(src) {
+                        *o = v.into() * norm;
+                    }
+                } else {
+                    for (o, p) in row.iter_mut().zip(src.chunks_exact(3)) {
+                        let (r, g, b): (f32, f32, f32) = (p[0].into(), p[1].into(), p[2].into());
+                        *o = (0.2126 * r + 0.7152 * g + 0.0722 * b) * norm;
+                    }
                 }
             }
             return;
@@ -484,7 +493,8 @@ fn gradients(img: &[f32], w: usize, h: usize) -> (Vec<f32>, Vec<f32>, Vec<f32>) 
 /// read with the spline, see `spline_at`).
 #[inline]
 fn bilinear_gradient(v: &[[f32; 4]], w: usize, x: f64, y: f64) -> [f32; 2] {
-    let (x0, y0) = (x.floor() as usize, y.floor() as usize);
+    // x, y ≥ 0: truncation is the floor (and needs no libm call without SSE4.1).
+    let (x0, y0) = (x as usize, y as usize);
     let (tx, ty) = ((x - x0 as f64) as f32, (y - y0 as f64) as f32);
     let i = y0 * w + x0;
     let (a, b, c, d) = (v[i], v[i + 1], v[i + w], v[i + w + 1]);
@@ -526,7 +536,7 @@ fn spline_prefilter(img: &mut [f32], w: usize, h: usize) {
             c[k] = z * (c[k + 1] - c[k]);
         }
     };
-    let mut buf = vec![0f64; w.max(h)];
+    let mut buf = vec![0f64; w];
     for row in img.chunks_exact_mut(w) {
         let c = &mut buf[..w];
         for (c, &v) in c.iter_mut().zip(row.iter()) {
@@ -537,15 +547,46 @@ fn spline_prefilter(img: &mut [f32], w: usize, h: usize) {
             *v = c as f32;
         }
     }
-    for x in 0..w {
-        let c = &mut buf[..h];
-        for (k, c) in c.iter_mut().enumerate() {
-            *c = img[k * w + x] as f64;
+    // Columns: the same recursion as `line`, run on every column at once row by row, so
+    // that it reads memory in order (one column at a time strides through the whole level).
+    // Each column sees the same operations in the same order: the result is the same.
+    if h < 2 {
+        return;
+    }
+    let mut c: Vec<f64> = img.iter().map(|&v| v as f64 * 6.0).collect();
+    let mut sum = vec![0f64; w];
+    let mut zk = 1.0;
+    for row in c.chunks_exact(w).take(horizon) {
+        for (s, &v) in sum.iter_mut().zip(row) {
+            *s += zk * v;
         }
-        line(c);
-        for (k, &c) in c.iter().enumerate() {
-            img[k * w + x] = c as f32;
+        zk *= z;
+    }
+    c[..w].copy_from_slice(&sum);
+    for k in 1..h {
+        let (done, rest) = c.split_at_mut(k * w);
+        let prev = &done[(k - 1) * w..];
+        for (v, &p) in rest[..w].iter_mut().zip(prev) {
+            *v += z * p;
         }
+    }
+    let last = z / (z * z - 1.0);
+    {
+        let (done, rest) = c.split_at_mut((h - 1) * w);
+        let prev = &done[(h - 2) * w..];
+        for (v, &p) in rest.iter_mut().zip(prev) {
+            *v = last * (*v + z * p);
+        }
+    }
+    for k in (0..h - 1).rev() {
+        let (head, tail) = c.split_at_mut((k + 1) * w);
+        let next = &tail[..w];
+        for (v, &n) in head[k * w..].iter_mut().zip(next) {
+            *v = z * (n - *v);
+        }
+    }
+    for (o, &v) in img.iter_mut().zip(&c) {
+        *o = v as f32;
     }
 }
 
@@ -569,16 +610,30 @@ fn spline_at(coef: &[f32], w: usize, h: usize, x: f64, y: f64) -> f32 {
             t3 / 6.0,
         ]
     };
-    let (x0, y0) = (x.floor(), y.floor());
-    let (wx, wy) = (weights((x - x0) as f32), weights((y - y0) as f32));
-    let (x0, y0) = (x0 as isize, y0 as isize);
-    let clamp = |v: isize, n: usize| v.clamp(0, n as isize - 1) as usize;
-    let cols = [0, 1, 2, 3].map(|k| clamp(x0 - 1 + k as isize, w));
+    // x, y ≥ 0 (callers read inside the level): truncation is the floor.
+    let (xi, yi) = (x as usize, y as usize);
+    let (wx, wy) = (
+        weights((x - xi as f64) as f32),
+        weights((y - yi as f64) as f32),
+    );
+    let tap_row = |row: &[f32], cols: [usize; 4]| -> f32 {
+        cols.iter().zip(&wx).map(|(&c, &wk)| wk * row[c]).sum()
+    };
     let mut v = 0f32;
+    if xi >= 1 && xi + 2 < w && yi >= 1 && yi + 2 < h {
+        // Inside: four contiguous taps per row, no clamping.
+        for (ky, &wyk) in wy.iter().enumerate() {
+            let start = (yi - 1 + ky) * w + xi - 1;
+            v += wyk * tap_row(&coef[start..start + 4], [0, 1, 2, 3]);
+        }
+        return v;
+    }
+    let clamp = |v: isize, n: usize| v.clamp(0, n as isize - 1) as usize;
+    let (x0, y0) = (xi as isize, yi as isize);
+    let cols = [0, 1, 2, 3].map(|k| clamp(x0 - 1 + k as isize, w));
     for (ky, &wyk) in wy.iter().enumerate() {
         let row = &coef[clamp(y0 - 1 + ky as isize, h) * w..];
-        let r: f32 = cols.iter().zip(&wx).map(|(&c, &wk)| wk * row[c]).sum();
-        v += wyk * r;
+        v += wyk * tap_row(row, cols);
     }
     v
 }
@@ -672,6 +727,67 @@ fn dot(a: &[f32], b: &[f32]) -> f32 {
     acc.iter().sum::<f32>() + tail
 }
 
+/// One template pixel against the moving level under model `m`.
+struct Sample {
+    /// Residual: moving − (gain·template + offset + blur·Δtemplate).
+    r: f32,
+    /// Template luma and Laplacian.
+    a: f32,
+    la: f32,
+    /// Where the pixel lands in the moving level.
+    at: [f64; 2],
+    /// Offset from the centre, and the same over `corner`.
+    d: [f64; 2],
+    u: [f32; 2],
+}
+
+/// Template pixel `[x, y]` under model `m`; None where it lands outside the moving level.
+#[inline]
+fn sample(
+    tl: &Level,
+    ml: &Level,
+    cl: [f64; 2],
+    corner: f64,
+    m: &Model,
+    [xi, yi]: [u32; 2],
+) -> Option<Sample> {
+    let (xmax, ymax) = (ml.w as f64 - 1.001, ml.h as f64 - 1.001);
+    let (x, y) = (xi as f64, yi as f64);
+    let (dx, dy) = (x - cl[0], y - cl[1]);
+    let (mx, my) = (
+        cl[0] + dx * m.scale + m.shift[0],
+        cl[1] + dy * m.scale + m.shift[1],
+    );
+    if mx < 0.0 || mx >= xmax || my < 0.0 || my >= ymax {
+        return None;
+    }
+    let [a, _, _, la] = tl.px[yi as usize * tl.w + xi as usize];
+    let mv = spline_at(&ml.coef, ml.w, ml.h, mx, my);
+    let (ux, uy) = ((dx / corner) as f32, (dy / corner) as f32);
+    let blur = (m.blur[0] + m.blur[1] * ux as f64 + m.blur[2] * uy as f64) as f32;
+    Some(Sample {
+        r: mv - m.gain as f32 * a - m.offset as f32 - blur * la,
+        a,
+        la,
+        at: [mx, my],
+        d: [dx, dy],
+        u: [ux, uy],
+    })
+}
+
+/// RMS residual of `m` over the template's selected pixels that land inside the moving level
+/// (unweighted: what [`accumulate`] gives with no Huber cut, without its normal equations).
+fn rms_residual(tl: &Level, ml: &Level, cl: [f64; 2], corner: f64, m: &Model) -> f64 {
+    let (mut r2, mut n) = (0f64, 0f64);
+    for &px in &tl.sel {
+        if let Some(s) = sample(tl, ml, cl, corner, m, px) {
+            r2 += (s.r * s.r) as f64;
+            n += 1.0;
+        }
+    }
+    (r2 / n.max(1.0)).sqrt()
+}
+
 /// Accumulate the Huber-weighted normal equations of `m` over the template's selected pixels
 /// whose warped position lies inside the moving level.
 fn accumulate(
@@ -691,7 +807,6 @@ fn accumulate(
         n: 0,
         abs_r: Vec::new(),
     };
-    let (xmax, ymax) = (ml.w as f64 - 1.001, ml.h as f64 - 1.001);
     // Column-wise Jacobian of the block, the weights and the weighted residuals.
     let mut jc = [[0f32; BLOCK]; NP];
     let mut wv = [0f32; BLOCK];
@@ -714,24 +829,21 @@ fn accumulate(
             }
         }
     };
-    for &[xi, yi] in &tl.sel {
-        let (x, y) = (xi as f64, yi as f64);
-        let (dx, dy) = (x - cl[0], y - cl[1]);
-        let (mx, my) = (
-            cl[0] + dx * m.scale + m.shift[0],
-            cl[1] + dy * m.scale + m.shift[1],
-        );
-        if mx < 0.0 || mx >= xmax || my < 0.0 || my >= ymax {
+    for &px in &tl.sel {
+        let Some(Sample {
+            r,
+            a,
+            la,
+            at: [mx, my],
+            d: [dx, dy],
+            u: [ux, uy],
+        }) = sample(tl, ml, cl, corner, m, px)
+        else {
             continue;
-        }
-        let [a, _, _, la] = tl.px[yi as usize * tl.w + xi as usize];
+        };
         // The gradients only steer Gauss-Newton; the value sets where it converges, so it is
-        // read with the spline.
+        // read with the spline (in `sample`).
         let [bx, by] = bilinear_gradient(&ml.px, ml.w, mx, my);
-        let mv = spline_at(&ml.coef, ml.w, ml.h, mx, my);
-        let (ux, uy) = ((dx / corner) as f32, (dy / corner) as f32);
-        let blur = (m.blur[0] + m.blur[1] * ux as f64 + m.blur[2] * uy as f64) as f32;
-        let r = mv - m.gain as f32 * a - m.offset as f32 - blur * la;
         let j = [
             bx * dx as f32 + by * dy as f32,
             bx,
@@ -742,11 +854,9 @@ fn accumulate(
             -la * ux,
             -la * uy,
         ];
-        let wgt = if (r.abs() as f64) <= huber {
-            1.0
-        } else {
-            (huber / r.abs() as f64) as f32
-        };
+        // Branch-free (a Huber cut through the residuals mispredicts often): 1 up to the
+        // threshold, threshold / |r| beyond it.
+        let wgt = (huber / r.abs() as f64).min(1.0) as f32;
         for (col, &v) in jc.iter_mut().zip(&j) {
             col[fill] = v;
         }
@@ -870,10 +980,7 @@ fn align_pair(
         }
         if last_level {
             // The residual after alignment, and with the optics' warp (same photometry).
-            let rms = |mm: &Model| {
-                let ne = accumulate(tl, ml, cl, corner, mm, f64::INFINITY, false);
-                (ne.r2 / ne.wsum.max(1.0)).sqrt()
-            };
+            let rms = |mm: &Model| rms_residual(tl, ml, cl, corner, mm);
             fit.residual = rms(&m);
             fit.residual_start = rms(&Model {
                 scale: scale0,
