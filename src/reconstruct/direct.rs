@@ -240,6 +240,38 @@ struct MeasureScratch {
     luma: Vec<f32>,
     fm: Vec<f32>,
     aux: Vec<f32>,
+    bufs: MeasureBufs,
+}
+
+/// Work buffers of [`band_measure`], kept from one frame to the next: allocating them afresh
+/// for every frame and band faulted in about 0.4 GB of new pages per 17-frame 1024×768 stack.
+#[derive(Default)]
+struct MeasureBufs {
+    pad2: Vec<f32>,
+    pad: Vec<f32>,
+    hz: Vec<f32>,
+    m: Vec<f32>,
+    hs: Vec<f32>,
+    acc: Vec<f32>,
+    energy: EnergyBufs,
+}
+
+/// Work buffers of [`band_energy_into`].
+#[derive(Default)]
+struct EnergyBufs {
+    fine: Vec<f32>,
+    coarse: Vec<f32>,
+    next: Vec<f32>,
+    tmp: Vec<f32>,
+    padded: Vec<f32>,
+    acc: Vec<f32>,
+}
+
+/// `v` as `n` zeros, its allocation kept: what `vec![0.0; n]` gives, without new pages.
+fn zeroed(v: &mut Vec<f32>, n: usize) -> &mut [f32] {
+    v.clear();
+    v.resize(n, 0.0);
+    v
 }
 
 /// Focus measure of one frame at the reference-window rows `rows`: computed on the frame's own
@@ -302,6 +334,7 @@ fn measure_on_frame_grid(
         by0..by1,
         &mut scratch.fm,
         with_aux.then_some(scratch.aux.as_mut_slice()),
+        &mut scratch.bufs,
     );
     // Bilinear from the frame grid to the reference rows.
     let ty = taps(win.y0 + rows.start..win.y0 + rows.end, ih, ay);
@@ -364,7 +397,17 @@ fn band_measure(
     rows: std::ops::Range<usize>,
     out: &mut [f32],
     aux: Option<&mut [f32]>,
+    bufs: &mut MeasureBufs,
 ) {
+    let MeasureBufs {
+        pad2,
+        pad,
+        hz,
+        m,
+        hs,
+        acc,
+        energy,
+    } = bufs;
     let lrows = luma.len() / w;
     let ly1 = ly0 + lrows;
     let r = radius;
@@ -373,13 +416,13 @@ fn band_measure(
     let my1 = (rows.end + r).min(win_h);
     let mrows = my1 - my0;
     if measure == FocusMeasure::BandEnergy {
-        let m = band_energy(luma, ly0, win_h, w, my0..my1);
-        window_sums(measure, r, &m, 1, my0, my1, w, rows, out, aux);
+        band_energy_into(luma, ly0, win_h, w, my0..my1, energy, m);
+        window_sums(measure, r, m, 1, my0, my1, w, rows, out, aux, hs, acc);
         return;
     }
     // Luma rows my0−2 ..= my1+1 (clamped), each with two replicated columns on either side.
     let pw2 = w + 4;
-    let mut pad2 = vec![0f32; (mrows + 4) * pw2];
+    let pad2 = zeroed(pad2, (mrows + 4) * pw2);
     for (j, prow) in pad2.chunks_exact_mut(pw2).enumerate() {
         let y = (my0 + j)
             .saturating_sub(2)
@@ -393,13 +436,13 @@ fn band_measure(
     // Rows my0−1 ..= my1 with one border column, as the 3×3 operators read them: the luma
     // itself, or (SmlSmoothed) its 3×3 binomial smoothing.
     let pw = w + 2;
-    let mut pad = vec![0f32; (mrows + 2) * pw];
+    let pad = zeroed(pad, (mrows + 2) * pw);
     if matches!(
         measure,
         FocusMeasure::SmlSmoothed | FocusMeasure::SmlNoiseCorrected
     ) {
         // Separable: [1 2 1] along each row, then down the columns.
-        let mut hz = vec![0f32; (mrows + 4) * pw];
+        let hz = zeroed(hz, (mrows + 4) * pw);
         for (hrow, q) in hz.chunks_exact_mut(pw).zip(pad2.chunks_exact(pw2)) {
             let taps = q[..pw].iter().zip(&q[1..=pw]).zip(&q[2..pw + 2]);
             for (v, ((&a, &b), &c)) in hrow.iter_mut().zip(taps) {
@@ -429,7 +472,7 @@ fn band_measure(
     } else {
         1
     };
-    let mut m = vec![0f32; planes * mrows * w];
+    let m = zeroed(m, planes * mrows * w);
     let (m1, m2) = m.split_at_mut(mrows * w);
     for j in 0..mrows {
         let up = &pad[j * pw..(j + 1) * pw];
@@ -481,7 +524,7 @@ fn band_measure(
             }
         }
     }
-    window_sums(measure, r, &m, planes, my0, my1, w, rows, out, aux);
+    window_sums(measure, r, m, planes, my0, my1, w, rows, out, aux, hs, acc);
 }
 
 /// The window sums of the per-pixel measure planes `m` (rows `my0 .. my1`, `planes` of
@@ -499,10 +542,12 @@ fn window_sums(
     rows: std::ops::Range<usize>,
     out: &mut [f32],
     mut aux: Option<&mut [f32]>,
+    hs: &mut Vec<f32>,
+    acc: &mut Vec<f32>,
 ) {
     let mrows = my1 - my0;
     // Separable box sum over (2r+1)² with clamped borders: running sums both ways.
-    let mut hs = vec![0f32; planes * mrows * w];
+    let hs = zeroed(hs, planes * mrows * w);
     for (src, dst) in m.chunks_exact(w).zip(hs.chunks_exact_mut(w)) {
         box_row(src, r, dst);
     }
@@ -513,7 +558,7 @@ fn window_sums(
             let yy = (y.clamp(my0 as isize, my1 as isize - 1) as usize) - my0;
             &hp[yy * w..(yy + 1) * w]
         };
-        let mut acc = vec![0f32; w];
+        let acc = zeroed(acc, w);
         let y0 = rows.start as isize;
         for dy in -(r as isize)..=r as isize {
             acc.iter_mut().zip(hrow(y0 + dy)).for_each(|(a, b)| *a += b);
@@ -522,17 +567,17 @@ fn window_sums(
             let o = &mut out[oy * w..(oy + 1) * w];
             if measure == FocusMeasure::SmlNoiseCorrected {
                 if p == 0 {
-                    for (v, a) in o.iter_mut().zip(&acc) {
+                    for (v, a) in o.iter_mut().zip(acc.iter()) {
                         *v = a.max(0.0);
                     }
                 } else if let Some(aux) = aux.as_deref_mut() {
-                    aux[oy * w..(oy + 1) * w].copy_from_slice(&acc);
+                    aux[oy * w..(oy + 1) * w].copy_from_slice(acc);
                 }
             } else if p == 0 {
-                o.copy_from_slice(&acc);
+                o.copy_from_slice(acc);
             } else {
                 // Variance = E[I²] − E[I]² (plane 0 already holds Σ I).
-                for (v, s2) in o.iter_mut().zip(&acc) {
+                for (v, s2) in o.iter_mut().zip(acc.iter()) {
                     let mean = *v / n;
                     *v = (s2 / n - mean * mean).max(0.0);
                 }
@@ -549,6 +594,7 @@ fn window_sums(
 /// Per-pixel band energy (G₁ ∗ I − G₃ ∗ I)² of [`FocusMeasure::BandEnergy`] for window rows
 /// `my` (luma rows from `ly0`, replicated beyond the luma held and the window's `win_h` rows,
 /// and beyond the row ends).
+#[cfg(test)]
 fn band_energy(
     luma: &[f32],
     ly0: usize,
@@ -556,15 +602,38 @@ fn band_energy(
     w: usize,
     my: std::ops::Range<usize>,
 ) -> Vec<f32> {
+    let mut e = Vec::new();
+    band_energy_into(luma, ly0, win_h, w, my, &mut EnergyBufs::default(), &mut e);
+    e
+}
+
+/// [`band_energy`] into `e`, with reused work buffers.
+fn band_energy_into(
+    luma: &[f32],
+    ly0: usize,
+    win_h: usize,
+    w: usize,
+    my: std::ops::Range<usize>,
+    bufs: &mut EnergyBufs,
+    e: &mut Vec<f32>,
+) {
+    let EnergyBufs {
+        fine,
+        coarse,
+        next,
+        tmp,
+        padded,
+        acc,
+    } = bufs;
     let lrows = luma.len() / w;
     let s = FocusMeasure::BandEnergy.support();
     let n_in = my.len() + 2 * s;
     // Horizontal passes over the rows my.start − s .. my.end + s (clamped). The boxes are
     // left unnormalised (one scale at the end).
-    let mut fine = vec![0f32; n_in * w];
-    let mut coarse = vec![0f32; n_in * w];
-    let mut tmp = vec![0f32; w];
-    let mut padded = vec![0f32; w + 4];
+    let fine = zeroed(fine, n_in * w);
+    zeroed(coarse, n_in * w);
+    let tmp = zeroed(tmp, w);
+    let padded = zeroed(padded, w + 4);
     for j in 0..n_in {
         let y = (my.start + j)
             .saturating_sub(s)
@@ -585,15 +654,15 @@ fn band_energy(
             *v = (a + e) + 4.0 * (b + d) + 6.0 * c;
         }
         let c = &mut coarse[j * w..(j + 1) * w];
-        box_row(src, BAND_BOXES[0], &mut tmp);
-        box_row(&tmp, BAND_BOXES[1], c);
-        box_row(c, BAND_BOXES[2], &mut tmp);
-        c.copy_from_slice(&tmp);
+        box_row(src, BAND_BOXES[0], tmp);
+        box_row(tmp, BAND_BOXES[1], c);
+        box_row(c, BAND_BOXES[2], tmp);
+        c.copy_from_slice(tmp);
     }
     // Vertical passes, each keeping only the rows it has all its taps for.
     let mut rows_c = n_in;
-    let mut next = vec![0f32; n_in * w];
-    let mut acc: Vec<f32> = vec![0.0; w];
+    zeroed(next, n_in * w);
+    let acc = zeroed(acc, w);
     for &br in &BAND_BOXES {
         let out_rows = rows_c - 2 * br;
         acc.fill(0.0);
@@ -603,7 +672,7 @@ fn band_energy(
             }
         }
         for j in 0..out_rows {
-            next[j * w..(j + 1) * w].copy_from_slice(&acc);
+            next[j * w..(j + 1) * w].copy_from_slice(acc);
             if j + 1 < out_rows {
                 let add = &coarse[(j + 2 * br + 1) * w..(j + 2 * br + 2) * w];
                 let sub = &coarse[j * w..(j + 1) * w];
@@ -612,7 +681,7 @@ fn band_energy(
                 }
             }
         }
-        std::mem::swap(&mut coarse, &mut next);
+        std::mem::swap(coarse, next);
         rows_c = out_rows;
     }
     // The boxes' and the binomial's normalisations, once.
@@ -622,7 +691,7 @@ fn band_energy(
         .product::<f32>()
         .powi(2);
     let k1 = 1.0 / 256.0;
-    let mut e = vec![0f32; my.len() * w];
+    let e = zeroed(e, my.len() * w);
     for (j, er) in e.chunks_exact_mut(w).enumerate() {
         // Fine rows are offset by s; the binomial reads ±2 of them.
         let f = |d: usize| &fine[(j + s + d - 2) * w..(j + s + d - 1) * w];
@@ -635,7 +704,6 @@ fn band_energy(
             *o = v * v;
         }
     }
-    e
 }
 
 /// Frames, warps and window at half resolution (2×2 means of the luma, 16-bit grey), for a
@@ -1655,7 +1723,18 @@ mod tests {
         ] {
             let run = |img: &[f32]| {
                 let mut out = vec![0.0; w * h];
-                band_measure(m, 2, img, 0, h, w, 0..h, &mut out, None);
+                band_measure(
+                    m,
+                    2,
+                    img,
+                    0,
+                    h,
+                    w,
+                    0..h,
+                    &mut out,
+                    None,
+                    &mut MeasureBufs::default(),
+                );
                 out[10 * w + 12]
             };
             assert!(run(&sharp) > 1.5 * run(&blur), "{m:?}");
@@ -1848,7 +1927,18 @@ mod tests {
             .collect();
         let score = |m: FocusMeasure, img: &[f32]| -> f64 {
             let mut out = vec![0.0; w * h];
-            band_measure(m, 4, img, 0, h, w, 0..h, &mut out, None);
+            band_measure(
+                m,
+                4,
+                img,
+                0,
+                h,
+                w,
+                0..h,
+                &mut out,
+                None,
+                &mut MeasureBufs::default(),
+            );
             out.iter().map(|&v| v as f64).sum()
         };
         let on_noise = score(FocusMeasure::SmlNoiseCorrected, &noise)
@@ -1871,6 +1961,7 @@ mod tests {
             0..h,
             &mut out,
             Some(&mut aux),
+            &mut MeasureBufs::default(),
         );
         band_measure(
             FocusMeasure::SmlSmoothed,
@@ -1882,6 +1973,7 @@ mod tests {
             0..h,
             &mut plain,
             None,
+            &mut MeasureBufs::default(),
         );
         assert!(aux
             .iter()
@@ -1949,6 +2041,7 @@ mod tests {
             0..h,
             &mut m_resampled,
             None,
+            &mut MeasureBufs::default(),
         );
         let interior = |m: &[f32]| -> f64 {
             let mut s = 0.0;
