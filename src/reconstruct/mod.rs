@@ -784,19 +784,10 @@ pub fn register_frames(
     frames: &[Image],
     p: &register::RegisterParams,
 ) -> (StackGeometry, Option<register::StackRegistration>) {
-    use rayon::prelude::*;
     if p.mode == register::Registration::Optics || frames.len() < 2 {
         return (g.clone(), None);
     }
-    let luma: Vec<Vec<f32>> = frames
-        .par_iter()
-        .map(|f| {
-            let mut l = vec![0f32; f.width * f.height];
-            Warp::IDENTITY.luma_into(f, 0..f.height, 0..f.width, &mut l);
-            l
-        })
-        .collect();
-    let reg = register::estimate(luma, g.width, g.height, &g.warps(), g.reference, p);
+    let reg = register::estimate_frames(frames, &g.warps(), g.reference, p);
     let mut out = g.clone();
     for (f, r) in out.frames.iter_mut().zip(&reg.frames) {
         f.scale = r.scale;

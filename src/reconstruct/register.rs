@@ -379,9 +379,37 @@ struct Level {
 /// Luma pyramid: level 0 is the frame, each next level a [1 3 3 1]/8 decimation by 2 (level-l
 /// pixel i sits at level-0 coordinate (i + ½)·2^l − ½).
 fn pyramid(luma: Vec<f32>, w: usize, h: usize, finest: usize, levels: usize) -> Vec<Level> {
-    let mut out: Vec<Level> = Vec::with_capacity(levels + 1);
-    let mut cur = (luma, w, h);
-    for l in 0..=levels {
+    build_levels(Vec::with_capacity(levels + 1), (luma, w, h), finest, levels)
+}
+
+/// The pyramid of a frame, its luma read from the frame: as [`pyramid`] of its luma (the same
+/// values), without a full-resolution luma image where level 0 is not used.
+fn pyramid_of_frame(img: &Image, finest: usize, levels: usize) -> Vec<Level> {
+    let (w, h) = (img.width, img.height);
+    if finest == 0 || levels == 0 {
+        let mut luma = vec![0f32; w * h];
+        Warp::IDENTITY.luma_into(img, 0..h, 0..w, &mut luma);
+        return pyramid(luma, w, h, finest, levels);
+    }
+    let mut out = Vec::with_capacity(levels + 1);
+    out.push(Level {
+        w,
+        h,
+        px: Vec::new(),
+        sel: Vec::new(),
+        coef: Vec::new(),
+    });
+    build_levels(out, decimate_frame(img), finest, levels)
+}
+
+/// Levels `out.len() ..= levels`, from `cur` (the image of level `out.len()`).
+fn build_levels(
+    mut out: Vec<Level>,
+    mut cur: (Vec<f32>, usize, usize),
+    finest: usize,
+    levels: usize,
+) -> Vec<Level> {
+    for l in out.len()..=levels {
         let (img, w, h) = cur;
         if l < levels {
             cur = decimate(&img, w, h);
@@ -433,31 +461,58 @@ fn select_pixels(gx: &[f32], gy: &[f32], w: usize, h: usize) -> Vec<[u32; 2]> {
 }
 
 fn decimate(img: &[f32], w: usize, h: usize) -> (Vec<f32>, usize, usize) {
-    let (nw, nh) = ((w / 2).max(1), (h / 2).max(1));
+    let nw = (w / 2).max(1);
+    let mut rows = vec![0f32; nw * h];
+    for (src, row) in img.chunks_exact(w).zip(rows.chunks_exact_mut(nw)) {
+        decimate_row(src, row);
+    }
+    decimate_columns(&rows, nw, h)
+}
+
+/// [`decimate`] of a frame's luma, converted one row at a time (no full-resolution luma
+/// image: for a frame whose finest level used is coarser than the frame itself).
+fn decimate_frame(img: &Image) -> (Vec<f32>, usize, usize) {
+    let (w, h) = (img.width, img.height);
+    let nw = (w / 2).max(1);
+    let mut rows = vec![0f32; nw * h];
+    let mut line = vec![0f32; w];
+    for (y, row) in rows.chunks_exact_mut(nw).enumerate() {
+        Warp::IDENTITY.luma_into(img, y..y + 1, 0..w, &mut line);
+        decimate_row(&line, row);
+    }
+    decimate_columns(&rows, nw, h)
+}
+
+/// [1 3 3 1]/8 along one row of `src.len()` pixels into `dst` (half as many, at least one).
+fn decimate_row(src: &[f32], row: &mut [f32]) {
+    let (w, nw) = (src.len(), row.len());
     let k = [1.0f32, 3.0, 3.0, 1.0];
     let at = |i: isize, n: usize| i.clamp(0, n as isize - 1) as usize;
-    let mut rows = vec![0f32; nw * h];
-    for (y, row) in rows.chunks_exact_mut(nw).enumerate() {
-        let src = &img[y * w..(y + 1) * w];
-        let edge = |x: usize| {
-            let c = 2 * x as isize;
-            (-1..3)
-                .zip(&k)
-                .map(|(d, &kk)| kk * src[at(c + d, w)])
-                .sum::<f32>()
-                / 8.0
-        };
-        // Interior columns read 2x − 1 ..= 2x + 2 without clamping.
-        let last = if 2 * nw + 1 < w { nw } else { nw - 1 };
-        for (x, o) in row.iter_mut().enumerate().take(last).skip(1) {
-            let s = &src[2 * x - 1..2 * x + 3];
-            *o = (s[0] + 3.0 * (s[1] + s[2]) + s[3]) / 8.0;
-        }
-        row[0] = edge(0);
-        for (x, o) in row.iter_mut().enumerate().skip(last.max(1)) {
-            *o = edge(x);
-        }
+    let edge = |x: usize| {
+        let c = 2 * x as isize;
+        (-1..3)
+            .zip(&k)
+            .map(|(d, &kk)| kk * src[at(c + d, w)])
+            .sum::<f32>()
+            / 8.0
+    };
+    // Interior columns read 2x − 1 ..= 2x + 2 without clamping.
+    let last = if 2 * nw + 1 < w { nw } else { nw - 1 };
+    for (x, o) in row.iter_mut().enumerate().take(last).skip(1) {
+        let s = &src[2 * x - 1..2 * x + 3];
+        *o = (s[0] + 3.0 * (s[1] + s[2]) + s[3]) / 8.0;
     }
+    row[0] = edge(0);
+    for (x, o) in row.iter_mut().enumerate().skip(last.max(1)) {
+        *o = edge(x);
+    }
+}
+
+/// [1 3 3 1]/8 down the columns of `h` rows of `nw` (already decimated along x).
+fn decimate_columns(rows: &[f32], nw: usize, h: usize) -> (Vec<f32>, usize, usize) {
+    let nh = (h / 2).max(1);
+    let k = [1.0f32, 3.0, 3.0, 1.0];
+    let at = |i: isize, n: usize| i.clamp(0, n as isize - 1) as usize;
     let mut out = vec![0f32; nw * nh];
     for y in 0..nh {
         let c = 2 * y as isize;
@@ -600,14 +655,16 @@ fn spline_prefilter(img: &mut [f32], w: usize, h: usize) {
 /// step on a random texture with bilinear reads).
 #[inline]
 fn spline_at(coef: &[f32], w: usize, h: usize, x: f64, y: f64) -> f32 {
+    // Six times the B-spline weights; the product of the two axes' 1/6 is applied once at
+    // the end (eight divisions per read cost more than the rest of the weights).
     let weights = |t: f32| {
         let (t2, t3) = (t * t, t * t * t);
         let u = 1.0 - t;
         [
-            u * u * u / 6.0,
-            (4.0 - 6.0 * t2 + 3.0 * t3) / 6.0,
-            (1.0 + 3.0 * t + 3.0 * t2 - 3.0 * t3) / 6.0,
-            t3 / 6.0,
+            u * u * u,
+            4.0 - 6.0 * t2 + 3.0 * t3,
+            1.0 + 3.0 * t + 3.0 * t2 - 3.0 * t3,
+            t3,
         ]
     };
     // x, y ≥ 0 (callers read inside the level): truncation is the floor.
@@ -626,7 +683,7 @@ fn spline_at(coef: &[f32], w: usize, h: usize, x: f64, y: f64) -> f32 {
             let start = (yi - 1 + ky) * w + xi - 1;
             v += wyk * tap_row(&coef[start..start + 4], [0, 1, 2, 3]);
         }
-        return v;
+        return v * (1.0 / 36.0);
     }
     let clamp = |v: isize, n: usize| v.clamp(0, n as isize - 1) as usize;
     let (x0, y0) = (xi as isize, yi as isize);
@@ -635,7 +692,7 @@ fn spline_at(coef: &[f32], w: usize, h: usize, x: f64, y: f64) -> f32 {
         let row = &coef[clamp(y0 - 1 + ky as isize, h) * w..];
         v += wyk * tap_row(row, cols);
     }
-    v
+    v * (1.0 / 36.0)
 }
 
 /// Result of aligning one frame pair.
@@ -928,9 +985,13 @@ fn align_pair(
             + cl[1].max(tl.h as f64 - 1.0 - cl[1]).powi(2))
         .sqrt()
         .max(1.0);
-        // Coarse levels only need to land in the next level's basin.
+        // Coarse levels only need to land in the next level's basin. The finest stops when a
+        // step moves the corner by under 0.01 px: 25 times below the trust bound
+        // (`max_uncertainty_px`) and below every measured step's own standard error on the
+        // sim and the real stacks (0.005–0.12 px). Against 0.002 px it saves a fifth of the
+        // work and moves no chained warp by more than 0.005 px on the real stacks.
         let last_level = l == finest;
-        let tol = if last_level { 2e-3 } else { 0.02 * f };
+        let tol = if last_level { 0.01 } else { 0.02 * f };
         for it in 0..p.iterations {
             let ne = accumulate(tl, ml, cl, corner, &m, huber, it == 0);
             if ne.n < 64 {
@@ -1013,9 +1074,29 @@ pub fn estimate(
     params: &RegisterParams,
 ) -> StackRegistration {
     use rayon::prelude::*;
-    let n = luma.len();
-    let mut chain = Chain::new(width, height, optics, reference, params);
+    let chain = Chain::new(width, height, optics, reference, params);
     let pyramids: Vec<Pyramid> = luma.into_par_iter().map(|l| chain.pyramid(l)).collect();
+    estimate_chain(chain, &pyramids)
+}
+
+/// [`estimate`] from the frames themselves (their luma read as the pyramids are built).
+pub fn estimate_frames(
+    frames: &[Image],
+    optics: &[Warp],
+    reference: usize,
+    params: &RegisterParams,
+) -> StackRegistration {
+    use rayon::prelude::*;
+    let (width, height) = frames.first().map_or((0, 0), |f| (f.width, f.height));
+    let chain = Chain::new(width, height, optics, reference, params);
+    let pyramids: Vec<Pyramid> = frames.par_iter().map(|f| chain.pyramid_of(f)).collect();
+    estimate_chain(chain, &pyramids)
+}
+
+/// Align every frame to its parent (in parallel) and link the steps.
+fn estimate_chain(mut chain: Chain, pyramids: &[Pyramid]) -> StackRegistration {
+    use rayon::prelude::*;
+    let (n, reference) = (pyramids.len(), chain.reference);
     let steps: Vec<Option<PairFit>> = (0..n)
         .into_par_iter()
         .map(|i| {
@@ -1101,6 +1182,11 @@ impl Chain {
     pub fn order(&self) -> impl Iterator<Item = usize> + use<> {
         let (r, n) = (self.reference, self.optics.len());
         (r..n).chain((0..r.min(n)).rev())
+    }
+
+    /// [`Chain::pyramid`] of a frame's luma, read from the frame.
+    pub fn pyramid_of(&self, frame: &Image) -> Pyramid {
+        Pyramid(pyramid_of_frame(frame, self.finest, self.coarsest))
     }
 
     /// The pyramid [`Chain::align`] reads (the coarse-to-fine levels this frame size uses).

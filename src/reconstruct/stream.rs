@@ -127,9 +127,7 @@ impl DirectStream {
             };
             let t = Instant::now();
             if let Some(chain) = &mut self.chain {
-                let mut luma = vec![0f32; img.width * img.height];
-                Warp::IDENTITY.luma_into(img, 0..img.height, 0..img.width, &mut luma);
-                let pyramid = chain.pyramid(luma);
+                let pyramid = chain.pyramid_of(img);
                 self.warps[k] = chain.add(k, self.parent.as_ref(), &pyramid);
                 self.parent = Some(pyramid);
             }
