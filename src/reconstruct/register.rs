@@ -420,9 +420,8 @@ fn build_levels(
         let (px, sel, coef) = if l < finest {
             (Vec::new(), Vec::new(), Vec::new())
         } else {
-            let (gx, gy, lap) = gradients(&img, w, h);
-            let px: Vec<[f32; 4]> = (0..w * h).map(|i| [img[i], gx[i], gy[i], lap[i]]).collect();
-            let sel = select_pixels(&gx, &gy, w, h);
+            let px = level_pixels(&img, w, h);
+            let sel = select_pixels(&px, w, h);
             let mut coef = img;
             spline_prefilter(&mut coef, w, h);
             (px, sel, coef)
@@ -440,7 +439,7 @@ fn build_levels(
 
 /// Template pixels off the border: all of them on levels up to `SELECT_ABOVE_PX`, else those
 /// whose squared gradient reaches the 75th percentile.
-fn select_pixels(gx: &[f32], gy: &[f32], w: usize, h: usize) -> Vec<[u32; 2]> {
+fn select_pixels(px: &[[f32; 4]], w: usize, h: usize) -> Vec<[u32; 2]> {
     const SELECT_ABOVE_PX: usize = 40_000;
     let inner = (1..h.saturating_sub(1))
         .flat_map(move |y| (1..w.saturating_sub(1)).map(move |x| [x as u32, y as u32]));
@@ -448,8 +447,8 @@ fn select_pixels(gx: &[f32], gy: &[f32], w: usize, h: usize) -> Vec<[u32; 2]> {
         return inner.collect();
     }
     let g2 = |[x, y]: [u32; 2]| {
-        let i = y as usize * w + x as usize;
-        gx[i].powi(2) + gy[i].powi(2)
+        let [_, gx, gy, _] = px[y as usize * w + x as usize];
+        gx.powi(2) + gy.powi(2)
     };
     let mut sample: Vec<f32> = inner.clone().step_by(7).map(g2).collect();
     if sample.is_empty() {
@@ -526,22 +525,28 @@ fn decimate_columns(rows: &[f32], nw: usize, h: usize) -> (Vec<f32>, usize, usiz
     (out, nw, nh)
 }
 
-fn gradients(img: &[f32], w: usize, h: usize) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
-    let mut gx = vec![0f32; w * h];
-    let mut gy = vec![0f32; w * h];
-    let mut lap = vec![0f32; w * h];
+/// Per pixel: luma, central-difference gradients and 5-point Laplacian (zero on the border),
+/// interleaved (see [`Level::px`]).
+fn level_pixels(img: &[f32], w: usize, h: usize) -> Vec<[f32; 4]> {
+    let mut px: Vec<[f32; 4]> = img.iter().map(|&v| [v, 0.0, 0.0, 0.0]).collect();
     if w < 3 || h < 3 {
-        return (gx, gy, lap);
+        return px;
     }
     for y in 1..h - 1 {
-        for x in 1..w - 1 {
-            let i = y * w + x;
-            gx[i] = 0.5 * (img[i + 1] - img[i - 1]);
-            gy[i] = 0.5 * (img[i + w] - img[i - w]);
-            lap[i] = img[i + 1] + img[i - 1] + img[i + w] + img[i - w] - 4.0 * img[i];
+        let (up, mid, dn) = (
+            &img[(y - 1) * w..y * w],
+            &img[y * w..(y + 1) * w],
+            &img[(y + 1) * w..(y + 2) * w],
+        );
+        let row = &mut px[y * w + 1..(y + 1) * w - 1];
+        let taps = mid.windows(3).zip(&up[1..w - 1]).zip(&dn[1..w - 1]);
+        for (p, ((m, &u), &d)) in row.iter_mut().zip(taps) {
+            p[1] = 0.5 * (m[2] - m[0]);
+            p[2] = 0.5 * (d - u);
+            p[3] = m[2] + m[0] + d + u - 4.0 * m[1];
         }
     }
-    (gx, gy, lap)
+    px
 }
 
 /// Bilinear read of the gradients at (x, y), inside [0, w − 1) × [0, h − 1) (the luma itself is
@@ -756,6 +761,8 @@ struct Normal {
     h: [[f64; NP]; NP],
     g: [f64; NP],
     r2: f64,
+    /// Σ r² without the Huber weights.
+    r2_plain: f64,
     wsum: f64,
     n: usize,
     abs_r: Vec<f32>,
@@ -860,6 +867,7 @@ fn accumulate(
         h: [[0f64; NP]; NP],
         g: [0f64; NP],
         r2: 0.0,
+        r2_plain: 0.0,
         wsum: 0.0,
         n: 0,
         abs_r: Vec::new(),
@@ -921,6 +929,7 @@ fn accumulate(
         wr[fill] = wgt * r;
         fill += 1;
         o.r2 += (wgt * r * r) as f64;
+        o.r2_plain += (r * r) as f64;
         o.wsum += wgt as f64;
         o.n += 1;
         if keep_residuals {
@@ -992,11 +1001,13 @@ fn align_pair(
         // work and moves no chained warp by more than 0.005 px on the real stacks.
         let last_level = l == finest;
         let tol = if last_level { 0.01 } else { 0.02 * f };
+        let mut converged = None;
         for it in 0..p.iterations {
             let ne = accumulate(tl, ml, cl, corner, &m, huber, it == 0);
             if ne.n < 64 {
                 break;
             }
+            let (r2_plain, n) = (ne.r2_plain, ne.n);
             // Huber threshold from the residuals' MAD (robust σ), refreshed each level.
             let mut abs_r = ne.abs_r;
             if !abs_r.is_empty() {
@@ -1036,13 +1047,19 @@ fn align_pair(
                 fit.last_step_px = step;
             }
             if step < tol {
+                // Converged: the residual at the model before this last, sub-tolerance step
+                // stands for the residual after alignment, one pass over the pixels cheaper.
+                // It is the higher of the two by up to about 2 % on the sim (the step's gain
+                // and blur terms), which leans `Auto`'s "better than the optics" test toward
+                // the optics.
+                converged = Some((r2_plain / n.max(1) as f64).sqrt());
                 break;
             }
         }
         if last_level {
             // The residual after alignment, and with the optics' warp (same photometry).
             let rms = |mm: &Model| rms_residual(tl, ml, cl, corner, mm);
-            fit.residual = rms(&m);
+            fit.residual = converged.unwrap_or_else(|| rms(&m));
             fit.residual_start = rms(&Model {
                 scale: scale0,
                 shift: [0.0, 0.0],
