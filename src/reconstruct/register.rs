@@ -596,8 +596,54 @@ fn spline_prefilter(img: &mut [f32], w: usize, h: usize) {
             c[k] = z * (c[k + 1] - c[k]);
         }
     };
+    // Rows four at a time, interleaved: `line`'s recursion is one long dependency chain per
+    // row, and four independent chains run in the time of about one. Each row sees the same
+    // operations in the same order as through `line`.
+    const R: usize = 4;
+    let mut quad = vec![[0f64; R]; w];
+    let mut groups = img.chunks_exact_mut(R * w);
+    for group in &mut groups {
+        if w < 2 {
+            break;
+        }
+        for (j, row) in group.chunks_exact(w).enumerate() {
+            for (q, &v) in quad.iter_mut().zip(row) {
+                q[j] = v as f64 * 6.0;
+            }
+        }
+        let mut sum = [0f64; R];
+        let mut zk = 1.0;
+        for q in quad.iter().take(horizon) {
+            for (s, &v) in sum.iter_mut().zip(q) {
+                *s += zk * v;
+            }
+            zk *= z;
+        }
+        quad[0] = sum;
+        for k in 1..w {
+            let prev = quad[k - 1];
+            for (v, p) in quad[k].iter_mut().zip(prev) {
+                *v += z * p;
+            }
+        }
+        let (last, before) = (quad[w - 1], quad[w - 2]);
+        for ((v, l), b) in quad[w - 1].iter_mut().zip(last).zip(before) {
+            *v = z / (z * z - 1.0) * (l + z * b);
+        }
+        for k in (0..w - 1).rev() {
+            let next = quad[k + 1];
+            for (v, n) in quad[k].iter_mut().zip(next) {
+                *v = z * (n - *v);
+            }
+        }
+        for (j, row) in group.chunks_exact_mut(w).enumerate() {
+            for (v, q) in row.iter_mut().zip(&quad) {
+                *v = q[j] as f32;
+            }
+        }
+    }
     let mut buf = vec![0f64; w];
-    for row in img.chunks_exact_mut(w) {
+    for row in groups.into_remainder().chunks_exact_mut(w) {
         let c = &mut buf[..w];
         for (c, &v) in c.iter_mut().zip(row.iter()) {
             *c = v as f64;
