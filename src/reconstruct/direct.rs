@@ -244,7 +244,8 @@ struct MeasureScratch {
 }
 
 /// Work buffers of [`band_measure`], kept from one frame to the next: allocating them afresh
-/// for every frame and band faulted in about 0.4 GB of new pages per 17-frame 1024×768 stack.
+/// for every frame and band faulted in about 60 000 new pages (0.25 GB) per 17-frame
+/// 1024×768 stack, half of the whole reconstruction's.
 #[derive(Default)]
 struct MeasureBufs {
     pad2: Vec<f32>,
