@@ -337,16 +337,37 @@ fn measure_on_frame_grid(
         with_aux.then_some(scratch.aux.as_mut_slice()),
         &mut scratch.bufs,
     );
-    // Bilinear from the frame grid to the reference rows.
+    // Bilinear from the frame grid to the reference rows, separably: a frame row is
+    // interpolated along x once and kept while the next reference row reads it too (they
+    // share one of their two frame rows), then the two rows are blended. Each value gets the
+    // same operations as a direct bilinear read.
     let ty = taps(win.y0 + rows.start..win.y0 + rows.end, ih, ay);
     let resample = |src: &[f32], dst: &mut [f32]| {
-        for (orow, t) in dst.chunks_exact_mut(win.width).zip(&ty) {
-            let (r0, r1) = ((t.i0 - fy0 - by0) * fw, (t.i1 - fy0 - by0) * fw);
-            for (o, u) in orow.iter_mut().zip(tx) {
+        let mut held: [(usize, Vec<f32>); 2] = [
+            (usize::MAX, vec![0f32; win.width]),
+            (usize::MAX, vec![0f32; win.width]),
+        ];
+        // The slot holding frame row `i` (filled if neither does), never the one holding `keep`.
+        let slot_of = |held: &mut [(usize, Vec<f32>); 2], i: usize, keep: usize| -> usize {
+            if let Some(k) = held.iter().position(|h| h.0 == i) {
+                return k;
+            }
+            let k = usize::from(held[0].0 == keep);
+            let r = i * fw;
+            for (o, u) in held[k].1.iter_mut().zip(tx) {
                 let (c0, c1) = (u.i0 - fx0, u.i1 - fx0);
-                let top = src[r0 + c0] + u.t * (src[r0 + c1] - src[r0 + c0]);
-                let bot = src[r1 + c0] + u.t * (src[r1 + c1] - src[r1 + c0]);
-                *o = top + t.t * (bot - top);
+                *o = src[r + c0] + u.t * (src[r + c1] - src[r + c0]);
+            }
+            held[k].0 = i;
+            k
+        };
+        for (orow, t) in dst.chunks_exact_mut(win.width).zip(&ty) {
+            let (i0, i1) = (t.i0 - fy0 - by0, t.i1 - fy0 - by0);
+            let k0 = slot_of(&mut held, i0, i1);
+            let k1 = slot_of(&mut held, i1, i0);
+            let (top, bot) = (&held[k0].1, &held[k1].1);
+            for ((o, &a), &b) in orow.iter_mut().zip(top).zip(bot) {
+                *o = a + t.t * (b - a);
             }
         }
     };
