@@ -1688,6 +1688,14 @@ pub fn domain_transform(
 mod tests {
     use super::*;
 
+    /// [`band_measure`] of a whole `w × h` luma image (no auxiliary plane).
+    fn whole_measure(m: FocusMeasure, radius: usize, luma: &[f32], w: usize, h: usize) -> Vec<f32> {
+        let mut out = vec![0.0; w * h];
+        let bufs = &mut MeasureBufs::default();
+        band_measure(m, radius, luma, 0, h, w, 0..h, &mut out, None, bufs);
+        out
+    }
+
     #[test]
     fn box_row_sums_with_replicated_border() {
         let src = [1.0, 2.0, 3.0, 4.0];
@@ -1743,22 +1751,7 @@ mod tests {
             FocusMeasure::Tenengrad,
             FocusMeasure::Variance,
         ] {
-            let run = |img: &[f32]| {
-                let mut out = vec![0.0; w * h];
-                band_measure(
-                    m,
-                    2,
-                    img,
-                    0,
-                    h,
-                    w,
-                    0..h,
-                    &mut out,
-                    None,
-                    &mut MeasureBufs::default(),
-                );
-                out[10 * w + 12]
-            };
+            let run = |img: &[f32]| whole_measure(m, 2, img, w, h)[10 * w + 12];
             assert!(run(&sharp) > 1.5 * run(&blur), "{m:?}");
             assert!(run(&vec![0.5; w * h]).abs() < 1e-6, "{m:?}");
         }
@@ -1948,20 +1941,10 @@ mod tests {
             .map(|i| 0.5 + 0.2 * ((i % w) as f32 * 1.05).sin() * ((i / w) as f32 * 0.9).cos())
             .collect();
         let score = |m: FocusMeasure, img: &[f32]| -> f64 {
-            let mut out = vec![0.0; w * h];
-            band_measure(
-                m,
-                4,
-                img,
-                0,
-                h,
-                w,
-                0..h,
-                &mut out,
-                None,
-                &mut MeasureBufs::default(),
-            );
-            out.iter().map(|&v| v as f64).sum()
+            whole_measure(m, 4, img, w, h)
+                .iter()
+                .map(|&v| v as f64)
+                .sum()
         };
         let on_noise = score(FocusMeasure::SmlNoiseCorrected, &noise)
             / score(FocusMeasure::SmlSmoothed, &noise);
@@ -2052,19 +2035,7 @@ mod tests {
         // Resampled first (the old order): bilinear luma, then the measure.
         let mut luma = vec![0f32; w * h];
         magnified.luma_into(&frame(s), 0..h, 0..w, &mut luma);
-        let mut m_resampled = vec![0f32; w * h];
-        band_measure(
-            FocusMeasure::SmlSmoothed,
-            3,
-            &luma,
-            0,
-            h,
-            w,
-            0..h,
-            &mut m_resampled,
-            None,
-            &mut MeasureBufs::default(),
-        );
+        let m_resampled = whole_measure(FocusMeasure::SmlSmoothed, 3, &luma, w, h);
         let interior = |m: &[f32]| -> f64 {
             let mut s = 0.0;
             for y in 12..h - 12 {
