@@ -817,17 +817,21 @@ pub fn upsample_half(
     }
     let coord = |p: usize, o: usize, n: usize| -> (usize, usize, f32) {
         let c = ((p as f32 - 0.5) / 2.0 - o as f32).clamp(0.0, (n - 1) as f32);
-        let i0 = c.floor() as usize;
+        // c ≥ 0: truncation is the floor (and no libm call).
+        let i0 = c as usize;
         (i0, (i0 + 1).min(n - 1), c - i0 as f32)
     };
+    // The taps along x are the same on every row.
+    let xs: Vec<(usize, usize, f32)> = (0..win.width)
+        .map(|i| coord(win.x0 + i, hwin.x0, hw))
+        .collect();
     d_out
         .par_chunks_mut(win.width)
         .zip(c_out.par_chunks_mut(win.width))
         .enumerate()
         .for_each(|(j, (drow, crow))| {
             let (y0, y1, ty) = coord(win.y0 + j, hwin.y0, hh);
-            for (i, (d, c)) in drow.iter_mut().zip(crow.iter_mut()).enumerate() {
-                let (x0, x1, tx) = coord(win.x0 + i, hwin.x0, hw);
+            for ((d, c), &(x0, x1, tx)) in drow.iter_mut().zip(crow.iter_mut()).zip(&xs) {
                 let taps = [
                     (y0 * hw + x0, (1.0 - tx) * (1.0 - ty)),
                     (y0 * hw + x1, tx * (1.0 - ty)),
@@ -1395,6 +1399,18 @@ pub fn regularise(
     sigma_spatial_px: f32,
     sigma_range: f32,
 ) -> (Vec<f32>, Vec<f32>) {
+    let guide = SmoothingGuide::new(guide, w, h);
+    regularise_with(values, conf, &guide, sigma_spatial_px, sigma_range)
+}
+
+/// [`regularise`] with a prepared guide.
+pub fn regularise_with(
+    values: &[f32],
+    conf: &[f32],
+    guide: &SmoothingGuide,
+    sigma_spatial_px: f32,
+    sigma_range: f32,
+) -> (Vec<f32>, Vec<f32>) {
     let mut r = regularise_many(
         values,
         &[Weighting {
@@ -1402,12 +1418,54 @@ pub fn regularise(
             coarse_only: false,
         }],
         guide,
-        w,
-        h,
         sigma_spatial_px,
         sigma_range,
     );
     r.pop().unwrap_or_default()
+}
+
+/// Coarse level of the depth smoothing: blocks of `COARSE × COARSE` pixels.
+const COARSE: usize = 8;
+
+/// A guide image prepared for the depth smoothing: its steps at full resolution, and its
+/// block means and their steps at the coarse level. Built once per reconstruction and shared
+/// by the first smoothing and its robust passes.
+pub struct SmoothingGuide {
+    w: usize,
+    h: usize,
+    fine: EdgeSteps,
+    coarse: EdgeSteps,
+}
+
+impl SmoothingGuide {
+    /// The `w × h` luma `guide` prepared (block means a row of blocks per task).
+    pub fn new(guide: &[f32], w: usize, h: usize) -> Self {
+        let f = COARSE;
+        let (cw, ch) = (w.div_ceil(f), h.div_ceil(f));
+        let rows: Vec<Vec<f32>> = (0..ch)
+            .into_par_iter()
+            .map(|cy| {
+                let mut acc = vec![0f32; cw];
+                let mut cnt = vec![0f32; cw];
+                for y in cy * f..((cy + 1) * f).min(h) {
+                    for x in 0..w {
+                        acc[x / f] += guide.get(y * w + x).copied().unwrap_or(0.0);
+                        cnt[x / f] += 1.0;
+                    }
+                }
+                for (v, n) in acc.iter_mut().zip(&cnt) {
+                    *v /= n.max(1.0);
+                }
+                acc
+            })
+            .collect();
+        let cg = rows.concat();
+        let (fine, coarse) = rayon::join(
+            || EdgeSteps::new(guide, w, h),
+            || EdgeSteps::new(&cg, cw, ch),
+        );
+        SmoothingGuide { w, h, fine, coarse }
+    }
 }
 
 /// Robust re-weighting of a [`regularise`]d map (`smooth`, from `raw` under `weights`):
@@ -1420,8 +1478,7 @@ pub fn robust_refine(
     mut smooth: Vec<f32>,
     raw: &[f32],
     weights: &[f32],
-    guide: &[f32],
-    (w, h): (usize, usize),
+    guide: &SmoothingGuide,
     (sigma_spatial_px, sigma_range): (f32, f32),
     scale: f32,
     passes: usize,
@@ -1440,7 +1497,7 @@ pub fn robust_refine(
                 }
             })
             .collect();
-        let (next, _) = regularise(raw, &reweighted, guide, w, h, sigma_spatial_px, sigma_range);
+        let (next, _) = regularise_with(raw, &reweighted, guide, sigma_spatial_px, sigma_range);
         smooth = next;
     }
     smooth
@@ -1461,12 +1518,14 @@ pub struct Weighting<'a> {
 pub fn regularise_many(
     values: &[f32],
     weights: &[Weighting],
-    guide: &[f32],
-    w: usize,
-    h: usize,
+    guide: &SmoothingGuide,
     sigma_spatial_px: f32,
     sigma_range: f32,
 ) -> Vec<(Vec<f32>, Vec<f32>)> {
+    let (w, h) = (guide.w, guide.h);
+    if values.len() < w * h || weights.iter().any(|wt| wt.conf.len() < w * h) {
+        return Vec::new();
+    }
     // Planes: (Σ c·d, Σ c) per weighting.
     let mut fine: Vec<Vec<f32>> = Vec::with_capacity(2 * weights.len());
     for wt in weights {
@@ -1484,26 +1543,25 @@ pub fn regularise_many(
             .filter(|p| !p.is_empty())
             .map(|p| p.as_mut_slice())
             .collect();
-        domain_transform(&mut planes, guide, w, h, sigma_spatial_px, sigma_range, 3);
+        domain_transform(&mut planes, &guide.fine, sigma_spatial_px, sigma_range, 3);
     }
     // Coarse level.
-    let f = 8usize;
-    let (cw, ch) = (w.div_ceil(f), h.div_ceil(f));
-    // Block means of the guide and of every (Σ c·d, Σ c) plane, a row of blocks per task.
+    let f = COARSE;
+    let (cw, ch) = (guide.coarse.w, guide.coarse.h);
+    // Block means of every (Σ c·d, Σ c) plane, a row of blocks per task.
     let np = 2 * weights.len();
     let rows: Vec<Vec<f32>> = (0..ch)
         .into_par_iter()
         .map(|cy| {
-            // [guide | plane 0 | plane 1 | …], each cw long, then divided by the counts.
-            let mut acc = vec![0f32; (np + 1) * cw];
+            // [plane 0 | plane 1 | …], each cw long, then divided by the counts.
+            let mut acc = vec![0f32; np * cw];
             let mut cnt = vec![0f32; cw];
             for y in cy * f..((cy + 1) * f).min(h) {
                 for x in 0..w {
                     let (i, j) = (y * w + x, x / f);
-                    acc[j] += guide[i];
                     for (k, wt) in weights.iter().enumerate() {
-                        acc[(2 * k + 1) * cw + j] += values[i] * wt.conf[i];
-                        acc[(2 * k + 2) * cw + j] += wt.conf[i];
+                        acc[2 * k * cw + j] += values[i] * wt.conf[i];
+                        acc[(2 * k + 1) * cw + j] += wt.conf[i];
                     }
                     cnt[j] += 1.0;
                 }
@@ -1514,17 +1572,15 @@ pub fn regularise_many(
             acc
         })
         .collect();
-    let mut cg = vec![0f32; cw * ch];
     let mut coarse = vec![vec![0f32; cw * ch]; np];
     for (cy, acc) in rows.iter().enumerate() {
-        cg[cy * cw..(cy + 1) * cw].copy_from_slice(&acc[..cw]);
         for (p, plane) in coarse.iter_mut().enumerate() {
-            plane[cy * cw..(cy + 1) * cw].copy_from_slice(&acc[(p + 1) * cw..(p + 2) * cw]);
+            plane[cy * cw..(cy + 1) * cw].copy_from_slice(&acc[p * cw..(p + 1) * cw]);
         }
     }
     {
         let mut planes: Vec<&mut [f32]> = coarse.iter_mut().map(|p| p.as_mut_slice()).collect();
-        domain_transform(&mut planes, &cg, cw, ch, sigma_spatial_px, sigma_range, 3);
+        domain_transform(&mut planes, &guide.coarse, sigma_spatial_px, sigma_range, 3);
     }
     let lambda = 0.05f32;
     let mut results = Vec::with_capacity(weights.len());
@@ -1592,41 +1648,65 @@ fn horizontal_rows<const N: usize>(ra: &mut [f32], wt: &[f32], w: usize) {
     }
 }
 
-/// In-place recursive domain-transform filtering of `planes`, all with the same edge weights.
-pub fn domain_transform(
-    planes: &mut [&mut [f32]],
-    guide: &[f32],
+/// Guide steps quantised for the domain transform's weight table: |ΔI| to the left and above
+/// each pixel, in [`EdgeSteps::Q`]ths of the luma range. Built once per guide and shared by
+/// every filtering it guides (the depth smoothing and its robust passes), so the filter's
+/// passes read 2-byte indices instead of recomputing the steps each time.
+pub struct EdgeSteps {
     w: usize,
     h: usize,
+    /// Horizontal steps (at x, to x − 1; 0 in the first column).
+    qh: Vec<u16>,
+    /// Vertical steps (at y, to y − 1; 0 in the first row).
+    qv: Vec<u16>,
+}
+
+impl EdgeSteps {
+    /// Table resolution over |ΔI| ∈ [0, 1] (guides are normalised luma).
+    const Q: usize = 4096;
+    /// Table length: a power of two above `Q`, so a masked index needs no bounds check.
+    const LUT: usize = 8192;
+
+    /// The steps of the `w × h` luma `guide`, a row per task.
+    pub fn new(guide: &[f32], w: usize, h: usize) -> Self {
+        let quant = |a: f32, b: f32| ((a - b).abs() * Self::Q as f32) as usize;
+        let mut qh = vec![0u16; w * h];
+        let mut qv = vec![0u16; w * h];
+        if w > 0 && guide.len() >= w * h {
+            qh.par_chunks_mut(w)
+                .zip(qv.par_chunks_mut(w))
+                .enumerate()
+                .for_each(|(y, (rh, rv))| {
+                    let row = &guide[y * w..(y + 1) * w];
+                    for ((o, &g), &g0) in rh[1..].iter_mut().zip(&row[1..]).zip(row) {
+                        *o = quant(g, g0).min(Self::Q) as u16;
+                    }
+                    if y > 0 {
+                        let above = &guide[(y - 1) * w..y * w];
+                        for ((o, &g), &g0) in rv.iter_mut().zip(row).zip(above) {
+                            *o = quant(g, g0).min(Self::Q) as u16;
+                        }
+                    }
+                });
+        }
+        EdgeSteps { w, h, qh, qv }
+    }
+}
+
+/// In-place recursive domain-transform filtering of `planes` (each `steps.w × steps.h`), all
+/// with the same edge weights.
+pub fn domain_transform(
+    planes: &mut [&mut [f32]],
+    steps: &EdgeSteps,
     sigma_s: f32,
     sigma_r: f32,
     iterations: usize,
 ) {
-    if w == 0 || h == 0 {
+    let (w, h) = (steps.w, steps.h);
+    if w == 0 || h == 0 || steps.qh.len() < w * h || planes.iter().any(|p| p.len() < w * h) {
         return;
     }
     let k = sigma_s / sigma_r.max(1e-6);
-    // |ΔI| horizontally (at x, to x−1) and vertically (at y, to y−1).
-    let dh: Vec<f32> = (0..w * h)
-        .into_par_iter()
-        .map(|i| {
-            if i % w == 0 {
-                0.0
-            } else {
-                (guide[i] - guide[i - 1]).abs()
-            }
-        })
-        .collect();
-    let dv: Vec<f32> = (0..w * h)
-        .into_par_iter()
-        .map(|i| {
-            if i < w {
-                0.0
-            } else {
-                (guide[i] - guide[i - w]).abs()
-            }
-        })
-        .collect();
     let n = iterations.max(1) as i32;
     // One pair of weight planes, refilled each iteration (fresh pages cost more than the fill).
     let mut wh = vec![0f32; w * h];
@@ -1634,18 +1714,19 @@ pub fn domain_transform(
     for it in 0..n {
         let sigma_i = sigma_s * 3f32.sqrt() * 2f32.powi(n - it - 1) / (4f32.powi(n) - 1.0).sqrt();
         let ln_a = -(2f32.sqrt()) / sigma_i;
-        // a^(1 + k·|ΔI|) from a table over |ΔI| ∈ [0, 1] (guides are normalised luma).
-        const Q: usize = 4096;
-        let lut: Vec<f32> = (0..=Q)
-            .map(|q| (ln_a * (1.0 + k * q as f32 / Q as f32)).exp())
-            .collect();
-        let weight = |g: f32| lut[((g * Q as f32) as usize).min(Q)];
-        wh.par_iter_mut()
-            .zip(&dh)
-            .for_each(|(o, &g)| *o = weight(g));
-        wv.par_iter_mut()
-            .zip(&dv)
-            .for_each(|(o, &g)| *o = weight(g));
+        // a^(1 + k·|ΔI|) from a table over the quantised steps (entries past Q repeat the
+        // last; no step is quantised past it).
+        let q_max = EdgeSteps::Q;
+        let lut: Box<[f32; EdgeSteps::LUT]> = Box::new(std::array::from_fn(|q| {
+            (ln_a * (1.0 + k * q.min(q_max) as f32 / q_max as f32)).exp()
+        }));
+        let weight = |q: u16| lut[q as usize & (EdgeSteps::LUT - 1)];
+        wh.par_chunks_mut(w)
+            .zip(steps.qh.par_chunks(w))
+            .for_each(|(o, q)| o.iter_mut().zip(q).for_each(|(o, &q)| *o = weight(q)));
+        wv.par_chunks_mut(w)
+            .zip(steps.qv.par_chunks(w))
+            .for_each(|(o, q)| o.iter_mut().zip(q).for_each(|(o, &q)| *o = weight(q)));
         // Planes in parallel: each plane's vertical pass runs down its rows in sequence, so
         // this is what spreads that pass over the cores.
         planes.par_iter_mut().for_each(|a| {
@@ -2136,8 +2217,7 @@ mod tests {
                 plain.clone(),
                 &raw,
                 &weights,
-                &guide,
-                (w, h),
+                &SmoothingGuide::new(&guide, w, h),
                 (8.0, 0.08),
                 0.15,
                 passes,
@@ -2151,6 +2231,38 @@ mod tests {
         );
         // No passes: the map as it came.
         assert_eq!(refine(0), plain);
+    }
+
+    #[test]
+    fn edge_steps_quantise_the_guide_and_the_filter_stops_at_an_edge() {
+        let (w, h) = (16, 4);
+        let step = |i: usize, lo: f32, hi: f32| if i % w < 8 { lo } else { hi };
+        let guide: Vec<f32> = (0..w * h).map(|i| step(i, 0.1, 0.6)).collect();
+        let st = EdgeSteps::new(&guide, w, h);
+        // One horizontal step of 0.5 (half the table) per row, at x = 8; none vertically.
+        for (i, &q) in st.qh.iter().enumerate() {
+            assert_eq!(q, if i % w == 8 { 2048 } else { 0 }, "pixel {i}");
+        }
+        assert!(st.qv.iter().all(|&q| q == 0));
+        // A plane with the same step keeps it (range scale far below the step) and its two
+        // sides stay flat; a constant plane stays constant.
+        let mut plane: Vec<f32> = (0..w * h).map(|i| step(i, 0.0, 1.0)).collect();
+        let mut flat = vec![0.25f32; w * h];
+        domain_transform(&mut [&mut plane, &mut flat], &st, 4.0, 0.01, 3);
+        for (i, &v) in plane.iter().enumerate() {
+            assert!((v - step(i, 0.0, 1.0)).abs() < 1e-4, "pixel {i}: {v}");
+        }
+        assert!(flat.iter().all(|&v| (v - 0.25).abs() < 1e-6));
+        // Without the edge in the guide, the same plane is smoothed across it.
+        let mut smooth: Vec<f32> = (0..w * h).map(|i| step(i, 0.0, 1.0)).collect();
+        let even = EdgeSteps::new(&vec![0.3; w * h], w, h);
+        domain_transform(&mut [&mut smooth], &even, 4.0, 0.01, 3);
+        assert!(
+            smooth[7] > 0.2 && smooth[8] < 0.8,
+            "{} {}",
+            smooth[7],
+            smooth[8]
+        );
     }
 
     #[test]

@@ -24,6 +24,7 @@ pub mod views;
 
 use std::time::Instant;
 
+use rayon::prelude::*;
 use serde::Serialize;
 use thiserror::Error;
 
@@ -504,7 +505,6 @@ fn run_direct(
     progress("load frames", 0, n);
     let t = Instant::now();
     let frames = {
-        use rayon::prelude::*;
         (0..n)
             .into_par_iter()
             .map(|k| {
@@ -593,23 +593,31 @@ fn finish_direct(
         },
     );
     if let Some((d2, c2)) = coarse {
-        let pairs = raw.iter_mut().zip(conf.iter_mut()).zip(d2.iter().zip(&c2));
-        for ((d, c), (&d2, &c2)) in pairs {
+        let pairs = raw
+            .par_iter_mut()
+            .zip(conf.par_iter_mut())
+            .zip(d2.par_iter().zip(&c2));
+        pairs.for_each(|((d, c), (&d2, &c2))| {
             if d2.is_finite() && c2 * p.coarse_gain > *c {
                 (*d, *c) = (d2, c2 * p.coarse_gain);
             }
-        }
+        });
     }
     timer.lap("peak_refinement");
     progress("regularise", 0, 1);
     let (dio, af_dio) = if p.regularise {
-        let depth_w: Vec<f32> = conf.iter().map(|c| c.powf(p.confidence_power)).collect();
+        // Per-pixel weights, in parallel (at 6 Mpx the three serial maps took 50 ms).
+        let depth_w: Vec<f32> = conf
+            .par_iter()
+            .map(|c| c.powf(p.confidence_power))
+            .collect();
         let [lo, hi] = p.allfocus_confidence;
         let ramp: Vec<f32> = conf
-            .iter()
+            .par_iter()
             .map(|&c| direct::smoothstep(lo, hi, c))
             .collect();
-        let af_w: Vec<f32> = ramp.iter().map(|&r| r.max(1e-6)).collect();
+        let af_w: Vec<f32> = ramp.par_iter().map(|&r| r.max(1e-6)).collect();
+        let guide = direct::SmoothingGuide::new(state.guide(), win.width, win.height);
         let mut maps = direct::regularise_many(
             &raw,
             &[
@@ -622,9 +630,7 @@ fn finish_direct(
                     coarse_only: true,
                 },
             ],
-            state.guide(),
-            win.width,
-            win.height,
+            &guide,
             p.sigma_spatial_px,
             p.sigma_range,
         )
@@ -637,8 +643,7 @@ fn finish_direct(
                 d,
                 &raw,
                 &depth_w,
-                state.guide(),
-                (win.width, win.height),
+                &guide,
                 (p.sigma_spatial_px, p.sigma_range),
                 step,
                 p.robust_passes,
@@ -649,7 +654,7 @@ fn finish_direct(
                 let d = robust(d);
                 // The all-in-focus map: the depth where confident, the coarse fill where not.
                 let af: Vec<f32> = d
-                    .iter()
+                    .par_iter()
                     .zip(&fill)
                     .zip(&ramp)
                     .map(|((&d, &f), &r)| r * d + (1.0 - r) * f)
