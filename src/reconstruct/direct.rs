@@ -1583,6 +1583,15 @@ pub fn regularise_many(
         domain_transform(&mut planes, &guide.coarse, sigma_spatial_px, sigma_range, 3);
     }
     let lambda = 0.05f32;
+    // The coarse level's bilinear taps along x, the same on every row (floor and fract are
+    // library calls on this target's baseline x86-64: once per column, not per pixel).
+    let x_taps: Vec<(usize, usize, f32)> = (0..w)
+        .map(|x| {
+            let fx = ((x as f32 + 0.5) / f as f32 - 0.5).clamp(0.0, (cw - 1) as f32);
+            let (x0, tx) = (fx.floor() as usize, fx.fract());
+            (x0, (x0 + 1).min(cw - 1), tx)
+        })
+        .collect();
     let mut results = Vec::with_capacity(weights.len());
     let mut fine = fine.into_iter();
     for k in 0..weights.len() {
@@ -1596,10 +1605,7 @@ pub fn regularise_many(
             let fy = ((y as f32 + 0.5) / f as f32 - 0.5).clamp(0.0, (ch - 1) as f32);
             let (y0, ty) = (fy.floor() as usize, fy.fract());
             let y1 = (y0 + 1).min(ch - 1);
-            for (x, o) in row.iter_mut().enumerate() {
-                let fx = ((x as f32 + 0.5) / f as f32 - 0.5).clamp(0.0, (cw - 1) as f32);
-                let (x0, tx) = (fx.floor() as usize, fx.fract());
-                let x1 = (x0 + 1).min(cw - 1);
+            for (x, (o, &(x0, x1, tx))) in row.iter_mut().zip(&x_taps).enumerate() {
                 let bil = |a: &[f32]| {
                     let t = a[y0 * cw + x0] + tx * (a[y0 * cw + x1] - a[y0 * cw + x0]);
                     let b = a[y1 * cw + x0] + tx * (a[y1 * cw + x1] - a[y1 * cw + x0]);
