@@ -1629,27 +1629,34 @@ pub fn regularise_many(
 const ROWS: usize = 8;
 
 /// The horizontal recursion (left to right, then right to left) of `N` rows of width `w` at
-/// once; `wt[x]` weighs the step from x − 1 to x.
-fn horizontal_rows<const N: usize>(ra: &mut [f32], wt: &[f32], w: usize) {
+/// once; `lut[q[x]]` weighs the step from x − 1 to x (read from the table inside the
+/// recursion, which waits on its dependent steps anyway, instead of from a weight plane).
+fn horizontal_rows<const N: usize>(
+    ra: &mut [f32],
+    q: &[u16],
+    lut: &[f32; EdgeSteps::LUT],
+    w: usize,
+) {
     let mut rows: [&mut [f32]; N] = {
         let mut it = ra.chunks_exact_mut(w);
         std::array::from_fn(|_| it.next().unwrap_or_default())
     };
-    let wts: [&[f32]; N] = {
-        let mut it = wt.chunks_exact(w);
+    let qs: [&[u16]; N] = {
+        let mut it = q.chunks_exact(w);
         std::array::from_fn(|_| it.next().unwrap_or_default())
     };
-    if rows.iter().any(|r| r.len() < w) || wts.iter().any(|t| t.len() < w) {
+    if rows.iter().any(|r| r.len() < w) || qs.iter().any(|t| t.len() < w) {
         return;
     }
+    let weight = |q: u16| lut[q as usize & (EdgeSteps::LUT - 1)];
     for x in 1..w {
-        for (r, t) in rows.iter_mut().zip(&wts) {
-            r[x] += t[x] * (r[x - 1] - r[x]);
+        for (r, t) in rows.iter_mut().zip(&qs) {
+            r[x] += weight(t[x]) * (r[x - 1] - r[x]);
         }
     }
     for x in (0..w - 1).rev() {
-        for (r, t) in rows.iter_mut().zip(&wts) {
-            r[x] += t[x + 1] * (r[x + 1] - r[x]);
+        for (r, t) in rows.iter_mut().zip(&qs) {
+            r[x] += weight(t[x + 1]) * (r[x + 1] - r[x]);
         }
     }
 }
@@ -1714,8 +1721,8 @@ pub fn domain_transform(
     }
     let k = sigma_s / sigma_r.max(1e-6);
     let n = iterations.max(1) as i32;
-    // One pair of weight planes, refilled each iteration (fresh pages cost more than the fill).
-    let mut wh = vec![0f32; w * h];
+    // The vertical weight plane, refilled each iteration (fresh pages cost more than the
+    // fill); the horizontal pass reads the table itself.
     let mut wv = vec![0f32; w * h];
     for it in 0..n {
         let sigma_i = sigma_s * 3f32.sqrt() * 2f32.powi(n - it - 1) / (4f32.powi(n) - 1.0).sqrt();
@@ -1727,9 +1734,6 @@ pub fn domain_transform(
             (ln_a * (1.0 + k * q.min(q_max) as f32 / q_max as f32)).exp()
         }));
         let weight = |q: u16| lut[q as usize & (EdgeSteps::LUT - 1)];
-        wh.par_chunks_mut(w)
-            .zip(steps.qh.par_chunks(w))
-            .for_each(|(o, q)| o.iter_mut().zip(q).for_each(|(o, &q)| *o = weight(q)));
         wv.par_chunks_mut(w)
             .zip(steps.qv.par_chunks(w))
             .for_each(|(o, q)| o.iter_mut().zip(q).for_each(|(o, &q)| *o = weight(q)));
@@ -1740,13 +1744,13 @@ pub fn domain_transform(
             // is a chain of dependent steps, and eight independent chains keep the core busy
             // (1.5× faster than one row at a time).
             a.par_chunks_mut(ROWS * w)
-                .zip(wh.par_chunks(ROWS * w))
-                .for_each(|(ra, wt)| {
+                .zip(steps.qh.par_chunks(ROWS * w))
+                .for_each(|(ra, qt)| {
                     if ra.len() == ROWS * w {
-                        horizontal_rows::<ROWS>(ra, wt, w);
+                        horizontal_rows::<ROWS>(ra, qt, &lut, w);
                     } else {
-                        for (r, t) in ra.chunks_exact_mut(w).zip(wt.chunks_exact(w)) {
-                            horizontal_rows::<1>(r, t, w);
+                        for (r, t) in ra.chunks_exact_mut(w).zip(qt.chunks_exact(w)) {
+                            horizontal_rows::<1>(r, t, &lut, w);
                         }
                     }
                 });
