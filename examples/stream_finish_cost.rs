@@ -27,7 +27,7 @@ fn main() -> Result<(), Box<dyn Error>> {
     let (w, h, c, runs) = match args[..] {
         [] => (2736, 2192, 1, 5),
         [w, h, c] => (w, h, c, 5),
-        [w, h, c, r, ..] => (w, h, c, r),
+        [w, h, c, r] => (w, h, c, r),
         _ => return Err("usage: stream_finish_cost [WIDTH HEIGHT CHANNELS [RUNS]]".into()),
     };
     let stack = synth::timing_stack(w, h, c);

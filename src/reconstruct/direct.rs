@@ -1438,34 +1438,60 @@ pub struct SmoothingGuide {
 }
 
 impl SmoothingGuide {
-    /// The `w × h` luma `guide` prepared (block means a row of blocks per task).
+    /// The `w × h` luma `guide` prepared.
     pub fn new(guide: &[f32], w: usize, h: usize) -> Self {
-        let f = COARSE;
-        let (cw, ch) = (w.div_ceil(f), h.div_ceil(f));
-        let rows: Vec<Vec<f32>> = (0..ch)
-            .into_par_iter()
-            .map(|cy| {
-                let mut acc = vec![0f32; cw];
-                let mut cnt = vec![0f32; cw];
-                for y in cy * f..((cy + 1) * f).min(h) {
-                    for x in 0..w {
-                        acc[x / f] += guide.get(y * w + x).copied().unwrap_or(0.0);
-                        cnt[x / f] += 1.0;
-                    }
-                }
-                for (v, n) in acc.iter_mut().zip(&cnt) {
-                    *v /= n.max(1.0);
-                }
-                acc
-            })
-            .collect();
-        let cg = rows.concat();
+        let (cw, ch) = (w.div_ceil(COARSE), h.div_ceil(COARSE));
+        let cg = block_means(w, h, 1, |i, acc, j, _| {
+            acc[j] += guide.get(i).copied().unwrap_or(0.0);
+        })
+        .pop()
+        .unwrap_or_default();
         let (fine, coarse) = rayon::join(
             || EdgeSteps::new(guide, w, h),
             || EdgeSteps::new(&cg, cw, ch),
         );
         SmoothingGuide { w, h, fine, coarse }
     }
+}
+
+/// Means over `COARSE × COARSE` blocks of `np` planes of `w × h`: one plane of
+/// `cw × ch` = `w.div_ceil(COARSE) × h.div_ceil(COARSE)` each, a row of blocks per task.
+/// `add(i, acc, j, cw)` adds pixel `i`'s values to block column `j` of a row of sums laid out
+/// as [plane 0 | plane 1 | …], each `cw` long (all planes of a pixel in one call).
+fn block_means(
+    w: usize,
+    h: usize,
+    np: usize,
+    add: impl Fn(usize, &mut [f32], usize, usize) + Sync,
+) -> Vec<Vec<f32>> {
+    let f = COARSE;
+    let (cw, ch) = (w.div_ceil(f), h.div_ceil(f));
+    let rows: Vec<Vec<f32>> = (0..ch)
+        .into_par_iter()
+        .map(|cy| {
+            // Sums, then divided by the counts.
+            let mut acc = vec![0f32; np * cw];
+            let mut cnt = vec![0f32; cw];
+            for y in cy * f..((cy + 1) * f).min(h) {
+                for x in 0..w {
+                    let (i, j) = (y * w + x, x / f);
+                    add(i, &mut acc, j, cw);
+                    cnt[j] += 1.0;
+                }
+            }
+            for (j, v) in acc.iter_mut().enumerate() {
+                *v /= cnt[j % cw].max(1.0);
+            }
+            acc
+        })
+        .collect();
+    let mut planes = vec![vec![0f32; cw * ch]; np];
+    for (cy, acc) in rows.iter().enumerate() {
+        for (p, plane) in planes.iter_mut().enumerate() {
+            plane[cy * cw..(cy + 1) * cw].copy_from_slice(&acc[p * cw..(p + 1) * cw]);
+        }
+    }
+    planes
 }
 
 /// Robust re-weighting of a [`regularise`]d map (`smooth`, from `raw` under `weights`):
@@ -1548,36 +1574,13 @@ pub fn regularise_many(
     // Coarse level.
     let f = COARSE;
     let (cw, ch) = (guide.coarse.w, guide.coarse.h);
-    // Block means of every (Σ c·d, Σ c) plane, a row of blocks per task.
-    let np = 2 * weights.len();
-    let rows: Vec<Vec<f32>> = (0..ch)
-        .into_par_iter()
-        .map(|cy| {
-            // [plane 0 | plane 1 | …], each cw long, then divided by the counts.
-            let mut acc = vec![0f32; np * cw];
-            let mut cnt = vec![0f32; cw];
-            for y in cy * f..((cy + 1) * f).min(h) {
-                for x in 0..w {
-                    let (i, j) = (y * w + x, x / f);
-                    for (k, wt) in weights.iter().enumerate() {
-                        acc[2 * k * cw + j] += values[i] * wt.conf[i];
-                        acc[(2 * k + 1) * cw + j] += wt.conf[i];
-                    }
-                    cnt[j] += 1.0;
-                }
-            }
-            for (j, v) in acc.iter_mut().enumerate() {
-                *v /= cnt[j % cw].max(1.0);
-            }
-            acc
-        })
-        .collect();
-    let mut coarse = vec![vec![0f32; cw * ch]; np];
-    for (cy, acc) in rows.iter().enumerate() {
-        for (p, plane) in coarse.iter_mut().enumerate() {
-            plane[cy * cw..(cy + 1) * cw].copy_from_slice(&acc[p * cw..(p + 1) * cw]);
+    // Block means of every (Σ c·d, Σ c) plane.
+    let mut coarse = block_means(w, h, 2 * weights.len(), |i, acc, j, cw| {
+        for (k, wt) in weights.iter().enumerate() {
+            acc[2 * k * cw + j] += values[i] * wt.conf[i];
+            acc[(2 * k + 1) * cw + j] += wt.conf[i];
         }
-    }
+    });
     {
         let mut planes: Vec<&mut [f32]> = coarse.iter_mut().map(|p| p.as_mut_slice()).collect();
         domain_transform(&mut planes, &guide.coarse, sigma_spatial_px, sigma_range, 3);

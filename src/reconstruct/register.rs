@@ -574,38 +574,17 @@ fn spline_prefilter(img: &mut [f32], w: usize, h: usize) {
     let z = 3f64.sqrt() - 2.0;
     // Causal start: the mirrored signal's sum of z^k c[k], truncated where z^k < 1e-9.
     let horizon = (1e-9f64.ln() / z.abs().ln()).ceil() as usize;
-    let line = |c: &mut [f64]| {
-        let n = c.len();
-        if n < 2 {
-            return;
-        }
-        let (mut zk, mut sum) = (1.0, 0.0);
-        for v in c.iter_mut() {
-            *v *= 6.0;
-        }
-        for v in c.iter().take(horizon) {
-            sum += zk * v;
-            zk *= z;
-        }
-        c[0] = sum;
-        for k in 1..n {
-            c[k] += z * c[k - 1];
-        }
-        c[n - 1] = z / (z * z - 1.0) * (c[n - 1] + z * c[n - 2]);
-        for k in (0..n - 1).rev() {
-            c[k] = z * (c[k + 1] - c[k]);
-        }
-    };
-    // Rows four at a time, interleaved: `line`'s recursion is one long dependency chain per
-    // row, and four independent chains run in the time of about one. Each row sees the same
-    // operations in the same order as through `line`.
+    // Rows four at a time, interleaved: each row's recursion is one long dependency chain,
+    // and four independent chains run in the time of about one. A last group of fewer rows
+    // leaves its other lanes at zero, and they are not written back. Rows of one pixel stay
+    // as they are.
     const R: usize = 4;
     let mut quad = vec![[0f64; R]; w];
-    let mut groups = img.chunks_exact_mut(R * w);
-    for group in &mut groups {
+    for group in img.chunks_mut(R * w) {
         if w < 2 {
             break;
         }
+        quad.iter_mut().for_each(|q| *q = [0.0; R]);
         for (j, row) in group.chunks_exact(w).enumerate() {
             for (q, &v) in quad.iter_mut().zip(row) {
                 q[j] = v as f64 * 6.0;
@@ -642,18 +621,7 @@ fn spline_prefilter(img: &mut [f32], w: usize, h: usize) {
             }
         }
     }
-    let mut buf = vec![0f64; w];
-    for row in groups.into_remainder().chunks_exact_mut(w) {
-        let c = &mut buf[..w];
-        for (c, &v) in c.iter_mut().zip(row.iter()) {
-            *c = v as f64;
-        }
-        line(c);
-        for (v, &c) in row.iter_mut().zip(c.iter()) {
-            *v = c as f32;
-        }
-    }
-    // Columns: the same recursion as `line`, run on every column at once row by row, so
+    // Columns: the same recursion as the rows', run on every column at once row by row, so
     // that it reads memory in order (one column at a time strides through the whole level).
     // Each column sees the same operations in the same order: the result is the same.
     if h < 2 {
