@@ -160,29 +160,63 @@ impl Warp {
         let w = cols.len();
         debug_assert_eq!(out.len(), rows.len() * w);
         match &img.data {
-            PixelData::U8(d) => self.luma_generic(d, 1.0 / 255.0, img, rows, cols, out),
-            PixelData::U16(d) => self.luma_generic(d, 1.0 / 65535.0, img, rows, cols, out),
+            PixelData::U8(d) => {
+                // Table reads instead of three int → float conversions and products per
+                // pixel: the same products, summed in the same order (the same values).
+                let t = &*LUMA_U8;
+                self.luma_generic(
+                    d,
+                    img,
+                    rows,
+                    cols,
+                    out,
+                    (
+                        |v| t[3][v as usize],
+                        |p| {
+                            (t[0][p[0] as usize] + t[1][p[1] as usize] + t[2][p[2] as usize])
+                                * (1.0 / 255.0)
+                        },
+                    ),
+                )
+            }
+            PixelData::U16(d) => {
+                let norm = 1.0f32 / 65535.0;
+                self.luma_generic(
+                    d,
+                    img,
+                    rows,
+                    cols,
+                    out,
+                    (
+                        |v| v as f32 * norm,
+                        |p| {
+                            let (r, g, b) = (p[0] as f32, p[1] as f32, p[2] as f32);
+                            (LUMA_WEIGHTS[0] * r + LUMA_WEIGHTS[1] * g + LUMA_WEIGHTS[2] * b) * norm
+                        },
+                    ),
+                )
+            }
         }
     }
 
-    fn luma_generic<T: Copy + Into<f32>>(
+    /// [`Warp::luma_into`] with the sample type's conversions `(grey, rgb)`: the luma of a
+    /// one-channel sample, and of a pixel's three.
+    fn luma_generic<T: Copy>(
         &self,
         d: &[T],
-        norm: f32,
         img: &Image,
         rows: std::ops::Range<usize>,
         cols: std::ops::Range<usize>,
         out: &mut [f32],
+        (grey, rgb): (impl Fn(T) -> f32, impl Fn(&[T]) -> f32),
     ) {
         let (iw, c) = (img.width, img.channels);
         let w = cols.len();
         let luma = |i: usize| -> f32 {
             if c == 1 {
-                d[i].into() * norm
+                grey(d[i])
             } else {
-                let (r, g, b): (f32, f32, f32) =
-                    (d[3 * i].into(), d[3 * i + 1].into(), d[3 * i + 2].into());
-                (0.2126 * r + 0.7152 * g + 0.0722 * b) * norm
+                rgb(&d[3 * i..3 * i + 3])
             }
         };
         if self.is_identity() {
@@ -192,12 +226,11 @@ impl Warp {
                 let src = &d[(y * iw + cols.start) * c..(y * iw + cols.end) * c];
                 if c == 1 {
                     for (o, &v) in row.iter_mut().zip(src) {
-                        *o = v.into() * norm;
+                        *o = grey(v);
                     }
                 } else {
                     for (o, p) in row.iter_mut().zip(src.chunks_exact(3)) {
-                        let (r, g, b): (f32, f32, f32) = (p[0].into(), p[1].into(), p[2].into());
-                        *o = (0.2126 * r + 0.7152 * g + 0.0722 * b) * norm;
+                        *o = rgb(p);
                     }
                 }
             }
@@ -244,6 +277,24 @@ impl Warp {
         }
     }
 }
+
+/// Rec. 709 luma weights of R, G and B.
+const LUMA_WEIGHTS: [f32; 3] = [0.2126, 0.7152, 0.0722];
+
+/// Per 8-bit value: its three weighted channel terms (unnormalised) and its grey level in
+/// [0, 1].
+static LUMA_U8: std::sync::LazyLock<[[f32; 256]; 4]> = std::sync::LazyLock::new(|| {
+    let mut t = [[0f32; 256]; 4];
+    for (k, &wk) in LUMA_WEIGHTS.iter().enumerate() {
+        for (v, o) in t[k].iter_mut().enumerate() {
+            *o = wk * v as f32;
+        }
+    }
+    for (v, o) in t[3].iter_mut().enumerate() {
+        *o = v as f32 * (1.0 / 255.0);
+    }
+    t
+});
 
 /// How frames are brought to the reference grid.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
@@ -441,45 +492,56 @@ fn build_levels(
 /// whose squared gradient reaches the 75th percentile.
 fn select_pixels(px: &[[f32; 4]], w: usize, h: usize) -> Vec<[u32; 2]> {
     const SELECT_ABOVE_PX: usize = 40_000;
-    let inner = (1..h.saturating_sub(1))
-        .flat_map(move |y| (1..w.saturating_sub(1)).map(move |x| [x as u32, y as u32]));
-    if w * h <= SELECT_ABOVE_PX {
-        return inner.collect();
+    let g2 = |p: &[f32; 4]| p[1].powi(2) + p[2].powi(2);
+    // The inner pixels' rows (x = 1 .. w − 1), with their y.
+    let rows =
+        || (1..h.saturating_sub(1)).map(move |y| (y as u32, &px[y * w + 1..(y + 1) * w - 1]));
+    let mut out = Vec::new();
+    if w < 3 || h < 3 {
+        return out;
     }
-    let g2 = |[x, y]: [u32; 2]| {
-        let [_, gx, gy, _] = px[y as usize * w + x as usize];
-        gx.powi(2) + gy.powi(2)
-    };
-    let mut sample: Vec<f32> = inner.clone().step_by(7).map(g2).collect();
-    if sample.is_empty() {
-        return Vec::new();
+    if w * h <= SELECT_ABOVE_PX {
+        out.reserve((w - 2) * (h - 2));
+        for (y, row) in rows() {
+            out.extend((1..=row.len() as u32).map(|x| [x, y]));
+        }
+        return out;
+    }
+    // The threshold from every seventh inner pixel (raster order).
+    let mut sample = Vec::with_capacity((w - 2) * (h - 2) / 7 + 1);
+    let mut skip = 0;
+    for (_, row) in rows() {
+        sample.extend(row.iter().skip(skip).step_by(7).map(g2));
+        skip = (skip + 7 - row.len() % 7) % 7;
     }
     let q = sample.len() * 3 / 4;
     let (_, &mut t, _) = sample.select_nth_unstable_by(q, f32::total_cmp);
-    inner.filter(|&i| g2(i) >= t).collect()
+    out.reserve(sample.len() * 7 / 4 + 1);
+    for (y, row) in rows() {
+        for (x, p) in (1u32..).zip(row) {
+            if g2(p) >= t {
+                out.push([x, y]);
+            }
+        }
+    }
+    out
 }
 
 fn decimate(img: &[f32], w: usize, h: usize) -> (Vec<f32>, usize, usize) {
-    let nw = (w / 2).max(1);
-    let mut rows = vec![0f32; nw * h];
-    for (src, row) in img.chunks_exact(w).zip(rows.chunks_exact_mut(nw)) {
-        decimate_row(src, row);
-    }
-    decimate_columns(&rows, nw, h)
+    decimate_columns((w / 2).max(1), h, |y, row| {
+        decimate_row(&img[y * w..(y + 1) * w], row)
+    })
 }
 
 /// [`decimate`] of a frame's luma, converted one row at a time (no full-resolution luma
 /// image: for a frame whose finest level used is coarser than the frame itself).
 fn decimate_frame(img: &Image) -> (Vec<f32>, usize, usize) {
     let (w, h) = (img.width, img.height);
-    let nw = (w / 2).max(1);
-    let mut rows = vec![0f32; nw * h];
     let mut line = vec![0f32; w];
-    for (y, row) in rows.chunks_exact_mut(nw).enumerate() {
+    decimate_columns((w / 2).max(1), h, |y, row| {
         Warp::IDENTITY.luma_into(img, y..y + 1, 0..w, &mut line);
         decimate_row(&line, row);
-    }
-    decimate_columns(&rows, nw, h)
+    })
 }
 
 /// [1 3 3 1]/8 along one row of `src.len()` pixels into `dst` (half as many, at least one).
@@ -507,17 +569,32 @@ fn decimate_row(src: &[f32], row: &mut [f32]) {
     }
 }
 
-/// [1 3 3 1]/8 down the columns of `h` rows of `nw` (already decimated along x).
-fn decimate_columns(rows: &[f32], nw: usize, h: usize) -> (Vec<f32>, usize, usize) {
+/// [1 3 3 1]/8 down the columns of `h` rows of `nw` pixels, row `y` written by `row(y, dst)`
+/// (already decimated along x) when first read. Four rows are kept, not the whole
+/// half-width image: an output row shares two of its four with the next.
+fn decimate_columns(
+    nw: usize,
+    h: usize,
+    mut row: impl FnMut(usize, &mut [f32]),
+) -> (Vec<f32>, usize, usize) {
     let nh = (h / 2).max(1);
     let k = [1.0f32, 3.0, 3.0, 1.0];
-    let at = |i: isize, n: usize| i.clamp(0, n as isize - 1) as usize;
+    let at = |i: isize| i.clamp(0, h as isize - 1) as usize;
     let mut out = vec![0f32; nw * nh];
-    for y in 0..nh {
+    // Input row i lives in slot i % 4: one output row's rows (at most four consecutive
+    // indices) never share a slot.
+    let mut ring = vec![0f32; 4 * nw];
+    let mut held = [usize::MAX; 4];
+    for (y, o) in out.chunks_exact_mut(nw).enumerate() {
         let c = 2 * y as isize;
         for (d, &kk) in (-1..3).zip(&k) {
-            let r = &rows[at(c + d, h) * nw..(at(c + d, h) + 1) * nw];
-            for (o, &v) in out[y * nw..(y + 1) * nw].iter_mut().zip(r) {
+            let i = at(c + d);
+            let slot = &mut ring[i % 4 * nw..(i % 4 + 1) * nw];
+            if held[i % 4] != i {
+                row(i, slot);
+                held[i % 4] = i;
+            }
+            for (o, &v) in o.iter_mut().zip(&*slot) {
                 *o += kk * v / 8.0;
             }
         }
@@ -551,11 +628,14 @@ fn level_pixels(img: &[f32], w: usize, h: usize) -> Vec<[f32; 4]> {
 
 /// Bilinear read of the gradients at (x, y), inside [0, w − 1) × [0, h − 1) (the luma itself is
 /// read with the spline, see `spline_at`).
-#[inline]
+#[inline(always)]
 fn bilinear_gradient(v: &[[f32; 4]], w: usize, x: f64, y: f64) -> [f32; 2] {
     // x, y ≥ 0: truncation is the floor (and needs no libm call without SSE4.1).
-    let (x0, y0) = (x as usize, y as usize);
-    let (tx, ty) = ((x - x0 as f64) as f32, (y - y0 as f64) as f32);
+    // Through i32 (level coordinates are small): one conversion each way, where usize takes
+    // a sequence of them on x86-64.
+    let (xs, ys) = (x as i32, y as i32);
+    let (tx, ty) = ((x - xs as f64) as f32, (y - ys as f64) as f32);
+    let (x0, y0) = (xs as usize, ys as usize);
     let i = y0 * w + x0;
     let (a, b, c, d) = (v[i], v[i + 1], v[i + w], v[i + w + 1]);
     let mut o = [0f32; 2];
@@ -672,7 +752,7 @@ fn spline_prefilter(img: &mut [f32], w: usize, h: usize) {
 /// corner by less than a pixel: there the fractional offset grows steadily from the centre,
 /// and a read that undershoots it is read back as too large a magnification (+5 % of a 0.11 %
 /// step on a random texture with bilinear reads).
-#[inline]
+#[inline(always)]
 fn spline_at(coef: &[f32], w: usize, h: usize, x: f64, y: f64) -> f32 {
     // Six times the B-spline weights; the product of the two axes' 1/6 is applied once at
     // the end (eight divisions per read cost more than the rest of the weights).
@@ -687,11 +767,13 @@ fn spline_at(coef: &[f32], w: usize, h: usize, x: f64, y: f64) -> f32 {
         ]
     };
     // x, y ≥ 0 (callers read inside the level): truncation is the floor.
-    let (xi, yi) = (x as usize, y as usize);
+    // Through i32, as in `bilinear_gradient`.
+    let (xs, ys) = (x as i32, y as i32);
     let (wx, wy) = (
-        weights((x - xi as f64) as f32),
-        weights((y - yi as f64) as f32),
+        weights((x - xs as f64) as f32),
+        weights((y - ys as f64) as f32),
     );
+    let (xi, yi) = (xs as usize, ys as usize);
     let tap_row = |row: &[f32], cols: [usize; 4]| -> f32 {
         cols.iter().zip(&wx).map(|(&c, &wk)| wk * row[c]).sum()
     };
@@ -820,7 +902,7 @@ struct Sample {
 }
 
 /// Template pixel `[x, y]` under model `m`; None where it lands outside the moving level.
-#[inline]
+#[inline(always)]
 fn sample(
     tl: &Level,
     ml: &Level,
@@ -841,7 +923,9 @@ fn sample(
     }
     let [a, _, _, la] = tl.px[yi as usize * tl.w + xi as usize];
     let mv = spline_at(&ml.coef, ml.w, ml.h, mx, my);
-    let (ux, uy) = ((dx / corner) as f32, (dy / corner) as f32);
+    // One division per pass (hoisted out of the callers' loops), not two per pixel.
+    let inv_corner = 1.0 / corner;
+    let (ux, uy) = ((dx * inv_corner) as f32, (dy * inv_corner) as f32);
     let blur = (m.blur[0] + m.blur[1] * ux as f64 + m.blur[2] * uy as f64) as f32;
     Some(Sample {
         r: mv - m.gain as f32 * a - m.offset as f32 - blur * la,
@@ -866,6 +950,40 @@ fn rms_residual(tl: &Level, ml: &Level, cl: [f64; 2], corner: f64, m: &Model) ->
     (r2 / n.max(1.0)).sqrt()
 }
 
+/// Up to [`BLOCK`] pixels of [`accumulate`], column-wise: each Jacobian column, the Huber
+/// weights, the residuals and the weighted residuals.
+struct Block {
+    jc: [[f32; BLOCK]; NP],
+    wv: [f32; BLOCK],
+    r: [f32; BLOCK],
+    wr: [f32; BLOCK],
+    fill: usize,
+}
+
+impl Block {
+    /// Add the block's sums (vectorised f32 dot products) into `o`'s f64 ones, and empty it.
+    fn flush(&mut self, o: &mut Normal) {
+        let n = self.fill;
+        let (wv, r, wr) = (&self.wv[..n], &self.r[..n], &self.wr[..n]);
+        let mut wj = [0f32; BLOCK];
+        for i in 0..NP {
+            let ji = &self.jc[i][..n];
+            o.g[i] += dot(ji, wr) as f64;
+            for ((o, &a), &w) in wj.iter_mut().zip(ji).zip(wv) {
+                *o = a * w;
+            }
+            for (hk, jk) in o.h[i].iter_mut().zip(&self.jc).skip(i) {
+                *hk += dot(&wj[..n], &jk[..n]) as f64;
+            }
+        }
+        o.r2 += dot(wr, r) as f64;
+        o.r2_plain += dot(r, r) as f64;
+        o.wsum += dot(wv, &[1.0; BLOCK][..n]) as f64;
+        o.n += n;
+        self.fill = 0;
+    }
+}
+
 /// Accumulate the Huber-weighted normal equations of `m` over the template's selected pixels
 /// whose warped position lies inside the moving level.
 fn accumulate(
@@ -884,30 +1002,16 @@ fn accumulate(
         r2_plain: 0.0,
         wsum: 0.0,
         n: 0,
-        abs_r: Vec::new(),
+        abs_r: Vec::with_capacity(if keep_residuals { tl.sel.len() } else { 0 }),
     };
-    // Column-wise Jacobian of the block, the weights and the weighted residuals.
-    let mut jc = [[0f32; BLOCK]; NP];
-    let mut wv = [0f32; BLOCK];
-    let mut wr = [0f32; BLOCK];
-    let mut fill = 0usize;
-    let flush = |o: &mut Normal,
-                 jc: &[[f32; BLOCK]; NP],
-                 wv: &[f32; BLOCK],
-                 wr: &[f32; BLOCK],
-                 n: usize| {
-        let mut wj = [0f32; BLOCK];
-        for i in 0..NP {
-            let ji = &jc[i][..n];
-            o.g[i] += dot(ji, &wr[..n]) as f64;
-            for ((o, &a), &w) in wj.iter_mut().zip(ji).zip(&wv[..n]) {
-                *o = a * w;
-            }
-            for (hk, jk) in o.h[i].iter_mut().zip(jc).skip(i) {
-                *hk += dot(&wj[..n], &jk[..n]) as f64;
-            }
-        }
+    let mut block = Block {
+        jc: [[0f32; BLOCK]; NP],
+        wv: [0f32; BLOCK],
+        r: [0f32; BLOCK],
+        wr: [0f32; BLOCK],
+        fill: 0,
     };
+    let huber32 = huber as f32;
     for &px in &tl.sel {
         let Some(Sample {
             r,
@@ -935,26 +1039,23 @@ fn accumulate(
         ];
         // Branch-free (a Huber cut through the residuals mispredicts often): 1 up to the
         // threshold, threshold / |r| beyond it.
-        let wgt = (huber / r.abs() as f64).min(1.0) as f32;
-        for (col, &v) in jc.iter_mut().zip(&j) {
-            col[fill] = v;
+        let wgt = (huber32 / r.abs()).min(1.0);
+        let f = block.fill;
+        for (col, &v) in block.jc.iter_mut().zip(&j) {
+            col[f] = v;
         }
-        wv[fill] = wgt;
-        wr[fill] = wgt * r;
-        fill += 1;
-        o.r2 += (wgt * r * r) as f64;
-        o.r2_plain += (r * r) as f64;
-        o.wsum += wgt as f64;
-        o.n += 1;
+        block.wv[f] = wgt;
+        block.r[f] = r;
+        block.wr[f] = wgt * r;
+        block.fill += 1;
         if keep_residuals {
             o.abs_r.push(r.abs());
         }
-        if fill == BLOCK {
-            flush(&mut o, &jc, &wv, &wr, fill);
-            fill = 0;
+        if block.fill == BLOCK {
+            block.flush(&mut o);
         }
     }
-    flush(&mut o, &jc, &wv, &wr, fill);
+    block.flush(&mut o);
     for i in 0..NP {
         for k in 0..i {
             o.h[i][k] = o.h[k][i];
@@ -1104,10 +1205,14 @@ pub fn estimate(
     reference: usize,
     params: &RegisterParams,
 ) -> StackRegistration {
-    use rayon::prelude::*;
     let chain = Chain::new(width, height, optics, reference, params);
-    let pyramids: Vec<Pyramid> = luma.into_par_iter().map(|l| chain.pyramid(l)).collect();
-    estimate_chain(chain, &pyramids)
+    let luma: Vec<std::sync::Mutex<Vec<f32>>> =
+        luma.into_iter().map(std::sync::Mutex::new).collect();
+    estimate_chain(chain, luma.len(), |k, chain| {
+        // Each frame's luma is taken once, by the one task that builds its pyramid.
+        let l = luma[k].lock().map(|mut l| std::mem::take(&mut *l));
+        chain.pyramid(l.unwrap_or_default())
+    })
 }
 
 /// [`estimate`] from the frames themselves (their luma read as the pyramids are built).
@@ -1117,28 +1222,65 @@ pub fn estimate_frames(
     reference: usize,
     params: &RegisterParams,
 ) -> StackRegistration {
-    use rayon::prelude::*;
     let (width, height) = frames.first().map_or((0, 0), |f| (f.width, f.height));
     let chain = Chain::new(width, height, optics, reference, params);
-    let pyramids: Vec<Pyramid> = frames.par_iter().map(|f| chain.pyramid_of(f)).collect();
-    estimate_chain(chain, &pyramids)
+    estimate_chain(chain, frames.len(), |k, chain| chain.pyramid_of(&frames[k]))
 }
 
-/// Align every frame to its parent (in parallel) and link the steps.
-fn estimate_chain(mut chain: Chain, pyramids: &[Pyramid]) -> StackRegistration {
-    use rayon::prelude::*;
-    let (n, reference) = (pyramids.len(), chain.reference);
-    let steps: Vec<Option<PairFit>> = (0..n)
-        .into_par_iter()
-        .map(|i| {
-            (i != reference)
-                .then(|| chain.align(i, &pyramids[chain.parent(i)], &pyramids[i]))
-                .flatten()
-        })
-        .collect();
+/// Build the `n` frames' pyramids (`pyramid(k, chain)`) and align every frame to its parent,
+/// in parallel, then link the steps. A pair is aligned as soon as both its pyramids exist, by
+/// the worker that built the second (its levels still in cache), so that pyramids and
+/// alignments overlap instead of meeting at a barrier.
+fn estimate_chain(
+    mut chain: Chain,
+    n: usize,
+    pyramid: impl Fn(usize, &Chain) -> Pyramid + Sync,
+) -> StackRegistration {
+    use std::sync::atomic::{AtomicU8, Ordering};
+    use std::sync::OnceLock;
+    let reference = chain.reference;
+    let pyramids: Vec<OnceLock<Pyramid>> = (0..n).map(|_| OnceLock::new()).collect();
+    let steps: Vec<OnceLock<PairFit>> = (0..n).map(|_| OnceLock::new()).collect();
+    // Pyramids each pair still waits for (frame i and its parent).
+    let pending: Vec<AtomicU8> = (0..n).map(|_| AtomicU8::new(2)).collect();
+    {
+        let chain = &chain;
+        let (pyramids, steps, pending, pyramid) = (&pyramids, &steps, &pending, &pyramid);
+        // The pairs that read frame k's pyramid: its own and its children's.
+        let readers = move |k: usize| {
+            let children = [k.checked_sub(1), Some(k + 1)];
+            std::iter::once(k)
+                .chain(children.into_iter().flatten())
+                .filter(move |&j| j < n && j != reference && (j == k || chain.parent(j) == k))
+        };
+        rayon::scope(|s| {
+            for k in chain.order() {
+                s.spawn(move |s| {
+                    if pyramids[k].set(pyramid(k, chain)).is_err() {
+                        return;
+                    }
+                    for j in readers(k) {
+                        if pending[j].fetch_sub(1, Ordering::AcqRel) != 1 {
+                            continue;
+                        }
+                        s.spawn(move |_| {
+                            let at = |k: usize| pyramids.get(k).and_then(OnceLock::get);
+                            let (Some(parent), Some(frame)) = (at(chain.parent(j)), at(j)) else {
+                                return;
+                            };
+                            if let Some(fit) = chain.align(j, parent, frame) {
+                                // Each pair is aligned once, so this fills an empty slot.
+                                steps[j].get_or_init(|| fit);
+                            }
+                        });
+                    }
+                });
+            }
+        });
+    }
     // Outward from the reference, so that each parent is done before its child.
     for i in chain.order() {
-        chain.link(i, steps[i].as_ref());
+        chain.link(i, steps[i].get());
     }
     chain.finish()
 }
@@ -1426,6 +1568,87 @@ mod tests {
         let expect = 0.5 * (img.sample(3 * w + 5) + img.sample(3 * w + 6));
         assert!((one[0] - expect).abs() < 1e-6);
     }
+
+    #[test]
+    fn luma_tables_match_the_weighted_sum_in_both_sample_types() {
+        let (w, h) = (5, 3);
+        let rgb: Vec<u8> = (0..w * h * 3).map(|i| (i * 37 % 256) as u8).collect();
+        let img = Image::from_u8(w, h, 3, rgb.clone()).unwrap();
+        let wide = Image::from_u16(w, h, 3, rgb.iter().map(|&v| v as u16 * 257).collect());
+        let (mut a, mut b) = (vec![0f32; w * h], vec![0f32; w * h]);
+        Warp::IDENTITY.luma_into(&img, 0..h, 0..w, &mut a);
+        Warp::IDENTITY.luma_into(&wide.unwrap(), 0..h, 0..w, &mut b);
+        for (i, p) in rgb.chunks_exact(3).enumerate() {
+            let [r, g, bl] = [p[0], p[1], p[2]].map(f32::from);
+            let expect = (0.2126 * r + 0.7152 * g + 0.0722 * bl) / 255.0;
+            assert!((a[i] - expect).abs() < 1e-6, "{i}: {} vs {expect}", a[i]);
+            assert!((b[i] - expect).abs() < 1e-6, "{i}: {} vs {expect}", b[i]);
+        }
+        // A warped read goes through the same tables: a half-pixel shift averages neighbours.
+        let shifted = Warp {
+            shift_px: [0.5, 0.0],
+            ..Warp::IDENTITY
+        };
+        let mut row = vec![0f32; 2];
+        shifted.luma_into(&img, 1..2, 1..3, &mut row);
+        assert!((row[0] - 0.5 * (a[w + 1] + a[w + 2])).abs() < 1e-6);
+    }
+
+    #[test]
+    fn decimation_is_the_separable_1331_filter_with_clamped_borders() {
+        // Odd sizes: the last output column and row reach past the border.
+        for (w, h) in [(37, 23), (8, 6), (3, 2)] {
+            let img: Vec<f32> = (0..w * h)
+                .map(|i| ((i * 7919) % 101) as f32 / 101.0)
+                .collect();
+            let (out, nw, nh) = decimate(&img, w, h);
+            assert_eq!((nw, nh), ((w / 2).max(1), (h / 2).max(1)));
+            let k = [1.0f32, 3.0, 3.0, 1.0];
+            let at = |i: isize, n: usize| i.clamp(0, n as isize - 1) as usize;
+            for y in 0..nh {
+                for x in 0..nw {
+                    let mut v = 0f32;
+                    for (dy, ky) in (-1..3).zip(k) {
+                        for (dx, kx) in (-1..3).zip(k) {
+                            let (sx, sy) = (at(2 * x as isize + dx, w), at(2 * y as isize + dy, h));
+                            v += ky * kx * img[sy * w + sx] / 64.0;
+                        }
+                    }
+                    assert!((out[y * nw + x] - v).abs() < 1e-6, "{w}x{h} at ({x}, {y})");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn large_levels_select_the_strongest_quarter_of_their_inner_pixels() {
+        let (w, h) = (301, 203);
+        let img: Vec<f32> = (0..w * h)
+            .map(|i| (((i % w) as f32 * 0.37).sin() * ((i / w) as f32 * 0.11).cos()).powi(3))
+            .collect();
+        let px = level_pixels(&img, w, h);
+        let sel = select_pixels(&px, w, h);
+        let g2 = |[x, y]: [u32; 2]| {
+            let p = px[y as usize * w + x as usize];
+            p[1].powi(2) + p[2].powi(2)
+        };
+        // The threshold is the 75th percentile of every seventh inner pixel (raster order).
+        let inner: Vec<[u32; 2]> = (1..h as u32 - 1)
+            .flat_map(|y| (1..w as u32 - 1).map(move |x| [x, y]))
+            .collect();
+        let mut sample: Vec<f32> = inner.iter().step_by(7).map(|&i| g2(i)).collect();
+        let q = sample.len() * 3 / 4;
+        let (_, &mut t, _) = sample.select_nth_unstable_by(q, f32::total_cmp);
+        let expect: Vec<[u32; 2]> = inner.into_iter().filter(|&i| g2(i) >= t).collect();
+        assert_eq!(sel, expect);
+        let frac = sel.len() as f64 / ((w - 2) * (h - 2)) as f64;
+        assert!((0.2..0.3).contains(&frac), "{frac}");
+        // Small levels keep every inner pixel.
+        let small = select_pixels(&level_pixels(&img[..50 * 40], 50, 40), 50, 40);
+        assert_eq!(small.len(), 48 * 38);
+        assert_eq!((small[0], small[47], small[48]), ([1, 1], [48, 1], [1, 2]));
+    }
+
     /// A band-limited texture (random sinusoids) seen through `warp` with a Gaussian blur of
     /// `sigma_px` (exact: each sinusoid is attenuated by exp(−σ²|ω|²/2)).
     fn textured_frame(w: usize, h: usize, warp: &Warp, sigma_px: f64, seed: u64) -> Image {
