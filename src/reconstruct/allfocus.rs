@@ -37,6 +37,35 @@ pub fn bracket(dioptres: &[f64], d: f32) -> (usize, f32) {
     (k, t as f32)
 }
 
+/// [`bracket`] for a run of neighbouring pixels: a depth map is mostly smooth, so the last
+/// bracket usually holds the next pixel too, and checking it takes two comparisons instead of
+/// a binary search whose branches the next pixel cannot predict. Same results as `bracket`.
+struct Brackets<'a> {
+    dioptres: &'a [f64],
+    last: usize,
+}
+
+impl<'a> Brackets<'a> {
+    fn new(dioptres: &'a [f64]) -> Self {
+        Brackets { dioptres, last: 0 }
+    }
+
+    #[inline]
+    fn get(&mut self, d: f32) -> (usize, f32) {
+        let (k, di) = (self.last, self.dioptres);
+        if k + 1 < di.len() {
+            let (hi, lo, dd) = (di[k], di[k + 1], d as f64);
+            // Strictly inside frame 0's side too: there `bracket` returns (0, 0) itself.
+            if dd <= hi && dd > lo && dd < di[0] {
+                return (k, ((hi - dd) / (hi - lo)).clamp(0.0, 1.0) as f32);
+            }
+        }
+        let (k, t) = bracket(di, d);
+        self.last = k;
+        (k, t)
+    }
+}
+
 /// Compose the all-in-focus image of `win` (interleaved, normalised to [0, 1]) from the frames
 /// held in memory, given a dioptre value per window pixel. Pixels with a non-finite dioptre
 /// value take the reference frame (`reference`).
@@ -105,15 +134,6 @@ fn compose_typed<T: Copy + Into<f32> + Sync>(
         return Vec::new();
     };
     let (iw, ih, c) = (first.width, first.height, first.channels);
-    let tx: Vec<Vec<Tap4>> = warps
-        .iter()
-        .map(|w| cubic_taps(win.x0..win.x0 + win.width, iw, w.axis(0)))
-        .collect();
-    let ty: Vec<Vec<Tap4>> = warps
-        .iter()
-        .map(|w| cubic_taps(win.y0..win.y0 + win.height, ih, w.axis(1)))
-        .collect();
-    let identity: Vec<bool> = warps.iter().map(Warp::is_identity).collect();
     // Coverage is separable: a frame covers (x, y) when it covers column x and row y.
     let cover = |a: usize, len: usize, range: std::ops::Range<usize>| -> Vec<Vec<bool>> {
         warps
@@ -121,74 +141,117 @@ fn compose_typed<T: Copy + Into<f32> + Sync>(
             .map(|w| range.clone().map(|p| w.axis(a).covers(p, len)).collect())
             .collect()
     };
-    let cover_x = cover(0, iw, win.x0..win.x0 + win.width);
-    let cover_y = cover(1, ih, win.y0..win.y0 + win.height);
+    let ctx = Compose {
+        data,
+        norm,
+        iw,
+        tx: warps
+            .iter()
+            .map(|w| cubic_taps(win.x0..win.x0 + win.width, iw, w.axis(0)))
+            .collect(),
+        ty: warps
+            .iter()
+            .map(|w| cubic_taps(win.y0..win.y0 + win.height, ih, w.axis(1)))
+            .collect(),
+        identity: warps.iter().map(Warp::is_identity).collect(),
+        cover_x: cover(0, iw, win.x0..win.x0 + win.width),
+        cover_y: cover(1, ih, win.y0..win.y0 + win.height),
+        dioptres,
+        dioptre_map,
+        win,
+        reference,
+    };
     let mut out = vec![0f32; win.len() * c];
-    out.par_chunks_mut(win.width * c)
-        .enumerate()
-        .for_each(|(y, row)| {
-            // Every channel of frame k at reference pixel (x, y), in one walk over the taps
-            // (each channel's sum in the same order as one at a time).
-            let sample = |k: usize, x: usize, px: &mut [f32; 4]| {
-                let d = data[k];
-                if identity[k] {
-                    let i = ((win.y0 + y) * iw + win.x0 + x) * c;
-                    for (p, v) in px.iter_mut().zip(&d[i..i + c]) {
-                        *p = (*v).into() * norm;
-                    }
-                    return;
-                }
-                let (sx, sy) = (&tx[k][x], &ty[k][y]);
-                let mut acc = [0f32; 4];
-                for (&yy, &wy) in sy.i.iter().zip(&sy.w) {
-                    let base = yy * iw;
-                    let mut r = [0f32; 4];
-                    for (&xx, &wx) in sx.i.iter().zip(&sx.w) {
-                        let i = (base + xx) * c;
-                        for (rc, v) in r.iter_mut().zip(&d[i..i + c]) {
-                            *rc += wx * (*v).into();
-                        }
-                    }
-                    for (a, rc) in acc.iter_mut().zip(&r).take(c) {
-                        *a += wy * rc;
-                    }
-                }
-                // Catmull-Rom overshoots a little at steps: keep the normalised range.
-                for (p, a) in px.iter_mut().zip(&acc).take(c) {
-                    *p = (a * norm).clamp(0.0, 1.0);
-                }
-            };
-            // This pixel in frame k and in frame k + 1, every channel.
-            let (mut lo, mut hi) = ([0f32; 4], [0f32; 4]);
-            for x in 0..win.width {
-                let d = dioptre_map[y * win.width + x];
-                let o = &mut row[x * c..(x + 1) * c];
-                let (mut k, mut t) = if d.is_finite() {
-                    bracket(dioptres, d)
-                } else {
-                    (reference, 0.0)
-                };
-                let covers = |k: usize| cover_x[k][x] && cover_y[k][y];
-                if !(covers(k) && (t == 0.0 || covers(k + 1))) {
-                    // A frame that does not see this pixel has no say: the nearest frame in
-                    // focus order that does (the reference always does).
-                    k = nearest_covering(k, t, warps.len(), reference, covers);
-                    t = 0.0;
-                }
-                sample(k, x, &mut lo);
-                if t > 0.0 {
-                    sample(k + 1, x, &mut hi);
-                    for ((v, &a), &b) in o.iter_mut().zip(&lo).zip(&hi) {
-                        *v = a + t * (b - a);
-                    }
-                } else {
-                    for (v, &a) in o.iter_mut().zip(&lo) {
-                        *v = a;
-                    }
+    // One instance per channel count (1 or 3, an `Image` invariant): the channel loops of
+    // the taps unroll, and a one-channel frame has none.
+    let rows = out.par_chunks_mut(win.width * c).enumerate();
+    match c {
+        1 => rows.for_each(|(y, row)| ctx.row::<1>(y, row)),
+        3 => rows.for_each(|(y, row)| ctx.row::<3>(y, row)),
+        _ => return compose_any(frames, warps, dioptres, dioptre_map, win, reference),
+    }
+    out
+}
+
+/// What [`compose_typed`] reads for every row.
+struct Compose<'a, T> {
+    data: &'a [&'a [T]],
+    norm: f32,
+    /// Frame width.
+    iw: usize,
+    /// Per frame, the cubic taps of each window column and row.
+    tx: Vec<Vec<Tap4>>,
+    ty: Vec<Vec<Tap4>>,
+    identity: Vec<bool>,
+    /// Per frame, whether it sees each window column and row.
+    cover_x: Vec<Vec<bool>>,
+    cover_y: Vec<Vec<bool>>,
+    dioptres: &'a [f64],
+    dioptre_map: &'a [f32],
+    win: Window,
+    reference: usize,
+}
+
+impl<T: Copy + Into<f32>> Compose<'_, T> {
+    /// Every channel of frame k at window pixel (x, y), normalised: its cubic taps' sums in
+    /// the same order for every channel.
+    #[inline]
+    fn sample<const C: usize>(&self, k: usize, x: usize, y: usize) -> [f32; C] {
+        let (d, iw, win) = (self.data[k], self.iw, self.win);
+        let mut px = [0f32; C];
+        if self.identity[k] {
+            let i = ((win.y0 + y) * iw + win.x0 + x) * C;
+            for (p, v) in px.iter_mut().zip(&d[i..i + C]) {
+                *p = (*v).into() * self.norm;
+            }
+            return px;
+        }
+        let (sx, sy) = (&self.tx[k][x], &self.ty[k][y]);
+        for (&yy, &wy) in sy.i.iter().zip(&sy.w) {
+            let row = &d[yy * iw * C..(yy + 1) * iw * C];
+            let mut r = [0f32; C];
+            for (&xx, &wx) in sx.i.iter().zip(&sx.w) {
+                for (rc, v) in r.iter_mut().zip(&row[xx * C..xx * C + C]) {
+                    *rc += wx * (*v).into();
                 }
             }
-        });
-    out
+            for (a, rc) in px.iter_mut().zip(&r) {
+                *a += wy * rc;
+            }
+        }
+        // Catmull-Rom overshoots a little at steps: keep the normalised range.
+        px.map(|a| (a * self.norm).clamp(0.0, 1.0))
+    }
+
+    /// Window row `y` of the all-in-focus image (`C` channels interleaved).
+    fn row<const C: usize>(&self, y: usize, row: &mut [f32]) {
+        let (win, n) = (self.win, self.identity.len());
+        let mut brackets = Brackets::new(self.dioptres);
+        for (x, o) in row.chunks_exact_mut(C).enumerate() {
+            let d = self.dioptre_map[y * win.width + x];
+            let (mut k, mut t) = if d.is_finite() {
+                brackets.get(d)
+            } else {
+                (self.reference, 0.0)
+            };
+            let covers = |k: usize| self.cover_x[k][x] && self.cover_y[k][y];
+            if !(covers(k) && (t == 0.0 || covers(k + 1))) {
+                // A frame that does not see this pixel has no say: the nearest frame in
+                // focus order that does (the reference always does).
+                k = nearest_covering(k, t, n, self.reference, covers);
+                t = 0.0;
+            }
+            let lo = self.sample::<C>(k, x, y);
+            if t > 0.0 {
+                let hi = self.sample::<C>(k + 1, x, y);
+                for ((v, &a), &b) in o.iter_mut().zip(&lo).zip(&hi) {
+                    *v = a + t * (b - a);
+                }
+            } else {
+                o.copy_from_slice(&lo);
+            }
+        }
+    }
 }
 
 /// The frame nearest to bracket (k, t) in focus order that covers the pixel; `reference`
@@ -294,6 +357,22 @@ mod tests {
         assert_eq!(k, 1);
         assert!((t - 0.5).abs() < 1e-6);
         assert_eq!(bracket(&d, 1.0), (1, 0.0));
+    }
+
+    #[test]
+    fn cached_brackets_give_what_bracket_gives() {
+        let d = [3.0, 2.5, 2.0, 1.0, 0.9, 0.5];
+        let mut cached = Brackets::new(&d);
+        // Runs inside one bracket, jumps across several, the ends, outside, frame values.
+        let walk = [
+            2.4f32, 2.3, 2.1, 2.0, 1.9, 3.0, 3.2, 0.5, 0.4, 0.95, 0.9, 0.91, 2.75, 2.5, 0.2, 1.0,
+            1.5, 1.5, 2.99, 3.0,
+        ];
+        for v in walk {
+            assert_eq!(cached.get(v), bracket(&d, v), "at {v}");
+        }
+        let mut one = Brackets::new(&d[..1]);
+        assert_eq!(one.get(2.0), bracket(&d[..1], 2.0));
     }
 
     #[test]
