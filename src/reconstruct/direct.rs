@@ -1159,11 +1159,12 @@ impl FocusState {
         let last = d.len().saturating_sub(1);
         let e = 1e-3 * floor;
         // The focus curve's width near each end of the sweep, for peaks at an end frame.
-        let (near_width, far_width) = rayon::join(
-            || self.curve_width_sq(&d, fit, e, 1..4.min(last)),
-            || self.curve_width_sq(&d, fit, e, last.saturating_sub(3).max(1)..last),
+        let widths = self.curve_widths_sq(
+            &d,
+            fit,
+            e,
+            [1..4.min(last), last.saturating_sub(3).max(1)..last],
         );
-        let widths = [near_width, far_width];
         let mut dio = vec![0f32; self.best_v.len()];
         let mut conf = vec![0f32; self.best_v.len()];
         dio.par_iter_mut()
@@ -1245,52 +1246,76 @@ impl FocusState {
 
 impl FocusState {
     /// Median squared width (dioptres²) of the focus curves peaking inside the sweep at a
-    /// frame in `frames`, from the three-sample fit of the model: σ² of the Gaussian, γ² of
-    /// the Lorentzian. Only confident, cleanly bracketed peaks count (every 4th pixel, enough
-    /// for a median); `None` for models without a width or with fewer than 64 such peaks.
-    fn curve_width_sq(
+    /// frame in each of `ranges`, from the three-sample fit of the model: σ² of the Gaussian,
+    /// γ² of the Lorentzian. Only confident, cleanly bracketed peaks count (every 4th pixel,
+    /// enough for a median); `None` for models without a width or with fewer than 64 such
+    /// peaks. One pass over the maps for both ranges.
+    fn curve_widths_sq(
         &self,
         d: &[f32],
         fit: PeakFit,
         e: f32,
-        frames: std::ops::Range<usize>,
-    ) -> Option<f32> {
+        ranges: [std::ops::Range<usize>; 2],
+    ) -> [Option<f32>; 2] {
         if !matches!(fit, PeakFit::Gaussian | PeakFit::Lorentzian) || d.len() < 3 {
-            return None;
+            return [None, None];
         }
         let floor = 1000.0 * e;
-        let w2: Vec<f32> = (0..self.best_v.len())
+        let width_at = |i: usize, k: usize| -> Option<f32> {
+            let (f0, f1, f2) = (self.prev_v[i], self.best_v[i], self.next_v[i]);
+            // A clear peak: well above what a featureless pixel scores.
+            if !(f0.is_finite() && f2.is_finite() && f1 > 4.0 * floor) {
+                return None;
+            }
+            let (y0, y1, y2) = fit_values(fit, [f0, f1, f2], e)?;
+            let (x0, x1, x2) = (d[k - 1], d[k], d[k + 1]);
+            let alpha = ((y2 - y1) / (x2 - x1) - (y1 - y0) / (x1 - x0)) / (x2 - x0);
+            if alpha.is_nan() || alpha >= 0.0 {
+                return None;
+            }
+            let w2 = match fit {
+                PeakFit::Gaussian => -0.5 / alpha,
+                _ => {
+                    // y = −1/f: the vertex value −1/A over the curvature −1/(Aγ²).
+                    let mu = parabola_vertex([x0, x1, x2], [y0, y1, y2])?;
+                    let vertex = y1 - alpha * (x1 - mu).powi(2);
+                    vertex / alpha
+                }
+            };
+            (w2.is_finite() && w2 > 0.0).then_some(w2)
+        };
+        // The ranges may overlap (short stacks): a peak counts for each range it is in.
+        let (near, far) = (0..self.best_v.len())
             .into_par_iter()
             .step_by(4)
-            .filter_map(|i| {
-                let k = self.best_i[i] as usize;
-                if !frames.contains(&k) || k == 0 || k + 1 >= d.len() {
-                    return None;
-                }
-                let (f0, f1, f2) = (self.prev_v[i], self.best_v[i], self.next_v[i]);
-                // A clear peak: well above what a featureless pixel scores.
-                if !(f0.is_finite() && f2.is_finite() && f1 > 4.0 * floor) {
-                    return None;
-                }
-                let (y0, y1, y2) = fit_values(fit, [f0, f1, f2], e)?;
-                let (x0, x1, x2) = (d[k - 1], d[k], d[k + 1]);
-                let alpha = ((y2 - y1) / (x2 - x1) - (y1 - y0) / (x1 - x0)) / (x2 - x0);
-                if alpha.is_nan() || alpha >= 0.0 {
-                    return None;
-                }
-                let w2 = match fit {
-                    PeakFit::Gaussian => -0.5 / alpha,
-                    _ => {
-                        // y = −1/f: the vertex value −1/A over the curvature −1/(Aγ²).
-                        let mu = parabola_vertex([x0, x1, x2], [y0, y1, y2])?;
-                        let vertex = y1 - alpha * (x1 - mu).powi(2);
-                        vertex / alpha
+            .fold(
+                || (Vec::new(), Vec::new()),
+                |(mut near, mut far), i| {
+                    let k = self.best_i[i] as usize;
+                    let inside = [&ranges[0], &ranges[1]].map(|r| r.contains(&k));
+                    if inside.contains(&true) && k > 0 && k + 1 < d.len() {
+                        if let Some(w2) = width_at(i, k) {
+                            if inside[0] {
+                                near.push(w2);
+                            }
+                            if inside[1] {
+                                far.push(w2);
+                            }
+                        }
                     }
-                };
-                (w2.is_finite() && w2 > 0.0).then_some(w2)
-            })
-            .collect();
-        (w2.len() >= 64).then(|| median(&w2))
+                    (near, far)
+                },
+            )
+            .reduce(
+                || (Vec::new(), Vec::new()),
+                |(mut a, mut b), (c, d)| {
+                    a.extend(c);
+                    b.extend(d);
+                    (a, b)
+                },
+            );
+        // The median is that of the set: the order in which the pieces came does not matter.
+        [near, far].map(|w2| (w2.len() >= 64).then(|| median(&w2)))
     }
 }
 
