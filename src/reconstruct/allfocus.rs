@@ -179,12 +179,15 @@ struct Compose<'a, T> {
     norm: f32,
     /// Frame width.
     iw: usize,
-    /// Per frame, the cubic taps of each window column and row.
+    /// Per frame, the cubic taps of each window column.
     tx: Vec<Vec<Tap4>>,
+    /// Per frame, the cubic taps of each window row.
     ty: Vec<Vec<Tap4>>,
+    /// Per frame, whether its warp is the identity (read without taps).
     identity: Vec<bool>,
-    /// Per frame, whether it sees each window column and row.
+    /// Per frame, whether it sees each window column.
     cover_x: Vec<Vec<bool>>,
+    /// Per frame, whether it sees each window row.
     cover_y: Vec<Vec<bool>>,
     dioptres: &'a [f64],
     dioptre_map: &'a [f32],
@@ -286,8 +289,9 @@ fn compose_any(
     out.par_chunks_mut(win.width * c)
         .enumerate()
         .for_each(|(y, row)| {
-            let mut a = [0f32; 3];
-            let mut b = [0f32; 3];
+            // Any channel count (`Image`'s fields are public; its constructors allow 1 or 3).
+            let mut a = vec![0f32; c];
+            let mut b = vec![0f32; c];
             for x in 0..win.width {
                 let d = dioptre_map[y * win.width + x];
                 let (gx, gy) = (win.x0 + x, win.y0 + y);
@@ -305,14 +309,14 @@ fn compose_any(
                     k = nearest_covering(k, t, warps.len(), reference, covers);
                     t = 0.0;
                 }
-                warps[k].sample_into(&frames[k], gx, gy, &mut a[..c]);
+                warps[k].sample_into(&frames[k], gx, gy, &mut a);
                 if t > 0.0 {
-                    warps[k + 1].sample_into(&frames[k + 1], gx, gy, &mut b[..c]);
+                    warps[k + 1].sample_into(&frames[k + 1], gx, gy, &mut b);
                     for j in 0..c {
                         o[j] = a[j] + t * (b[j] - a[j]);
                     }
                 } else {
-                    o.copy_from_slice(&a[..c]);
+                    o.copy_from_slice(&a);
                 }
             }
         });
@@ -373,6 +377,64 @@ mod tests {
         }
         let mut one = Brackets::new(&d[..1]);
         assert_eq!(one.get(2.0), bracket(&d[..1], 2.0));
+    }
+
+    #[test]
+    fn colour_frames_compose_as_their_channels_do_alone() {
+        // Warped frames (cubic taps, coverage) and the reference, blended and switched: each
+        // channel of the three-channel composition is the one-channel composition of that
+        // channel, bit for bit.
+        let (w, h) = (23, 17);
+        let mut state = 0x9e37_79b9_7f4a_7c15u64;
+        let mut rnd = || {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            (state >> 40) as f32 / (1u64 << 24) as f32
+        };
+        let rgb: Vec<Vec<u8>> = (0..3)
+            .map(|_| (0..w * h * 3).map(|_| (rnd() * 255.0) as u8).collect())
+            .collect();
+        let pp = [11.0, 8.0];
+        let warps = [
+            Warp {
+                shift_px: [0.3, -0.4],
+                ..Warp::scaling(1.03, pp)
+            },
+            Warp::IDENTITY,
+            Warp::scaling(0.96, pp),
+        ];
+        let dioptres = [2.0, 1.0, 0.5];
+        let map: Vec<f32> = (0..w * h)
+            .map(|i| {
+                if i % 31 == 0 {
+                    f32::NAN
+                } else {
+                    0.3 + 2.0 * rnd()
+                }
+            })
+            .collect();
+        let win = Window::full(w, h);
+        let frames: Vec<Image> = rgb
+            .iter()
+            .map(|d| Image::from_u8(w, h, 3, d.clone()).unwrap())
+            .collect();
+        let colour = compose(&frames, &warps, &dioptres, &map, win, 1);
+        for ch in 0..3 {
+            let mono: Vec<Image> = rgb
+                .iter()
+                .map(|d| Image::from_u8(w, h, 1, d.iter().skip(ch).step_by(3).copied().collect()))
+                .map(Option::unwrap)
+                .collect();
+            let alone = compose(&mono, &warps, &dioptres, &map, win, 1);
+            for (i, v) in alone.iter().enumerate() {
+                assert_eq!(
+                    v.to_bits(),
+                    colour[3 * i + ch].to_bits(),
+                    "pixel {i} channel {ch}"
+                );
+            }
+        }
     }
 
     #[test]

@@ -1308,10 +1308,10 @@ impl FocusState {
             )
             .reduce(
                 || (Vec::new(), Vec::new()),
-                |(mut a, mut b), (c, d)| {
-                    a.extend(c);
-                    b.extend(d);
-                    (a, b)
+                |(mut near, mut far), (more_near, more_far)| {
+                    near.extend(more_near);
+                    far.extend(more_far);
+                    (near, far)
                 },
             );
         // The median is that of the set: the order in which the pieces came does not matter.

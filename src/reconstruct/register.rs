@@ -901,13 +901,14 @@ struct Sample {
     u: [f32; 2],
 }
 
-/// Template pixel `[x, y]` under model `m`; None where it lands outside the moving level.
+/// Template pixel `[x, y]` under model `m` (`inv_corner`: 1 / the centre-to-corner distance);
+/// None where it lands outside the moving level.
 #[inline(always)]
 fn sample(
     tl: &Level,
     ml: &Level,
     cl: [f64; 2],
-    corner: f64,
+    inv_corner: f64,
     m: &Model,
     [xi, yi]: [u32; 2],
 ) -> Option<Sample> {
@@ -923,8 +924,6 @@ fn sample(
     }
     let [a, _, _, la] = tl.px[yi as usize * tl.w + xi as usize];
     let mv = spline_at(&ml.coef, ml.w, ml.h, mx, my);
-    // One division per pass (hoisted out of the callers' loops), not two per pixel.
-    let inv_corner = 1.0 / corner;
     let (ux, uy) = ((dx * inv_corner) as f32, (dy * inv_corner) as f32);
     let blur = (m.blur[0] + m.blur[1] * ux as f64 + m.blur[2] * uy as f64) as f32;
     Some(Sample {
@@ -941,8 +940,9 @@ fn sample(
 /// (unweighted: what [`accumulate`] gives with no Huber cut, without its normal equations).
 fn rms_residual(tl: &Level, ml: &Level, cl: [f64; 2], corner: f64, m: &Model) -> f64 {
     let (mut r2, mut n) = (0f64, 0f64);
+    let inv_corner = 1.0 / corner;
     for &px in &tl.sel {
-        if let Some(s) = sample(tl, ml, cl, corner, m, px) {
+        if let Some(s) = sample(tl, ml, cl, inv_corner, m, px) {
             r2 += (s.r * s.r) as f64;
             n += 1.0;
         }
@@ -1012,6 +1012,8 @@ fn accumulate(
         fill: 0,
     };
     let huber32 = huber as f32;
+    // One division per pass, not two per pixel.
+    let inv_corner = 1.0 / corner;
     for &px in &tl.sel {
         let Some(Sample {
             r,
@@ -1020,7 +1022,7 @@ fn accumulate(
             at: [mx, my],
             d: [dx, dy],
             u: [ux, uy],
-        }) = sample(tl, ml, cl, corner, m, px)
+        }) = sample(tl, ml, cl, inv_corner, m, px)
         else {
             continue;
         };
@@ -1210,8 +1212,10 @@ pub fn estimate(
         luma.into_iter().map(std::sync::Mutex::new).collect();
     estimate_chain(chain, luma.len(), |k, chain| {
         // Each frame's luma is taken once, by the one task that builds its pyramid.
-        let l = luma[k].lock().map(|mut l| std::mem::take(&mut *l));
-        chain.pyramid(l.unwrap_or_default())
+        let mut l = luma[k]
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner);
+        chain.pyramid(std::mem::take(&mut *l))
     })
 }
 
@@ -1580,8 +1584,14 @@ mod tests {
         Warp::IDENTITY.luma_into(&wide.unwrap(), 0..h, 0..w, &mut b);
         for (i, p) in rgb.chunks_exact(3).enumerate() {
             let [r, g, bl] = [p[0], p[1], p[2]].map(f32::from);
-            let expect = (0.2126 * r + 0.7152 * g + 0.0722 * bl) / 255.0;
-            assert!((a[i] - expect).abs() < 1e-6, "{i}: {} vs {expect}", a[i]);
+            // The tables give the bits of the weighted sum itself.
+            let expect = (0.2126 * r + 0.7152 * g + 0.0722 * bl) * (1.0 / 255.0);
+            assert_eq!(
+                a[i].to_bits(),
+                expect.to_bits(),
+                "{i}: {} vs {expect}",
+                a[i]
+            );
             assert!((b[i] - expect).abs() < 1e-6, "{i}: {} vs {expect}", b[i]);
         }
         // A warped read goes through the same tables: a half-pixel shift averages neighbours.
@@ -1643,6 +1653,22 @@ mod tests {
         assert_eq!(sel, expect);
         let frac = sel.len() as f64 / ((w - 2) * (h - 2)) as f64;
         assert!((0.2..0.3).contains(&frac), "{frac}");
+        // Rows shorter than the sampling stride: the seventh pixels run on across rows.
+        let (nw, nh) = (5, 9001);
+        let narrow: Vec<f32> = (0..nw * nh).map(|i| ((i * 7919) % 101) as f32).collect();
+        let px = level_pixels(&narrow, nw, nh);
+        let inner: Vec<[u32; 2]> = (1..nh as u32 - 1)
+            .flat_map(|y| (1..nw as u32 - 1).map(move |x| [x, y]))
+            .collect();
+        let g2n = |[x, y]: [u32; 2]| {
+            let p = px[y as usize * nw + x as usize];
+            p[1].powi(2) + p[2].powi(2)
+        };
+        let mut sample: Vec<f32> = inner.iter().step_by(7).map(|&i| g2n(i)).collect();
+        let q = sample.len() * 3 / 4;
+        let (_, &mut t, _) = sample.select_nth_unstable_by(q, f32::total_cmp);
+        let expect: Vec<[u32; 2]> = inner.into_iter().filter(|&i| g2n(i) >= t).collect();
+        assert_eq!(select_pixels(&px, nw, nh), expect);
         // Small levels keep every inner pixel.
         let small = select_pixels(&level_pixels(&img[..50 * 40], 50, 40), 50, 40);
         assert_eq!(small.len(), 48 * 38);
