@@ -130,20 +130,23 @@ impl Image {
         }
     }
 
-    /// Luma in [0, 1] (Rec. 709 weights for RGB; grey passes through).
+    /// Luma in [0, 1] ([`LUMA_WEIGHTS`] for RGB; grey passes through).
     pub fn to_luma_f32(&self) -> Vec<f32> {
         if self.channels == 1 {
             return self.to_f32();
         }
         (0..self.pixel_count())
             .map(|p| {
-                0.2126 * self.sample(3 * p)
-                    + 0.7152 * self.sample(3 * p + 1)
-                    + 0.0722 * self.sample(3 * p + 2)
+                LUMA_WEIGHTS[0] * self.sample(3 * p)
+                    + LUMA_WEIGHTS[1] * self.sample(3 * p + 1)
+                    + LUMA_WEIGHTS[2] * self.sample(3 * p + 2)
             })
             .collect()
     }
 }
+
+/// Rec. 709 luma weights of R, G and B.
+pub const LUMA_WEIGHTS: [f32; 3] = [0.2126, 0.7152, 0.0722];
 
 /// Decode a frame from PNG, TIFF or JPEG into grey or RGB at 8 or 16 bits (alpha is dropped).
 pub fn read_image(path: &Path) -> Result<Image, ImageIoError> {

@@ -8,7 +8,7 @@
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use crate::imageio::Image;
+use crate::imageio::{Image, LUMA_WEIGHTS};
 
 use super::register::{taps, AxisMap, Tap, Warp};
 
@@ -1104,7 +1104,8 @@ impl FocusState {
                     *g = if f.channels == 1 {
                         px[0]
                     } else {
-                        0.2126 * px[0] + 0.7152 * px[1] + 0.0722 * px[2]
+                        let [wr, wg, wb] = LUMA_WEIGHTS;
+                        wr * px[0] + wg * px[1] + wb * px[2]
                     };
                 }
             });

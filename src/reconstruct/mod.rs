@@ -751,7 +751,10 @@ fn finish_output(
     } else {
         allfocus
             .chunks_exact(3)
-            .map(|p| 0.2126 * p[0] + 0.7152 * p[1] + 0.0722 * p[2])
+            .map(|p| {
+                let [wr, wg, wb] = crate::imageio::LUMA_WEIGHTS;
+                wr * p[0] + wg * p[1] + wb * p[2]
+            })
             .collect()
     };
     let average_gradient_allfocus = allfocus::average_gradient(&luma, g.width, g.height);

@@ -8,7 +8,7 @@
 //! registration step before eq. 8); real lenses breathe otherwise, so [`estimate`] measures the
 //! warp from the images. Scale and shift act on each axis alone, so every warp is separable.
 
-use crate::imageio::{Image, PixelData};
+use crate::imageio::{Image, PixelData, LUMA_WEIGHTS};
 
 /// Where a reference-frame pixel lands in one frame.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -277,9 +277,6 @@ impl Warp {
         }
     }
 }
-
-/// Rec. 709 luma weights of R, G and B.
-const LUMA_WEIGHTS: [f32; 3] = [0.2126, 0.7152, 0.0722];
 
 /// Per 8-bit value: its three weighted channel terms (unnormalised) and its grey level in
 /// [0, 1].
@@ -1630,6 +1627,22 @@ mod tests {
         }
     }
 
+    /// [`select_pixels`] by its definition: the inner pixels whose squared gradient reaches the
+    /// 75th percentile of every seventh inner pixel (raster order).
+    fn strongest_quarter(px: &[[f32; 4]], w: usize, h: usize) -> Vec<[u32; 2]> {
+        let g2 = |[x, y]: [u32; 2]| {
+            let p = px[y as usize * w + x as usize];
+            p[1].powi(2) + p[2].powi(2)
+        };
+        let inner: Vec<[u32; 2]> = (1..h as u32 - 1)
+            .flat_map(|y| (1..w as u32 - 1).map(move |x| [x, y]))
+            .collect();
+        let mut sample: Vec<f32> = inner.iter().step_by(7).map(|&i| g2(i)).collect();
+        let q = sample.len() * 3 / 4;
+        let (_, &mut t, _) = sample.select_nth_unstable_by(q, f32::total_cmp);
+        inner.into_iter().filter(|&i| g2(i) >= t).collect()
+    }
+
     #[test]
     fn large_levels_select_the_strongest_quarter_of_their_inner_pixels() {
         let (w, h) = (301, 203);
@@ -1638,37 +1651,14 @@ mod tests {
             .collect();
         let px = level_pixels(&img, w, h);
         let sel = select_pixels(&px, w, h);
-        let g2 = |[x, y]: [u32; 2]| {
-            let p = px[y as usize * w + x as usize];
-            p[1].powi(2) + p[2].powi(2)
-        };
-        // The threshold is the 75th percentile of every seventh inner pixel (raster order).
-        let inner: Vec<[u32; 2]> = (1..h as u32 - 1)
-            .flat_map(|y| (1..w as u32 - 1).map(move |x| [x, y]))
-            .collect();
-        let mut sample: Vec<f32> = inner.iter().step_by(7).map(|&i| g2(i)).collect();
-        let q = sample.len() * 3 / 4;
-        let (_, &mut t, _) = sample.select_nth_unstable_by(q, f32::total_cmp);
-        let expect: Vec<[u32; 2]> = inner.into_iter().filter(|&i| g2(i) >= t).collect();
-        assert_eq!(sel, expect);
+        assert_eq!(sel, strongest_quarter(&px, w, h));
         let frac = sel.len() as f64 / ((w - 2) * (h - 2)) as f64;
         assert!((0.2..0.3).contains(&frac), "{frac}");
         // Rows shorter than the sampling stride: the seventh pixels run on across rows.
         let (nw, nh) = (5, 9001);
         let narrow: Vec<f32> = (0..nw * nh).map(|i| ((i * 7919) % 101) as f32).collect();
         let px = level_pixels(&narrow, nw, nh);
-        let inner: Vec<[u32; 2]> = (1..nh as u32 - 1)
-            .flat_map(|y| (1..nw as u32 - 1).map(move |x| [x, y]))
-            .collect();
-        let g2n = |[x, y]: [u32; 2]| {
-            let p = px[y as usize * nw + x as usize];
-            p[1].powi(2) + p[2].powi(2)
-        };
-        let mut sample: Vec<f32> = inner.iter().step_by(7).map(|&i| g2n(i)).collect();
-        let q = sample.len() * 3 / 4;
-        let (_, &mut t, _) = sample.select_nth_unstable_by(q, f32::total_cmp);
-        let expect: Vec<[u32; 2]> = inner.into_iter().filter(|&i| g2n(i) >= t).collect();
-        assert_eq!(select_pixels(&px, nw, nh), expect);
+        assert_eq!(select_pixels(&px, nw, nh), strongest_quarter(&px, nw, nh));
         // Small levels keep every inner pixel.
         let small = select_pixels(&level_pixels(&img[..50 * 40], 50, 40), 50, 40);
         assert_eq!(small.len(), 48 * 38);
