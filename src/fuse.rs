@@ -95,14 +95,20 @@ pub fn depth_stats(depth_m: &[f32], width: usize, region: PixelBox) -> Option<De
         .flat_map(|y| depth_m[y * width + x0..y * width + x1].iter().copied())
         .filter(|d| d.is_finite() && *d > 0.0)
         .collect();
-    if v.is_empty() {
-        return None;
-    }
-    v.sort_by(f32::total_cmp);
+    let (min, max) = v
+        .iter()
+        .fold(None, |acc: Option<(f32, f32)>, &d| match acc {
+            None => Some((d, d)),
+            Some((lo, hi)) => Some((lo.min(d), hi.max(d))),
+        })?;
+    // The element a sort would put at len / 2, without the sort (a large box holds 10⁵–10⁶
+    // depths).
+    let mid = v.len() / 2;
+    let (_, &mut median, _) = v.select_nth_unstable_by(mid, f32::total_cmp);
     Some(DepthStats {
-        median: v[v.len() / 2],
-        min: v[0],
-        max: v[v.len() - 1],
+        median,
+        min,
+        max,
         valid_px: v.len(),
     })
 }
@@ -153,5 +159,25 @@ mod tests {
         let s = depth_stats(&d, 3, [0, 0, 3, 2]).unwrap();
         assert_eq!((s.median, s.min, s.max, s.valid_px), (3.0, 1.0, 5.0, 4));
         assert_eq!(depth_stats(&d, 3, [1, 0, 2, 1]), None);
+        // Against a sort, on a region of scattered depths with holes and repeats.
+        let (w, h) = (37, 23);
+        let d: Vec<f32> = (0..w * h)
+            .map(|i| match i % 11 {
+                0 => f32::NAN,
+                5 => -1.0,
+                _ => ((i * 7919) % 101) as f32 * 0.01 + 0.5,
+            })
+            .collect();
+        let region = [3, 2, 30, 21];
+        let mut v: Vec<f32> = (2..21)
+            .flat_map(|y| d[y * w + 3..y * w + 30].iter().copied())
+            .filter(|d| d.is_finite() && *d > 0.0)
+            .collect();
+        v.sort_by(f32::total_cmp);
+        let s = depth_stats(&d, w, region).unwrap();
+        assert_eq!(
+            (s.median, s.min, s.max, s.valid_px),
+            (v[v.len() / 2], v[0], v[v.len() - 1], v.len())
+        );
     }
 }

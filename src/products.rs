@@ -12,6 +12,7 @@ use std::borrow::Cow;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
@@ -833,19 +834,24 @@ fn fuse_targets(
         doc.targets
             .retain(|t| job.target_classes.contains(&t.class));
     }
-    let mut clouds = Vec::with_capacity(doc.targets.len());
-    for (n, t) in doc.targets.iter_mut().enumerate() {
-        let region = fuse::pixel_region(t.bbox, w, h);
-        let points = match region {
-            Some(r) => cloud_of(out, &out.depth_m, cam, job.min_confidence, Some(r)),
-            None => Vec::new(),
-        };
-        t.n = Some(n);
-        t.points = Some(points.len());
-        t.cloud = Some(format!("targets/{n}/cloud.ply"));
-        t.depth_m = region.and_then(|r| fuse::depth_stats(&out.depth_m, w, r));
-        clouds.push(points);
-    }
+    // Targets are independent: one task each (their clouds in the targets' order).
+    let clouds = doc
+        .targets
+        .par_iter_mut()
+        .enumerate()
+        .map(|(n, t)| {
+            let region = fuse::pixel_region(t.bbox, w, h);
+            let points = match region {
+                Some(r) => cloud_of(out, &out.depth_m, cam, job.min_confidence, Some(r)),
+                None => Vec::new(),
+            };
+            t.n = Some(n);
+            t.points = Some(points.len());
+            t.cloud = Some(format!("targets/{n}/cloud.ply"));
+            t.depth_m = region.and_then(|r| fuse::depth_stats(&out.depth_m, w, r));
+            points
+        })
+        .collect();
     Ok((doc, clouds))
 }
 
@@ -1014,7 +1020,6 @@ impl Products {
             files.push(("cloud.ply", Box::new(move || Ok(ply::encode(points)))));
         }
         {
-            use rayon::prelude::*;
             files
                 .par_iter()
                 .map(|(name, encode)| {

@@ -109,6 +109,11 @@ impl Moments {
         Self { step, w1, tables }
     }
 
+    /// The sampled columns in [x0, x1]: table columns [⌈x0/s⌉, ⌊x1/s⌋ + 1) (see [`Self::sums`]).
+    fn columns(&self, x0: usize, x1: usize) -> (usize, usize) {
+        (x0.div_ceil(self.step), x1 / self.step + 1)
+    }
+
     /// Sums over the samples in the inclusive pixel rectangle [x0, x1] × [y0, y1].
     fn sums(&self, x0: usize, y0: usize, x1: usize, y1: usize) -> [f64; 9] {
         let s = self.step;
@@ -131,12 +136,14 @@ impl Moments {
     }
 }
 
-/// Background depth at (px, py): value at that pixel of the plane fitted to the window sums;
-/// the window mean where the plane is ill-determined; NaN without samples.
-fn plane_at(s: [f64; 9], px: f64, py: f64) -> f64 {
+/// Background depth at (px, py) and its slope along x: the plane fitted to the window sums,
+/// at that pixel; the window mean (slope 0) where the plane is ill-determined; NaN without
+/// samples. The slope carries the value along a run of pixels whose window holds the same
+/// samples (the same plane).
+fn plane_at(s: [f64; 9], px: f64, py: f64) -> (f64, f64) {
     let n = s[0];
     if n < 1.0 {
-        return f64::NAN;
+        return (f64::NAN, 0.0);
     }
     // Centre the coordinates on the pixel: u = x − px, v = y − py.
     let su = s[1] - n * px;
@@ -157,10 +164,11 @@ fn plane_at(s: [f64; 9], px: f64, py: f64) -> f64 {
     let det = det3(a);
     // Relative conditioning: compare with the product of the diagonal.
     if n < 6.0 || det.abs() <= 1e-9 * (n * suu * svv).abs().max(1e-300) {
-        return sd / n;
+        return (sd / n, 0.0);
     }
     let a0 = [[sd, su, sv], [sud, suu, suv], [svd, suv, svv]];
-    det3(a0) / det
+    let a1 = [[n, sd, sv], [su, sud, suv], [sv, svd, svv]];
+    (det3(a0) / det, det3(a1) / det)
 }
 
 /// Depth maps larger than this on their longer side are searched at a whole fraction of their
@@ -212,6 +220,30 @@ pub fn depth_targets(
     Ok(found)
 }
 
+/// Row `y` of the background (`bg.len()` pixels wide): at each pixel, the plane fitted to the
+/// samples of the window of `radius` around it. The window's samples change only where one
+/// of its edges crosses a sampled column, so one plane is solved per run of pixels and carried
+/// along the run by its slope (the same plane as a solve at every pixel, a fifth of the
+/// solves or fewer).
+fn background_row(m: &Moments, y: usize, radius: usize, height: usize, bg: &mut [f32]) {
+    let width = bg.len();
+    let (y0, y1) = (y.saturating_sub(radius), (y + radius).min(height - 1));
+    let mut run: Option<((usize, usize), f64, f64, usize)> = None;
+    for (x, b) in bg.iter_mut().enumerate() {
+        let (x0, x1) = (x.saturating_sub(radius), (x + radius).min(width - 1));
+        let cols = m.columns(x0, x1);
+        let (value, slope, at) = match run {
+            Some((c, value, slope, at)) if c == cols => (value, slope, at),
+            _ => {
+                let (value, slope) = plane_at(m.sums(x0, y0, x1, y1), x as f64, y as f64);
+                run = Some((cols, value, slope, x));
+                (value, slope, x)
+            }
+        };
+        *b = (value + slope * (x - at) as f64) as f32;
+    }
+}
+
 /// [`depth_targets`] at the map's own size.
 fn depth_targets_at(
     depth_m: &[f32],
@@ -245,13 +277,10 @@ fn depth_targets_at(
             .zip(foreground.par_chunks_mut(width))
             .enumerate()
             .for_each(|(y, (bg, fg))| {
-                let (y0, y1) = (y.saturating_sub(radius), (y + radius).min(height - 1));
-                for x in 0..width {
-                    let (x0, x1) = (x.saturating_sub(radius), (x + radius).min(width - 1));
+                background_row(&m, y, radius, height, bg);
+                for (x, (&b, fg)) in bg.iter().zip(fg.iter_mut()).enumerate() {
                     let i = y * width + x;
-                    let b = plane_at(m.sums(x0, y0, x1, y1), x as f64, y as f64) as f32;
-                    bg[x] = b;
-                    fg[x] = valid[i]
+                    *fg = valid[i]
                         && b.is_finite()
                         && b - depth_m[i] > p.min_prominence_m.max(p.min_prominence_rel * b);
                 }
@@ -396,6 +425,42 @@ mod tests {
             }
         }
         assert!((t[0].area_px as f32 - 600.0 * s * s).abs() < 0.02 * 600.0 * s * s);
+    }
+
+    #[test]
+    fn a_background_row_is_the_plane_solved_at_every_pixel() {
+        // A slanted, bumpy map with holes, fitted over a window wide enough to be sampled.
+        let (w, h) = (300, 120);
+        let depth: Vec<f32> = (0..w * h)
+            .map(|i| {
+                let (x, y) = ((i % w) as f32, (i / w) as f32);
+                1.0 + 0.002 * x - 0.003 * y + 0.05 * (0.37 * x).sin() * (0.21 * y).cos()
+            })
+            .collect();
+        let use_px: Vec<bool> = (0..w * h).map(|i| i % 7 != 3).collect();
+        let (radius, step) = (96, 3);
+        let m = Moments::new(&depth, &use_px, w, h, step);
+        let mut solves = 0;
+        for y in [0, 17, 60, h - 1] {
+            let mut row = vec![0f32; w];
+            background_row(&m, y, radius, h, &mut row);
+            let (y0, y1) = (y.saturating_sub(radius), (y + radius).min(h - 1));
+            let mut last = None;
+            for (x, &got) in row.iter().enumerate() {
+                let (x0, x1) = (x.saturating_sub(radius), (x + radius).min(w - 1));
+                let want = plane_at(m.sums(x0, y0, x1, y1), x as f64, y as f64).0 as f32;
+                assert!(
+                    (got - want).abs() <= 1e-6 * want.abs(),
+                    "({x}, {y}): {got} against {want}"
+                );
+                if last != Some(m.columns(x0, x1)) {
+                    solves += 1;
+                    last = Some(m.columns(x0, x1));
+                }
+            }
+        }
+        // The runs are what makes it cheaper: far fewer planes than pixels.
+        assert!(solves * 2 < 4 * w, "{solves} solves for {} pixels", 4 * w);
     }
 
     #[test]
