@@ -3,6 +3,7 @@
 
 use std::path::Path;
 
+use rayon::prelude::*;
 use thiserror::Error;
 
 use crate::imageio::{self, ImageIoError};
@@ -30,16 +31,26 @@ pub fn encode(points: &[Point]) -> Vec<u8> {
          property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n",
         points.len()
     );
-    let mut out = Vec::with_capacity(header.len() + points.len() * 15);
-    out.extend_from_slice(header.as_bytes());
-    for p in points {
-        for v in p.xyz_m {
-            out.extend_from_slice(&v.to_le_bytes());
-        }
-        out.extend_from_slice(&p.rgb);
-    }
+    let mut out = vec![0u8; header.len() + points.len() * RECORD];
+    let (head, body) = out.split_at_mut(header.len());
+    head.copy_from_slice(header.as_bytes());
+    // Fixed-size records: blocks of them are written in parallel (a 6 Mpx cloud is 90 MB).
+    const BLOCK: usize = 1 << 14;
+    body.par_chunks_mut(BLOCK * RECORD)
+        .zip(points.par_chunks(BLOCK))
+        .for_each(|(bytes, block)| {
+            for (r, p) in bytes.chunks_exact_mut(RECORD).zip(block) {
+                for (o, v) in r.chunks_exact_mut(4).zip(p.xyz_m) {
+                    o.copy_from_slice(&v.to_le_bytes());
+                }
+                r[12..].copy_from_slice(&p.rgb);
+            }
+        });
     out
 }
+
+/// Bytes per vertex: three little-endian f32 and three u8.
+const RECORD: usize = 15;
 
 /// Decode what [`encode`] writes (this exact vertex layout).
 pub fn decode(bytes: &[u8]) -> Result<Vec<Point>, PlyError> {
@@ -111,5 +122,29 @@ mod tests {
         assert!(decode(&bytes[..bytes.len() - 1]).is_err());
         assert!(decode(b"ply\nformat ascii 1.0\nend_header\n").is_err());
         assert!(decode(&encode(&[])).unwrap().is_empty());
+    }
+
+    #[test]
+    fn records_follow_the_header_in_order_across_blocks() {
+        // More than two parallel blocks, the last one partial.
+        let n = 2 * (1 << 14) + 77;
+        let pts: Vec<Point> = (0..n)
+            .map(|i| Point {
+                xyz_m: [i as f32, -0.25 * i as f32, 1e-3 * i as f32],
+                rgb: [(i % 251) as u8, (i % 13) as u8, (i / 256 % 256) as u8],
+            })
+            .collect();
+        let bytes = encode(&pts);
+        let body = &bytes[bytes.len() - n * RECORD..];
+        assert!(bytes[..bytes.len() - body.len()].ends_with(b"end_header\n"));
+        for (i, (r, p)) in body.chunks_exact(RECORD).zip(&pts).enumerate() {
+            let mut want = Vec::with_capacity(RECORD);
+            for v in p.xyz_m {
+                want.extend_from_slice(&v.to_le_bytes());
+            }
+            want.extend_from_slice(&p.rgb);
+            assert_eq!(r, &want[..], "record {i}");
+        }
+        assert_eq!(decode(&bytes).unwrap(), pts);
     }
 }
