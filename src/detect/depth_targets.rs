@@ -223,8 +223,9 @@ pub fn depth_targets(
 /// Row `y` of the background (`bg.len()` pixels wide): at each pixel, the plane fitted to the
 /// samples of the window of `radius` around it. The window's samples change only where one
 /// of its edges crosses a sampled column, so one plane is solved per run of pixels and carried
-/// along the run by its slope (the same plane as a solve at every pixel, a fifth of the
-/// solves or fewer).
+/// along the run by its slope: the same plane as a solve at every pixel, with about one solve
+/// per half sampling step (a fifth of the pixels at the 1024-px working size, whose step is
+/// 10 px).
 fn background_row(m: &Moments, y: usize, radius: usize, height: usize, bg: &mut [f32]) {
     let width = bg.len();
     let (y0, y1) = (y.saturating_sub(radius), (y + radius).min(height - 1));
