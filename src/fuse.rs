@@ -95,12 +95,14 @@ pub fn depth_stats(depth_m: &[f32], width: usize, region: PixelBox) -> Option<De
         .flat_map(|y| depth_m[y * width + x0..y * width + x1].iter().copied())
         .filter(|d| d.is_finite() && *d > 0.0)
         .collect();
+    if v.is_empty() {
+        return None;
+    }
     let (min, max) = v
         .iter()
-        .fold(None, |acc: Option<(f32, f32)>, &d| match acc {
-            None => Some((d, d)),
-            Some((lo, hi)) => Some((lo.min(d), hi.max(d))),
-        })?;
+        .fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), &d| {
+            (lo.min(d), hi.max(d))
+        });
     // The element a sort would put at len / 2, without the sort (a large box holds 10⁵–10⁶
     // depths).
     let mid = v.len() / 2;
