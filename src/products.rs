@@ -144,6 +144,7 @@ impl ReconstructJob {
             ("params.lightfield.iterations", lf.iterations, 0, 1000),
             ("params.direct.window_radius", d.window_radius, 1, 64),
             ("params.direct.robust_passes", d.robust_passes, 0, 16),
+            ("params.direct.surface_passes", d.surface_passes, 0, 16),
             ("params.disparity.block_radius", dp.block_radius, 0, 16),
             (
                 "params.disparity.highpass_radius",
@@ -215,6 +216,27 @@ impl ReconstructJob {
             (
                 "params.direct.sigma_range",
                 d.sigma_range as f64,
+                0.0,
+                10.0,
+                true,
+            ),
+            (
+                "params.direct.surface_sigma_px",
+                d.surface_sigma_px as f64,
+                0.0,
+                1000.0,
+                true,
+            ),
+            (
+                "params.direct.surface_step",
+                d.surface_step as f64,
+                0.0,
+                100.0,
+                true,
+            ),
+            (
+                "params.direct.surface_confidence",
+                d.surface_confidence as f64,
                 0.0,
                 10.0,
                 true,

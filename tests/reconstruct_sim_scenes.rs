@@ -116,9 +116,9 @@ fn outdoor_depth_by_band_and_allfocus_above_the_oracle() {
         f(&all["bad_5pct"]),
         f(&all["bad_25pct"])
     );
-    // Measured 1.59 %, 1.4 %, 23.4 %, as with the fine focus measure alone (1.89 %, 2.5 %,
-    // 26.9 % before the robust smoothing and the end-of-sweep peak fit).
-    assert!(f(&all["abs_rel_median"]) <= 0.018, "{all}");
+    // Measured 1.31 %, 1.4 %, 23.2 % (1.59 %, 1.4 %, 23.4 % before the surface fill; 1.89 %,
+    // 2.5 %, 26.9 % before the robust smoothing and the end-of-sweep peak fit).
+    assert!(f(&all["abs_rel_median"]) <= 0.015, "{all}");
     assert!(f(&all["bad_25pct"]) <= 0.025, "{all}");
     assert!(f(&all["bad_5pct"]) <= 0.26, "{all}");
     let near = &band(&r, 1.2)["textured"];
@@ -136,24 +136,46 @@ fn outdoor_depth_by_band_and_allfocus_above_the_oracle() {
     assert!(f(&af["psnr_db"]) >= f(&af["oracle_psnr_db"]), "{af}");
 }
 
-/// One textured plane slanted over 0.6–3 m. Measured: median 0.55 %, 1.9 % beyond 5 % (the
-/// downlink issue's bound: 5 %), all-in-focus 43.87 dB against the oracle's 43.55 dB (before:
-/// 0.58 % and 3.4 % with the fine focus measure alone, no coarse band energy beside it; 5.7 %
+/// The tabletop (0.35–1.5 m): a wallpapered wall at 1.5 m, a quarter step from the end of
+/// the sweep, behind photo cards, a box, a can and a ball. Measured: median 0.69 %, 13.7 %
+/// beyond 5 %, 6.5 % beyond 25 %, all-in-focus 37.54 dB against the oracle's 36.48 dB. Before
+/// the surface fill: 1.10 %, 24.8 %, 6.8 % (the wall's peak noise kept in blobs the size of
+/// its texture, and the cards' depth spread into it); the downlink issue asks ≤ 1.5 % and
+/// ≤ 8 %. What is left beyond 5 % is mostly the wall's rims along the cards (their focus
+/// windows see the cards' edges) and the table's front edge.
+#[test]
+fn tabletop_median_and_outliers_and_allfocus_above_the_oracle() {
+    let tmp = tempfile::tempdir().unwrap();
+    let r = render_reconstruct_eval("tabletop", tmp.path());
+    let all = &r["depth"];
+    eprintln!("tabletop: {all}");
+    assert!(f(&all["abs_rel_median"]) <= 0.008, "{all}");
+    assert!(f(&all["bad_5pct"]) <= 0.15, "{all}");
+    assert!(f(&all["bad_25pct"]) <= 0.075, "{all}");
+    let af = &r["allfocus"];
+    assert!(f(&af["psnr_db"]) >= f(&af["oracle_psnr_db"]), "{af}");
+}
+
+/// One textured plane slanted over 0.6–3 m. Measured: median 0.42 %, 2.7 % beyond 5 % (the
+/// downlink issue's bound: 5 %), all-in-focus 43.88 dB against the oracle's 43.55 dB (before:
+/// 0.55 % and 1.9 % without the surface fill, whose wide support reaches the image's far
+/// border one-sided on this slope; 0.58 % and 3.4 % with the fine focus measure alone, no
+/// coarse band energy beside it; 5.7 %
 /// beyond 5 % without the robust smoothing; 1.10 %, 20.6 % earlier still; 7.4 % beyond 5 %
 /// when the border strip that only far frames see kept its full confidence).
 ///
 /// The same stack through a lens that breathes half as much as the thin lens predicts (the
 /// manifest keeps the thin lens' scale) with 1.5 px of mount jitter: registration by image
 /// recovers each frame's warp (scale within 1.1e-4, shift within 0.07 px measured) and the
-/// reconstruction matches the clean stack's (median 0.53 %, 0.3 % beyond 5 %, all-in-focus
-/// 44.41 dB); with the optics' warp alone it falls to 1.11 % and 29.9 dB.
+/// reconstruction matches the clean stack's (median 0.39 %, 0.7 % beyond 5 %, all-in-focus
+/// 44.42 dB); with the optics' warp alone it falls to 0.71 % and 29.9 dB.
 #[test]
 fn slanted_plane_few_outliers_and_breathing_and_jitter_registered_away() {
     let tmp = tempfile::tempdir().unwrap();
     let clean = render_reconstruct_eval("slanted_plane", &tmp.path().join("clean"));
     let all = &clean["depth"];
     eprintln!("slanted plane: {all}");
-    assert!(f(&all["abs_rel_median"]) <= 0.0065, "{all}");
+    assert!(f(&all["abs_rel_median"]) <= 0.0050, "{all}");
     assert!(f(&all["bad_5pct"]) <= 0.03, "{all}");
     let af = &clean["allfocus"];
     assert!(f(&af["psnr_db"]) >= f(&af["oracle_psnr_db"]), "{af}");

@@ -77,6 +77,10 @@ pub struct ReconstructArgs {
     /// Passes of robust re-weighting of the depth smoothing (0: the plain weighted fill)
     #[arg(long, default_value_t = defaults().direct.robust_passes)]
     pub robust_passes: usize,
+    /// Passes of the surface fill: a wide, depth-guided smoothing that weakly confident
+    /// pixels take (0: off)
+    #[arg(long, default_value_t = defaults().direct.surface_passes)]
+    pub surface_passes: usize,
     /// Confidence ramp LO,HI of the map the direct path reads the all-in-focus image at (below
     /// LO a pixel takes the depth of confident pixels on its surface).
     #[arg(long, value_delimiter = ',', default_values_t = defaults().direct.allfocus_confidence)]
@@ -145,7 +149,7 @@ pub struct ReconstructArgs {
 }
 
 /// The flags that `--job` replaces.
-const JOB_FLAGS: [&str; 30] = [
+const JOB_FLAGS: [&str; 31] = [
     "method",
     "views",
     "iterations",
@@ -162,6 +166,7 @@ const JOB_FLAGS: [&str; 30] = [
     "sigma_range",
     "confidence_power",
     "robust_passes",
+    "surface_passes",
     "allfocus_confidence",
     "relaxation",
     "sine_window",
@@ -256,6 +261,7 @@ fn job_from_args(args: &ReconstructArgs) -> ReconstructJob {
     d.sigma_range = args.sigma_range;
     d.confidence_power = args.confidence_power;
     d.robust_passes = args.robust_passes;
+    d.surface_passes = args.surface_passes;
     d.allfocus_confidence = match args.allfocus_confidence[..] {
         [lo, hi] => [lo, hi],
         // Not a pair: validation refuses it, naming the flag.
@@ -301,6 +307,7 @@ fn flag_for(field: &str) -> Option<&'static str> {
         "params.direct.sigma_range" => "--sigma-range",
         "params.direct.allfocus_confidence" => "--allfocus-confidence",
         "params.direct.robust_passes" => "--robust-passes",
+        "params.direct.surface_passes" => "--surface-passes",
         "params.disparity.block_radius" => "--block-radius",
         "params.disparity.beta" => "--tv-beta",
         "params.nlmeans.h_factor" => "--nlmeans-h",

@@ -1555,6 +1555,194 @@ pub fn robust_refine(
     smooth
 }
 
+/// Fractional frame index of each dioptre value in `values`, linear between the frames'
+/// `dioptres` (monotone, either way), extrapolated beyond the ends; 0 where not finite.
+pub fn frame_coordinates(values: &[f32], dioptres: &[f32]) -> Vec<f32> {
+    let n = dioptres.len();
+    if n < 2 {
+        return vec![0.0; values.len()];
+    }
+    let falling = dioptres[0] > dioptres[n - 1];
+    values
+        .par_iter()
+        .map(|&v| {
+            if !v.is_finite() {
+                return 0.0;
+            }
+            // The first frame past v, then the segment [k, k + 1] that holds it (or the end
+            // segment it extends).
+            let j = dioptres.partition_point(|&x| if falling { x > v } else { x < v });
+            let k = j.saturating_sub(1).min(n - 2);
+            let den = dioptres[k + 1] - dioptres[k];
+            let t = if den != 0.0 {
+                (v - dioptres[k]) / den
+            } else {
+                0.0
+            };
+            k as f32 + t
+        })
+        .collect()
+}
+
+/// Settings of [`surface_fill`].
+#[derive(Debug, Clone, Copy)]
+pub struct SurfaceFill {
+    /// Passes, each guided by the one before (0: off).
+    pub passes: usize,
+    /// Spatial scale (px at full resolution).
+    pub sigma_px: f32,
+    /// Depth step (frames) that counts as one range scale: smaller steps are smoothed
+    /// across, larger ones stop the filter.
+    pub depth_step: f32,
+    /// Confidence c₀ at which a pixel takes half of the fill: weight 1/(1 + (c/c₀)⁴).
+    pub confidence: f32,
+    /// Scale (dioptres) of the Cauchy weight on each raw value's distance from the surface.
+    pub robust_scale: f32,
+}
+
+/// Wide fill of the weakly confident pixels, guided by depth instead of luma: each pass
+/// smooths `raw` (dioptres, under `weights`, each Cauchy-weighted by its distance from the
+/// previous pass's map, as in [`robust_refine`]) at the smoothing's coarse level, with the
+/// edge weights taken from the previous pass's depth in frame steps: a rolling-guidance
+/// filter (Zhang et al., ECCV 2014). The first smoothing stops at every luma edge, so on a
+/// textured surface whose texture is coarse against the blur steps (the tabletop's
+/// wallpaper near the end of the sweep) its peak noise survives in blobs the size of the
+/// texture; here only depth steps stop the filter. A pixel of confidence c takes the share
+/// 1/(1 + (c/c₀)⁴) of the result: confident pixels keep `smooth`, which follows their own
+/// evidence and sharp depth edges (a 64-px-scale fill would fatten the HCI bust's outline).
+#[allow(clippy::too_many_arguments)]
+pub fn surface_fill(
+    smooth: Vec<f32>,
+    raw: &[f32],
+    weights: &[f32],
+    conf: &[f32],
+    dioptres: &[f32],
+    w: usize,
+    h: usize,
+    s: &SurfaceFill,
+) -> Vec<f32> {
+    let n = w * h;
+    if s.passes == 0
+        || w == 0
+        || [raw.len(), weights.len(), conf.len(), smooth.len()]
+            .iter()
+            .any(|&l| l < n)
+    {
+        return smooth;
+    }
+    // The guide's unit: a `depth_step` difference is `RANGE`, the range scale (far below the
+    // steps table's limit of 1, so steps up to 16 range scales stay distinct).
+    const RANGE: f32 = 1.0 / 16.0;
+    let f = COARSE;
+    let (cw, ch) = (w.div_ceil(f), h.div_ceil(f));
+    // Bilinear taps of the coarse level, per column and per row.
+    let taps = |len: usize, clen: usize| -> Vec<(usize, usize, f32)> {
+        (0..len)
+            .map(|x| {
+                let fx = ((x as f32 + 0.5) / f as f32 - 0.5).clamp(0.0, (clen - 1) as f32);
+                let (x0, tx) = (fx.floor() as usize, fx.fract());
+                (x0, (x0 + 1).min(clen - 1), tx)
+            })
+            .collect()
+    };
+    let (x_taps, y_taps) = (taps(w, cw), taps(h, ch));
+    // Row y of the surface given the last pass's filtered coarse sums (Σ w·d, Σ w), bilinear,
+    // as their ratio (as [`regularise_many`] reads its coarse level); `smooth` before the
+    // first pass. `rows` holds the two planes interpolated to row y (2·cw).
+    let surface_row =
+        |y: usize, sums: Option<&(Vec<f32>, Vec<f32>)>, rows: &mut [f32], out: &mut [f32]| {
+            let Some((num, den)) = sums else {
+                out.copy_from_slice(&smooth[y * w..(y + 1) * w]);
+                return;
+            };
+            let (y0, y1, ty) = y_taps[y];
+            let (rn, rd) = rows.split_at_mut(cw);
+            for (r, p) in [(rn, num), (rd, den)] {
+                let (a, b) = (&p[y0 * cw..(y0 + 1) * cw], &p[y1 * cw..(y1 + 1) * cw]);
+                for ((o, &a), &b) in r.iter_mut().zip(a).zip(b) {
+                    *o = a + ty * (b - a);
+                }
+            }
+            let (rn, rd) = rows.split_at(cw);
+            for (x, (o, &(x0, x1, tx))) in out.iter_mut().zip(&x_taps).enumerate() {
+                let d = rd[x0] + tx * (rd[x1] - rd[x0]);
+                *o = if d > 1e-12 {
+                    (rn[x0] + tx * (rn[x1] - rn[x0])) / d
+                } else {
+                    raw[y * w + x]
+                };
+            }
+        };
+    let mut sums: Option<(Vec<f32>, Vec<f32>)> = None;
+    for _ in 0..s.passes {
+        // One walk over the pixels, a row of blocks per task: each raw value's weight,
+        // Cauchy-scaled by its distance from the surface, and the block means of the weighted
+        // values, the weights and the surface (the guide).
+        let prev = sums.as_ref();
+        let blocks: Vec<[Vec<f32>; 3]> = (0..ch)
+            .into_par_iter()
+            .map(|cy| {
+                let mut acc = [vec![0f32; cw], vec![0f32; cw], vec![0f32; cw]];
+                let mut cnt = vec![0f32; cw];
+                let mut rows = vec![0f32; 2 * cw];
+                let mut m = vec![0f32; w];
+                for y in cy * f..((cy + 1) * f).min(h) {
+                    surface_row(y, prev, &mut rows, &mut m);
+                    let (r, c) = (&raw[y * w..(y + 1) * w], &weights[y * w..(y + 1) * w]);
+                    for (x, ((&r, &c), &m)) in r.iter().zip(c).zip(&m).enumerate() {
+                        let e = (r - m) / s.robust_scale;
+                        let c = if e.is_finite() { c / (1.0 + e * e) } else { c };
+                        let j = x / f;
+                        acc[0][j] += r * c;
+                        acc[1][j] += c;
+                        acc[2][j] += m;
+                        cnt[j] += 1.0;
+                    }
+                }
+                for a in &mut acc {
+                    for (v, &k) in a.iter_mut().zip(&cnt) {
+                        *v /= k.max(1.0);
+                    }
+                }
+                acc
+            })
+            .collect();
+        let plane = |p: usize| -> Vec<f32> { blocks.iter().flat_map(|b| b[p].clone()).collect() };
+        let (mut num, mut den, surface) = (plane(0), plane(1), plane(2));
+        // The guide in frame steps, from the block means (nearly linear over a block).
+        let guide: Vec<f32> = frame_coordinates(&surface, dioptres)
+            .into_iter()
+            .map(|k| k * RANGE / s.depth_step.max(1e-6))
+            .collect();
+        let steps = EdgeSteps::new(&guide, cw, ch);
+        domain_transform(
+            &mut [&mut num, &mut den],
+            &steps,
+            s.sigma_px / f as f32,
+            RANGE,
+            3,
+        );
+        sums = Some((num, den));
+    }
+    let c0 = s.confidence.max(1e-6);
+    let last = sums.as_ref();
+    let mut out = vec![0f32; smooth.len()];
+    out.par_chunks_mut(w).enumerate().for_each(|(y, row)| {
+        let mut rows = vec![0f32; 2 * cw];
+        surface_row(y, last, &mut rows, row);
+        let (d, c) = (&smooth[y * w..(y + 1) * w], &conf[y * w..(y + 1) * w]);
+        for ((o, &d), &c) in row.iter_mut().zip(d).zip(c) {
+            let share = 1.0 / (1.0 + (c / c0).powi(4));
+            *o = if o.is_finite() {
+                d + share * (*o - d)
+            } else {
+                d
+            };
+        }
+    });
+    out
+}
+
 /// One weighting of [`regularise_many`]: per-pixel weights, and whether the fine level is
 /// skipped.
 pub struct Weighting<'a> {
@@ -1745,7 +1933,12 @@ pub fn domain_transform(
     iterations: usize,
 ) {
     let (w, h) = (steps.w, steps.h);
-    if w == 0 || h == 0 || steps.qh.len() < w * h || planes.iter().any(|p| p.len() < w * h) {
+    if planes.is_empty()
+        || w == 0
+        || h == 0
+        || steps.qh.len() < w * h
+        || planes.iter().any(|p| p.len() < w * h)
+    {
         return;
     }
     let k = sigma_s / sigma_r.max(1e-6);
@@ -2270,6 +2463,78 @@ mod tests {
         );
         // No passes: the map as it came.
         assert_eq!(refine(0), plain);
+    }
+
+    #[test]
+    fn frame_coordinates_interpolate_between_frames_either_way() {
+        let falling = [3.0f32, 2.0, 1.5, 1.0];
+        let got = frame_coordinates(&[2.0, 1.75, 3.5, 0.5, f32::NAN], &falling);
+        let want = [1.0, 1.5, -0.5, 4.0, 0.0];
+        for (g, w) in got.iter().zip(want) {
+            assert!((g - w).abs() < 1e-6, "{got:?}");
+        }
+        let rising = [1.0f32, 1.5, 2.0, 3.0];
+        let got = frame_coordinates(&[1.75, 2.5], &rising);
+        assert!(
+            (got[0] - 1.5).abs() < 1e-6 && (got[1] - 2.5).abs() < 1e-6,
+            "{got:?}"
+        );
+        // One frame: no coordinate to speak of.
+        assert_eq!(frame_coordinates(&[1.0], &[1.0]), vec![0.0]);
+    }
+
+    #[test]
+    fn surface_fill_smooths_weak_blobs_without_crossing_a_depth_step() {
+        // Left quarter: a confident near surface (2.0 D). The rest: a far surface (0.7 D)
+        // with weak evidence whose noise comes in 16-px blobs (±0.1 D, a frame step of this
+        // sweep: what a texture-guided smoothing leaves on a textured wall).
+        let (w, h) = (128, 96);
+        let d: Vec<f32> = (0..17).map(|k| 3.0 - 2.5 * k as f32 / 16.0).collect();
+        let near = |i: usize| i % w < 32;
+        let blob = |i: usize| {
+            let (x, y) = ((i % w) as f32, (i / w) as f32);
+            0.1 * (x / 8.0 * std::f32::consts::PI).sin().signum()
+                * (y / 8.0 * std::f32::consts::PI).sin().signum()
+        };
+        let raw: Vec<f32> = (0..w * h)
+            .map(|i| if near(i) { 2.0 } else { 0.7 + blob(i) })
+            .collect();
+        let conf: Vec<f32> = (0..w * h)
+            .map(|i| if near(i) { 0.8 } else { 0.15 })
+            .collect();
+        let weights: Vec<f32> = conf.iter().map(|c| c * c).collect();
+        let settings = SurfaceFill {
+            passes: 2,
+            sigma_px: 32.0,
+            depth_step: 0.5,
+            confidence: 0.4,
+            robust_scale: 2.5 / 16.0,
+        };
+        let fill = |s: &SurfaceFill| surface_fill(raw.clone(), &raw, &weights, &conf, &d, w, h, s);
+        let out = fill(&settings);
+        let far_err = |m: &[f32]| {
+            let far: Vec<f32> = (0..w * h)
+                .filter(|&i| i % w >= 48)
+                .map(|i| (m[i] - 0.7).abs())
+                .collect();
+            far.iter().sum::<f32>() / far.len() as f32
+        };
+        assert!((far_err(&raw) - 0.1).abs() < 1e-5);
+        assert!(far_err(&out) < 0.03, "far surface {}", far_err(&out));
+        // Nothing of the near surface leaks past the step, and it keeps its depth.
+        for (i, &v) in out.iter().enumerate() {
+            if near(i) {
+                assert!((v - 2.0).abs() < 1e-3, "near pixel {i}: {v}");
+            } else if i % w >= 40 {
+                assert!((v - 0.7).abs() < 0.1, "far pixel {i}: {v}");
+            }
+        }
+        // No passes: the map as it came.
+        let off = SurfaceFill {
+            passes: 0,
+            ..settings
+        };
+        assert_eq!(fill(&off), raw);
     }
 
     #[test]

@@ -298,6 +298,26 @@ pub struct DirectParams {
     pub coarse_measure: Option<FocusMeasure>,
     /// Weight of the coarse measure's confidence against the fine one's (see above).
     pub coarse_gain: f32,
+    /// Passes of the surface fill after the robust smoothing (0: off): a wide smoothing of
+    /// the raw depth at the coarse level, each pass guided by the last one's depth (in frame
+    /// steps) instead of the luma, that weakly confident pixels take
+    /// ([`direct::surface_fill`]). The first smoothing stops at every luma edge, so a
+    /// textured wall keeps its peak noise in blobs the size of its texture. By measurement
+    /// (1024×768, 17 frames; median / beyond 5 %, off → 2 passes): tabletop 1.10 / 24.8 →
+    /// 0.69 / 13.7 %, slanted plane 0.55 / 1.9 → 0.42 / 2.7 %, outdoor 1.59 / 23.4 → 1.31 /
+    /// 23.2 %, lowtexture 45.8 → 44.8 %; HCI antinous MSE×100 34.9 → 34.8, BadPix 27.5 →
+    /// 27.3 %; all-in-focus PSNR within 0.01 dB. One pass: tabletop 16.7 %, three: 13.1 %.
+    /// At full resolution instead of the coarse level (and for every pixel, not only the
+    /// weakly confident ones) it fattened the HCI bust's outline (MSE×100 42–45).
+    pub surface_passes: usize,
+    /// Spatial scale of the surface fill (px; 16 / 64: tabletop 16.6 / 14.6 % beyond 5 %).
+    pub surface_sigma_px: f32,
+    /// Depth step (frames) the surface fill smooths across; larger steps stop it (0.25 /
+    /// 0.7: tabletop 18.4 / 16.0 % beyond 5 % with one pass, against 15.5 % at 0.5).
+    pub surface_step: f32,
+    /// Confidence at which a pixel takes half of the surface fill, 1/(1 + (c/c₀)⁴) (0.3 / 0.5:
+    /// tabletop 14.5 / 13.5 %, HCI MSE×100 34.6 / 35.2).
+    pub surface_confidence: f32,
 }
 
 impl Default for DirectParams {
@@ -314,6 +334,10 @@ impl Default for DirectParams {
             robust_passes: 1,
             coarse_measure: Some(FocusMeasure::BandEnergy),
             coarse_gain: 0.4,
+            surface_passes: 2,
+            surface_sigma_px: 32.0,
+            surface_step: 0.5,
+            surface_confidence: 0.4,
         }
     }
 }
@@ -651,7 +675,22 @@ fn finish_direct(
         };
         match first {
             (Some(d), Some(fill)) => {
-                let d = robust(d);
+                let d = direct::surface_fill(
+                    robust(d),
+                    &raw,
+                    &depth_w,
+                    &conf,
+                    &dioptres.iter().map(|&v| v as f32).collect::<Vec<_>>(),
+                    win.width,
+                    win.height,
+                    &direct::SurfaceFill {
+                        passes: p.surface_passes,
+                        sigma_px: p.surface_sigma_px,
+                        depth_step: p.surface_step,
+                        confidence: p.surface_confidence,
+                        robust_scale: step,
+                    },
+                );
                 // The all-in-focus map: the depth where confident, the coarse fill where not.
                 let af: Vec<f32> = d
                     .par_iter()
