@@ -1609,7 +1609,8 @@ pub struct SurfaceFill {
 /// wallpaper near the end of the sweep) its peak noise survives in blobs the size of the
 /// texture; here only depth steps stop the filter. A pixel of confidence c takes the share
 /// 1/(1 + (c/c₀)⁴) of the result: confident pixels keep `smooth`, which follows their own
-/// evidence and sharp depth edges (a 64-px-scale fill would fatten the HCI bust's outline).
+/// evidence and sharp depth edges (the same fill at full resolution, taken by every pixel,
+/// fattened the HCI bust's outline). `smooth` must hold `w × h` values (else it is returned).
 #[allow(clippy::too_many_arguments)]
 pub fn surface_fill(
     smooth: Vec<f32>,
@@ -1624,7 +1625,8 @@ pub fn surface_fill(
     let n = w * h;
     if s.passes == 0
         || w == 0
-        || [raw.len(), weights.len(), conf.len(), smooth.len()]
+        || smooth.len() != n
+        || [raw.len(), weights.len(), conf.len()]
             .iter()
             .any(|&l| l < n)
     {
@@ -2535,6 +2537,10 @@ mod tests {
             ..settings
         };
         assert_eq!(fill(&off), raw);
+        // A map of the wrong size: returned as it came, nothing indexed past it.
+        let short = raw[..w * h - 1].to_vec();
+        let got = surface_fill(short.clone(), &raw, &weights, &conf, &d, w, h, &settings);
+        assert_eq!(got, short);
     }
 
     #[test]
