@@ -306,14 +306,14 @@ pub struct DirectParams {
     /// (1024×768, 17 frames; median / beyond 5 %, off → 2 passes): tabletop 1.10 / 24.8 →
     /// 0.69 / 13.7 %, slanted plane 0.55 / 1.9 → 0.42 / 2.7 %, outdoor 1.59 / 23.4 → 1.31 /
     /// 23.2 %, lowtexture 45.8 → 44.8 %; HCI antinous MSE×100 34.9 → 34.8, BadPix 27.5 →
-    /// 27.3 %; all-in-focus PSNR within 0.01 dB. One pass: tabletop 16.7 %, three: 13.1 %.
+    /// 27.3 %; all-in-focus PSNR within 0.01 dB. One pass: tabletop 16.0 %, three: 13.1 %.
     /// At full resolution instead of the coarse level (and for every pixel, not only the
     /// weakly confident ones) it fattened the HCI bust's outline (MSE×100 42–45).
     pub surface_passes: usize,
     /// Spatial scale of the surface fill (px; 16 / 64: tabletop 16.6 / 14.6 % beyond 5 %).
     pub surface_sigma_px: f32,
     /// Depth step (frames) the surface fill smooths across; larger steps stop it (0.25 /
-    /// 0.7: tabletop 18.4 / 16.0 % beyond 5 % with one pass, against 15.5 % at 0.5).
+    /// 0.7: tabletop 16.8 / 14.9 % beyond 5 %).
     pub surface_step: f32,
     /// Confidence at which a pixel takes half of the surface fill, 1/(1 + (c/c₀)⁴) (0.3 / 0.5:
     /// tabletop 14.5 / 13.5 %, HCI MSE×100 34.6 / 35.2).
