@@ -857,23 +857,34 @@ fn fuse_targets(
             .retain(|t| job.target_classes.contains(&t.class));
     }
     // Targets are independent: one task each (their clouds in the targets' order).
-    let clouds = doc
+    let mut clouds: Vec<Vec<ply::Point>> = doc
         .targets
         .par_iter_mut()
-        .enumerate()
-        .map(|(n, t)| {
+        .map(|t| {
             let region = fuse::pixel_region(t.bbox, w, h);
             let points = match region {
                 Some(r) => cloud_of(out, &out.depth_m, cam, job.min_confidence, Some(r)),
                 None => Vec::new(),
             };
-            t.n = Some(n);
             t.points = Some(points.len());
-            t.cloud = Some(format!("targets/{n}/cloud.ply"));
             t.depth_m = region.and_then(|r| fuse::depth_stats(&out.depth_m, w, r));
             points
         })
         .collect();
+    // A class-agnostic target is a region of the depth map; where none of its pixels is
+    // confident enough for the cloud, that region is the smoothing's fill, not a measured
+    // object (a patch of weakly textured wall), so it is no target.
+    if matches!(source, TargetsSource::Depth) {
+        let keep: Vec<bool> = clouds.iter().map(|c| !c.is_empty()).collect();
+        let mut k = keep.iter();
+        doc.targets.retain(|_| k.next().copied().unwrap_or(false));
+        let mut k = keep.iter();
+        clouds.retain(|_| k.next().copied().unwrap_or(false));
+    }
+    for (n, t) in doc.targets.iter_mut().enumerate() {
+        t.n = Some(n);
+        t.cloud = Some(format!("targets/{n}/cloud.ply"));
+    }
     Ok((doc, clouds))
 }
 
