@@ -116,11 +116,13 @@ fn outdoor_depth_by_band_and_allfocus_above_the_oracle() {
         f(&all["bad_5pct"]),
         f(&all["bad_25pct"])
     );
-    // Measured 1.31 %, 1.4 %, 23.2 % (1.59 %, 1.4 %, 23.4 % before the surface fill; 1.89 %,
-    // 2.5 %, 26.9 % before the robust smoothing and the end-of-sweep peak fit).
+    // Measured 1.29 %, 1.4 %, 21.7 % (23.2 % beyond 5 % with a flat fill, which held the
+    // ground's bottom rows, unseen by the magnified near frames, at the mean of the rows
+    // above; 1.59 %, 1.4 %, 23.4 % before the surface fill; 1.89 %, 2.5 %, 26.9 % before the
+    // robust smoothing and the end-of-sweep peak fit).
     assert!(f(&all["abs_rel_median"]) <= 0.015, "{all}");
     assert!(f(&all["bad_25pct"]) <= 0.025, "{all}");
-    assert!(f(&all["bad_5pct"]) <= 0.26, "{all}");
+    assert!(f(&all["bad_5pct"]) <= 0.235, "{all}");
     let near = &band(&r, 1.2)["textured"];
     let mid = &band(&r, 2.0)["textured"];
     eprintln!(
@@ -156,10 +158,11 @@ fn tabletop_median_and_outliers_and_allfocus_above_the_oracle() {
     assert!(f(&af["psnr_db"]) >= f(&af["oracle_psnr_db"]), "{af}");
 }
 
-/// One textured plane slanted over 0.6–3 m. Measured: median 0.42 %, 2.7 % beyond 5 % (the
+/// One textured plane slanted over 0.6–3 m. Measured: median 0.40 %, 1.4 % beyond 5 % (the
 /// downlink issue's bound: 5 %), all-in-focus 43.88 dB against the oracle's 43.55 dB (before:
-/// 0.55 % and 1.9 % without the surface fill, whose wide support reaches the image's far
-/// border one-sided on this slope; 0.58 % and 3.4 % with the fine focus measure alone, no
+/// 0.42 % and 2.7 % with a flat surface fill, whose wide support reaches the image's far
+/// border one-sided on this slope and held it at its mean there; 0.55 % and 1.9 % without
+/// the fill; 0.58 % and 3.4 % with the fine focus measure alone, no
 /// coarse band energy beside it; 5.7 %
 /// beyond 5 % without the robust smoothing; 1.10 %, 20.6 % earlier still; 7.4 % beyond 5 %
 /// when the border strip that only far frames see kept its full confidence).
@@ -167,7 +170,7 @@ fn tabletop_median_and_outliers_and_allfocus_above_the_oracle() {
 /// The same stack through a lens that breathes half as much as the thin lens predicts (the
 /// manifest keeps the thin lens' scale) with 1.5 px of mount jitter: registration by image
 /// recovers each frame's warp (scale within 1.1e-4, shift within 0.07 px measured) and the
-/// reconstruction matches the clean stack's (median 0.39 %, 0.7 % beyond 5 %, all-in-focus
+/// reconstruction matches the clean stack's (median 0.37 %, 0.1 % beyond 5 %, all-in-focus
 /// 44.42 dB); with the optics' warp alone it falls to 0.71 % and 29.9 dB.
 #[test]
 fn slanted_plane_few_outliers_and_breathing_and_jitter_registered_away() {
@@ -175,8 +178,8 @@ fn slanted_plane_few_outliers_and_breathing_and_jitter_registered_away() {
     let clean = render_reconstruct_eval("slanted_plane", &tmp.path().join("clean"));
     let all = &clean["depth"];
     eprintln!("slanted plane: {all}");
-    assert!(f(&all["abs_rel_median"]) <= 0.0050, "{all}");
-    assert!(f(&all["bad_5pct"]) <= 0.03, "{all}");
+    assert!(f(&all["abs_rel_median"]) <= 0.0045, "{all}");
+    assert!(f(&all["bad_5pct"]) <= 0.02, "{all}");
     let af = &clean["allfocus"];
     assert!(f(&af["psnr_db"]) >= f(&af["oracle_psnr_db"]), "{af}");
     // The optics are exact here: auto registration keeps them.

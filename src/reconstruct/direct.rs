@@ -1607,7 +1607,11 @@ pub struct SurfaceFill {
 /// filter (Zhang et al., ECCV 2014). The first smoothing stops at every luma edge, so on a
 /// textured surface whose texture is coarse against the blur steps (the tabletop's
 /// wallpaper near the end of the sweep) its peak noise survives in blobs the size of the
-/// texture; here only depth steps stop the filter. A pixel of confidence c takes the share
+/// texture; here only depth steps stop the filter. Each cell fits a local plane in dioptres
+/// (first-order normalised convolution, [`FillPlanes::fit`]: a plane in the scene is one in
+/// dioptres over the image), so a surface seen from one side only (the border strip that
+/// magnified frames miss, a depth edge the filter stops at) is continued along its slope, not
+/// held at its mean. A pixel of confidence c takes the share
 /// 1/(1 + (c/c₀)⁴) of the result: confident pixels keep `smooth`, which follows their own
 /// evidence and sharp depth edges (the same fill at full resolution, taken by every pixel,
 /// fattened the HCI bust's outline). `smooth` must hold `w × h` values (else it is returned).
@@ -1648,45 +1652,74 @@ pub fn surface_fill(
             .collect()
     };
     let (x_taps, y_taps) = (taps(w, cw), taps(h, ch));
-    // Row y of the surface given the last pass's filtered coarse sums (Σ w·d, Σ w), bilinear,
-    // as their ratio (as [`regularise_many`] reads its coarse level); `smooth` before the
-    // first pass. `rows` holds the two planes interpolated to row y (2·cw).
-    let surface_row =
-        |y: usize, sums: Option<&(Vec<f32>, Vec<f32>)>, rows: &mut [f32], out: &mut [f32]| {
-            let Some((num, den)) = sums else {
-                out.copy_from_slice(&smooth[y * w..(y + 1) * w]);
-                return;
-            };
-            let (y0, y1, ty) = y_taps[y];
-            let (rn, rd) = rows.split_at_mut(cw);
-            for (r, p) in [(rn, num), (rd, den)] {
-                let (a, b) = (&p[y0 * cw..(y0 + 1) * cw], &p[y1 * cw..(y1 + 1) * cw]);
-                for ((o, &a), &b) in r.iter_mut().zip(a).zip(b) {
-                    *o = a + ty * (b - a);
+    // Coordinates in coarse cells (cell j's centre at j), less the grid's middle so that the
+    // moments stay small against f32's precision.
+    let (ox, oy) = ((cw as f32 - 1.0) / 2.0, (ch as f32 - 1.0) / 2.0);
+    let ux: Vec<f32> = (0..w)
+        .map(|x| (x as f32 + 0.5) / f as f32 - 0.5 - ox)
+        .collect();
+    let uy = |y: usize| (y as f32 + 0.5) / f as f32 - 0.5 - oy;
+    // Row y of the surface given the last pass's planes: each of the four nearest cells'
+    // plane evaluated at the pixel, blended bilinearly with the cells' supports as weights
+    // (for flat planes this is the bilinear ratio of the filtered sums, as
+    // [`regularise_many`] reads its coarse level); `smooth` before the first pass. The two
+    // cell rows are blended once per row (`rows`: support, weighted level at this row,
+    // weighted slope along x; 3·cw), then the two cell columns per pixel.
+    let surface_row = |y: usize, planes: Option<&FillPlanes>, rows: &mut [f32], out: &mut [f32]| {
+        let Some(pl) = planes else {
+            out.copy_from_slice(&smooth[y * w..(y + 1) * w]);
+            return;
+        };
+        let (y0, y1, ty) = y_taps[y];
+        let v = uy(y);
+        let (rs, rest) = rows.split_at_mut(cw);
+        let (rl, ru) = rest.split_at_mut(cw);
+        for cx in 0..cw {
+            let (mut sw, mut lw, mut uw) = (0f32, 0f32, 0f32);
+            for (cy, wy) in [(y0, 1.0 - ty), (y1, ty)] {
+                let j = cy * cw + cx;
+                let k = wy * pl.support[j];
+                if k > 0.0 {
+                    sw += k;
+                    lw += k * (pl.level[j] + pl.slope_v[j] * (v - (cy as f32 - oy)));
+                    uw += k * pl.slope_u[j];
                 }
             }
-            let (rn, rd) = rows.split_at(cw);
-            for (x, (o, &(x0, x1, tx))) in out.iter_mut().zip(&x_taps).enumerate() {
-                let d = rd[x0] + tx * (rd[x1] - rd[x0]);
-                *o = if d > 1e-12 {
-                    (rn[x0] + tx * (rn[x1] - rn[x0])) / d
-                } else {
-                    raw[y * w + x]
-                };
-            }
-        };
-    let mut sums: Option<(Vec<f32>, Vec<f32>)> = None;
+            (rs[cx], rl[cx], ru[cx]) = (sw, lw, uw);
+        }
+        for (x, (o, &(x0, x1, tx))) in out.iter_mut().zip(&x_taps).enumerate() {
+            let u = ux[x];
+            let (d0, d1) = (u - (x0 as f32 - ox), u - (x1 as f32 - ox));
+            let (w0, w1) = (1.0 - tx, tx);
+            let den = w0 * rs[x0] + w1 * rs[x1];
+            *o = if den > 1e-12 {
+                (w0 * (rl[x0] + ru[x0] * d0) + w1 * (rl[x1] + ru[x1] * d1)) / den
+            } else {
+                raw[y * w + x]
+            };
+        }
+    };
+    // Ridge on the slopes (cells²): where the support spreads over less than about this
+    // much, the fit tends to the flat one instead of extrapolating a slope it cannot see.
+    let sc = s.sigma_px / f as f32;
+    let ridge = FILL_RIDGE * sc * sc;
+    let mut planes: Option<FillPlanes> = None;
     for _ in 0..s.passes {
-        // One walk over the pixels, a row of blocks per task: each raw value's weight,
-        // Cauchy-scaled by its distance from the surface, and the block means of the weighted
-        // values, the weights and the surface (the guide).
-        let prev = sums.as_ref();
-        let blocks: Vec<[Vec<f32>; 3]> = (0..ch)
+        // One walk over the pixels, a row of blocks per task: each raw value's weight c,
+        // Cauchy-scaled by its distance from the surface, and the block means of c, c·d,
+        // c·d² and of the surface (the guide).
+        let prev = planes.as_ref();
+        let blocks: Vec<[Vec<f32>; 4]> = (0..ch)
             .into_par_iter()
             .map(|cy| {
-                let mut acc = [vec![0f32; cw], vec![0f32; cw], vec![0f32; cw]];
+                let mut acc = [
+                    vec![0f32; cw],
+                    vec![0f32; cw],
+                    vec![0f32; cw],
+                    vec![0f32; cw],
+                ];
                 let mut cnt = vec![0f32; cw];
-                let mut rows = vec![0f32; 2 * cw];
+                let mut rows = vec![0f32; 3 * cw];
                 let mut m = vec![0f32; w];
                 for y in cy * f..((cy + 1) * f).min(h) {
                     surface_row(y, prev, &mut rows, &mut m);
@@ -1695,9 +1728,11 @@ pub fn surface_fill(
                         let e = (r - m) / s.robust_scale;
                         let c = if e.is_finite() { c / (1.0 + e * e) } else { c };
                         let j = x / f;
-                        acc[0][j] += r * c;
-                        acc[1][j] += c;
-                        acc[2][j] += m;
+                        let cr = c * r;
+                        acc[0][j] += c;
+                        acc[1][j] += cr;
+                        acc[2][j] += cr * r;
+                        acc[3][j] += m;
                         cnt[j] += 1.0;
                     }
                 }
@@ -1710,27 +1745,49 @@ pub fn surface_fill(
             })
             .collect();
         let plane = |p: usize| -> Vec<f32> { blocks.iter().flat_map(|b| b[p].clone()).collect() };
-        let (mut num, mut den, surface) = (plane(0), plane(1), plane(2));
+        let (sw, sd, sdd, surface) = (plane(0), plane(1), plane(2), plane(3));
+        // The moments of the plane fit, each block taken as a point at its centre (the
+        // spread within a block is small against the filter's).
+        let mut moments: Vec<Vec<f32>> = (0..FILL_MOMENTS)
+            .map(|_| Vec::with_capacity(cw * ch))
+            .collect();
+        for (j, ((&c, &cd), &cdd)) in sw.iter().zip(&sd).zip(&sdd).enumerate() {
+            let (u, v) = ((j % cw) as f32 - ox, (j / cw) as f32 - oy);
+            let vals = [
+                c,
+                c * u,
+                c * v,
+                c * u * u,
+                c * u * v,
+                c * v * v,
+                cd,
+                cd * u,
+                cd * v,
+                cdd,
+            ];
+            for (m, val) in moments.iter_mut().zip(vals) {
+                m.push(val);
+            }
+        }
         // The guide in frame steps, from the block means (nearly linear over a block).
         let guide: Vec<f32> = frame_coordinates(&surface, dioptres)
             .into_iter()
             .map(|k| k * RANGE / s.depth_step.max(1e-6))
             .collect();
+        // (Charging a step only for what stands out from its neighbouring steps, a minmod
+        // detrending, let the fill run along slopes steep in frame steps: tabletop 12.9 %
+        // beyond 5 %, its bottom rows fixed, but BadPix(0.07) on the HCI test crop went
+        // 56.5 → 60.6 %, past the naive SML's 57.9 %: it smoothed across the bust's curves.)
         let steps = EdgeSteps::new(&guide, cw, ch);
-        domain_transform(
-            &mut [&mut num, &mut den],
-            &steps,
-            s.sigma_px / f as f32,
-            RANGE,
-            3,
-        );
-        sums = Some((num, den));
+        let mut views: Vec<&mut [f32]> = moments.iter_mut().map(|m| m.as_mut_slice()).collect();
+        domain_transform(&mut views, &steps, sc, RANGE, 3);
+        planes = Some(FillPlanes::fit(&moments, cw, (ox, oy), ridge));
     }
     let c0 = s.confidence.max(1e-6);
-    let last = sums.as_ref();
+    let last = planes.as_ref();
     let mut out = vec![0f32; smooth.len()];
     out.par_chunks_mut(w).enumerate().for_each(|(y, row)| {
-        let mut rows = vec![0f32; 2 * cw];
+        let mut rows = vec![0f32; 3 * cw];
         surface_row(y, last, &mut rows, row);
         let (d, c) = (&smooth[y * w..(y + 1) * w], &conf[y * w..(y + 1) * w]);
         for ((o, &d), &c) in row.iter_mut().zip(d).zip(c) {
@@ -1743,6 +1800,87 @@ pub fn surface_fill(
         }
     });
     out
+}
+
+/// Moments of the surface fill's plane fit per coarse cell.
+const FILL_MOMENTS: usize = 10;
+
+/// Ridge on the fill's slopes, in units of its spatial scale squared (σ² / 100).
+const FILL_RIDGE: f32 = 0.01;
+
+/// Share of the values' spread (R²) below which a cell's fitted slope is dropped, and above
+/// which it is kept whole (smoothstep between). With no gate (every slope kept) the
+/// tabletop's wall corners take the slopes of its noise blobs (13.7 → 14.1 % beyond 5 %);
+/// 0.2 / 0.5 gives 13.4 % there but BadPix(0.07) 58.0 % on the HCI test crop (the naive
+/// SML: 57.9 %), 0.5 / 0.8 gives 56.7 % there but outdoor 22.1 % beyond 5 % (21.7 % here).
+const FILL_R2: [f32; 2] = [0.35, 0.65];
+
+/// The surface fill's local planes, one per coarse cell: the fit's level at the cell's
+/// centre, its slopes per cell, and its support (the filtered Σ c).
+struct FillPlanes {
+    level: Vec<f32>,
+    slope_u: Vec<f32>,
+    slope_v: Vec<f32>,
+    support: Vec<f32>,
+}
+
+impl FillPlanes {
+    /// Weighted least-squares planes from the filtered moments (c, c·u, c·v, c·u², c·u·v,
+    /// c·v², c·d, c·d·u, c·d·v; cell centres at (j − ox, i − oy)), the slopes ridged by
+    /// `ridge`: first-order normalised convolution (Knutsson & Westin 1993), so that a
+    /// surface seen from one side only (the image border, a depth edge the filter stops at)
+    /// is continued along its slope rather than held at its mean.
+    fn fit(m: &[Vec<f32>], cw: usize, (ox, oy): (f32, f32), ridge: f32) -> Self {
+        let n = m.first().map_or(0, Vec::len);
+        let mut p = FillPlanes {
+            level: vec![f32::NAN; n],
+            slope_u: vec![0.0; n],
+            slope_v: vec![0.0; n],
+            support: vec![0.0; n],
+        };
+        if m.len() < FILL_MOMENTS || m.iter().any(|plane| plane.len() < n) {
+            return p;
+        }
+        for (j, &s0) in m[0].iter().enumerate() {
+            let s = f64::from(s0);
+            if s.is_nan() || s <= 1e-12 {
+                continue;
+            }
+            let g = |k: usize| f64::from(m[k][j]) / s;
+            let (mu, mv, md) = (g(1), g(2), g(6));
+            let (cuu, cuv, cvv) = (g(3) - mu * mu, g(4) - mu * mv, g(5) - mv * mv);
+            let (cud, cvd) = (g(7) - mu * md, g(8) - mv * md);
+            let r = f64::from(ridge);
+            let (a, b, d) = (cuu.max(0.0) + r, cuv, cvv.max(0.0) + r);
+            let det = a * d - b * b;
+            let (mut su, mut sv) = if det > 1e-12 {
+                ((d * cud - b * cvd) / det, (a * cvd - b * cud) / det)
+            } else {
+                (0.0, 0.0)
+            };
+            // The share of the values' spread that the slope explains: a slope fitted to
+            // noise (a flat surface's blobs) explains little of it and is dropped, so it is
+            // not extrapolated into a corner.
+            let var = g(9) - md * md;
+            let r2 = if var > 1e-12 {
+                ((su * cud + sv * cvd) / var).clamp(0.0, 1.0)
+            } else {
+                0.0
+            };
+            let keep = f64::from(smoothstep(FILL_R2[0], FILL_R2[1], r2 as f32));
+            su *= keep;
+            sv *= keep;
+            let (cu, cv) = (
+                (j % cw) as f64 - f64::from(ox),
+                (j / cw) as f64 - f64::from(oy),
+            );
+            p.level[j] = (md + su * (cu - mu) + sv * (cv - mv)) as f32;
+            p.slope_u[j] = su as f32;
+            p.slope_v[j] = sv as f32;
+            p.support[j] = s as f32;
+        }
+        p
+    }
 }
 
 /// One weighting of [`regularise_many`]: per-pixel weights, and whether the fine level is
@@ -2541,6 +2679,86 @@ mod tests {
         let short = raw[..w * h - 1].to_vec();
         let got = surface_fill(short.clone(), &raw, &weights, &conf, &d, w, h, &settings);
         assert_eq!(got, short);
+    }
+
+    #[test]
+    fn surface_fill_continues_a_slope_into_a_strip_without_evidence() {
+        // A plane (0.004 D per px, a sixtieth of a frame step) seen in the left three
+        // quarters; the right quarter has no evidence (the border strip a magnified frame
+        // misses) and no confidence.
+        let (w, h) = (128, 64);
+        let d: Vec<f32> = (0..13).map(|k| 0.5 + 0.25 * k as f32).collect();
+        let truth = |i: usize| 1.0 + 0.004 * (i % w) as f32;
+        let seen = |i: usize| i % w < 96;
+        let raw: Vec<f32> = (0..w * h)
+            .map(|i| if seen(i) { truth(i) } else { 1.4 })
+            .collect();
+        let weights: Vec<f32> = (0..w * h)
+            .map(|i| if seen(i) { 0.5 } else { 0.0 })
+            .collect();
+        let conf = vec![0.0f32; w * h];
+        let settings = SurfaceFill {
+            passes: 2,
+            sigma_px: 32.0,
+            depth_step: 0.5,
+            confidence: 0.4,
+            robust_scale: 2.5 / 16.0,
+        };
+        let out = surface_fill(raw.clone(), &raw, &weights, &conf, &d, w, h, &settings);
+        // The strip continues the slope (held at its mean it would be ~0.15 D short at the far
+        // border); the seen part keeps it.
+        for y in [0, h / 2, h - 1] {
+            for x in [8, 48, 90, 100, 112, 127] {
+                let i = y * w + x;
+                assert!(
+                    (out[i] - truth(i)).abs() < 0.02,
+                    "({x}, {y}): {} against {}",
+                    out[i],
+                    truth(i)
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn fill_planes_fit_recovers_a_plane_and_drops_a_slope_fitted_to_noise() {
+        // Moments of a 9 × 9 patch of cells around the centre cell (4, 4) of a 9-wide grid.
+        let (cw, ox, oy) = (9usize, 4.0f32, 4.0f32);
+        let moments = |value: &dyn Fn(f32, f32) -> f32| -> Vec<Vec<f32>> {
+            let mut m = [0f32; FILL_MOMENTS];
+            for j in 0..cw * cw {
+                let (u, v) = ((j % cw) as f32 - ox, (j / cw) as f32 - oy);
+                let dv = value(u, v);
+                let vals = [1.0, u, v, u * u, u * v, v * v, dv, dv * u, dv * v, dv * dv];
+                for (a, b) in m.iter_mut().zip(vals) {
+                    *a += b;
+                }
+            }
+            // Every cell holds the same (patch-wide) moments.
+            m.iter().map(|&a| vec![a; cw * cw]).collect()
+        };
+        let plane = moments(&|u, v| 2.0 + 0.3 * u - 0.1 * v);
+        let p = FillPlanes::fit(&plane, cw, (ox, oy), 1e-3);
+        // Cell (4, 4) is the patch's centre: level 2.0; cell (0, 0) evaluates the same plane
+        // at (−4, −4).
+        let c = 4 * cw + 4;
+        assert!((p.level[c] - 2.0).abs() < 1e-3, "{}", p.level[c]);
+        assert!((p.slope_u[c] - 0.3).abs() < 1e-3 && (p.slope_v[c] + 0.1).abs() < 1e-3);
+        assert!(
+            (p.level[0] - (2.0 - 1.2 + 0.4)).abs() < 1e-2,
+            "{}",
+            p.level[0]
+        );
+        // A checkerboard of ±0.1 about 1.0: the least-squares slope it leaves explains next
+        // to nothing of the spread, so the fit is flat.
+        let noise = moments(&|u, v| 1.0 + 0.1 * if (u + v) as i32 % 2 == 0 { 1.0 } else { -1.0 });
+        let q = FillPlanes::fit(&noise, cw, (ox, oy), 1e-3);
+        assert_eq!((q.slope_u[c], q.slope_v[c]), (0.0, 0.0));
+        assert!((q.level[c] - 1.0).abs() < 0.02, "{}", q.level[c]);
+        // No support: no plane.
+        let empty = vec![vec![0f32; cw * cw]; FILL_MOMENTS];
+        let e = FillPlanes::fit(&empty, cw, (ox, oy), 1e-3);
+        assert!(e.level[c].is_nan() && e.support[c] == 0.0);
     }
 
     #[test]

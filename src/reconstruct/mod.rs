@@ -308,7 +308,10 @@ pub struct DirectParams {
     /// 23.2 %, lowtexture 45.8 → 44.8 %; HCI antinous MSE×100 34.9 → 34.8, BadPix 27.5 →
     /// 27.3 %; all-in-focus PSNR within 0.01 dB. One pass: tabletop 16.0 %, three: 13.1 %.
     /// At full resolution instead of the coarse level (and for every pixel, not only the
-    /// weakly confident ones) it fattened the HCI bust's outline (MSE×100 42–45).
+    /// weakly confident ones) it fattened the HCI bust's outline (MSE×100 42–45). Each cell
+    /// fits a plane (first-order normalised convolution), so the border strip that magnified
+    /// frames miss continues its surface's slope: with flat cells instead, slanted plane
+    /// 1.4 → 2.7 %, outdoor 21.7 → 23.2 % beyond 5 % (tabletop 13.7 % either way).
     pub surface_passes: usize,
     /// Spatial scale of the surface fill (px; 16 / 64: tabletop 16.6 / 14.6 % beyond 5 %).
     pub surface_sigma_px: f32,
