@@ -138,6 +138,31 @@ fn outdoor_depth_by_band_and_allfocus_above_the_oracle() {
     assert!(f(&af["psnr_db"]) >= f(&af["oracle_psnr_db"]), "{af}");
 }
 
+/// The same outdoor scene through a lens that does not breathe (`--breathing-factor 0`: every
+/// frame at the reference's scale). The lens's breathing moves each frame's texture to another
+/// sub-pixel phase, and at 5 m that changes a sampled edge's focus measure by more than the
+/// blur difference between frames does (README, "What the physics allows"); without it the
+/// same reconstruction meets every bound of the paper's-setup issue. Measured: median 0.97 %,
+/// 9.4 % beyond 5 %, textured 1.2–2 m 0.63 %, 2–3.5 m 0.71 %, 3.5–5.5 m 2.37 %; all-in-focus
+/// 44.115 dB against the oracle's 44.117 dB.
+#[test]
+fn outdoor_without_breathing_meets_the_papers_setup_bounds() {
+    let tmp = tempfile::tempdir().unwrap();
+    let r = render_reconstruct_eval_with("outdoor", tmp.path(), &["--breathing-factor", "0"]);
+    let all = &r["depth"];
+    eprintln!("outdoor, no breathing: {all}");
+    assert!(f(&all["abs_rel_median"]) <= 0.02, "{all}");
+    assert!(f(&all["bad_5pct"]) <= 0.15, "{all}");
+    for (lo_m, bound) in [(1.2, 0.010), (2.0, 0.012), (3.5, 0.025)] {
+        let b = &band(&r, lo_m)["textured"];
+        eprintln!("textured from {lo_m} m: {:.4}", f(&b["abs_rel_median"]));
+        assert!(f(&b["abs_rel_median"]) <= bound, "from {lo_m} m: {b}");
+    }
+    // At the oracle to within 0.01 dB (it sits 0.002 dB below it here).
+    let af = &r["allfocus"];
+    assert!(f(&af["psnr_db"]) >= f(&af["oracle_psnr_db"]) - 0.01, "{af}");
+}
+
 /// The tabletop (0.35–1.5 m): a wallpapered wall at 1.5 m, a quarter step from the end of
 /// the sweep, behind photo cards, a box, a can and a ball. Measured: median 0.69 %, 13.7 %
 /// beyond 5 %, 6.5 % beyond 25 %, all-in-focus 37.54 dB against the oracle's 36.48 dB. Before
