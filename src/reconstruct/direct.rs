@@ -2623,6 +2623,18 @@ mod tests {
         assert_eq!(frame_coordinates(&[1.0], &[1.0]), vec![0.0]);
     }
 
+    /// The surface fill's settings in these tests: two passes, σ = 32 px, a robust scale of
+    /// 2.5/16 D.
+    fn fill_settings() -> SurfaceFill {
+        SurfaceFill {
+            passes: 2,
+            sigma_px: 32.0,
+            depth_step: 0.5,
+            confidence: 0.4,
+            robust_scale: 2.5 / 16.0,
+        }
+    }
+
     #[test]
     fn surface_fill_smooths_weak_blobs_without_crossing_a_depth_step() {
         // Left quarter: a confident near surface (2.0 D). The rest: a far surface (0.7 D)
@@ -2643,13 +2655,7 @@ mod tests {
             .map(|i| if near(i) { 0.8 } else { 0.15 })
             .collect();
         let weights: Vec<f32> = conf.iter().map(|c| c * c).collect();
-        let settings = SurfaceFill {
-            passes: 2,
-            sigma_px: 32.0,
-            depth_step: 0.5,
-            confidence: 0.4,
-            robust_scale: 2.5 / 16.0,
-        };
+        let settings = fill_settings();
         let fill = |s: &SurfaceFill| surface_fill(raw.clone(), &raw, &weights, &conf, &d, w, h, s);
         let out = fill(&settings);
         let far_err = |m: &[f32]| {
@@ -2697,13 +2703,7 @@ mod tests {
             .map(|i| if seen(i) { 0.5 } else { 0.0 })
             .collect();
         let conf = vec![0.0f32; w * h];
-        let settings = SurfaceFill {
-            passes: 2,
-            sigma_px: 32.0,
-            depth_step: 0.5,
-            confidence: 0.4,
-            robust_scale: 2.5 / 16.0,
-        };
+        let settings = fill_settings();
         let out = surface_fill(raw.clone(), &raw, &weights, &conf, &d, w, h, &settings);
         // The strip continues the slope (held at its mean it would be ~0.15 D short at the far
         // border); the seen part keeps it.
