@@ -1082,29 +1082,68 @@ impl FocusState {
             .collect()
     }
 
-    /// Guide: the registered luma of each pixel's sharpest frame, once every frame is folded.
+    /// Guide: the registered luma of each pixel's sharpest frame, once every frame is folded
+    /// (each pixel read as [`Warp::sample_into`] reads it, with each frame's bilinear taps
+    /// computed once per column and per row: they depend on one coordinate each).
     pub fn set_guide(&mut self, frames: &[Image], warps: &[Warp]) {
         let win = self.window;
         let w = win.width;
+        if w == 0 {
+            return;
+        }
+        type Taps = Vec<(usize, usize, f32)>;
+        let taps: Vec<Option<(Taps, Taps)>> = frames
+            .iter()
+            .zip(warps)
+            .map(|(f, wp)| {
+                if f.width == 0 || f.height == 0 {
+                    return None;
+                }
+                let identity = wp.is_identity();
+                let tap = |a: usize, p: usize, len: usize| {
+                    let fp = if identity {
+                        p as f64
+                    } else {
+                        wp.axis(a).at(p as f64).clamp(0.0, (len - 1) as f64)
+                    };
+                    let i0 = fp.floor() as usize;
+                    (i0, (i0 + 1).min(len - 1), (fp - i0 as f64) as f32)
+                };
+                let xs = (win.x0..win.x0 + w).map(|x| tap(0, x, f.width));
+                let ys = (win.y0..win.y0 + win.height).map(|y| tap(1, y, f.height));
+                Some((xs.collect(), ys.collect()))
+            })
+            .collect();
         let best_i = &self.best_i;
+        let [wr, wg, wb] = LUMA_WEIGHTS;
         self.guide
-            .par_chunks_mut(BAND_ROWS * w)
+            .par_chunks_mut(w)
+            .zip(best_i.par_chunks(w))
             .enumerate()
-            .for_each(|(b, guide)| {
+            .for_each(|(j, (guide, best))| {
                 let mut px = [0f32; 3];
-                let y0 = b * BAND_ROWS;
-                for (j, g) in guide.iter_mut().enumerate() {
-                    let (x, y) = (win.x0 + j % w, win.y0 + y0 + j / w);
-                    let i = y0 * w + j;
-                    let k = best_i[i] as usize;
-                    let (Some(f), Some(wp)) = (frames.get(k), warps.get(k)) else {
+                for ((g, &k), x) in guide.iter_mut().zip(best).zip(0..) {
+                    let k = k as usize;
+                    let (Some(f), Some(Some((xs, ys)))) = (frames.get(k), taps.get(k)) else {
                         continue;
                     };
-                    wp.sample_into(f, x, y, &mut px);
-                    *g = if f.channels == 1 {
+                    let (Some(&(x0, x1, tx)), Some(&(y0, y1, ty))) = (xs.get(x), ys.get(j)) else {
+                        continue;
+                    };
+                    let c = f.channels;
+                    for (ch, o) in px.iter_mut().enumerate().take(c) {
+                        let at = |xx: usize, yy: usize| f.sample((yy * f.width + xx) * c + ch);
+                        let top = at(x0, y0) + tx * (at(x1, y0) - at(x0, y0));
+                        *o = if ty == 0.0 {
+                            top
+                        } else {
+                            let bot = at(x0, y1) + tx * (at(x1, y1) - at(x0, y1));
+                            top + ty * (bot - top)
+                        };
+                    }
+                    *g = if c == 1 {
                         px[0]
                     } else {
-                        let [wr, wg, wb] = LUMA_WEIGHTS;
                         wr * px[0] + wg * px[1] + wb * px[2]
                     };
                 }
@@ -1402,6 +1441,9 @@ pub fn smoothstep(lo: f32, hi: f32, x: f32) -> f32 {
 
 /// Median of the finite values (0 when there are none).
 pub fn median(v: &[f32]) -> f32 {
+    if v.len() >= MEDIAN_BY_HISTOGRAM {
+        return median_by_histogram(v);
+    }
     let mut s: Vec<f32> = v.iter().copied().filter(|x| x.is_finite()).collect();
     if s.is_empty() {
         return 0.0;
@@ -1411,11 +1453,80 @@ pub fn median(v: &[f32]) -> f32 {
     *m
 }
 
+/// Length from which [`median`] selects through a histogram (in parallel).
+const MEDIAN_BY_HISTOGRAM: usize = 1 << 16;
+
+/// [`median`] of a long slice, the same value, by a radix selection in parallel: a histogram
+/// over the top 16 bits of each finite value's order-preserving key (f32's total order) finds
+/// the bin that holds the middle rank, a second over the low 16 bits of that bin's keys finds
+/// the key itself. (A selection over the whole image is a sequential walk: 50–130 ms at
+/// 6 Mpx; and a bin of ties, the exact zeros of a noise-corrected minimum, would make a
+/// selection within the bin as slow.)
+fn median_by_histogram(v: &[f32]) -> f32 {
+    const BINS: usize = 1 << 16;
+    // Order-preserving: negative values flip all bits, others set the sign bit.
+    let key = |x: f32| {
+        let b = x.to_bits();
+        if b >> 31 == 1 {
+            !b
+        } else {
+            b | 0x8000_0000
+        }
+    };
+    let from_key = |k: u32| f32::from_bits(if k >> 31 == 1 { k & 0x7fff_ffff } else { !k });
+    // Histogram of the 16-bit digit at `shift` of the finite values' keys whose top 16 bits
+    // are `top` (any, if None); a few large pieces per thread, each with its own histogram.
+    let piece = v
+        .len()
+        .div_ceil(4 * rayon::current_num_threads().max(1))
+        .max(BINS);
+    let histogram = |top: Option<u32>, shift: u32| {
+        v.par_chunks(piece)
+            .map(|c| {
+                let mut h = vec![0u32; BINS];
+                for &x in c.iter().filter(|x| x.is_finite()) {
+                    let k = key(x);
+                    if top.is_none_or(|t| k >> 16 == t) {
+                        h[(k >> shift) as usize & (BINS - 1)] += 1;
+                    }
+                }
+                h
+            })
+            .reduce(
+                || vec![0u32; BINS],
+                |mut a, b| {
+                    a.iter_mut().zip(&b).for_each(|(x, y)| *x += y);
+                    a
+                },
+            )
+    };
+    // The bin holding rank `r`, and the rank within it.
+    let find = |h: &[u32], r: usize| {
+        let mut below = 0usize;
+        for (i, &c) in h.iter().enumerate() {
+            if below + c as usize > r {
+                return Some((i as u32, r - below));
+            }
+            below += c as usize;
+        }
+        None
+    };
+    let hi = histogram(None, 16);
+    let n: usize = hi.iter().map(|&c| c as usize).sum();
+    let Some((top, r)) = find(&hi, n / 2) else {
+        return 0.0;
+    };
+    let lo = histogram(Some(top), 0);
+    match find(&lo, r) {
+        Some((low, _)) => from_key(top << 16 | low),
+        None => 0.0,
+    }
+}
+
 /// Edge-aware, confidence-weighted smoothing: normalised convolution Σ c·d / Σ c with the
 /// recursive domain-transform filter (Gastal & Oliveira 2011) guided by `guide`, blended with
 /// the same at 8× coarser scale so that wide low-texture regions are filled from confident
-/// surroundings instead of keeping their noise. Returns the smoothed map and the fine-scale
-/// support Σ c (a confidence of the result).
+/// surroundings instead of keeping their noise.
 pub fn regularise(
     values: &[f32],
     conf: &[f32],
@@ -1424,7 +1535,7 @@ pub fn regularise(
     h: usize,
     sigma_spatial_px: f32,
     sigma_range: f32,
-) -> (Vec<f32>, Vec<f32>) {
+) -> Vec<f32> {
     let guide = SmoothingGuide::new(guide, w, h);
     regularise_with(values, conf, &guide, sigma_spatial_px, sigma_range)
 }
@@ -1436,7 +1547,7 @@ pub fn regularise_with(
     guide: &SmoothingGuide,
     sigma_spatial_px: f32,
     sigma_range: f32,
-) -> (Vec<f32>, Vec<f32>) {
+) -> Vec<f32> {
     let mut r = regularise_many(
         values,
         &[Weighting {
@@ -1467,11 +1578,10 @@ impl SmoothingGuide {
     /// The `w × h` luma `guide` prepared.
     pub fn new(guide: &[f32], w: usize, h: usize) -> Self {
         let (cw, ch) = (w.div_ceil(COARSE), h.div_ceil(COARSE));
-        let cg = block_means(w, h, 1, |i, acc, j, _| {
-            acc[j] += guide.get(i).copied().unwrap_or(0.0);
-        })
-        .pop()
-        .unwrap_or_default();
+        let cg: Vec<f32> = block_means(w, h, |i| [guide.get(i).copied().unwrap_or(0.0)])
+            .into_iter()
+            .map(|[g]| g)
+            .collect();
         let (fine, coarse) = rayon::join(
             || EdgeSteps::new(guide, w, h),
             || EdgeSteps::new(&cg, cw, ch),
@@ -1480,44 +1590,40 @@ impl SmoothingGuide {
     }
 }
 
-/// Means over `COARSE × COARSE` blocks of `np` planes of `w × h`: one plane of
-/// `cw × ch` = `w.div_ceil(COARSE) × h.div_ceil(COARSE)` each, a row of blocks per task.
-/// `add(i, acc, j, cw)` adds pixel `i`'s values to block column `j` of a row of sums laid out
-/// as [plane 0 | plane 1 | …], each `cw` long (all planes of a pixel in one call).
-fn block_means(
+/// Means over `COARSE × COARSE` blocks of a `w × h` image whose pixel `i` holds the `K`
+/// values `px(i)`: `cw × ch` = `w.div_ceil(COARSE) × h.div_ceil(COARSE)` blocks, a row of
+/// blocks per task.
+fn block_means<const K: usize>(
     w: usize,
     h: usize,
-    np: usize,
-    add: impl Fn(usize, &mut [f32], usize, usize) + Sync,
-) -> Vec<Vec<f32>> {
+    px: impl Fn(usize) -> [f32; K] + Sync,
+) -> Vec<[f32; K]> {
     let f = COARSE;
-    let (cw, ch) = (w.div_ceil(f), h.div_ceil(f));
-    let rows: Vec<Vec<f32>> = (0..ch)
+    let cw = w.div_ceil(f);
+    let rows: Vec<Vec<[f32; K]>> = (0..h.div_ceil(f))
         .into_par_iter()
         .map(|cy| {
             // Sums, then divided by the counts.
-            let mut acc = vec![0f32; np * cw];
+            let mut acc = vec![[0f32; K]; cw];
             let mut cnt = vec![0f32; cw];
             for y in cy * f..((cy + 1) * f).min(h) {
                 for x in 0..w {
-                    let (i, j) = (y * w + x, x / f);
-                    add(i, &mut acc, j, cw);
+                    let (v, j) = (px(y * w + x), x / f);
+                    for (a, v) in acc[j].iter_mut().zip(v) {
+                        *a += v;
+                    }
                     cnt[j] += 1.0;
                 }
             }
-            for (j, v) in acc.iter_mut().enumerate() {
-                *v /= cnt[j % cw].max(1.0);
+            for (a, &n) in acc.iter_mut().zip(&cnt) {
+                for a in a.iter_mut() {
+                    *a /= n.max(1.0);
+                }
             }
             acc
         })
         .collect();
-    let mut planes = vec![vec![0f32; cw * ch]; np];
-    for (cy, acc) in rows.iter().enumerate() {
-        for (p, plane) in planes.iter_mut().enumerate() {
-            plane[cy * cw..(cy + 1) * cw].copy_from_slice(&acc[p * cw..(p + 1) * cw]);
-        }
-    }
-    planes
+    rows.concat()
 }
 
 /// Robust re-weighting of a [`regularise`]d map (`smooth`, from `raw` under `weights`):
@@ -1535,22 +1641,29 @@ pub fn robust_refine(
     scale: f32,
     passes: usize,
 ) -> Vec<f32> {
+    let n = guide.w * guide.h;
+    if raw.len() < n || weights.len() < n || smooth.len() < n {
+        return smooth;
+    }
     for _ in 0..passes {
-        let reweighted: Vec<f32> = weights
+        // Each pixel's (c·d, c) under its re-weighted c, in one walk.
+        let pairs: Vec<[f32; 2]> = weights
             .par_iter()
             .zip(raw)
             .zip(&smooth)
             .map(|((&c, &r), &s)| {
                 let e = (r - s) / scale;
-                if e.is_finite() {
-                    c / (1.0 + e * e)
-                } else {
-                    c
-                }
+                let c = if e.is_finite() { c / (1.0 + e * e) } else { c };
+                [r * c, c]
             })
             .collect();
-        let (next, _) = regularise_with(raw, &reweighted, guide, sigma_spatial_px, sigma_range);
-        smooth = next;
+        smooth = smooth_pairs(
+            raw,
+            Some(pairs),
+            None,
+            guide,
+            (sigma_spatial_px, sigma_range),
+        );
     }
     smooth
 }
@@ -1748,12 +1861,10 @@ pub fn surface_fill(
         let (sw, sd, sdd, surface) = (plane(0), plane(1), plane(2), plane(3));
         // The moments of the plane fit, each block taken as a point at its centre (the
         // spread within a block is small against the filter's).
-        let mut moments: Vec<Vec<f32>> = (0..FILL_MOMENTS)
-            .map(|_| Vec::with_capacity(cw * ch))
-            .collect();
+        let mut moments: Vec<[f32; FILL_MOMENTS]> = Vec::with_capacity(cw * ch);
         for (j, ((&c, &cd), &cdd)) in sw.iter().zip(&sd).zip(&sdd).enumerate() {
             let (u, v) = ((j % cw) as f32 - ox, (j / cw) as f32 - oy);
-            let vals = [
+            moments.push([
                 c,
                 c * u,
                 c * v,
@@ -1764,10 +1875,7 @@ pub fn surface_fill(
                 cd * u,
                 cd * v,
                 cdd,
-            ];
-            for (m, val) in moments.iter_mut().zip(vals) {
-                m.push(val);
-            }
+            ]);
         }
         // The guide in frame steps, from the block means (nearly linear over a block).
         let guide: Vec<f32> = frame_coordinates(&surface, dioptres)
@@ -1779,8 +1887,7 @@ pub fn surface_fill(
         // beyond 5 %, its bottom rows fixed, but BadPix(0.07) on the HCI test crop went
         // 56.5 → 60.6 %, past the naive SML's 57.9 %: it smoothed across the bust's curves.)
         let steps = EdgeSteps::new(&guide, cw, ch);
-        let mut views: Vec<&mut [f32]> = moments.iter_mut().map(|m| m.as_mut_slice()).collect();
-        domain_transform(&mut views, &steps, sc, RANGE, 3);
+        domain_transform(&mut moments, &steps, sc, RANGE, 3);
         planes = Some(FillPlanes::fit(&moments, cw, (ox, oy), ridge));
     }
     let c0 = s.confidence.max(1e-6);
@@ -1830,23 +1937,20 @@ impl FillPlanes {
     /// `ridge`: first-order normalised convolution (Knutsson & Westin 1993), so that a
     /// surface seen from one side only (the image border, a depth edge the filter stops at)
     /// is continued along its slope rather than held at its mean.
-    fn fit(m: &[Vec<f32>], cw: usize, (ox, oy): (f32, f32), ridge: f32) -> Self {
-        let n = m.first().map_or(0, Vec::len);
+    fn fit(m: &[[f32; FILL_MOMENTS]], cw: usize, (ox, oy): (f32, f32), ridge: f32) -> Self {
+        let n = m.len();
         let mut p = FillPlanes {
             level: vec![f32::NAN; n],
             slope_u: vec![0.0; n],
             slope_v: vec![0.0; n],
             support: vec![0.0; n],
         };
-        if m.len() < FILL_MOMENTS || m.iter().any(|plane| plane.len() < n) {
-            return p;
-        }
-        for (j, &s0) in m[0].iter().enumerate() {
-            let s = f64::from(s0);
+        for (j, mj) in m.iter().enumerate() {
+            let s = f64::from(mj[0]);
             if s.is_nan() || s <= 1e-12 {
                 continue;
             }
-            let g = |k: usize| f64::from(m[k][j]) / s;
+            let g = |k: usize| f64::from(mj[k]) / s;
             let (mu, mv, md) = (g(1), g(2), g(6));
             let (cuu, cuv, cvv) = (g(3) - mu * mu, g(4) - mu * mv, g(5) - mv * mv);
             let (cud, cvd) = (g(7) - mu * md, g(8) - mv * md);
@@ -1890,55 +1994,66 @@ pub struct Weighting<'a> {
     pub coarse_only: bool,
 }
 
-/// [`regularise`] of one map under several weightings at once: the filter's edge weights are
-/// computed once and every plane rides the same passes. Where `coarse_only`, a weighting
+/// [`regularise`] of one map under several weightings at once, sharing the guide's steps;
+/// each weighting's Σ c·d and Σ c ride the same filter passes. Where `coarse_only`, a weighting
 /// gets the coarse level alone (an edge-aware fill at 8× coarser scale, bilinearly upsampled:
-/// a sixty-fourth of the cost). Returns (map, fine support) per weighting; the support is
-/// empty for coarse-only ones.
+/// a sixty-fourth of the cost). Returns the map per weighting.
 pub fn regularise_many(
     values: &[f32],
     weights: &[Weighting],
     guide: &SmoothingGuide,
     sigma_spatial_px: f32,
     sigma_range: f32,
-) -> Vec<(Vec<f32>, Vec<f32>)> {
+) -> Vec<Vec<f32>> {
     let (w, h) = (guide.w, guide.h);
     if values.len() < w * h || weights.iter().any(|wt| wt.conf.len() < w * h) {
         return Vec::new();
     }
-    // Planes: (Σ c·d, Σ c) per weighting.
-    let mut fine: Vec<Vec<f32>> = Vec::with_capacity(2 * weights.len());
-    for wt in weights {
-        if wt.coarse_only {
-            fine.push(Vec::new());
-            fine.push(Vec::new());
-        } else {
-            fine.push(values.iter().zip(wt.conf).map(|(v, c)| v * c).collect());
-            fine.push(wt.conf.to_vec());
-        }
-    }
-    {
-        let mut planes: Vec<&mut [f32]> = fine
-            .iter_mut()
-            .filter(|p| !p.is_empty())
-            .map(|p| p.as_mut_slice())
-            .collect();
-        domain_transform(&mut planes, &guide.fine, sigma_spatial_px, sigma_range, 3);
-    }
-    // Coarse level.
+    weights
+        .iter()
+        .map(|wt| {
+            let (sigmas, c) = ((sigma_spatial_px, sigma_range), wt.conf);
+            if wt.coarse_only {
+                smooth_pairs(values, None, Some(c), guide, sigmas)
+            } else {
+                let pairs = values.par_iter().zip(c).map(|(&v, &c)| [v * c, c]);
+                smooth_pairs(values, Some(pairs.collect()), None, guide, sigmas)
+            }
+        })
+        .collect()
+}
+
+/// The smoothing of `values` under per-pixel weights, as [`regularise`]: `fine` holds each
+/// pixel's (c·d, c), filtered in place at full resolution; without it, `conf` gives the
+/// weights of the coarse level alone (either gives the coarse level's block means). A map
+/// of `values` where neither holds the image.
+fn smooth_pairs(
+    values: &[f32],
+    mut fine: Option<Vec<[f32; 2]>>,
+    conf: Option<&[f32]>,
+    guide: &SmoothingGuide,
+    (sigma_spatial_px, sigma_range): (f32, f32),
+) -> Vec<f32> {
+    let (w, h) = (guide.w, guide.h);
+    let n = w * h;
     let f = COARSE;
     let (cw, ch) = (guide.coarse.w, guide.coarse.h);
-    // Block means of every (Σ c·d, Σ c) plane.
-    let mut coarse = block_means(w, h, 2 * weights.len(), |i, acc, j, cw| {
-        for (k, wt) in weights.iter().enumerate() {
-            acc[2 * k * cw + j] += values[i] * wt.conf[i];
-            acc[(2 * k + 1) * cw + j] += wt.conf[i];
-        }
-    });
-    {
-        let mut planes: Vec<&mut [f32]> = coarse.iter_mut().map(|p| p.as_mut_slice()).collect();
-        domain_transform(&mut planes, &guide.coarse, sigma_spatial_px, sigma_range, 3);
-    }
+    // Block means of (Σ c·d, Σ c), before the fine level is filtered in place.
+    let mut coarse = match (&fine, conf) {
+        (Some(px), _) if px.len() >= n => block_means(w, h, |i| px[i]),
+        (None, Some(c)) if c.len() >= n => block_means(w, h, |i| [values[i] * c[i], c[i]]),
+        _ => return values.to_vec(),
+    };
+    let filter = |px: &mut [[f32; 2]], steps| {
+        domain_transform(px, steps, sigma_spatial_px, sigma_range, 3);
+    };
+    match fine.as_deref_mut() {
+        Some(px) => rayon::join(
+            || filter(px, &guide.fine),
+            || filter(&mut coarse, &guide.coarse),
+        ),
+        None => (filter(&mut coarse, &guide.coarse), ()),
+    };
     let lambda = 0.05f32;
     // The coarse level's bilinear taps along x, the same on every row (floor and fract are
     // library calls on this target's baseline x86-64: once per column, not per pixel).
@@ -1949,52 +2064,64 @@ pub fn regularise_many(
             (x0, (x0 + 1).min(cw - 1), tx)
         })
         .collect();
-    let mut results = Vec::with_capacity(weights.len());
-    let mut fine = fine.into_iter();
-    for k in 0..weights.len() {
-        let (num, den) = match (fine.next(), fine.next()) {
-            (Some(n), Some(d)) => (n, d),
-            _ => break,
+    let fine = fine.unwrap_or_default();
+    let mut out = vec![0f32; n];
+    out.par_chunks_mut(w).enumerate().for_each(|(y, row)| {
+        let fy = ((y as f32 + 0.5) / f as f32 - 0.5).clamp(0.0, (ch - 1) as f32);
+        let (y0, ty) = (fy.floor() as usize, fy.fract());
+        let y1 = (y0 + 1).min(ch - 1);
+        let (Some(c0), Some(c1)) = (
+            coarse.get(y0 * cw..(y0 + 1) * cw),
+            coarse.get(y1 * cw..(y1 + 1) * cw),
+        ) else {
+            return;
         };
-        let (cnum, cden) = (&coarse[2 * k], &coarse[2 * k + 1]);
-        let mut out = vec![0f32; w * h];
-        out.par_chunks_mut(w).enumerate().for_each(|(y, row)| {
-            let fy = ((y as f32 + 0.5) / f as f32 - 0.5).clamp(0.0, (ch - 1) as f32);
-            let (y0, ty) = (fy.floor() as usize, fy.fract());
-            let y1 = (y0 + 1).min(ch - 1);
-            for (x, (o, &(x0, x1, tx))) in row.iter_mut().zip(&x_taps).enumerate() {
-                let bil = |a: &[f32]| {
-                    let t = a[y0 * cw + x0] + tx * (a[y0 * cw + x1] - a[y0 * cw + x0]);
-                    let b = a[y1 * cw + x0] + tx * (a[y1 * cw + x1] - a[y1 * cw + x0]);
-                    t + ty * (b - t)
-                };
-                let i = y * w + x;
-                let (n, d) = if num.is_empty() {
-                    (bil(cnum), bil(cden))
-                } else {
-                    (num[i] + lambda * bil(cnum), den[i] + lambda * bil(cden))
-                };
-                *o = if d > 1e-12 { n / d } else { values[i] };
+        let vals = &values[y * w..(y + 1) * w];
+        // The coarse level's bilinear read of Σ c·d and Σ c at pixel x.
+        let bil = |x0: usize, x1: usize, tx: f32| {
+            let (a, b, c, d) = (c0[x0], c0[x1], c1[x0], c1[x1]);
+            [0, 1].map(|k| {
+                let t = a[k] + tx * (b[k] - a[k]);
+                let b = c[k] + tx * (d[k] - c[k]);
+                t + ty * (b - t)
+            })
+        };
+        let ratio = |o: &mut f32, [n, d]: [f32; 2], v: f32| {
+            *o = if d > 1e-12 { n / d } else { v };
+        };
+        match fine.get(y * w..(y + 1) * w) {
+            Some(fine) => {
+                for (((o, &(x0, x1, tx)), &[n, d]), &v) in
+                    row.iter_mut().zip(&x_taps).zip(fine).zip(vals)
+                {
+                    let [cn, cd] = bil(x0, x1, tx);
+                    ratio(o, [n + lambda * cn, d + lambda * cd], v);
+                }
             }
-        });
-        results.push((out, den));
-    }
-    results
+            None => {
+                for ((o, &(x0, x1, tx)), &v) in row.iter_mut().zip(&x_taps).zip(vals) {
+                    ratio(o, bil(x0, x1, tx), v);
+                }
+            }
+        }
+    });
+    out
 }
 
 /// Rows the domain transform's horizontal pass runs side by side.
 const ROWS: usize = 8;
 
 /// The horizontal recursion (left to right, then right to left) of `N` rows of width `w` at
-/// once; `lut[q[x]]` weighs the step from x − 1 to x (read from the table inside the
-/// recursion, which waits on its dependent steps anyway, instead of from a weight plane).
-fn horizontal_rows<const N: usize>(
-    ra: &mut [f32],
+/// once, each pixel `K` interleaved values under one weight; `lut[q[x]]` weighs the step from
+/// x − 1 to x (read from the table inside the recursion, which waits on its dependent steps
+/// anyway, instead of from a weight plane).
+fn horizontal_rows<const N: usize, const K: usize>(
+    ra: &mut [[f32; K]],
     q: &[u16],
     lut: &[f32; EdgeSteps::LUT],
     w: usize,
 ) {
-    let mut rows: [&mut [f32]; N] = {
+    let mut rows: [&mut [[f32; K]]; N] = {
         let mut it = ra.chunks_exact_mut(w);
         std::array::from_fn(|_| it.next().unwrap_or_default())
     };
@@ -2008,12 +2135,20 @@ fn horizontal_rows<const N: usize>(
     let weight = |q: u16| lut[q as usize & (EdgeSteps::LUT - 1)];
     for x in 1..w {
         for (r, t) in rows.iter_mut().zip(&qs) {
-            r[x] += weight(t[x]) * (r[x - 1] - r[x]);
+            let wt = weight(t[x]);
+            let prev = r[x - 1];
+            for (c, p) in r[x].iter_mut().zip(prev) {
+                *c += wt * (p - *c);
+            }
         }
     }
     for x in (0..w - 1).rev() {
         for (r, t) in rows.iter_mut().zip(&qs) {
-            r[x] += weight(t[x + 1]) * (r[x + 1] - r[x]);
+            let wt = weight(t[x + 1]);
+            let next = r[x + 1];
+            for (c, p) in r[x].iter_mut().zip(next) {
+                *c += wt * (p - *c);
+            }
         }
     }
 }
@@ -2063,29 +2198,33 @@ impl EdgeSteps {
     }
 }
 
-/// In-place recursive domain-transform filtering of `planes` (each `steps.w × steps.h`), all
-/// with the same edge weights.
-pub fn domain_transform(
-    planes: &mut [&mut [f32]],
+/// The vertical pass's strips of columns (one task per thread) are a multiple of this wide.
+const STRIP: usize = 16;
+
+/// In-place recursive domain-transform filtering (Gastal & Oliveira 2011) of the
+/// `steps.w × steps.h` image `px`, each pixel `K` interleaved values filtered with the same
+/// edge weights: one weight read serves all `K` (the depth smoothing's Σ c·d and Σ c, the
+/// surface fill's moments).
+pub fn domain_transform<const K: usize>(
+    px: &mut [[f32; K]],
     steps: &EdgeSteps,
     sigma_s: f32,
     sigma_r: f32,
     iterations: usize,
 ) {
     let (w, h) = (steps.w, steps.h);
-    if planes.is_empty()
+    if K == 0
         || w == 0
         || h == 0
         || steps.qh.len() < w * h
-        || planes.iter().any(|p| p.len() < w * h)
+        || steps.qv.len() < w * h
+        || px.len() < w * h
     {
         return;
     }
+    let px = &mut px[..w * h];
     let k = sigma_s / sigma_r.max(1e-6);
     let n = iterations.max(1) as i32;
-    // The vertical weight plane, refilled each iteration (fresh pages cost more than the
-    // fill); the horizontal pass reads the table itself.
-    let mut wv = vec![0f32; w * h];
     for it in 0..n {
         let sigma_i = sigma_s * 3f32.sqrt() * 2f32.powi(n - it - 1) / (4f32.powi(n) - 1.0).sqrt();
         let ln_a = -(2f32.sqrt()) / sigma_i;
@@ -2096,44 +2235,74 @@ pub fn domain_transform(
             (ln_a * (1.0 + k * q.min(q_max) as f32 / q_max as f32)).exp()
         }));
         let weight = |q: u16| lut[q as usize & (EdgeSteps::LUT - 1)];
-        wv.par_chunks_mut(w)
-            .zip(steps.qv.par_chunks(w))
-            .for_each(|(o, q)| o.iter_mut().zip(q).for_each(|(o, &q)| *o = weight(q)));
-        // Planes in parallel: each plane's vertical pass runs down its rows in sequence, so
-        // this is what spreads that pass over the cores.
-        planes.par_iter_mut().for_each(|a| {
-            // Horizontal pass, rows in parallel, eight rows side by side: each row's recursion
-            // is a chain of dependent steps, and eight independent chains keep the core busy
-            // (1.5× faster than one row at a time).
-            a.par_chunks_mut(ROWS * w)
-                .zip(steps.qh.par_chunks(ROWS * w))
-                .for_each(|(ra, qt)| {
-                    if ra.len() == ROWS * w {
-                        horizontal_rows::<ROWS>(ra, qt, &lut, w);
-                    } else {
-                        for (r, t) in ra.chunks_exact_mut(w).zip(qt.chunks_exact(w)) {
-                            horizontal_rows::<1>(r, t, &lut, w);
+        // Horizontal pass, rows in parallel, eight rows side by side: each row's recursion
+        // is a chain of dependent steps, and eight independent chains keep the core busy
+        // (1.5× faster than one row at a time).
+        px.par_chunks_mut(ROWS * w)
+            .zip(steps.qh.par_chunks(ROWS * w))
+            .for_each(|(ra, qt)| {
+                if ra.len() == ROWS * w {
+                    horizontal_rows::<ROWS, K>(ra, qt, &lut, w);
+                } else {
+                    for (r, t) in ra.chunks_mut(w).zip(qt.chunks(w)) {
+                        horizontal_rows::<1, K>(r, t, &lut, w);
+                    }
+                }
+            });
+        // Vertical pass: strips of columns in parallel, each down its rows and back up,
+        // vectorised across its columns; the weights of a row are read from the table into
+        // a strip-wide buffer (no weight plane to write and read back).
+        let mut strips: Vec<Vec<&mut [[f32; K]]>> = Vec::new();
+        let strip_w = w
+            .div_ceil(rayon::current_num_threads().max(1))
+            .next_multiple_of(STRIP);
+        for row in px.chunks_mut(w) {
+            for (s, part) in row.chunks_mut(strip_w).enumerate() {
+                if s == strips.len() {
+                    strips.push(Vec::with_capacity(h));
+                }
+                if let Some(rows) = strips.get_mut(s) {
+                    rows.push(part);
+                }
+            }
+        }
+        strips
+            .into_par_iter()
+            .enumerate()
+            .for_each(|(s, mut rows)| {
+                let x0 = s * strip_w;
+                let mut wt = vec![0f32; strip_w];
+                let weights_of = |y: usize, wt: &mut [f32]| {
+                    let q = &steps.qv[y * w + x0..(y * w + x0 + strip_w).min((y + 1) * w)];
+                    for (o, &q) in wt.iter_mut().zip(q) {
+                        *o = weight(q);
+                    }
+                };
+                for y in 1..rows.len() {
+                    weights_of(y, &mut wt);
+                    let (top, cur) = rows.split_at_mut(y);
+                    let (Some(prev), Some(cur)) = (top.last(), cur.first_mut()) else {
+                        continue;
+                    };
+                    for ((c, p), &wt) in cur.iter_mut().zip(prev.iter()).zip(&wt) {
+                        for (c, &p) in c.iter_mut().zip(p) {
+                            *c += wt * (p - *c);
                         }
                     }
-                });
-            // Vertical pass: rows in sequence, vectorised across columns.
-            for y in 1..h {
-                let wr = &wv[y * w..(y + 1) * w];
-                let (top, cur) = a.split_at_mut(y * w);
-                let prev = &top[(y - 1) * w..];
-                for ((c, &p), &wt) in cur[..w].iter_mut().zip(prev).zip(wr) {
-                    *c += wt * (p - *c);
                 }
-            }
-            for y in (0..h - 1).rev() {
-                let wr = &wv[(y + 1) * w..(y + 2) * w];
-                let (cur, bot) = a.split_at_mut((y + 1) * w);
-                let cur = &mut cur[y * w..];
-                for ((c, &bb), &wt) in cur.iter_mut().zip(&bot[..w]).zip(wr) {
-                    *c += wt * (bb - *c);
+                for y in (0..rows.len().saturating_sub(1)).rev() {
+                    weights_of(y + 1, &mut wt);
+                    let (cur, bot) = rows.split_at_mut(y + 1);
+                    let (Some(cur), Some(next)) = (cur.last_mut(), bot.first()) else {
+                        continue;
+                    };
+                    for ((c, p), &wt) in cur.iter_mut().zip(next.iter()).zip(&wt) {
+                        for (c, &p) in c.iter_mut().zip(p) {
+                            *c += wt * (p - *c);
+                        }
+                    }
                 }
-            }
-        });
+            });
     }
 }
 
@@ -2147,6 +2316,52 @@ mod tests {
         let bufs = &mut MeasureBufs::default();
         band_measure(m, radius, luma, 0, h, w, 0..h, &mut out, None, bufs);
         out
+    }
+
+    #[test]
+    fn median_by_histogram_selects_the_same_value() {
+        // The selection over the finite values, as `median` takes it for short slices.
+        let by_selection = |v: &[f32]| {
+            let mut s: Vec<f32> = v.iter().copied().filter(|x| x.is_finite()).collect();
+            if s.is_empty() {
+                return 0.0;
+            }
+            let mid = s.len() / 2;
+            *s.select_nth_unstable_by(mid, f32::total_cmp).1
+        };
+        let n = MEDIAN_BY_HISTOGRAM + 12_345;
+        let mut state = 0x2545_f491_4f6c_dd1du64;
+        let mut next = || {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            (state >> 40) as f32 / (1u64 << 24) as f32
+        };
+        let cases: Vec<Vec<f32>> = vec![
+            // Spread over many octaves, both signs.
+            (0..n)
+                .map(|_| (next() - 0.3) * 10f32.powi((next() * 8.0) as i32 - 4))
+                .collect(),
+            // Mostly exact zeros of both signs (a noise-corrected minimum), some NaN and ∞.
+            (0..n)
+                .map(|i| match i % 7 {
+                    0 => f32::NAN,
+                    1 => -0.0,
+                    2 => f32::INFINITY,
+                    3 => next(),
+                    _ => 0.0,
+                })
+                .collect(),
+            // Ties within one bin: values differing in the low mantissa bits only.
+            (0..n).map(|_| 1.0 + next() * 1e-5).collect(),
+            // Odd and even counts of finite values.
+            (0..n + 1).map(|_| next()).collect(),
+        ];
+        for (j, v) in cases.iter().enumerate() {
+            let (a, b) = (median(v), by_selection(v));
+            assert_eq!(a.to_bits(), b.to_bits(), "case {j}: {a} vs {b}");
+        }
+        assert_eq!(median(&vec![f32::NAN; n]), 0.0);
     }
 
     #[test]
@@ -2581,7 +2796,7 @@ mod tests {
         let weights: Vec<f32> = (0..w * h)
             .map(|i| if outlier(i) { 0.1 } else { 0.04 })
             .collect();
-        let (plain, _) = regularise(&raw, &weights, &guide, w, h, 8.0, 0.08);
+        let plain = regularise(&raw, &weights, &guide, w, h, 8.0, 0.08);
         let mean_err = |m: &[f32]| m.iter().map(|v| (v - 1.0).abs()).sum::<f32>() / m.len() as f32;
         assert!(mean_err(&plain) > 0.4, "plain fill {}", mean_err(&plain));
         let refine = |passes| {
@@ -2724,7 +2939,7 @@ mod tests {
     fn fill_planes_fit_recovers_a_plane_and_drops_a_slope_fitted_to_noise() {
         // Moments of a 9 × 9 patch of cells around the centre cell (4, 4) of a 9-wide grid.
         let (cw, ox, oy) = (9usize, 4.0f32, 4.0f32);
-        let moments = |value: &dyn Fn(f32, f32) -> f32| -> Vec<Vec<f32>> {
+        let moments = |value: &dyn Fn(f32, f32) -> f32| -> Vec<[f32; FILL_MOMENTS]> {
             let mut m = [0f32; FILL_MOMENTS];
             for j in 0..cw * cw {
                 let (u, v) = ((j % cw) as f32 - ox, (j / cw) as f32 - oy);
@@ -2735,7 +2950,7 @@ mod tests {
                 }
             }
             // Every cell holds the same (patch-wide) moments.
-            m.iter().map(|&a| vec![a; cw * cw]).collect()
+            vec![m; cw * cw]
         };
         let plane = moments(&|u, v| 2.0 + 0.3 * u - 0.1 * v);
         let p = FillPlanes::fit(&plane, cw, (ox, oy), 1e-3);
@@ -2756,7 +2971,7 @@ mod tests {
         assert_eq!((q.slope_u[c], q.slope_v[c]), (0.0, 0.0));
         assert!((q.level[c] - 1.0).abs() < 0.02, "{}", q.level[c]);
         // No support: no plane.
-        let empty = vec![vec![0f32; cw * cw]; FILL_MOMENTS];
+        let empty = vec![[0f32; FILL_MOMENTS]; cw * cw];
         let e = FillPlanes::fit(&empty, cw, (ox, oy), 1e-3);
         assert!(e.level[c].is_nan() && e.support[c] == 0.0);
     }
@@ -2774,23 +2989,18 @@ mod tests {
         assert!(st.qv.iter().all(|&q| q == 0));
         // A plane with the same step keeps it (range scale far below the step) and its two
         // sides stay flat; a constant plane stays constant.
-        let mut plane: Vec<f32> = (0..w * h).map(|i| step(i, 0.0, 1.0)).collect();
-        let mut flat = vec![0.25f32; w * h];
-        domain_transform(&mut [&mut plane, &mut flat], &st, 4.0, 0.01, 3);
-        for (i, &v) in plane.iter().enumerate() {
+        let mut px: Vec<[f32; 2]> = (0..w * h).map(|i| [step(i, 0.0, 1.0), 0.25]).collect();
+        domain_transform(&mut px, &st, 4.0, 0.01, 3);
+        for (i, &[v, flat]) in px.iter().enumerate() {
             assert!((v - step(i, 0.0, 1.0)).abs() < 1e-4, "pixel {i}: {v}");
+            assert!((flat - 0.25).abs() < 1e-6, "pixel {i}: {flat}");
         }
-        assert!(flat.iter().all(|&v| (v - 0.25).abs() < 1e-6));
         // Without the edge in the guide, the same plane is smoothed across it.
-        let mut smooth: Vec<f32> = (0..w * h).map(|i| step(i, 0.0, 1.0)).collect();
+        let mut smooth: Vec<[f32; 1]> = (0..w * h).map(|i| [step(i, 0.0, 1.0)]).collect();
         let even = EdgeSteps::new(&vec![0.3; w * h], w, h);
-        domain_transform(&mut [&mut smooth], &even, 4.0, 0.01, 3);
-        assert!(
-            smooth[7] > 0.2 && smooth[8] < 0.8,
-            "{} {}",
-            smooth[7],
-            smooth[8]
-        );
+        domain_transform(&mut smooth, &even, 4.0, 0.01, 3);
+        let (a, b) = (smooth[7][0], smooth[8][0]);
+        assert!(a > 0.2 && b < 0.8, "{a} {b}");
     }
 
     #[test]
@@ -2816,7 +3026,7 @@ mod tests {
         let conf: Vec<f32> = (0..w * h)
             .map(|i| if i % 7 == 0 { 1.0 } else { 1e-4 })
             .collect();
-        let (out, _) = regularise(&vals, &conf, &guide, w, h, 6.0, 0.05);
+        let out = regularise(&vals, &conf, &guide, w, h, 6.0, 0.05);
         let err: f32 = out
             .iter()
             .zip(&truth)

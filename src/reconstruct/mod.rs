@@ -661,8 +661,7 @@ fn finish_direct(
             p.sigma_spatial_px,
             p.sigma_range,
         )
-        .into_iter()
-        .map(|r| r.0);
+        .into_iter();
         let first = (maps.next(), maps.next());
         let step = median_step(&dioptres);
         let robust = |d: Vec<f32>| {
