@@ -1548,17 +1548,22 @@ pub fn regularise_with(
     sigma_spatial_px: f32,
     sigma_range: f32,
 ) -> Vec<f32> {
-    let mut r = regularise_many(
-        values,
-        &[Weighting {
-            conf,
-            coarse_only: false,
-        }],
-        guide,
-        sigma_spatial_px,
-        sigma_range,
-    );
-    r.pop().unwrap_or_default()
+    let pairs = values.par_iter().zip(conf).map(|(&v, &c)| [v * c, c]);
+    let sigmas = (sigma_spatial_px, sigma_range);
+    smooth_pairs(values, Some(pairs.collect()), &|_| 0.0, guide, sigmas)
+}
+
+/// The coarse level of [`regularise`] alone, under the per-pixel weights `weight(i)` (an
+/// edge-aware fill at 8× coarser scale, bilinearly upsampled: a sixty-fourth of the cost;
+/// the weights are read where needed, not kept as a map).
+pub fn coarse_smoothing(
+    values: &[f32],
+    weight: &(impl Fn(usize) -> f32 + Sync),
+    guide: &SmoothingGuide,
+    sigma_spatial_px: f32,
+    sigma_range: f32,
+) -> Vec<f32> {
+    smooth_pairs(values, None, weight, guide, (sigma_spatial_px, sigma_range))
 }
 
 /// Coarse level of the depth smoothing: blocks of `COARSE × COARSE` pixels.
@@ -1657,13 +1662,8 @@ pub fn robust_refine(
                 [r * c, c]
             })
             .collect();
-        smooth = smooth_pairs(
-            raw,
-            Some(pairs),
-            None,
-            guide,
-            (sigma_spatial_px, sigma_range),
-        );
+        let sigmas = (sigma_spatial_px, sigma_range);
+        smooth = smooth_pairs(raw, Some(pairs), &|_| 0.0, guide, sigmas);
     }
     smooth
 }
@@ -1987,50 +1987,14 @@ impl FillPlanes {
     }
 }
 
-/// One weighting of [`regularise_many`]: per-pixel weights, and whether the fine level is
-/// skipped.
-pub struct Weighting<'a> {
-    pub conf: &'a [f32],
-    pub coarse_only: bool,
-}
-
-/// [`regularise`] of one map under several weightings at once, sharing the guide's steps;
-/// each weighting's Σ c·d and Σ c ride the same filter passes. Where `coarse_only`, a weighting
-/// gets the coarse level alone (an edge-aware fill at 8× coarser scale, bilinearly upsampled:
-/// a sixty-fourth of the cost). Returns the map per weighting.
-pub fn regularise_many(
-    values: &[f32],
-    weights: &[Weighting],
-    guide: &SmoothingGuide,
-    sigma_spatial_px: f32,
-    sigma_range: f32,
-) -> Vec<Vec<f32>> {
-    let (w, h) = (guide.w, guide.h);
-    if values.len() < w * h || weights.iter().any(|wt| wt.conf.len() < w * h) {
-        return Vec::new();
-    }
-    weights
-        .iter()
-        .map(|wt| {
-            let (sigmas, c) = ((sigma_spatial_px, sigma_range), wt.conf);
-            if wt.coarse_only {
-                smooth_pairs(values, None, Some(c), guide, sigmas)
-            } else {
-                let pairs = values.par_iter().zip(c).map(|(&v, &c)| [v * c, c]);
-                smooth_pairs(values, Some(pairs.collect()), None, guide, sigmas)
-            }
-        })
-        .collect()
-}
-
 /// The smoothing of `values` under per-pixel weights, as [`regularise`]: `fine` holds each
-/// pixel's (c·d, c), filtered in place at full resolution; without it, `conf` gives the
-/// weights of the coarse level alone (either gives the coarse level's block means). A map
-/// of `values` where neither holds the image.
+/// pixel's (c·d, c), filtered in place at full resolution; without it, the coarse level
+/// alone runs, under the weights `coarse_weight(i)` (either gives the coarse level's block
+/// means). `values` itself where `fine` or `values` does not hold the image.
 fn smooth_pairs(
     values: &[f32],
     mut fine: Option<Vec<[f32; 2]>>,
-    conf: Option<&[f32]>,
+    coarse_weight: &(impl Fn(usize) -> f32 + Sync),
     guide: &SmoothingGuide,
     (sigma_spatial_px, sigma_range): (f32, f32),
 ) -> Vec<f32> {
@@ -2039,10 +2003,16 @@ fn smooth_pairs(
     let f = COARSE;
     let (cw, ch) = (guide.coarse.w, guide.coarse.h);
     // Block means of (Σ c·d, Σ c), before the fine level is filtered in place.
-    let mut coarse = match (&fine, conf) {
-        (Some(px), _) if px.len() >= n => block_means(w, h, |i| px[i]),
-        (None, Some(c)) if c.len() >= n => block_means(w, h, |i| [values[i] * c[i], c[i]]),
-        _ => return values.to_vec(),
+    if values.len() < n {
+        return values.to_vec();
+    }
+    let mut coarse = match &fine {
+        Some(px) if px.len() >= n => block_means(w, h, |i| px[i]),
+        Some(_) => return values.to_vec(),
+        None => block_means(w, h, |i| {
+            let c = coarse_weight(i);
+            [values[i] * c, c]
+        }),
     };
     let filter = |px: &mut [[f32; 2]], steps| {
         domain_transform(px, steps, sigma_spatial_px, sigma_range, 3);

@@ -633,78 +633,52 @@ fn finish_direct(
     timer.lap("peak_refinement");
     progress("regularise", 0, 1);
     let (dio, af_dio) = if p.regularise {
-        // Per-pixel weights, in parallel (at 6 Mpx the three serial maps took 50 ms).
         let depth_w: Vec<f32> = conf
             .par_iter()
             .map(|c| c.powf(p.confidence_power))
             .collect();
         let [lo, hi] = p.allfocus_confidence;
-        let ramp: Vec<f32> = conf
-            .par_iter()
-            .map(|&c| direct::smoothstep(lo, hi, c))
-            .collect();
-        let af_w: Vec<f32> = ramp.par_iter().map(|&r| r.max(1e-6)).collect();
+        let ramp = |c: f32| direct::smoothstep(lo, hi, c);
         let guide = direct::SmoothingGuide::new(state.guide(), win.width, win.height);
-        let mut maps = direct::regularise_many(
-            &raw,
-            &[
-                direct::Weighting {
-                    conf: &depth_w,
-                    coarse_only: false,
-                },
-                direct::Weighting {
-                    conf: &af_w,
-                    coarse_only: true,
-                },
-            ],
-            &guide,
-            p.sigma_spatial_px,
-            p.sigma_range,
-        )
-        .into_iter();
-        let first = (maps.next(), maps.next());
+        let sigmas = (p.sigma_spatial_px, p.sigma_range);
+        // The depth smoothing, and beside it the all-in-focus map's fill: the coarse level
+        // alone, in which pixels below the ramp have no say.
+        let (d, fill) = rayon::join(
+            || direct::regularise_with(&raw, &depth_w, &guide, sigmas.0, sigmas.1),
+            || {
+                let weight = |i: usize| ramp(conf[i]).max(1e-6);
+                direct::coarse_smoothing(&raw, &weight, &guide, sigmas.0, sigmas.1)
+            },
+        );
         let step = median_step(&dioptres);
-        let robust = |d: Vec<f32>| {
-            direct::robust_refine(
-                d,
-                &raw,
-                &depth_w,
-                &guide,
-                (p.sigma_spatial_px, p.sigma_range),
-                step,
-                p.robust_passes,
-            )
-        };
-        match first {
-            (Some(d), Some(fill)) => {
-                let d = direct::surface_fill(
-                    robust(d),
-                    &raw,
-                    &depth_w,
-                    &conf,
-                    &dioptres.iter().map(|&v| v as f32).collect::<Vec<_>>(),
-                    win.width,
-                    win.height,
-                    &direct::SurfaceFill {
-                        passes: p.surface_passes,
-                        sigma_px: p.surface_sigma_px,
-                        depth_step: p.surface_step,
-                        confidence: p.surface_confidence,
-                        robust_scale: step,
-                    },
-                );
-                // The all-in-focus map: the depth where confident, the coarse fill where not.
-                let af: Vec<f32> = d
-                    .par_iter()
-                    .zip(&fill)
-                    .zip(&ramp)
-                    .map(|((&d, &f), &r)| r * d + (1.0 - r) * f)
-                    .collect();
-                (d, Some(af))
-            }
-            (Some(d), None) => (robust(d), None),
-            _ => (raw, None),
-        }
+        let d = direct::robust_refine(d, &raw, &depth_w, &guide, sigmas, step, p.robust_passes);
+        let d = direct::surface_fill(
+            d,
+            &raw,
+            &depth_w,
+            &conf,
+            &dioptres.iter().map(|&v| v as f32).collect::<Vec<_>>(),
+            win.width,
+            win.height,
+            &direct::SurfaceFill {
+                passes: p.surface_passes,
+                sigma_px: p.surface_sigma_px,
+                depth_step: p.surface_step,
+                confidence: p.surface_confidence,
+                robust_scale: step,
+            },
+        );
+        // The all-in-focus map: the depth where confident, the coarse fill where not.
+        let af: Vec<f32> = d
+            .par_iter()
+            .zip(&fill)
+            .zip(&conf)
+            .map(|((&d, &f), &c)| {
+                let r = ramp(c);
+                r * d + (1.0 - r) * f
+            })
+            .collect();
+        (d, Some(af))
     } else {
         (raw, None)
     };
