@@ -1775,7 +1775,7 @@ pub fn surface_fill(
     // Row y of the surface given the last pass's planes: each of the four nearest cells'
     // plane evaluated at the pixel, blended bilinearly with the cells' supports as weights
     // (for flat planes this is the bilinear ratio of the filtered sums, as
-    // [`regularise_many`] reads its coarse level); `smooth` before the first pass. The two
+    // [`regularise`] reads its coarse level); `smooth` before the first pass. The two
     // cell rows are blended once per row (`rows`: support, weighted level at this row,
     // weighted slope along x; 3·cw), then the two cell columns per pixel.
     let surface_row = |y: usize, planes: Option<&FillPlanes>, rows: &mut [f32], out: &mut [f32]| {
