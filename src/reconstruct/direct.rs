@@ -1121,8 +1121,8 @@ impl FocusState {
             .zip(best_i.par_chunks(w))
             .enumerate()
             .for_each(|(j, (guide, best))| {
-                let mut px = [0f32; 3];
                 for ((g, &k), x) in guide.iter_mut().zip(best).zip(0..) {
+                    let mut px = [0f32; 3];
                     let k = k as usize;
                     let (Some(f), Some(Some((xs, ys)))) = (frames.get(k), taps.get(k)) else {
                         continue;
@@ -1441,7 +1441,8 @@ pub fn smoothstep(lo: f32, hi: f32, x: f32) -> f32 {
 
 /// Median of the finite values (0 when there are none).
 pub fn median(v: &[f32]) -> f32 {
-    if v.len() >= MEDIAN_BY_HISTOGRAM {
+    // (The histogram's counts are 32-bit.)
+    if v.len() >= MEDIAN_BY_HISTOGRAM && u32::try_from(v.len()).is_ok() {
         return median_by_histogram(v);
     }
     let mut s: Vec<f32> = v.iter().copied().filter(|x| x.is_finite()).collect();
@@ -1571,7 +1572,7 @@ const COARSE: usize = 8;
 
 /// A guide image prepared for the depth smoothing: its steps at full resolution, and its
 /// block means and their steps at the coarse level. Built once per reconstruction and shared
-/// by the first smoothing and its robust passes.
+/// by the first smoothing, its robust passes and the all-in-focus map's coarse fill.
 pub struct SmoothingGuide {
     w: usize,
     h: usize,
@@ -1636,6 +1637,7 @@ fn block_means<const K: usize>(
 /// its raw value's distance Δ from the smoothed map, and the map is smoothed again. So a
 /// confident peak that disagrees with its surface by several frame steps (noise, a halo)
 /// stops pulling the surface, as in an M-estimate, where a weighted mean gives it its full say.
+/// `smooth` comes back unchanged where `raw`, `weights` or itself does not hold the image.
 #[allow(clippy::too_many_arguments)]
 pub fn robust_refine(
     mut smooth: Vec<f32>,
@@ -2168,7 +2170,8 @@ impl EdgeSteps {
     }
 }
 
-/// The vertical pass's strips of columns (one task per thread) are a multiple of this wide.
+/// The vertical pass's strips of columns (one task per thread, fewer where the image is
+/// narrower than this many columns per thread) are a multiple of this wide.
 const STRIP: usize = 16;
 
 /// In-place recursive domain-transform filtering (Gastal & Oliveira 2011) of the

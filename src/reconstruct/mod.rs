@@ -646,7 +646,7 @@ fn finish_direct(
         let (d, fill) = rayon::join(
             || direct::regularise_with(&raw, &depth_w, &guide, sigmas.0, sigmas.1),
             || {
-                let weight = |i: usize| ramp(conf[i]).max(1e-6);
+                let weight = |i: usize| conf.get(i).map_or(1e-6, |&c| ramp(c).max(1e-6));
                 direct::coarse_smoothing(&raw, &weight, &guide, sigmas.0, sigmas.1)
             },
         );
