@@ -1083,35 +1083,35 @@ impl FocusState {
     }
 
     /// Guide: the registered luma of each pixel's sharpest frame, once every frame is folded
-    /// (each pixel read as [`Warp::sample_into`] reads it, with each frame's bilinear taps
-    /// computed once per column and per row: they depend on one coordinate each).
+    /// (each pixel read as [`Warp::sample_into`] reads it, with each frame's bilinear
+    /// [`taps`] computed once per column and per row: they depend on one coordinate each).
     pub fn set_guide(&mut self, frames: &[Image], warps: &[Warp]) {
         let win = self.window;
         let w = win.width;
         if w == 0 {
             return;
         }
-        type Taps = Vec<(usize, usize, f32)>;
-        let taps: Vec<Option<(Taps, Taps)>> = frames
+        let frame_taps: Vec<Option<(Vec<Tap>, Vec<Tap>)>> = frames
             .iter()
             .zip(warps)
             .map(|(f, wp)| {
                 if f.width == 0 || f.height == 0 {
                     return None;
                 }
-                let identity = wp.is_identity();
-                let tap = |a: usize, p: usize, len: usize| {
-                    let fp = if identity {
-                        p as f64
-                    } else {
-                        wp.axis(a).at(p as f64).clamp(0.0, (len - 1) as f64)
+                // The identity reads pixel p itself, as `sample_into` does.
+                let axis = |a: usize, range: std::ops::Range<usize>, len: usize| {
+                    if !wp.is_identity() {
+                        return taps(range, len, wp.axis(a));
+                    }
+                    let tap = |p: usize| Tap {
+                        i0: p,
+                        i1: (p + 1).min(len - 1),
+                        t: 0.0,
                     };
-                    let i0 = fp.floor() as usize;
-                    (i0, (i0 + 1).min(len - 1), (fp - i0 as f64) as f32)
+                    range.map(tap).collect()
                 };
-                let xs = (win.x0..win.x0 + w).map(|x| tap(0, x, f.width));
-                let ys = (win.y0..win.y0 + win.height).map(|y| tap(1, y, f.height));
-                Some((xs.collect(), ys.collect()))
+                let xs = axis(0, win.x0..win.x0 + w, f.width);
+                Some((xs, axis(1, win.y0..win.y0 + win.height, f.height)))
             })
             .collect();
         let best_i = &self.best_i;
@@ -1124,12 +1124,24 @@ impl FocusState {
                 for ((g, &k), x) in guide.iter_mut().zip(best).zip(0..) {
                     let mut px = [0f32; 3];
                     let k = k as usize;
-                    let (Some(f), Some(Some((xs, ys)))) = (frames.get(k), taps.get(k)) else {
+                    let (Some(f), Some(Some((xs, ys)))) = (frames.get(k), frame_taps.get(k)) else {
                         continue;
                     };
-                    let (Some(&(x0, x1, tx)), Some(&(y0, y1, ty))) = (xs.get(x), ys.get(j)) else {
+                    let (Some(tx), Some(ty)) = (xs.get(x), ys.get(j)) else {
                         continue;
                     };
+                    let (
+                        Tap {
+                            i0: x0,
+                            i1: x1,
+                            t: tx,
+                        },
+                        Tap {
+                            i0: y0,
+                            i1: y1,
+                            t: ty,
+                        },
+                    ) = (*tx, *ty);
                     let c = f.channels;
                     for (ch, o) in px.iter_mut().enumerate().take(c) {
                         let at = |xx: usize, yy: usize| f.sample((yy * f.width + xx) * c + ch);
@@ -1549,9 +1561,17 @@ pub fn regularise_with(
     sigma_spatial_px: f32,
     sigma_range: f32,
 ) -> Vec<f32> {
-    let pairs = values.par_iter().zip(conf).map(|(&v, &c)| [v * c, c]);
+    let pairs: Vec<[f32; 2]> = values
+        .par_iter()
+        .zip(conf)
+        .map(|(&v, &c)| [v * c, c])
+        .collect();
     let sigmas = (sigma_spatial_px, sigma_range);
-    smooth_pairs(values, Some(pairs.collect()), &|_| 0.0, guide, sigmas)
+    if pairs.len() < guide.w * guide.h {
+        return values.to_vec();
+    }
+    let coarse = block_means(guide.w, guide.h, |i| pairs[i]);
+    smooth_pairs(values, Some(pairs), coarse, guide, sigmas)
 }
 
 /// The coarse level of [`regularise`] alone, under the per-pixel weights `weight(i)` (an
@@ -1564,11 +1584,36 @@ pub fn coarse_smoothing(
     sigma_spatial_px: f32,
     sigma_range: f32,
 ) -> Vec<f32> {
-    smooth_pairs(values, None, weight, guide, (sigma_spatial_px, sigma_range))
+    if values.len() < guide.w * guide.h {
+        return values.to_vec();
+    }
+    let coarse = block_means(guide.w, guide.h, |i| {
+        let c = weight(i);
+        [values[i] * c, c]
+    });
+    smooth_pairs(values, None, coarse, guide, (sigma_spatial_px, sigma_range))
 }
 
 /// Coarse level of the depth smoothing: blocks of `COARSE × COARSE` pixels.
 const COARSE: usize = 8;
+
+/// Bilinear taps into the coarse level (`clen` cells, cell j's centre at pixel 8j + 3.5) of
+/// each of `len` pixels along one axis (`floor` and `fract` are library calls on this
+/// target's baseline x86-64: once per column or row, not per pixel).
+fn coarse_taps(len: usize, clen: usize) -> Vec<Tap> {
+    let last = clen.saturating_sub(1);
+    (0..len)
+        .map(|x| {
+            let fx = ((x as f32 + 0.5) / COARSE as f32 - 0.5).clamp(0.0, last as f32);
+            let i0 = fx.floor() as usize;
+            Tap {
+                i0,
+                i1: (i0 + 1).min(last),
+                t: fx.fract(),
+            }
+        })
+        .collect()
+}
 
 /// A guide image prepared for the depth smoothing: its steps at full resolution, and its
 /// block means and their steps at the coarse level. Built once per reconstruction and shared
@@ -1664,8 +1709,9 @@ pub fn robust_refine(
                 [r * c, c]
             })
             .collect();
+        let coarse = block_means(guide.w, guide.h, |i| pairs[i]);
         let sigmas = (sigma_spatial_px, sigma_range);
-        smooth = smooth_pairs(raw, Some(pairs), &|_| 0.0, guide, sigmas);
+        smooth = smooth_pairs(raw, Some(pairs), coarse, guide, sigmas);
     }
     smooth
 }
@@ -1757,16 +1803,7 @@ pub fn surface_fill(
     let f = COARSE;
     let (cw, ch) = (w.div_ceil(f), h.div_ceil(f));
     // Bilinear taps of the coarse level, per column and per row.
-    let taps = |len: usize, clen: usize| -> Vec<(usize, usize, f32)> {
-        (0..len)
-            .map(|x| {
-                let fx = ((x as f32 + 0.5) / f as f32 - 0.5).clamp(0.0, (clen - 1) as f32);
-                let (x0, tx) = (fx.floor() as usize, fx.fract());
-                (x0, (x0 + 1).min(clen - 1), tx)
-            })
-            .collect()
-    };
-    let (x_taps, y_taps) = (taps(w, cw), taps(h, ch));
+    let (x_taps, y_taps) = (coarse_taps(w, cw), coarse_taps(h, ch));
     // Coordinates in coarse cells (cell j's centre at j), less the grid's middle so that the
     // moments stay small against f32's precision.
     let (ox, oy) = ((cw as f32 - 1.0) / 2.0, (ch as f32 - 1.0) / 2.0);
@@ -1785,7 +1822,11 @@ pub fn surface_fill(
             out.copy_from_slice(&smooth[y * w..(y + 1) * w]);
             return;
         };
-        let (y0, y1, ty) = y_taps[y];
+        let Tap {
+            i0: y0,
+            i1: y1,
+            t: ty,
+        } = y_taps[y];
         let v = uy(y);
         let (rs, rest) = rows.split_at_mut(cw);
         let (rl, ru) = rest.split_at_mut(cw);
@@ -1802,7 +1843,18 @@ pub fn surface_fill(
             }
             (rs[cx], rl[cx], ru[cx]) = (sw, lw, uw);
         }
-        for (x, (o, &(x0, x1, tx))) in out.iter_mut().zip(&x_taps).enumerate() {
+        for (
+            x,
+            (
+                o,
+                &Tap {
+                    i0: x0,
+                    i1: x1,
+                    t: tx,
+                },
+            ),
+        ) in out.iter_mut().zip(&x_taps).enumerate()
+        {
             let u = ux[x];
             let (d0, d1) = (u - (x0 as f32 - ox), u - (x1 as f32 - ox));
             let (w0, w1) = (1.0 - tx, tx);
@@ -1989,33 +2041,23 @@ impl FillPlanes {
     }
 }
 
-/// The smoothing of `values` under per-pixel weights, as [`regularise`]: `fine` holds each
-/// pixel's (c·d, c), filtered in place at full resolution; without it, the coarse level
-/// alone runs, under the weights `coarse_weight(i)` (either gives the coarse level's block
-/// means). `values` itself where `fine` or `values` does not hold the image.
+/// The smoothing of `values` as [`regularise`], from the coarse level's block means of each
+/// pixel's (c·d, c) (`coarse`) and, unless the coarse level runs alone, the pairs themselves
+/// (`fine`), both filtered in place. `values` itself where `values` or `fine` does not hold
+/// the image.
 fn smooth_pairs(
     values: &[f32],
     mut fine: Option<Vec<[f32; 2]>>,
-    coarse_weight: &(impl Fn(usize) -> f32 + Sync),
+    mut coarse: Vec<[f32; 2]>,
     guide: &SmoothingGuide,
     (sigma_spatial_px, sigma_range): (f32, f32),
 ) -> Vec<f32> {
     let (w, h) = (guide.w, guide.h);
     let n = w * h;
-    let f = COARSE;
     let (cw, ch) = (guide.coarse.w, guide.coarse.h);
-    // Block means of (Σ c·d, Σ c), before the fine level is filtered in place.
-    if values.len() < n {
+    if values.len() < n || fine.as_ref().is_some_and(|px| px.len() < n) {
         return values.to_vec();
     }
-    let mut coarse = match &fine {
-        Some(px) if px.len() >= n => block_means(w, h, |i| px[i]),
-        Some(_) => return values.to_vec(),
-        None => block_means(w, h, |i| {
-            let c = coarse_weight(i);
-            [values[i] * c, c]
-        }),
-    };
     let filter = |px: &mut [[f32; 2]], steps| {
         domain_transform(px, steps, sigma_spatial_px, sigma_range, 3);
     };
@@ -2027,56 +2069,53 @@ fn smooth_pairs(
         None => (filter(&mut coarse, &guide.coarse), ()),
     };
     let lambda = 0.05f32;
-    // The coarse level's bilinear taps along x, the same on every row (floor and fract are
-    // library calls on this target's baseline x86-64: once per column, not per pixel).
-    let x_taps: Vec<(usize, usize, f32)> = (0..w)
-        .map(|x| {
-            let fx = ((x as f32 + 0.5) / f as f32 - 0.5).clamp(0.0, (cw - 1) as f32);
-            let (x0, tx) = (fx.floor() as usize, fx.fract());
-            (x0, (x0 + 1).min(cw - 1), tx)
-        })
-        .collect();
+    // The coarse level's bilinear taps, the same along x on every row.
+    let (x_taps, y_taps) = (coarse_taps(w, cw), coarse_taps(h, ch));
     let fine = fine.unwrap_or_default();
     let mut out = vec![0f32; n];
-    out.par_chunks_mut(w).enumerate().for_each(|(y, row)| {
-        let fy = ((y as f32 + 0.5) / f as f32 - 0.5).clamp(0.0, (ch - 1) as f32);
-        let (y0, ty) = (fy.floor() as usize, fy.fract());
-        let y1 = (y0 + 1).min(ch - 1);
-        let (Some(c0), Some(c1)) = (
-            coarse.get(y0 * cw..(y0 + 1) * cw),
-            coarse.get(y1 * cw..(y1 + 1) * cw),
-        ) else {
-            return;
-        };
-        let vals = &values[y * w..(y + 1) * w];
-        // The coarse level's bilinear read of Σ c·d and Σ c at pixel x.
-        let bil = |x0: usize, x1: usize, tx: f32| {
-            let (a, b, c, d) = (c0[x0], c0[x1], c1[x0], c1[x1]);
-            [0, 1].map(|k| {
-                let t = a[k] + tx * (b[k] - a[k]);
-                let b = c[k] + tx * (d[k] - c[k]);
-                t + ty * (b - t)
-            })
-        };
-        let ratio = |o: &mut f32, [n, d]: [f32; 2], v: f32| {
-            *o = if d > 1e-12 { n / d } else { v };
-        };
-        match fine.get(y * w..(y + 1) * w) {
-            Some(fine) => {
-                for (((o, &(x0, x1, tx)), &[n, d]), &v) in
-                    row.iter_mut().zip(&x_taps).zip(fine).zip(vals)
-                {
-                    let [cn, cd] = bil(x0, x1, tx);
-                    ratio(o, [n + lambda * cn, d + lambda * cd], v);
+    out.par_chunks_mut(w)
+        .zip(&y_taps)
+        .enumerate()
+        .for_each(|(y, (row, yt))| {
+            let Tap {
+                i0: y0,
+                i1: y1,
+                t: ty,
+            } = *yt;
+            let (Some(c0), Some(c1)) = (
+                coarse.get(y0 * cw..(y0 + 1) * cw),
+                coarse.get(y1 * cw..(y1 + 1) * cw),
+            ) else {
+                return;
+            };
+            let vals = &values[y * w..(y + 1) * w];
+            // The coarse level's bilinear read of Σ c·d and Σ c at pixel x.
+            let bil = |x0: usize, x1: usize, tx: f32| {
+                let (a, b, c, d) = (c0[x0], c0[x1], c1[x0], c1[x1]);
+                [0, 1].map(|k| {
+                    let t = a[k] + tx * (b[k] - a[k]);
+                    let b = c[k] + tx * (d[k] - c[k]);
+                    t + ty * (b - t)
+                })
+            };
+            let ratio = |o: &mut f32, [n, d]: [f32; 2], v: f32| {
+                *o = if d > 1e-12 { n / d } else { v };
+            };
+            match fine.get(y * w..(y + 1) * w) {
+                Some(fine) => {
+                    for (((o, xt), &[n, d]), &v) in row.iter_mut().zip(&x_taps).zip(fine).zip(vals)
+                    {
+                        let [cn, cd] = bil(xt.i0, xt.i1, xt.t);
+                        ratio(o, [n + lambda * cn, d + lambda * cd], v);
+                    }
+                }
+                None => {
+                    for ((o, xt), &v) in row.iter_mut().zip(&x_taps).zip(vals) {
+                        ratio(o, bil(xt.i0, xt.i1, xt.t), v);
+                    }
                 }
             }
-            None => {
-                for ((o, &(x0, x1, tx)), &v) in row.iter_mut().zip(&x_taps).zip(vals) {
-                    ratio(o, bil(x0, x1, tx), v);
-                }
-            }
-        }
-    });
+        });
     out
 }
 
@@ -2302,14 +2341,10 @@ mod tests {
             let mid = s.len() / 2;
             *s.select_nth_unstable_by(mid, f32::total_cmp).1
         };
+        use rand::{Rng, SeedableRng};
         let n = MEDIAN_BY_HISTOGRAM + 12_345;
-        let mut state = 0x2545_f491_4f6c_dd1du64;
-        let mut next = || {
-            state ^= state << 13;
-            state ^= state >> 7;
-            state ^= state << 17;
-            (state >> 40) as f32 / (1u64 << 24) as f32
-        };
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+        let mut next = || rng.gen::<f32>();
         let cases: Vec<Vec<f32>> = vec![
             // Spread over many octaves, both signs.
             (0..n)
