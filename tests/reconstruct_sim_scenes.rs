@@ -116,13 +116,14 @@ fn outdoor_depth_by_band_and_allfocus_above_the_oracle() {
         f(&all["bad_5pct"]),
         f(&all["bad_25pct"])
     );
-    // Measured 1.29 %, 1.4 %, 21.7 % (23.2 % beyond 5 % with a flat fill, which held the
+    // Measured 1.26 %, 1.4 %, 20.6 % (21.7 % beyond 5 % with confidence² weights in the
+    // smoothing; 23.2 % with a flat fill, which held the
     // ground's bottom rows, unseen by the magnified near frames, at the mean of the rows
     // above; 1.59 %, 1.4 %, 23.4 % before the surface fill; 1.89 %, 2.5 %, 26.9 % before the
     // robust smoothing and the end-of-sweep peak fit).
     assert!(f(&all["abs_rel_median"]) <= 0.015, "{all}");
     assert!(f(&all["bad_25pct"]) <= 0.025, "{all}");
-    assert!(f(&all["bad_5pct"]) <= 0.235, "{all}");
+    assert!(f(&all["bad_5pct"]) <= 0.22, "{all}");
     let near = &band(&r, 1.2)["textured"];
     let mid = &band(&r, 2.0)["textured"];
     eprintln!(
@@ -142,9 +143,10 @@ fn outdoor_depth_by_band_and_allfocus_above_the_oracle() {
 /// frame at the reference's scale). The lens's breathing moves each frame's texture to another
 /// sub-pixel phase, and at 5 m that changes a sampled edge's focus measure by more than the
 /// blur difference between frames does (README, "What the physics allows"); without it the
-/// same reconstruction meets every bound of the paper's-setup issue. Measured: median 0.97 %,
-/// 9.4 % beyond 5 %, textured 1.2–2 m 0.63 %, 2–3.5 m 0.71 %, 3.5–5.5 m 2.37 %; all-in-focus
-/// 44.115 dB against the oracle's 44.117 dB.
+/// same reconstruction meets every bound of the paper's-setup issue. Measured: median 1.00 %,
+/// 10.1 % beyond 5 %, textured 1.2–2 m 0.64 %, 2–3.5 m 0.71 %, 3.5–5.5 m 2.39 %; all-in-focus
+/// at the oracle's 44.117 dB to within 0.01 dB (with confidence² weights in the smoothing:
+/// 0.97 %, 9.4 %, 0.63 %, 0.71 %, 2.37 %).
 #[test]
 fn outdoor_without_breathing_meets_the_papers_setup_bounds() {
     let tmp = tempfile::tempdir().unwrap();
@@ -164,8 +166,10 @@ fn outdoor_without_breathing_meets_the_papers_setup_bounds() {
 }
 
 /// The tabletop (0.35–1.5 m): a wallpapered wall at 1.5 m, a quarter step from the end of
-/// the sweep, behind photo cards, a box, a can and a ball. Measured: median 0.69 %, 13.7 %
-/// beyond 5 %, 6.5 % beyond 25 %, all-in-focus 37.54 dB against the oracle's 36.48 dB. Before
+/// the sweep, behind photo cards, a box, a can and a ball. Measured: median 0.74 %, 12.8 %
+/// beyond 5 %, 5.4 % beyond 25 %, all-in-focus 37.54 dB against the oracle's 36.48 dB
+/// (without the shared photos, as in CI: 0.68 %, 11.8 %, 5.5 %). With confidence² weights in
+/// the smoothing: 0.69 %, 13.7 %, 6.5 % (CI 0.62 %, 12.9 %, 7.0 %). Before
 /// the surface fill: 1.10 %, 24.8 %, 6.8 % (the wall's peak noise kept in blobs the size of
 /// its texture, and the cards' depth spread into it); the downlink issue asks ≤ 1.5 % and
 /// ≤ 8 %. What is left beyond 5 % is mostly the wall's rims along the cards (their focus
@@ -177,14 +181,15 @@ fn tabletop_median_and_outliers_and_allfocus_above_the_oracle() {
     let all = &r["depth"];
     eprintln!("tabletop: {all}");
     assert!(f(&all["abs_rel_median"]) <= 0.008, "{all}");
-    assert!(f(&all["bad_5pct"]) <= 0.15, "{all}");
-    assert!(f(&all["bad_25pct"]) <= 0.075, "{all}");
+    assert!(f(&all["bad_5pct"]) <= 0.14, "{all}");
+    assert!(f(&all["bad_25pct"]) <= 0.065, "{all}");
     let af = &r["allfocus"];
     assert!(f(&af["psnr_db"]) >= f(&af["oracle_psnr_db"]), "{af}");
 }
 
-/// One textured plane slanted over 0.6–3 m. Measured: median 0.40 %, 1.4 % beyond 5 % (the
+/// One textured plane slanted over 0.6–3 m. Measured: median 0.40 %, 1.3 % beyond 5 % (the
 /// downlink issue's bound: 5 %), all-in-focus 43.88 dB against the oracle's 43.55 dB (before:
+/// 1.4 % beyond 5 % with confidence² weights in the smoothing;
 /// 0.42 % and 2.7 % with a flat surface fill, whose wide support reaches the image's far
 /// border one-sided on this slope and held it at its mean there; 0.55 % and 1.9 % without
 /// the fill; 0.58 % and 3.4 % with the fine focus measure alone, no

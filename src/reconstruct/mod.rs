@@ -266,10 +266,14 @@ pub struct DirectParams {
     pub sigma_spatial_px: f32,
     /// Range scale on the guide luma (0–1) of the edge-aware smoothing.
     pub sigma_range: f32,
-    /// Each pixel weighs confidence^p in the depth smoothing: a pixel whose focus curve is
-    /// noise gives way to a confident one (0.1 against 0.6: 36:1 at p = 2, not 6:1). p = 2 by
-    /// measurement with the noise-corrected measure's confidence (p = 3 or 4 cost the tabletop
-    /// and HCI more than they give the outdoor scene).
+    /// Each pixel weighs confidence^p in the depth smoothing, its robust passes and the
+    /// surface fill: a pixel whose focus curve is noise gives way to a confident one (0.1
+    /// against 0.6: 6:1 at p = 1, 36:1 at p = 2). p = 1 by measurement (1024×768, 17 frames;
+    /// beyond 5 %, p = 2 → 1): tabletop 13.7 → 12.8 %, outdoor 21.7 → 20.6 %, slanted plane
+    /// 1.4 → 1.3 %; HCI antinous MSE×100 34.7 → 32.5. At p = 2 a confident object's rim
+    /// outweighs the weakly textured wall behind it across a faint luma edge, 10–20 px deep.
+    /// p = 0.5 or 1.5 are worse than 1 on two of the three scenes; the tabletop's median
+    /// rises a little at p = 1 (0.69 → 0.74 %).
     pub confidence_power: f32,
     /// Confidence ramp [lo, hi] of the map the all-in-focus image is read at: the depth map
     /// above `hi`; below `lo` an edge-aware fill at 8× coarser scale in which such pixels have
@@ -332,7 +336,7 @@ impl Default for DirectParams {
             regularise: true,
             sigma_spatial_px: 8.0,
             sigma_range: 0.08,
-            confidence_power: 2.0,
+            confidence_power: 1.0,
             allfocus_confidence: [0.25, 0.65],
             robust_passes: 1,
             coarse_measure: Some(FocusMeasure::BandEnergy),
