@@ -33,11 +33,14 @@ fn value_range(values: &[f32], counts: fn(f32) -> bool) -> Option<(f32, f32)> {
     if v.is_empty() {
         return None;
     }
-    v.sort_by(f32::total_cmp);
-    let q = |p: f64| v[((v.len() - 1) as f64 * p) as usize];
+    // The two ranks a sort would give, by selection (a full sort of a 6 Mpx map took a
+    // tenth of a second); the lower one is then among the values below the upper.
+    let rank = |p: f64| ((v.len() - 1) as f64 * p) as usize;
+    let (i_lo, i_hi) = (rank(0.02), rank(0.98));
+    let hi = *v.select_nth_unstable_by(i_hi, f32::total_cmp).1;
+    let lo = *v[..=i_hi].select_nth_unstable_by(i_lo, f32::total_cmp).1;
     // A flat range still gets a width that f32 can resolve at its distance.
-    let lo = q(0.02);
-    Some((lo, q(0.98).max(lo + lo.abs().max(1.0) * 1e-4)))
+    Some((lo, hi.max(lo + lo.abs().max(1.0) * 1e-4)))
 }
 
 /// Colour-mapped depth (invalid = black) over a strip with the colour bar and the range's
@@ -221,6 +224,34 @@ mod tests {
         assert_eq!(depth_range_m(&[f32::NAN, 0.0, -1.0]), None);
         let (lo, hi) = depth_range_m(&[1.0, 2.0, f32::INFINITY, 3.0]).unwrap();
         assert!((1.0..=3.0).contains(&lo) && hi > lo);
+    }
+
+    #[test]
+    fn range_is_the_sorted_values_percentiles() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+        for n in [1usize, 2, 3, 50, 51, 10_007] {
+            // Coarse values (many ties), some invalid.
+            let v: Vec<f32> = (0..n)
+                .map(|_| match rng.gen_range(0..10) {
+                    0 => f32::NAN,
+                    1 => -1.0,
+                    _ => (rng.gen_range(1..200) as f32) * 0.01,
+                })
+                .collect();
+            let mut s: Vec<f32> = v.iter().copied().filter(|&d| metric(d)).collect();
+            s.sort_by(f32::total_cmp);
+            let got = depth_range_m(&v);
+            if s.is_empty() {
+                assert_eq!(got, None);
+                continue;
+            }
+            let q = |p: f64| s[((s.len() - 1) as f64 * p) as usize];
+            let (lo, hi) = got.unwrap();
+            assert_eq!(lo.to_bits(), q(0.02).to_bits(), "n = {n}");
+            let want_hi = q(0.98).max(lo + lo.abs().max(1.0) * 1e-4);
+            assert_eq!(hi.to_bits(), want_hi.to_bits(), "n = {n}");
+        }
     }
 
     #[test]

@@ -637,10 +637,14 @@ fn finish_direct(
     timer.lap("peak_refinement");
     progress("regularise", 0, 1);
     let (dio, af_dio) = if p.regularise {
-        let depth_w: Vec<f32> = conf
-            .par_iter()
-            .map(|c| c.powf(p.confidence_power))
-            .collect();
+        // pow(c, 1) is c: no call per pixel at the default power.
+        let depth_w: Vec<f32> = if p.confidence_power == 1.0 {
+            conf.clone()
+        } else {
+            conf.par_iter()
+                .map(|c| c.powf(p.confidence_power))
+                .collect()
+        };
         let [lo, hi] = p.allfocus_confidence;
         let ramp = |c: f32| direct::smoothstep(lo, hi, c);
         let guide = direct::SmoothingGuide::new(state.guide(), win.width, win.height);
