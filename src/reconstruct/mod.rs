@@ -272,8 +272,8 @@ pub struct DirectParams {
     /// beyond 5 %, p = 2 → 1): tabletop 13.7 → 12.8 %, outdoor 21.7 → 20.6 %, slanted plane
     /// 1.4 → 1.3 %; HCI antinous MSE×100 34.7 → 32.5. At p = 2 a confident object's rim
     /// outweighs the weakly textured wall behind it across a faint luma edge, 10–20 px deep.
-    /// p = 0.5 or 1.5 are worse than 1 on two of the three scenes; the tabletop's median
-    /// rises a little at p = 1 (0.69 → 0.74 %).
+    /// p = 0.5, 0.75, 1.25 and 1.5 are each worse than 1 on two of the three; the
+    /// tabletop's median rises a little at p = 1 (0.69 → 0.74 %).
     pub confidence_power: f32,
     /// Confidence ramp [lo, hi] of the map the all-in-focus image is read at: the depth map
     /// above `hi`; below `lo` an edge-aware fill at 8× coarser scale in which such pixels have
