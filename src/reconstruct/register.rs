@@ -514,11 +514,18 @@ fn select_pixels(px: &[[f32; 4]], w: usize, h: usize) -> Vec<[u32; 2]> {
     let q = sample.len() * 3 / 4;
     let (_, &mut t, _) = sample.select_nth_unstable_by(q, f32::total_cmp);
     out.reserve(sample.len() * 7 / 4 + 1);
+    // Branch-free, a chunk at a time: every pixel is written, the count advances where it
+    // passes (a branch on a texture's gradient mispredicts often).
+    const CHUNK: usize = 64;
+    let mut buf = [[0u32; 2]; CHUNK];
     for (y, row) in rows() {
-        for (x, p) in (1u32..).zip(row) {
-            if g2(p) >= t {
-                out.push([x, y]);
+        for (x0, chunk) in (1u32..).step_by(CHUNK).zip(row.chunks(CHUNK)) {
+            let mut n = 0;
+            for (x, p) in (x0..).zip(chunk) {
+                buf[n] = [x, y];
+                n += usize::from(g2(p) >= t);
             }
+            out.extend_from_slice(&buf[..n]);
         }
     }
     out
@@ -554,11 +561,15 @@ fn decimate_row(src: &[f32], row: &mut [f32]) {
             .sum::<f32>()
             / 8.0
     };
-    // Interior columns read 2x − 1 ..= 2x + 2 without clamping.
+    // Interior columns read 2x − 1 ..= 2x + 2 without clamping: the pairs (2x − 1, 2x) and
+    // (2x + 1, 2x + 2), as two strided iterators (which vectorise; a slice per column did not).
     let last = if 2 * nw + 1 < w { nw } else { nw - 1 };
-    for (x, o) in row.iter_mut().enumerate().take(last).skip(1) {
-        let s = &src[2 * x - 1..2 * x + 3];
-        *o = (s[0] + 3.0 * (s[1] + s[2]) + s[3]) / 8.0;
+    let odd = src.get(1..).unwrap_or_default();
+    let pairs = odd
+        .chunks_exact(2)
+        .zip(odd.get(2..).unwrap_or_default().chunks_exact(2));
+    for (o, (p, q)) in row.iter_mut().take(last).skip(1).zip(pairs) {
+        *o = (p[0] + 3.0 * (p[1] + q[0]) + q[1]) / 8.0;
     }
     row[0] = edge(0);
     for (x, o) in row.iter_mut().enumerate().skip(last.max(1)) {
@@ -698,46 +709,65 @@ fn spline_prefilter(img: &mut [f32], w: usize, h: usize) {
             }
         }
     }
-    // Columns: the same recursion as the rows', run on every column at once row by row, so
-    // that it reads memory in order (one column at a time strides through the whole level).
-    // Each column sees the same operations in the same order: the result is the same.
+    // Columns: the same recursion as the rows', run on a strip of columns at once row by row,
+    // so that it reads memory in order (one column at a time strides through the whole
+    // level) and the strip's f64 copy stays in cache (a copy of the whole level does not, and
+    // its fresh pages cost as much as the filter). Each column sees the same operations in the
+    // same order: the result is the same.
     if h < 2 {
         return;
     }
-    let mut c: Vec<f64> = img.iter().map(|&v| v as f64 * 6.0).collect();
-    let mut sum = vec![0f64; w];
-    let mut zk = 1.0;
-    for row in c.chunks_exact(w).take(horizon) {
-        for (s, &v) in sum.iter_mut().zip(row) {
-            *s += zk * v;
-        }
-        zk *= z;
-    }
-    c[..w].copy_from_slice(&sum);
-    for k in 1..h {
-        let (done, rest) = c.split_at_mut(k * w);
-        let prev = &done[(k - 1) * w..];
-        for (v, &p) in rest[..w].iter_mut().zip(prev) {
-            *v += z * p;
-        }
-    }
+    // At most 64 KiB of strip: below the allocator's mmap threshold (128 KiB), so that it
+    // costs no fresh pages either.
+    const MAX_STRIP: usize = 64;
+    let strip = (8192 / h).clamp(8, MAX_STRIP).min(w);
+    let mut c = vec![0f64; h * strip];
+    let mut sum = [0f64; MAX_STRIP];
     let last = z / (z * z - 1.0);
-    {
-        let (done, rest) = c.split_at_mut((h - 1) * w);
-        let prev = &done[(h - 2) * w..];
-        for (v, &p) in rest.iter_mut().zip(prev) {
-            *v = last * (*v + z * p);
+    for x0 in (0..w).step_by(strip) {
+        let sw = strip.min(w - x0);
+        let c = &mut c[..h * sw];
+        for (dst, src) in c.chunks_exact_mut(sw).zip(img.chunks_exact(w)) {
+            for (d, &v) in dst.iter_mut().zip(&src[x0..x0 + sw]) {
+                *d = v as f64 * 6.0;
+            }
         }
-    }
-    for k in (0..h - 1).rev() {
-        let (head, tail) = c.split_at_mut((k + 1) * w);
-        let next = &tail[..w];
-        for (v, &n) in head[k * w..].iter_mut().zip(next) {
-            *v = z * (n - *v);
+        let sum = &mut sum[..sw];
+        sum.fill(0.0);
+        let mut zk = 1.0;
+        for row in c.chunks_exact(sw).take(horizon) {
+            for (s, &v) in sum.iter_mut().zip(row) {
+                *s += zk * v;
+            }
+            zk *= z;
         }
-    }
-    for (o, &v) in img.iter_mut().zip(&c) {
-        *o = v as f32;
+        c[..sw].copy_from_slice(sum);
+        for k in 1..h {
+            let (done, rest) = c.split_at_mut(k * sw);
+            let prev = &done[(k - 1) * sw..];
+            for (v, &p) in rest[..sw].iter_mut().zip(prev) {
+                *v += z * p;
+            }
+        }
+        {
+            let (done, rest) = c.split_at_mut((h - 1) * sw);
+            let prev = &done[(h - 2) * sw..];
+            for (v, &p) in rest.iter_mut().zip(prev) {
+                *v = last * (*v + z * p);
+            }
+        }
+        for k in (0..h - 1).rev() {
+            let (head, tail) = c.split_at_mut((k + 1) * sw);
+            let next = &tail[..sw];
+            for (v, &n) in head[k * sw..].iter_mut().zip(next) {
+                *v = z * (n - *v);
+            }
+        }
+        for (src, dst) in c.chunks_exact(sw).zip(img.chunks_exact_mut(w)) {
+            for (o, &v) in dst[x0..x0 + sw].iter_mut().zip(src) {
+                *o = v as f32;
+            }
+        }
     }
 }
 
@@ -1604,7 +1634,7 @@ mod tests {
     #[test]
     fn decimation_is_the_separable_1331_filter_with_clamped_borders() {
         // Odd sizes: the last output column and row reach past the border.
-        for (w, h) in [(37, 23), (8, 6), (3, 2)] {
+        for (w, h) in [(37, 23), (8, 6), (3, 2), (2, 5), (1, 1)] {
             let img: Vec<f32> = (0..w * h)
                 .map(|i| ((i * 7919) % 101) as f32 / 101.0)
                 .collect();
@@ -1622,6 +1652,24 @@ mod tests {
                         }
                     }
                     assert!((out[y * nw + x] - v).abs() < 1e-6, "{w}x{h} at ({x}, {y})");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn spline_coefficients_interpolate_the_samples() {
+        // Wider than one strip of the column pass, with a partial last strip.
+        for (w, h) in [(150, 37), (70, 9), (5, 4)] {
+            let img: Vec<f32> = (0..w * h)
+                .map(|i| ((i * 7919) % 101) as f32 / 101.0)
+                .collect();
+            let mut coef = img.clone();
+            spline_prefilter(&mut coef, w, h);
+            for y in 1..h - 2 {
+                for x in 1..w - 2 {
+                    let v = spline_at(&coef, w, h, x as f64, y as f64);
+                    assert!((v - img[y * w + x]).abs() < 1e-4, "{w}x{h} at ({x}, {y})");
                 }
             }
         }
