@@ -610,6 +610,31 @@ pub fn evaluate(
                 bands_m
             )),
         );
+        // Split by whether the frame in focus at the true depth sees the pixel at all.
+        let g = StackGeometry::from_stack(stack)?;
+        let warps = registered_warps(out_dir)
+            .filter(|v| v.len() == g.frames.len())
+            .unwrap_or_else(|| g.warps());
+        let unseen = unseen_in_focus(&td.data, &g.dioptres(), &warps, w, h);
+        let seen: Vec<bool> = unseen.iter().map(|&u| !u).collect();
+        report.insert(
+            "unseen_in_focus_fraction".into(),
+            json!(unseen.iter().filter(|&&u| u).count() as f64 / (w * h).max(1) as f64),
+        );
+        report.insert(
+            "depth_unseen_in_focus".into(),
+            json!(depth_metrics(
+                &pred_depth.data,
+                &td.data,
+                w,
+                h,
+                Some(&unseen)
+            )),
+        );
+        report.insert(
+            "depth_seen_in_focus".into(),
+            json!(depth_metrics(&pred_depth.data, &td.data, w, h, Some(&seen))),
+        );
     }
     if let Some(p) = &truth.disparity_px {
         let gt = imageio::read_pfm(p)?;
@@ -720,6 +745,7 @@ pub fn evaluate(
             "disparity bumpiness": "the same on the disparity error (px per px²)",
             "mse_x100": "mean squared disparity error (px²) ×100",
             "badpix_*": "percent of pixels whose disparity error exceeds the threshold (px)",
+            "unseen_in_focus_fraction, depth_unseen_in_focus, depth_seen_in_focus": "pixels that the frame focused nearest to their true depth does not cover (under the registered warps), their share, and depth metrics over them and over the rest",
             "depth_edges": "halo_width_px and blur_diameter_px in pixels; bad_rate_by_distance[k] is the bad-pixel rate at bad_rate_distance_px[k] px from the nearest depth edge",
             "psnr_db": "decibels (peak 1)",
         }),
@@ -781,6 +807,38 @@ fn registered_warps(out_dir: &Path) -> Option<Vec<Warp>> {
         .collect()
 }
 
+/// The frame focused nearest (in dioptres `d`) to true depth `z_m`; None where the truth has
+/// no depth.
+fn nearest_focus(z_m: f32, d: &[f64]) -> Option<usize> {
+    if !(z_m.is_finite() && z_m > 0.0) {
+        return None;
+    }
+    let dz = 1.0 / z_m as f64;
+    (0..d.len()).min_by(|&a, &b| (d[a] - dz).abs().total_cmp(&(d[b] - dz).abs()))
+}
+
+/// Pixels that the frame focused nearest to their true depth does not see (a magnified frame
+/// sees less of the scene than the reference; `warps` map reference pixels into the frames):
+/// focus cannot measure their depth, only bound it or fill it in from neighbours. Choosing the
+/// widest frame as the reference keeps the whole field of view at this price.
+pub fn unseen_in_focus(
+    truth_depth_m: &[f32],
+    dioptres: &[f64],
+    warps: &[Warp],
+    w: usize,
+    h: usize,
+) -> Vec<bool> {
+    truth_depth_m
+        .iter()
+        .enumerate()
+        .map(|(i, &z)| {
+            nearest_focus(z, dioptres)
+                .and_then(|k| warps.get(k))
+                .is_some_and(|wp| !wp.covers(i % w, i / w, w, h))
+        })
+        .collect()
+}
+
 /// The per-pixel oracle all-in-focus image: each pixel from the registered frame whose focus
 /// (in dioptres) is nearest to the true depth, registered as the reconstruction did (`warps`,
 /// else the manifest's optics).
@@ -803,17 +861,7 @@ pub fn oracle_allfocus(
     // same registration and interpolation as the reconstruction's composition.
     let nearest: Vec<f32> = truth_depth_m
         .iter()
-        .map(|&z| {
-            if z.is_finite() && z > 0.0 {
-                let dz = 1.0 / z as f64;
-                d.iter()
-                    .copied()
-                    .min_by(|a, b| (a - dz).abs().total_cmp(&(b - dz).abs()))
-                    .unwrap_or(f64::NAN) as f32
-            } else {
-                f32::NAN
-            }
-        })
+        .map(|&z| nearest_focus(z, &d).map_or(f32::NAN, |k| d[k] as f32))
         .collect();
     Ok(crate::reconstruct::allfocus::compose(
         &frames,
@@ -828,6 +876,29 @@ pub fn oracle_allfocus(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn unseen_in_focus_is_the_border_a_magnified_frame_misses() {
+        // Frame 0 (0.5 m) is magnified 1.2× about the centre of a 21×11 image, frame 1 (1 m)
+        // is the reference: frame 0 covers x within (10 ± 10/1.2), y within (5 ± 5/1.2).
+        let (w, h) = (21, 11);
+        let warps = [Warp::scaling(1.2, [10.0, 5.0]), Warp::IDENTITY];
+        let d = [2.0, 1.0];
+        let near = vec![0.5f32; w * h];
+        let m = unseen_in_focus(&near, &d, &warps, w, h);
+        for y in 0..h {
+            for x in 0..w {
+                let inside =
+                    (x as f64 - 10.0).abs() * 1.2 <= 10.0 && (y as f64 - 5.0).abs() * 1.2 <= 5.0;
+                assert_eq!(m[y * w + x], !inside, "({x}, {y})");
+            }
+        }
+        assert!(m[0] && !m[5 * w + 10]);
+        // In focus in the reference, or without a true depth: seen (nothing to miss).
+        let mut far = vec![1.1f32; w * h];
+        far[0] = f32::NAN;
+        assert!(unseen_in_focus(&far, &d, &warps, w, h).iter().all(|&u| !u));
+    }
 
     #[test]
     fn halo_width_is_how_far_the_foreground_bleeds() {

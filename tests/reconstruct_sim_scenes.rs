@@ -173,7 +173,8 @@ fn outdoor_without_breathing_meets_the_papers_setup_bounds() {
 /// the surface fill: 1.10 %, 24.8 %, 6.8 % (the wall's peak noise kept in blobs the size of
 /// its texture, and the cards' depth spread into it); the downlink issue asks ≤ 1.5 % and
 /// ≤ 8 %. What is left beyond 5 % is mostly the wall's rims along the cards (their focus
-/// windows see the cards' edges) and the table's front edge.
+/// windows see the cards' edges) and the table's front edge, which the frames focused on it
+/// do not see (`depth_unseen_in_focus`).
 #[test]
 fn tabletop_median_and_outliers_and_allfocus_above_the_oracle() {
     let tmp = tempfile::tempdir().unwrap();
@@ -183,6 +184,14 @@ fn tabletop_median_and_outliers_and_allfocus_above_the_oracle() {
     assert!(f(&all["abs_rel_median"]) <= 0.008, "{all}");
     assert!(f(&all["bad_5pct"]) <= 0.14, "{all}");
     assert!(f(&all["bad_25pct"]) <= 0.065, "{all}");
+    // The table's front edge lies in the border strip that its in-focus (magnified) frames
+    // miss: 2.85 % of the pixels, measured; the rest are 10.7 % beyond 5 % (shared photos).
+    let unseen = f(&r["unseen_in_focus_fraction"]);
+    assert!((0.02..0.04).contains(&unseen), "{unseen}");
+    let (u, s) = (&r["depth_unseen_in_focus"], &r["depth_seen_in_focus"]);
+    let bad = |m: &serde_json::Value| f(&m["bad_5pct"]) * f(&m["pixels"]);
+    assert!((bad(u) + bad(s) - bad(all)).abs() < 1.0, "{u} {s}");
+    assert!(f(&s["bad_5pct"]) <= 0.12, "{s}");
     let af = &r["allfocus"];
     assert!(f(&af["psnr_db"]) >= f(&af["oracle_psnr_db"]), "{af}");
 }
