@@ -116,7 +116,8 @@ fn outdoor_depth_by_band_and_allfocus_above_the_oracle() {
         f(&all["bad_5pct"]),
         f(&all["bad_25pct"])
     );
-    // Measured 1.26 %, 1.4 %, 20.6 % (21.7 % beyond 5 % with confidence² weights in the
+    // Measured 1.26 %, 1.4 %, 20.2 % (20.6 % with the end-of-sweep curve width from the three
+    // frames next to each end, not the one; 21.7 % beyond 5 % with confidence² weights in the
     // smoothing; 23.2 % with a flat fill, which held the
     // ground's bottom rows, unseen by the magnified near frames, at the mean of the rows
     // above; 1.59 %, 1.4 %, 23.4 % before the surface fill; 1.89 %, 2.5 %, 26.9 % before the
@@ -166,9 +167,10 @@ fn outdoor_without_breathing_meets_the_papers_setup_bounds() {
 }
 
 /// The tabletop (0.35–1.5 m): a wallpapered wall at 1.5 m, a quarter step from the end of
-/// the sweep, behind photo cards, a box, a can and a ball. Measured: median 0.74 %, 12.8 %
-/// beyond 5 %, 5.4 % beyond 25 %, all-in-focus 37.54 dB against the oracle's 36.48 dB
-/// (without the shared photos, as in CI: 0.68 %, 11.8 %, 5.5 %). With confidence² weights in
+/// the sweep, behind photo cards, a box, a can and a ball. Measured: median 0.71 %, 12.6 %
+/// beyond 5 %, 5.4 % beyond 25 %, all-in-focus 37.54 dB against the oracle's 36.48 dB (0.74 %
+/// and 12.8 % with the end-of-sweep curve width from three frames next to the end, not one;
+/// without the shared photos, as in CI, then: 0.68 %, 11.8 %, 5.5 %). With confidence² weights in
 /// the smoothing: 0.69 %, 13.7 %, 6.5 % (CI 0.62 %, 12.9 %, 7.0 %). Before
 /// the surface fill: 1.10 %, 24.8 %, 6.8 % (the wall's peak noise kept in blobs the size of
 /// its texture, and the cards' depth spread into it); the downlink issue asks ≤ 1.5 % and
@@ -185,7 +187,7 @@ fn tabletop_median_and_outliers_and_allfocus_above_the_oracle() {
     assert!(f(&all["bad_5pct"]) <= 0.14, "{all}");
     assert!(f(&all["bad_25pct"]) <= 0.065, "{all}");
     // The table's front edge lies in the border strip that its in-focus (magnified) frames
-    // miss: 2.85 % of the pixels, measured; the rest are 10.7 % beyond 5 % (shared photos).
+    // miss: 2.85 % of the pixels, measured; the rest are 10.4 % beyond 5 % (shared photos).
     let unseen = f(&r["unseen_in_focus_fraction"]);
     assert!((0.02..0.04).contains(&unseen), "{unseen}");
     let (u, s) = (&r["depth_unseen_in_focus"], &r["depth_seen_in_focus"]);

@@ -1210,13 +1210,21 @@ impl FocusState {
         let d: Vec<f32> = dioptres.iter().map(|&v| v as f32).collect();
         let last = d.len().saturating_sub(1);
         let e = 1e-3 * floor;
-        // The focus curve's width near each end of the sweep, for peaks at an end frame.
-        let widths = self.curve_widths_sq(
-            &d,
-            fit,
-            e,
-            [1..4.min(last), last.saturating_sub(3).max(1)..last],
-        );
+        // The focus curve's width near each end of the sweep, for peaks at an end frame: from
+        // the peaks at the frame next to the end (the surfaces that peak at the end frame
+        // mostly peak there too, and the width belongs to their texture), from the three
+        // frames next to it where fewer than 64 peak there. Measured (1024×768, 17 frames,
+        // beyond 5 %): tabletop 12.81 → 12.58 %, outdoor 20.57 → 20.24 % (far band's textured
+        // median 5.36 → 5.26 %); slanted plane (1.30 %) and HCI antinous unchanged.
+        let near = |r: usize| 1..(1 + r).min(last);
+        let far = |r: usize| last.saturating_sub(r).max(1)..last;
+        let mut widths = self.curve_widths_sq(&d, fit, e, [near(1), far(1)]);
+        if widths.contains(&None) {
+            let wide = self.curve_widths_sq(&d, fit, e, [near(3), far(3)]);
+            for (w, v) in widths.iter_mut().zip(wide) {
+                *w = w.or(v);
+            }
+        }
         let mut dio = vec![0f32; self.best_v.len()];
         let mut conf = vec![0f32; self.best_v.len()];
         dio.par_iter_mut()
