@@ -541,6 +541,8 @@ pub fn evaluate(
     let truth = stack.truth.clone().unwrap_or_default();
     let mut report = serde_json::Map::new();
     let pred_depth = imageio::read_depth_m(&out_dir.join("depth_m.pfm"))?;
+    // The warps the reconstruction registered its frames with (report.json), read once.
+    let registered = registered_warps(out_dir);
     if (pred_depth.width, pred_depth.height) != (w, h) {
         return Err(EvalError::Mismatch(format!(
             "depth_m.pfm is {}x{}, the stack is {w}x{h}",
@@ -612,7 +614,8 @@ pub fn evaluate(
         );
         // Split by whether the frame in focus at the true depth sees the pixel at all.
         let g = StackGeometry::from_stack(stack)?;
-        let warps = registered_warps(out_dir)
+        let warps = registered
+            .clone()
             .filter(|v| v.len() == g.frames.len())
             .unwrap_or_else(|| g.warps());
         let unseen = unseen_in_focus(&td.data, &g.dioptres(), &warps, w, h);
@@ -675,7 +678,7 @@ pub fn evaluate(
             "ssim": ssim(&p, &t, w, h, af.channels),
         });
         if let Some(td) = &truth_depth {
-            let oracle = oracle_allfocus(stack, &td.data, registered_warps(out_dir).as_deref())?;
+            let oracle = oracle_allfocus(stack, &td.data, registered.as_deref())?;
             afj["oracle_psnr_db"] = json!(psnr(&oracle, &t));
             afj["oracle_ssim"] = json!(ssim(&oracle, &t, w, h, af.channels));
             afj["reference_frame_psnr_db"] = json!(psnr(

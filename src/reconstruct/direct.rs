@@ -1216,15 +1216,13 @@ impl FocusState {
         // frames next to it where fewer than 64 peak there. Measured (1024×768, 17 frames,
         // beyond 5 %): tabletop 12.81 → 12.58 %, outdoor 20.57 → 20.24 % (far band's textured
         // median 5.36 → 5.26 %); slanted plane (1.30 %) and HCI antinous unchanged.
-        let near = |r: usize| 1..(1 + r).min(last);
-        let far = |r: usize| last.saturating_sub(r).max(1)..last;
-        let mut widths = self.curve_widths_sq(&d, fit, e, [near(1), far(1)]);
-        if widths.contains(&None) {
-            let wide = self.curve_widths_sq(&d, fit, e, [near(3), far(3)]);
-            for (w, v) in widths.iter_mut().zip(wide) {
-                *w = w.or(v);
-            }
-        }
+        let widths = self.curve_widths_sq(
+            &d,
+            fit,
+            e,
+            [1..4.min(last), last.saturating_sub(3).max(1)..last],
+            [1, last.saturating_sub(1)],
+        );
         let mut dio = vec![0f32; self.best_v.len()];
         let mut conf = vec![0f32; self.best_v.len()];
         dio.par_iter_mut()
@@ -1305,17 +1303,19 @@ impl FocusState {
 }
 
 impl FocusState {
-    /// Median squared width (dioptres²) of the focus curves peaking inside the sweep at a
-    /// frame in each of `ranges`, from the three-sample fit of the model: σ² of the Gaussian,
-    /// γ² of the Lorentzian. Only confident, cleanly bracketed peaks count (every 4th pixel,
-    /// enough for a median); `None` for models without a width or with fewer than 64 such
-    /// peaks. One pass over the maps for both ranges.
+    /// Median squared width (dioptres²) of the focus curves peaking inside the sweep at frame
+    /// `prefer[j]`, else (fewer than 64 such peaks) at any frame of `ranges[j]`, from the
+    /// three-sample fit of the model: σ² of the Gaussian, γ² of the Lorentzian. Only
+    /// confident, cleanly bracketed peaks count (every 4th pixel, enough for a median); `None`
+    /// for models without a width or with fewer than 64 such peaks in the range. One pass over
+    /// the maps for both ranges.
     fn curve_widths_sq(
         &self,
         d: &[f32],
         fit: PeakFit,
         e: f32,
         ranges: [std::ops::Range<usize>; 2],
+        prefer: [usize; 2],
     ) -> [Option<f32>; 2] {
         if !matches!(fit, PeakFit::Gaussian | PeakFit::Lorentzian) || d.len() < 3 {
             return [None, None];
@@ -1356,10 +1356,10 @@ impl FocusState {
                     if inside.contains(&true) && k > 0 && k + 1 < d.len() {
                         if let Some(w2) = width_at(i, k) {
                             if inside[0] {
-                                near.push(w2);
+                                near.push((w2, k == prefer[0]));
                             }
                             if inside[1] {
-                                far.push(w2);
+                                far.push((w2, k == prefer[1]));
                             }
                         }
                     }
@@ -1375,7 +1375,14 @@ impl FocusState {
                 },
             );
         // The median is that of the set: the order in which the pieces came does not matter.
-        [near, far].map(|w2| (w2.len() >= 64).then(|| median(&w2)))
+        [near, far].map(|set| {
+            let at: Vec<f32> = set.iter().filter(|p| p.1).map(|p| p.0).collect();
+            if at.len() >= 64 {
+                return Some(median(&at));
+            }
+            let all: Vec<f32> = set.iter().map(|p| p.0).collect();
+            (all.len() >= 64).then(|| median(&all))
+        })
     }
 }
 
