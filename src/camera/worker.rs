@@ -30,6 +30,15 @@ fn init_aravis() {
     });
 }
 
+/// Aravis's device creation (the GenICam XML parse) and its discovery list are not thread-safe
+/// (AravisProject/aravis#159, #164: two `arv_gv_device_new` at once corrupt its DOM and can
+/// crash the process), so every camera thread opens and discovers under this one lock.
+/// Opening is rare and short next to streaming, which needs no lock (one thread per camera).
+fn open_lock() -> std::sync::MutexGuard<'static, ()> {
+    static OPEN: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    OPEN.lock().unwrap_or_else(|p| p.into_inner())
+}
+
 fn glib_err(feature: &'static str) -> impl Fn(aravis::glib::Error) -> CameraError {
     move |e| CameraError::Config {
         feature,
@@ -281,6 +290,7 @@ impl Worker {
             },
             other => other.clone(),
         };
+        let opening = open_lock();
         let (camera, address) = match &device {
             DeviceSelector::Ip(ip) => {
                 let local = local_address_towards(*ip).map_err(|e| open_err(e.to_string()))?;
@@ -306,6 +316,7 @@ impl Worker {
                 None,
             ),
         };
+        drop(opening);
         let lost = Arc::new(AtomicBool::new(false));
         if let Some(device) = camera.device() {
             let flag = lost.clone();
@@ -468,18 +479,17 @@ impl Worker {
 /// Resolve a serial number through discovery: GigE devices to their address (opened
 /// directly), others to their device id. Aravis's device list is global state: one at a time.
 fn find_by_serial(serial: &str) -> Option<DeviceSelector> {
-    static LIST: std::sync::Mutex<()> = std::sync::Mutex::new(());
-    let _guard = LIST.lock().unwrap_or_else(|p| p.into_inner());
+    let _guard = open_lock();
     let text = |p: *const std::ffi::c_char| {
         // SAFETY: Aravis returns NUL-terminated strings owned by its device list (or NULL),
-        // valid until the next update, which the lock excludes.
+        // valid until the next update, which `open_lock` excludes.
         (!p.is_null()).then(|| {
             unsafe { std::ffi::CStr::from_ptr(p) }
                 .to_string_lossy()
                 .into_owned()
         })
     };
-    // SAFETY: plain calls into Aravis's device list, serialised by `LIST`.
+    // SAFETY: plain calls into Aravis's device list, serialised by `open_lock`.
     unsafe {
         aravis_sys::arv_update_device_list();
         for i in 0..aravis_sys::arv_get_n_devices() {
