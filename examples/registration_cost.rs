@@ -6,6 +6,7 @@
 //!
 //! `cargo run --release --example registration_cost -- [RUNS]` (default 15 of each; medians).
 
+use std::collections::BTreeMap;
 use std::error::Error;
 use std::time::Instant;
 
@@ -31,11 +32,22 @@ fn main() -> Result<(), Box<dyn Error>> {
         .map(|k| stack.source.load(k))
         .collect::<Result<Vec<_>, _>>()?;
     let (mut with, mut without, mut alone) = (vec![], vec![], vec![]);
+    // Each stage's times (ms) per setting, to show where the difference lies.
+    let mut stages: [BTreeMap<String, Vec<f64>>; 2] = Default::default();
     for _ in 0..runs {
-        for (p, times) in [(&auto, &mut with), (&optics, &mut without)] {
+        for (j, (p, times)) in [(&auto, &mut with), (&optics, &mut without)]
+            .into_iter()
+            .enumerate()
+        {
             let t = Instant::now();
             let out = reconstruct::reconstruct(&stack.source, p, &mut |_, _, _| {})?;
             times.push(t.elapsed().as_secs_f64() * 1e3);
+            for s in &out.timings {
+                stages[j]
+                    .entry(s.stage.clone())
+                    .or_default()
+                    .push(s.wall_s * 1e3);
+            }
             std::hint::black_box(out);
         }
         let t = Instant::now();
@@ -49,5 +61,13 @@ fn main() -> Result<(), Box<dyn Error>> {
          registration auto {a:.1} ms, optics {o:.1} ms: +{:.1} % (register_frames alone {r:.1} ms)",
         100.0 * (a / o - 1.0)
     );
+    let [mut auto_stages, mut optics_stages] = stages;
+    for (stage, t_auto) in auto_stages.iter_mut() {
+        let t_optics = optics_stages.get_mut(stage).map_or(f64::NAN, |v| median(v));
+        println!(
+            "  {stage:<16} auto {:7.1} ms  optics {t_optics:7.1} ms",
+            median(t_auto)
+        );
+    }
     Ok(())
 }
