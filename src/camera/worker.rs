@@ -33,7 +33,9 @@ fn init_aravis() {
 /// Aravis's device creation (the GenICam XML parse) and its discovery list are not thread-safe
 /// (AravisProject/aravis#159, #164: two `arv_gv_device_new` at once corrupt its DOM and can
 /// crash the process), so every camera thread opens and discovers under this one lock.
-/// Opening is rare and short next to streaming, which needs no lock (one thread per camera).
+/// Opening is rare and short next to streaming, which needs no lock (one thread per camera);
+/// an open that waits on an unreachable camera holds it for Aravis's timeout, which only
+/// delays another camera's open (a daemon drives one camera; tests open several at once).
 fn open_lock() -> std::sync::MutexGuard<'static, ()> {
     static OPEN: std::sync::Mutex<()> = std::sync::Mutex::new(());
     OPEN.lock().unwrap_or_else(|p| p.into_inner())

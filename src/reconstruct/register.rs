@@ -1215,9 +1215,10 @@ fn align_pair(
             // The residual after alignment, and with the optics' warp (same photometry).
             let rms = |mm: &Model, stride| rms_residual(tl, ml, cl, corner, mm, stride);
             fit.residual = converged.unwrap_or_else(|| rms(&m, 1));
-            // The optics' residual on every 4th selected pixel (tens of thousands at the
-            // finest level): within 1.3 % of all pixels' on the sim scenes, for a test that
-            // asks for 5 %, every frame's source unchanged; registration 5–7 % cheaper.
+            // The optics' residual on every 4th selected pixel (≈ 12 000 of the finest
+            // level's 49 000 at 1024×768): within 1.3 % of all pixels' on the sim scenes, for
+            // a test that asks for 5 %, every frame's source unchanged; registration 5–7 %
+            // cheaper.
             fit.residual_start = rms(
                 &Model {
                     scale: scale0,
