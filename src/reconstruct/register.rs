@@ -424,20 +424,94 @@ struct Level {
     coef: Vec<f32>,
 }
 
+/// Buffers of pyramids no longer read, for the next ones: a level's fresh buffers cost a page
+/// fault per 4 KiB on first touch (on the sim stack, 60 % of the whole direct path's faults
+/// and ≈ 15 ms of its registration), reused ones only their writes.
+#[derive(Default)]
+pub struct Spare(std::sync::Mutex<SpareBufs>);
+
+#[derive(Default)]
+struct SpareBufs {
+    f32s: Vec<Vec<f32>>,
+    px: Vec<Vec<[f32; 4]>>,
+    sel: Vec<Vec<[u32; 2]>>,
+}
+
+/// At most this many buffers of each kind are kept.
+const SPARE_MAX: usize = 64;
+
+/// The smallest of `bufs` that holds `n` items (emptied), else a new one.
+fn best_fit<T>(bufs: &mut Vec<Vec<T>>, n: usize) -> Vec<T> {
+    let fit = (0..bufs.len())
+        .filter(|&i| bufs[i].capacity() >= n)
+        .min_by_key(|&i| bufs[i].capacity());
+    let mut v = fit.map_or_else(|| Vec::with_capacity(n), |i| bufs.swap_remove(i));
+    v.clear();
+    v
+}
+
+impl Spare {
+    fn bufs(&self) -> std::sync::MutexGuard<'_, SpareBufs> {
+        self.0
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner)
+    }
+    /// `n` zeros.
+    fn f32s(&self, n: usize) -> Vec<f32> {
+        let mut v = best_fit(&mut self.bufs().f32s, n);
+        v.resize(n, 0.0);
+        v
+    }
+    /// Empty, with room for `n`.
+    fn px(&self, n: usize) -> Vec<[f32; 4]> {
+        best_fit(&mut self.bufs().px, n)
+    }
+    fn sel(&self, n: usize) -> Vec<[u32; 2]> {
+        best_fit(&mut self.bufs().sel, n)
+    }
+    /// Keep a pyramid's buffers for the next ones.
+    fn retire(&self, levels: Vec<Level>) {
+        let mut b = self.bufs();
+        for l in levels {
+            if l.coef.capacity() > 0 && b.f32s.len() < SPARE_MAX {
+                b.f32s.push(l.coef);
+            }
+            if l.px.capacity() > 0 && b.px.len() < SPARE_MAX {
+                b.px.push(l.px);
+            }
+            if l.sel.capacity() > 0 && b.sel.len() < SPARE_MAX {
+                b.sel.push(l.sel);
+            }
+        }
+    }
+}
+
 /// Luma pyramid: level 0 is the frame, each next level a [1 3 3 1]/8 decimation by 2 (level-l
 /// pixel i sits at level-0 coordinate (i + ½)·2^l − ½).
-fn pyramid(luma: Vec<f32>, w: usize, h: usize, finest: usize, levels: usize) -> Vec<Level> {
-    build_levels(Vec::with_capacity(levels + 1), (luma, w, h), finest, levels)
+fn pyramid(
+    luma: Vec<f32>,
+    (w, h): (usize, usize),
+    finest: usize,
+    levels: usize,
+    spare: &Spare,
+) -> Vec<Level> {
+    build_levels(
+        Vec::with_capacity(levels + 1),
+        (luma, w, h),
+        finest,
+        levels,
+        spare,
+    )
 }
 
 /// The pyramid of a frame, its luma read from the frame: as [`pyramid`] of its luma (the same
 /// values), without a full-resolution luma image where level 0 is not used.
-fn pyramid_of_frame(img: &Image, finest: usize, levels: usize) -> Vec<Level> {
+fn pyramid_of_frame(img: &Image, finest: usize, levels: usize, spare: &Spare) -> Vec<Level> {
     let (w, h) = (img.width, img.height);
     if finest == 0 || levels == 0 {
-        let mut luma = vec![0f32; w * h];
+        let mut luma = spare.f32s(w * h);
         Warp::IDENTITY.luma_into(img, 0..h, 0..w, &mut luma);
-        return pyramid(luma, w, h, finest, levels);
+        return pyramid(luma, (w, h), finest, levels, spare);
     }
     let mut out = Vec::with_capacity(levels + 1);
     out.push(Level {
@@ -447,7 +521,7 @@ fn pyramid_of_frame(img: &Image, finest: usize, levels: usize) -> Vec<Level> {
         sel: Vec::new(),
         coef: Vec::new(),
     });
-    build_levels(out, decimate_frame(img), finest, levels)
+    build_levels(out, decimate_frame(img, spare), finest, levels, spare)
 }
 
 /// Levels `out.len() ..= levels`, from `cur` (the image of level `out.len()`).
@@ -456,20 +530,28 @@ fn build_levels(
     mut cur: (Vec<f32>, usize, usize),
     finest: usize,
     levels: usize,
+    spare: &Spare,
 ) -> Vec<Level> {
     for l in out.len()..=levels {
         let (img, w, h) = cur;
         if l < levels {
-            cur = decimate(&img, w, h);
+            cur = decimate(&img, w, h, spare);
         } else {
             cur = (Vec::new(), 0, 0);
         }
         // Levels finer than the finest one used are only a step on the way down.
         let (px, sel, coef) = if l < finest {
+            spare.retire(vec![Level {
+                w,
+                h,
+                px: Vec::new(),
+                sel: Vec::new(),
+                coef: img,
+            }]);
             (Vec::new(), Vec::new(), Vec::new())
         } else {
-            let px = level_pixels(&img, w, h);
-            let sel = select_pixels(&px, w, h);
+            let px = level_pixels(&img, w, h, spare.px(w * h));
+            let sel = select_pixels(&px, w, h, spare.sel(w * h / 4 + 1));
             let mut coef = img;
             spline_prefilter(&mut coef, w, h);
             (px, sel, coef)
@@ -487,13 +569,13 @@ fn build_levels(
 
 /// Template pixels off the border: all of them on levels up to `SELECT_ABOVE_PX`, else those
 /// whose squared gradient reaches the 75th percentile.
-fn select_pixels(px: &[[f32; 4]], w: usize, h: usize) -> Vec<[u32; 2]> {
+fn select_pixels(px: &[[f32; 4]], w: usize, h: usize, mut out: Vec<[u32; 2]>) -> Vec<[u32; 2]> {
     const SELECT_ABOVE_PX: usize = 40_000;
     let g2 = |p: &[f32; 4]| p[1].powi(2) + p[2].powi(2);
     // The inner pixels' rows (x = 1 .. w − 1), with their y.
     let rows =
         || (1..h.saturating_sub(1)).map(move |y| (y as u32, &px[y * w + 1..(y + 1) * w - 1]));
-    let mut out = Vec::new();
+    out.clear();
     if w < 3 || h < 3 {
         return out;
     }
@@ -531,18 +613,20 @@ fn select_pixels(px: &[[f32; 4]], w: usize, h: usize) -> Vec<[u32; 2]> {
     out
 }
 
-fn decimate(img: &[f32], w: usize, h: usize) -> (Vec<f32>, usize, usize) {
-    decimate_columns((w / 2).max(1), h, |y, row| {
+fn decimate(img: &[f32], w: usize, h: usize, spare: &Spare) -> (Vec<f32>, usize, usize) {
+    let nw = (w / 2).max(1);
+    decimate_columns(nw, h, spare.f32s(nw * (h / 2).max(1)), |y, row| {
         decimate_row(&img[y * w..(y + 1) * w], row)
     })
 }
 
 /// [`decimate`] of a frame's luma, converted one row at a time (no full-resolution luma
 /// image: for a frame whose finest level used is coarser than the frame itself).
-fn decimate_frame(img: &Image) -> (Vec<f32>, usize, usize) {
+fn decimate_frame(img: &Image, spare: &Spare) -> (Vec<f32>, usize, usize) {
     let (w, h) = (img.width, img.height);
     let mut line = vec![0f32; w];
-    decimate_columns((w / 2).max(1), h, |y, row| {
+    let nw = (w / 2).max(1);
+    decimate_columns(nw, h, spare.f32s(nw * (h / 2).max(1)), |y, row| {
         Warp::IDENTITY.luma_into(img, y..y + 1, 0..w, &mut line);
         decimate_row(&line, row);
     })
@@ -579,16 +663,19 @@ fn decimate_row(src: &[f32], row: &mut [f32]) {
 
 /// [1 3 3 1]/8 down the columns of `h` rows of `nw` pixels, row `y` written by `row(y, dst)`
 /// (already decimated along x) when first read. Four rows are kept, not the whole
-/// half-width image: an output row shares two of its four with the next.
+/// half-width image: an output row shares two of its four with the next. `out`: nw × h/2
+/// zeros.
 fn decimate_columns(
     nw: usize,
     h: usize,
+    mut out: Vec<f32>,
     mut row: impl FnMut(usize, &mut [f32]),
 ) -> (Vec<f32>, usize, usize) {
     let nh = (h / 2).max(1);
     let k = [1.0f32, 3.0, 3.0, 1.0];
     let at = |i: isize| i.clamp(0, h as isize - 1) as usize;
-    let mut out = vec![0f32; nw * nh];
+    out.clear();
+    out.resize(nw * nh, 0.0);
     // Input row i lives in slot i % 4: one output row's rows (at most four consecutive
     // indices) never share a slot.
     let mut ring = vec![0f32; 4 * nw];
@@ -612,8 +699,9 @@ fn decimate_columns(
 
 /// Per pixel: luma, central-difference gradients and 5-point Laplacian (zero on the border),
 /// interleaved (see [`Level::px`]).
-fn level_pixels(img: &[f32], w: usize, h: usize) -> Vec<[f32; 4]> {
-    let mut px: Vec<[f32; 4]> = img.iter().map(|&v| [v, 0.0, 0.0, 0.0]).collect();
+fn level_pixels(img: &[f32], w: usize, h: usize, mut px: Vec<[f32; 4]>) -> Vec<[f32; 4]> {
+    px.clear();
+    px.extend(img.iter().map(|&v| [v, 0.0, 0.0, 0.0]));
     if w < 3 || h < 3 {
         return px;
     }
@@ -1287,14 +1375,16 @@ fn estimate_chain(
 ) -> StackRegistration {
     use std::sync::atomic::{AtomicU8, Ordering};
     use std::sync::OnceLock;
+    use std::sync::{Arc, Mutex, PoisonError};
     let reference = chain.reference;
-    let pyramids: Vec<OnceLock<Pyramid>> = (0..n).map(|_| OnceLock::new()).collect();
+    // A pyramid lives from its building until the last pair that reads it is aligned; then
+    // its buffers go to the next pyramids (`Chain::recycle`).
+    let pyramids: Vec<Mutex<Option<Arc<Pyramid>>>> = (0..n).map(|_| Mutex::new(None)).collect();
     let steps: Vec<OnceLock<PairFit>> = (0..n).map(|_| OnceLock::new()).collect();
     // Pyramids each pair still waits for (frame i and its parent).
     let pending: Vec<AtomicU8> = (0..n).map(|_| AtomicU8::new(2)).collect();
     {
         let chain = &chain;
-        let (pyramids, steps, pending, pyramid) = (&pyramids, &steps, &pending, &pyramid);
         // The pairs that read frame k's pyramid: its own and its children's.
         let readers = move |k: usize| {
             let children = [k.checked_sub(1), Some(k + 1)];
@@ -1302,25 +1392,39 @@ fn estimate_chain(
                 .chain(children.into_iter().flatten())
                 .filter(move |&j| j < n && j != reference && (j == k || chain.parent(j) == k))
         };
+        // Pairs still to read each pyramid.
+        let unread: Vec<AtomicU8> = (0..n)
+            .map(|k| AtomicU8::new(readers(k).count() as u8))
+            .collect();
+        let slot = |k: usize| pyramids[k].lock().unwrap_or_else(PoisonError::into_inner);
+        let read = |k: usize| {
+            if unread[k].fetch_sub(1, Ordering::AcqRel) == 1 {
+                // The last reader is done with it (and has dropped its handle).
+                if let Some(p) = slot(k).take().and_then(|p| Arc::try_unwrap(p).ok()) {
+                    chain.recycle(p);
+                }
+            }
+        };
+        let (steps, pending, pyramid, slot, read) = (&steps, &pending, &pyramid, &slot, &read);
         rayon::scope(|s| {
             for k in chain.order() {
                 s.spawn(move |s| {
-                    if pyramids[k].set(pyramid(k, chain)).is_err() {
-                        return;
-                    }
+                    *slot(k) = Some(Arc::new(pyramid(k, chain)));
                     for j in readers(k) {
                         if pending[j].fetch_sub(1, Ordering::AcqRel) != 1 {
                             continue;
                         }
                         s.spawn(move |_| {
-                            let at = |k: usize| pyramids.get(k).and_then(OnceLock::get);
-                            let (Some(parent), Some(frame)) = (at(chain.parent(j)), at(j)) else {
-                                return;
-                            };
-                            if let Some(fit) = chain.align(j, parent, frame) {
-                                // Each pair is aligned once, so this fills an empty slot.
-                                steps[j].get_or_init(|| fit);
+                            let q = chain.parent(j);
+                            let (parent, frame) = (slot(q).clone(), slot(j).clone());
+                            if let (Some(parent), Some(frame)) = (parent, frame) {
+                                if let Some(fit) = chain.align(j, &parent, &frame) {
+                                    // Each pair is aligned once, so this fills an empty slot.
+                                    steps[j].get_or_init(|| fit);
+                                }
                             }
+                            read(q);
+                            read(j);
                         });
                     }
                 });
@@ -1353,6 +1457,8 @@ pub struct Chain {
     coarsest: usize,
     warps: Vec<Option<Warp>>,
     frames: Vec<Option<FrameRegistration>>,
+    /// Buffers of the pyramids already read, for the next ones.
+    spare: Spare,
 }
 
 impl Chain {
@@ -1388,6 +1494,7 @@ impl Chain {
             coarsest,
             warps: vec![None; optics.len()],
             frames: vec![None; optics.len()],
+            spare: Spare::default(),
         }
     }
 
@@ -1408,17 +1515,27 @@ impl Chain {
 
     /// [`Chain::pyramid`] of a frame's luma, read from the frame.
     pub fn pyramid_of(&self, frame: &Image) -> Pyramid {
-        Pyramid(pyramid_of_frame(frame, self.finest, self.coarsest))
+        Pyramid(pyramid_of_frame(
+            frame,
+            self.finest,
+            self.coarsest,
+            &self.spare,
+        ))
+    }
+
+    /// Give back a pyramid no longer read: its buffers serve the next ones.
+    pub fn recycle(&self, pyramid: Pyramid) {
+        self.spare.retire(pyramid.0);
     }
 
     /// The pyramid [`Chain::align`] reads (the coarse-to-fine levels this frame size uses).
     pub fn pyramid(&self, luma: Vec<f32>) -> Pyramid {
         Pyramid(pyramid(
             luma,
-            self.width,
-            self.height,
+            (self.width, self.height),
             self.finest,
             self.coarsest,
+            &self.spare,
         ))
     }
 
@@ -1656,7 +1773,7 @@ mod tests {
             let img: Vec<f32> = (0..w * h)
                 .map(|i| ((i * 7919) % 101) as f32 / 101.0)
                 .collect();
-            let (out, nw, nh) = decimate(&img, w, h);
+            let (out, nw, nh) = decimate(&img, w, h, &Spare::default());
             assert_eq!((nw, nh), ((w / 2).max(1), (h / 2).max(1)));
             let k = [1.0f32, 3.0, 3.0, 1.0];
             let at = |i: isize, n: usize| i.clamp(0, n as isize - 1) as usize;
@@ -1673,6 +1790,29 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn pyramids_from_recycled_buffers_equal_fresh_ones() {
+        let spare = Spare::default();
+        // Larger frames first, so that smaller levels land in bigger, used buffers.
+        for (k, (w, h)) in [(300, 220), (260, 200), (300, 220)].into_iter().enumerate() {
+            let img = textured_frame(w, h, &Warp::IDENTITY, 1.0, 7 + k as u64);
+            for finest in [0, 1] {
+                let fresh = pyramid_of_frame(&img, finest, 3, &Spare::default());
+                let reused = pyramid_of_frame(&img, finest, 3, &spare);
+                assert_eq!(fresh.len(), reused.len());
+                for (a, b) in fresh.iter().zip(&reused) {
+                    assert_eq!((a.w, a.h), (b.w, b.h));
+                    assert_eq!(a.px, b.px);
+                    assert_eq!(a.sel, b.sel);
+                    assert_eq!(a.coef, b.coef);
+                }
+                spare.retire(reused);
+            }
+        }
+        // The buffers did come back for reuse.
+        assert!(!spare.bufs().px.is_empty() && !spare.bufs().f32s.is_empty());
     }
 
     #[test]
@@ -1715,18 +1855,26 @@ mod tests {
         let img: Vec<f32> = (0..w * h)
             .map(|i| (((i % w) as f32 * 0.37).sin() * ((i / w) as f32 * 0.11).cos()).powi(3))
             .collect();
-        let px = level_pixels(&img, w, h);
-        let sel = select_pixels(&px, w, h);
+        let px = level_pixels(&img, w, h, Vec::new());
+        let sel = select_pixels(&px, w, h, Vec::new());
         assert_eq!(sel, strongest_quarter(&px, w, h));
         let frac = sel.len() as f64 / ((w - 2) * (h - 2)) as f64;
         assert!((0.2..0.3).contains(&frac), "{frac}");
         // Rows shorter than the sampling stride: the seventh pixels run on across rows.
         let (nw, nh) = (5, 9001);
         let narrow: Vec<f32> = (0..nw * nh).map(|i| ((i * 7919) % 101) as f32).collect();
-        let px = level_pixels(&narrow, nw, nh);
-        assert_eq!(select_pixels(&px, nw, nh), strongest_quarter(&px, nw, nh));
+        let px = level_pixels(&narrow, nw, nh, Vec::new());
+        assert_eq!(
+            select_pixels(&px, nw, nh, Vec::new()),
+            strongest_quarter(&px, nw, nh)
+        );
         // Small levels keep every inner pixel.
-        let small = select_pixels(&level_pixels(&img[..50 * 40], 50, 40), 50, 40);
+        let small = select_pixels(
+            &level_pixels(&img[..50 * 40], 50, 40, Vec::new()),
+            50,
+            40,
+            Vec::new(),
+        );
         assert_eq!(small.len(), 48 * 38);
         assert_eq!((small[0], small[47], small[48]), ([1, 1], [48, 1], [1, 2]));
     }

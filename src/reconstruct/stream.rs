@@ -129,7 +129,9 @@ impl DirectStream {
             if let Some(chain) = &mut self.chain {
                 let pyramid = chain.pyramid_of(img);
                 self.warps[k] = chain.add(k, self.parent.as_ref(), &pyramid);
-                self.parent = Some(pyramid);
+                if let Some(old) = self.parent.replace(pyramid) {
+                    chain.recycle(old);
+                }
             }
             let p = &self.params.direct;
             let warp = self.warps[k];
