@@ -425,8 +425,8 @@ struct Level {
 }
 
 /// Buffers of pyramids no longer read, for the next ones: a level's fresh buffers cost a page
-/// fault per 4 KiB on first touch (on the sim stack, 60 % of the whole direct path's faults
-/// and ≈ 15 ms of its registration), reused ones only their writes.
+/// fault per 4 KiB on first touch (on the bench's stack, half of `registration_cost`'s faults
+/// and 15–19 ms of the 92–96 ms its registration took), reused ones only their writes.
 #[derive(Default)]
 pub struct Spare(std::sync::Mutex<SpareBufs>);
 
