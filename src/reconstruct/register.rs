@@ -428,7 +428,7 @@ struct Level {
 /// fault per 4 KiB on first touch (on the bench's stack, half of `registration_cost`'s faults
 /// and 15–19 ms of the 92–96 ms its registration took), reused ones only their writes.
 #[derive(Default)]
-pub struct Spare(std::sync::Mutex<SpareBufs>);
+struct Spare(std::sync::Mutex<SpareBufs>);
 
 #[derive(Default)]
 struct SpareBufs {
@@ -439,6 +439,13 @@ struct SpareBufs {
 
 /// At most this many buffers of each kind are kept.
 const SPARE_MAX: usize = 64;
+
+/// Keep `v` in `bufs` (if it owns memory and the pool has room).
+fn keep<T>(bufs: &mut Vec<Vec<T>>, v: Vec<T>) {
+    if v.capacity() > 0 && bufs.len() < SPARE_MAX {
+        bufs.push(v);
+    }
+}
 
 /// The smallest of `bufs` that holds `n` items (emptied), else a new one.
 fn best_fit<T>(bufs: &mut Vec<Vec<T>>, n: usize) -> Vec<T> {
@@ -469,19 +476,17 @@ impl Spare {
     fn sel(&self, n: usize) -> Vec<[u32; 2]> {
         best_fit(&mut self.bufs().sel, n)
     }
+    /// Keep an image buffer for the next levels.
+    fn keep_f32s(&self, v: Vec<f32>) {
+        keep(&mut self.bufs().f32s, v);
+    }
     /// Keep a pyramid's buffers for the next ones.
     fn retire(&self, levels: Vec<Level>) {
         let mut b = self.bufs();
         for l in levels {
-            if l.coef.capacity() > 0 && b.f32s.len() < SPARE_MAX {
-                b.f32s.push(l.coef);
-            }
-            if l.px.capacity() > 0 && b.px.len() < SPARE_MAX {
-                b.px.push(l.px);
-            }
-            if l.sel.capacity() > 0 && b.sel.len() < SPARE_MAX {
-                b.sel.push(l.sel);
-            }
+            keep(&mut b.f32s, l.coef);
+            keep(&mut b.px, l.px);
+            keep(&mut b.sel, l.sel);
         }
     }
 }
@@ -541,13 +546,7 @@ fn build_levels(
         }
         // Levels finer than the finest one used are only a step on the way down.
         let (px, sel, coef) = if l < finest {
-            spare.retire(vec![Level {
-                w,
-                h,
-                px: Vec::new(),
-                sel: Vec::new(),
-                coef: img,
-            }]);
+            spare.keep_f32s(img);
             (Vec::new(), Vec::new(), Vec::new())
         } else {
             let px = level_pixels(&img, w, h, spare.px(w * h));
@@ -1416,7 +1415,9 @@ fn estimate_chain(
                         }
                         s.spawn(move |_| {
                             let q = chain.parent(j);
-                            let (parent, frame) = (slot(q).clone(), slot(j).clone());
+                            // One lock at a time: each handle is cloned and its lock let go.
+                            let parent = slot(q).clone();
+                            let frame = slot(j).clone();
                             if let (Some(parent), Some(frame)) = (parent, frame) {
                                 if let Some(fit) = chain.align(j, &parent, &frame) {
                                     // Each pair is aligned once, so this fills an empty slot.
