@@ -1187,6 +1187,35 @@ impl FocusState {
         self.frames_seen
     }
 
+    /// How many of the folded frames cover each pixel, where some frame does not; `None`
+    /// when every frame covers every pixel.
+    pub fn coverage(&self) -> Option<&[u16]> {
+        self.covered.as_deref()
+    }
+
+    /// Pixels whose peak is not bracketed because a neighbour of the best frame does not see
+    /// them ([`FocusState::finish`] gives them no confidence): 1 where the nearer neighbour
+    /// misses the pixel (its focus may lie nearer), −1 where the farther one does, else 0.
+    pub fn unbracketed(&self) -> Vec<i8> {
+        let last = self.frames_seen.saturating_sub(1);
+        (0..self.best_i.len())
+            .into_par_iter()
+            .map(|i| {
+                let k = self.best_i[i] as usize;
+                // Only where no frame beyond the one that misses the pixel sees it: the curve
+                // is cut off at that end of the sweep, not by a gap in its middle.
+                let seen = self.covered.as_ref().map_or(last + 1, |c| c[i] as usize);
+                if k > 0 && self.prev_v[i].is_nan() && seen + k <= last + 1 {
+                    1
+                } else if k < last && self.next_v[i].is_nan() && seen <= k + 1 {
+                    -1
+                } else {
+                    0
+                }
+            })
+            .collect()
+    }
+
     /// The sharpest-frame luma (guide for the edge-aware regularisation).
     pub fn guide(&self) -> &[f32] {
         &self.guide
@@ -1888,63 +1917,76 @@ pub fn surface_fill(
     let mut planes: Option<FillPlanes> = None;
     for _ in 0..s.passes {
         // One walk over the pixels, a row of blocks per task: each raw value's weight c,
-        // Cauchy-scaled by its distance from the surface, and the block means of c, c·d,
-        // c·d² and of the surface (the guide).
+        // Cauchy-scaled by its distance from the surface, the block means of the plane fit's
+        // moments and of the surface (the guide).
         let prev = planes.as_ref();
-        let blocks: Vec<[Vec<f32>; 4]> = (0..ch)
+        let blocks: Vec<(Vec<[f32; FILL_MOMENTS]>, Vec<f32>)> = (0..ch)
             .into_par_iter()
             .map(|cy| {
-                let mut acc = [
-                    vec![0f32; cw],
-                    vec![0f32; cw],
-                    vec![0f32; cw],
-                    vec![0f32; cw],
-                ];
+                // Per block: the plane fit's moments over its pixels at their own
+                // positions (offsets from the block's centre, in cells), and the surface.
+                let mut acc = vec![[0f32; FILL_MOMENTS]; cw];
+                let mut surf = vec![0f32; cw];
                 let mut cnt = vec![0f32; cw];
                 let mut rows = vec![0f32; 3 * cw];
                 let mut m = vec![0f32; w];
+                let du: Vec<f32> = (0..w)
+                    .map(|x| (x as f32 + 0.5) / f as f32 - 0.5 - (x / f) as f32)
+                    .collect();
                 for y in cy * f..((cy + 1) * f).min(h) {
                     surface_row(y, prev, &mut rows, &mut m);
+                    let dv = (y as f32 + 0.5) / f as f32 - 0.5 - cy as f32;
                     let (r, c) = (&raw[y * w..(y + 1) * w], &weights[y * w..(y + 1) * w]);
-                    for (x, ((&r, &c), &m)) in r.iter().zip(c).zip(&m).enumerate() {
+                    for (x, (((&r, &c), &m), &du)) in r.iter().zip(c).zip(&m).zip(&du).enumerate() {
                         let e = (r - m) / s.robust_scale;
                         let c = if e.is_finite() { c / (1.0 + e * e) } else { c };
                         let j = x / f;
-                        let cr = c * r;
-                        acc[0][j] += c;
-                        acc[1][j] += cr;
-                        acc[2][j] += cr * r;
-                        acc[3][j] += m;
+                        let (cu, cv, cr) = (c * du, c * dv, c * r);
+                        let a = &mut acc[j];
+                        a[0] += c;
+                        a[1] += cu;
+                        a[2] += cv;
+                        a[3] += cu * du;
+                        a[4] += cu * dv;
+                        a[5] += cv * dv;
+                        a[6] += cr;
+                        a[7] += cr * du;
+                        a[8] += cr * dv;
+                        a[9] += cr * r;
+                        surf[j] += m;
                         cnt[j] += 1.0;
                     }
                 }
-                for a in &mut acc {
-                    for (v, &k) in a.iter_mut().zip(&cnt) {
-                        *v /= k.max(1.0);
-                    }
+                // To the grid's coordinates (block centre (U, V)), as block means.
+                let v0 = cy as f32 - oy;
+                for (j, ((a, sm), &k)) in acc.iter_mut().zip(&mut surf).zip(&cnt).enumerate() {
+                    let u0 = j as f32 - ox;
+                    let [s0, su, sv, suu, suv, svv, sd, sdu, sdv, sdd] = *a;
+                    *a = [
+                        s0,
+                        u0 * s0 + su,
+                        v0 * s0 + sv,
+                        u0 * u0 * s0 + 2.0 * u0 * su + suu,
+                        u0 * v0 * s0 + u0 * sv + v0 * su + suv,
+                        v0 * v0 * s0 + 2.0 * v0 * sv + svv,
+                        sd,
+                        u0 * sd + sdu,
+                        v0 * sd + sdv,
+                        sdd,
+                    ]
+                    .map(|v| v / k.max(1.0));
+                    *sm /= k.max(1.0);
                 }
-                acc
+                (acc, surf)
             })
             .collect();
-        let plane = |p: usize| -> Vec<f32> { blocks.iter().flat_map(|b| b[p].clone()).collect() };
-        let (sw, sd, sdd, surface) = (plane(0), plane(1), plane(2), plane(3));
-        // The moments of the plane fit, each block taken as a point at its centre (the
-        // spread within a block is small against the filter's).
+        // The moments of the plane fit: each pixel at its own position, so that a block half
+        // of whose pixels carry evidence (the edge of a strip without) places it where it is.
         let mut moments: Vec<[f32; FILL_MOMENTS]> = Vec::with_capacity(cw * ch);
-        for (j, ((&c, &cd), &cdd)) in sw.iter().zip(&sd).zip(&sdd).enumerate() {
-            let (u, v) = ((j % cw) as f32 - ox, (j / cw) as f32 - oy);
-            moments.push([
-                c,
-                c * u,
-                c * v,
-                c * u * u,
-                c * u * v,
-                c * v * v,
-                cd,
-                cd * u,
-                cd * v,
-                cdd,
-            ]);
+        let mut surface: Vec<f32> = Vec::with_capacity(cw * ch);
+        for (a, sm) in blocks {
+            moments.extend(a);
+            surface.extend(sm);
         }
         // The guide in frame steps, from the block means (nearly linear over a block).
         let guide: Vec<f32> = frame_coordinates(&surface, dioptres)
@@ -1978,10 +2020,212 @@ pub fn surface_fill(
     out
 }
 
+/// Depth of the pixels whose focus lies in frames that do not see them (the border strip that
+/// magnified frames miss), continued from the surface next to it. Such a pixel's focus curve is
+/// cut off at the last frame that covers it: it only rises toward the frames that miss it, and
+/// its confidence is nil ([`FocusState::finish`]). The edge-aware fills hold it near that last
+/// frame's depth: they stop at the steps that a steep surface makes every few pixels (a floor
+/// near the camera climbs most of a frame step per 8 px). Here each such pixel takes a line
+/// fitted, in dioptres against distance, to the depth map along its way into the part of the
+/// image that every frame covers. For a plane in the scene dioptres are linear in the image,
+/// so the line continues it exactly. The way is the shortest one to that part (straight up
+/// from the bottom strip, diagonal in a corner). Five parallel ways, [`EXTEND_SPREAD_PX`]
+/// apart, feed one fit. Samples are weighted by their confidence², from `margin_px` inside
+/// (where the smoothing no longer leans on the strip) to `reach_px` beyond that, in two
+/// Cauchy-reweighted passes. The line is followed for at most twice `reach_px` from its
+/// samples' centre and held beyond. It is taken only where it fits its samples within
+/// [`EXTEND_MAX_RMS`] frame steps (a way across a depth edge or a noisy patch extrapolates
+/// garbage), and only where it moves the pixel toward the frames that miss it: its own frames
+/// saw the focus rising that way. A pixel of confidence c takes the share 1/(1 + (c/c₀)⁴), as
+/// in [`surface_fill`]; the result stays within a frame step of the sweep.
+#[allow(clippy::too_many_arguments)]
+pub fn extend_unseen(
+    mut depth: Vec<f32>,
+    raw: &[f32],
+    conf: &[f32],
+    covered: &[u16],
+    unbracketed: &[i8],
+    frames: usize,
+    (w, h): (usize, usize),
+    dioptres: &[f32],
+    s: &ExtendUnseen,
+) -> Vec<f32> {
+    let n = w * h;
+    let short = [raw.len(), conf.len(), covered.len(), unbracketed.len()]
+        .iter()
+        .any(|&l| l < n);
+    if n == 0 || depth.len() != n || short {
+        return depth;
+    }
+    let full = |x: usize, y: usize| covered[y * w + x] as usize >= frames;
+    // The part every frame covers: the intersection of the frames' rectangles.
+    let rows: Vec<usize> = (0..h).filter(|&y| (0..w).any(|x| full(x, y))).collect();
+    let cols: Vec<usize> = (0..w).filter(|&x| (0..h).any(|y| full(x, y))).collect();
+    let (Some(&y0), Some(&y1), Some(&x0), Some(&x1)) =
+        (rows.first(), rows.last(), cols.first(), cols.last())
+    else {
+        return depth;
+    };
+    let (lo, hi) = dioptres
+        .iter()
+        .fold((f32::INFINITY, f32::NEG_INFINITY), |(a, b), &d| {
+            (a.min(d), b.max(d))
+        });
+    if !(lo.is_finite() && hi.is_finite()) {
+        return depth;
+    }
+    let step = s.step.max(1e-6);
+    let (lo, hi) = ((lo - step).max(0.0), hi + step);
+    let c0 = s.confidence.max(1e-6);
+    let reach = s.reach_px.max(2.0);
+    let margin = s.margin_px.max(0.0);
+    let max_lever = 2.0 * reach;
+    // The map before any pixel is extended: the samples.
+    let src = depth.clone();
+    let wants = |i: usize| {
+        (covered[i] as usize) < frames
+            && unbracketed[i] != 0
+            && src[i].is_finite()
+            && 1.0 / (1.0 + (conf[i] / c0).powi(4)) >= 1e-3
+    };
+    // The way from (x, y): its unit direction and its length to the covered part.
+    let way = |x: usize, y: usize| -> Option<(f32, f32, f32)> {
+        let (dx, dy) = (
+            x.clamp(x0, x1) as f32 - x as f32,
+            y.clamp(y0, y1) as f32 - y as f32,
+        );
+        let dist = dx.hypot(dy);
+        (dist > 0.0).then(|| (dx / dist, dy / dist, dist))
+    };
+    // The line along the way from (x, y): (mean value, mean distance, slope), and the rms of
+    // what it leaves unexplained.
+    let fit = |x: usize, y: usize| -> Option<((f32, f32, f32), f32)> {
+        let (ux, uy, dist) = way(x, y)?;
+        let mut line: Option<(f32, f32, f32)> = None;
+        let mut rms = f32::INFINITY;
+        for _ in 0..2 {
+            let mut m = [0f32; 6];
+            for k in [-2.0f32, -1.0, 0.0, 1.0, 2.0] {
+                let off = k * EXTEND_SPREAD_PX;
+                let (px, py) = (x as f32 - uy * off, y as f32 + ux * off);
+                let mut t = (dist + margin).ceil();
+                while t <= dist + margin + reach {
+                    let (qx, qy) = ((px + ux * t).round(), (py + uy * t).round());
+                    let at = t;
+                    t += 1.0;
+                    if qx < 0.0 || qy < 0.0 || qx >= w as f32 || qy >= h as f32 {
+                        continue;
+                    }
+                    let j = qy as usize * w + qx as usize;
+                    let (v, c) = (src[j], conf[j]);
+                    if !(v.is_finite() && c > 0.0) {
+                        continue;
+                    }
+                    let mut c = c * c;
+                    if let Some((mv, mt, b)) = line {
+                        let e = (v - (mv + b * (at - mt))) / step;
+                        c /= 1.0 + e * e;
+                    }
+                    for (a, term) in m.iter_mut().zip([1.0, at, at * at, v, at * v, v * v]) {
+                        *a += c * term;
+                    }
+                }
+            }
+            let [sw, st, stt, sv, stv, svv] = m;
+            if sw <= 1e-6 {
+                return None;
+            }
+            let (mt, mv) = (st / sw, sv / sw);
+            let var = stt / sw - mt * mt;
+            let cov = stv / sw - mt * mv;
+            // A way along which the evidence spreads too little has no slope to give.
+            let b = if var > 1.0 { cov / var } else { 0.0 };
+            rms = (svv / sw - mv * mv - b * cov).max(0.0).sqrt();
+            line = Some((mv, mt, b));
+        }
+        line.map(|l| (l, rms))
+    };
+    // One fit per block of EXTEND_BLOCK² pixels, from its centre's way; each pixel of the
+    // block evaluates it at its own distance (ways of a strip's pixels run side by side).
+    const B: usize = EXTEND_BLOCK;
+    depth
+        .par_chunks_mut(B * w)
+        .enumerate()
+        .for_each(|(by, rows)| {
+            let y_lo = by * B;
+            let nrows = rows.len() / w;
+            for bx in 0..w.div_ceil(B) {
+                let x_lo = bx * B;
+                let x_hi = (x_lo + B).min(w);
+                let any = (y_lo..y_lo + nrows).any(|y| (x_lo..x_hi).any(|x| wants(y * w + x)));
+                if !any {
+                    continue;
+                }
+                let (xc, yc) = ((x_lo + x_hi - 1) / 2, y_lo + (nrows - 1) / 2);
+                let (Some(((mv, mt, b), rms)), Some((_, _, dist_c))) = (fit(xc, yc), way(xc, yc))
+                else {
+                    continue;
+                };
+                if rms > EXTEND_MAX_RMS * step {
+                    continue;
+                }
+                for y in y_lo..y_lo + nrows {
+                    for x in x_lo..x_hi {
+                        let i = y * w + x;
+                        let Some((_, _, dist)) = way(x, y).filter(|_| wants(i)) else {
+                            continue;
+                        };
+                        let lever = (mt + dist - dist_c).clamp(0.0, max_lever);
+                        let v = (mv - b * lever).clamp(lo, hi);
+                        // Only toward the frames that miss the pixel.
+                        if f32::from(unbracketed[i]) * (v - raw[i]) > 0.0 {
+                            let share = 1.0 / (1.0 + (conf[i] / c0).powi(4));
+                            let o = &mut rows[(y - y_lo) * w + x];
+                            *o += share * (v - *o);
+                        }
+                    }
+                }
+            }
+        });
+    depth
+}
+
+/// Settings of [`extend_unseen`].
+#[derive(Debug, Clone, Copy)]
+pub struct ExtendUnseen {
+    /// How far the fit reads along each way (px).
+    pub reach_px: f32,
+    /// How far inside the covered part the samples begin (px).
+    pub margin_px: f32,
+    /// Confidence c₀ at which a pixel takes half of the extension.
+    pub confidence: f32,
+    /// A frame step (dioptres): the robust scale, the fit's tolerance, the margin beyond the
+    /// sweep.
+    pub step: f32,
+}
+
+/// Distance between [`extend_unseen`]'s parallel ways (px). By measurement (1024×768,
+/// 17 frames, beyond 5 %): three ways 4 px apart, tabletop 11.75 %, outdoor 19.95 %; five 8 px
+/// apart, 11.76 % and 19.94 %, with fewer stray extensions on the photographed switch.
+const EXTEND_SPREAD_PX: f32 = 8.0;
+
+/// Side of [`extend_unseen`]'s blocks (px): one fit per block, about 16× cheaper than one per
+/// pixel (tabletop: +130 ms per reconstruction with a fit per pixel).
+const EXTEND_BLOCK: usize = 4;
+
+/// Largest rms residual (frame steps) of a line [`extend_unseen`] takes. Without the test, a
+/// way through the switch's silkscreen rims extended the board's top border by streaks at
+/// the near end of the sweep (0.5: a few left; 0.25: none); on the sims 0.25 and 0.5 differ by
+/// ≤ 0.05 points beyond 5 %.
+const EXTEND_MAX_RMS: f32 = 0.25;
+
 /// Moments of the surface fill's plane fit per coarse cell.
 const FILL_MOMENTS: usize = 10;
 
-/// Ridge on the fill's slopes, in units of its spatial scale squared (σ² / 100).
+/// Ridge on the fill's slopes, in units of its spatial scale squared (σ² / 100). Lower ridges
+/// help the sims a little (σ² / 2000, 1024×768, 17 frames, beyond 5 %: outdoor 20.22 → 19.94 %,
+/// tabletop 11.80 → 11.75 %; HCI antinous MSE×100 32.39 → 32.01) but below σ² / 200 the HCI test
+/// crop's BadPix(0.07) rises past the naive SML's (57.92 against 57.85 %).
 const FILL_RIDGE: f32 = 0.01;
 
 /// Share of the values' spread (R²) below which a cell's fitted slope is dropped, and above
@@ -2956,6 +3200,139 @@ mod tests {
                 );
             }
         }
+    }
+
+    /// A floor seen by every frame above row 80 and, below it, only by the farther frames
+    /// (`covered` 12 of 17), whose curves are cut off at the nearer side there (`unbracketed`
+    /// 1); `depth` holds the strip near the last value seen, as the edge-aware fills do.
+    fn floor_strip(base: f32, slope: f32) -> FloorStrip {
+        let (w, h) = (96usize, 112usize);
+        let truth: Vec<f32> = (0..w * h).map(|i| base + slope * (i / w) as f32).collect();
+        let seen = |i: usize| i / w < 80;
+        let depth: Vec<f32> = (0..w * h)
+            .map(|i| if seen(i) { truth[i] } else { truth[79 * w] })
+            .collect();
+        let conf: Vec<f32> = (0..w * h)
+            .map(|i| if seen(i) { 0.7 } else { 0.0 })
+            .collect();
+        let covered: Vec<u16> = (0..w * h).map(|i| if seen(i) { 17 } else { 12 }).collect();
+        let unbracketed: Vec<i8> = (0..w * h).map(|i| i8::from(!seen(i))).collect();
+        FloorStrip {
+            w,
+            h,
+            truth,
+            depth,
+            conf,
+            covered,
+            unbracketed,
+        }
+    }
+
+    struct FloorStrip {
+        w: usize,
+        h: usize,
+        truth: Vec<f32>,
+        depth: Vec<f32>,
+        conf: Vec<f32>,
+        covered: Vec<u16>,
+        unbracketed: Vec<i8>,
+    }
+
+    fn extend_settings() -> ExtendUnseen {
+        ExtendUnseen {
+            reach_px: 32.0,
+            margin_px: 8.0,
+            confidence: 0.4,
+            step: 0.156,
+        }
+    }
+
+    #[test]
+    fn extend_unseen_continues_a_steep_floor_into_the_strip_the_near_frames_miss() {
+        // 0.016 D per row: a frame step every 10 rows, as the tabletop's floor at the bottom.
+        let FloorStrip {
+            w,
+            h,
+            truth,
+            depth,
+            conf,
+            covered,
+            unbracketed,
+        } = floor_strip(1.5, 0.016);
+        let d: Vec<f32> = (0..17).map(|k| 3.2 - 0.156 * k as f32).collect();
+        // The raw peak: the last frame that sees the strip (the cut), nearer-side missing.
+        let raw = depth.clone();
+        let out = extend_unseen(
+            depth.clone(),
+            &raw,
+            &conf,
+            &covered,
+            &unbracketed,
+            17,
+            (w, h),
+            &d,
+            &extend_settings(),
+        );
+        for y in [80, 90, 100, 111] {
+            for x in [0, 48, 95] {
+                let i = y * w + x;
+                assert!(
+                    (out[i] - truth[i]).abs() < 0.01,
+                    "({x}, {y}): {} against {} (held: {})",
+                    out[i],
+                    truth[i],
+                    depth[i]
+                );
+            }
+        }
+        // What every frame sees is left as it is.
+        assert_eq!(out[..80 * w], depth[..80 * w]);
+    }
+
+    #[test]
+    fn extend_unseen_keeps_pixels_the_line_would_move_toward_the_frames_that_saw_them() {
+        // The floor falls away below row 80 in the truth, but these pixels' curves rose
+        // toward the frames that miss them (nearer): a farther line contradicts their
+        // evidence and is not taken. Nor is a line through noise (±2 frame steps).
+        let FloorStrip {
+            w,
+            h,
+            depth,
+            conf,
+            covered,
+            unbracketed,
+            ..
+        } = floor_strip(2.8, -0.016);
+        let d: Vec<f32> = (0..17).map(|k| 3.2 - 0.156 * k as f32).collect();
+        let raw = depth.clone();
+        let args = |m: &[f32]| {
+            extend_unseen(
+                m.to_vec(),
+                &raw,
+                &conf,
+                &covered,
+                &unbracketed,
+                17,
+                (w, h),
+                &d,
+                &extend_settings(),
+            )
+        };
+        assert_eq!(args(&depth), depth);
+        let noisy: Vec<f32> = depth
+            .iter()
+            .enumerate()
+            .map(|(i, &v)| {
+                let below = i / w >= 80;
+                if below {
+                    v
+                } else {
+                    2.0 + if (i / 3) % 2 == 0 { 0.3 } else { -0.3 }
+                }
+            })
+            .collect();
+        let out = args(&noisy);
+        assert_eq!(out, noisy);
     }
 
     #[test]

@@ -659,13 +659,14 @@ fn finish_direct(
             },
         );
         let step = median_step(&dioptres);
+        let dioptres_f32: Vec<f32> = dioptres.iter().map(|&v| v as f32).collect();
         let d = direct::robust_refine(d, &raw, &depth_w, &guide, sigmas, step, p.robust_passes);
         let d = direct::surface_fill(
             d,
             &raw,
             &depth_w,
             &conf,
-            &dioptres.iter().map(|&v| v as f32).collect::<Vec<_>>(),
+            &dioptres_f32,
             win.width,
             win.height,
             &direct::SurfaceFill {
@@ -676,6 +677,27 @@ fn finish_direct(
                 robust_scale: step,
             },
         );
+        // The border strip whose focus lies in the frames that miss it: continued from the
+        // surface next to it.
+        let d = match state.coverage() {
+            Some(covered) => direct::extend_unseen(
+                d,
+                &raw,
+                &conf,
+                covered,
+                &state.unbracketed(),
+                state.frames_seen(),
+                (win.width, win.height),
+                &dioptres_f32,
+                &direct::ExtendUnseen {
+                    reach_px: p.surface_sigma_px,
+                    margin_px: p.sigma_spatial_px,
+                    confidence: p.surface_confidence,
+                    step,
+                },
+            ),
+            None => d,
+        };
         // The all-in-focus map: the depth where confident, the coarse fill where not.
         let af: Vec<f32> = d
             .par_iter()
