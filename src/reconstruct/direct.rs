@@ -1193,9 +1193,11 @@ impl FocusState {
         self.covered.as_deref()
     }
 
-    /// Pixels whose peak is not bracketed because a neighbour of the best frame does not see
-    /// them ([`FocusState::finish`] gives them no confidence): 1 where the nearer neighbour
-    /// misses the pixel (its focus may lie nearer), −1 where the farther one does, else 0.
+    /// Pixels whose focus curve is cut off at an end of what sees them: the best frame's
+    /// neighbour does not see the pixel ([`FocusState::finish`] gives it no confidence), nor does
+    /// any frame beyond that neighbour. 1 where the nearer side is cut (the focus may lie
+    /// nearer), −1 where the farther one is, else 0 (also for a gap in the middle of the
+    /// sweep, where the focus may lie in the one frame that misses the pixel).
     pub fn unbracketed(&self) -> Vec<i8> {
         let last = self.frames_seen.saturating_sub(1);
         (0..self.best_i.len())
@@ -2031,12 +2033,13 @@ pub fn surface_fill(
 /// so the line continues it exactly. The way is the shortest one to that part (straight up
 /// from the bottom strip, diagonal in a corner). Five parallel ways, [`EXTEND_SPREAD_PX`]
 /// apart, feed one fit. Samples are weighted by their confidence², from `margin_px` inside
-/// (where the smoothing no longer leans on the strip) to `reach_px` beyond that, in two
-/// Cauchy-reweighted passes. The line is followed for at most twice `reach_px` from its
-/// samples' centre and held beyond. It is taken only where it fits its samples within
-/// [`EXTEND_MAX_RMS`] frame steps (a way across a depth edge or a noisy patch extrapolates
-/// garbage), and only where it moves the pixel toward the frames that miss it: its own frames
-/// saw the focus rising that way. A pixel of confidence c takes the share 1/(1 + (c/c₀)⁴), as
+/// (where the smoothing no longer leans on the strip) to `reach_px` beyond that, only where
+/// every frame sees them; a second pass weighs each by its Cauchy distance from the first
+/// line. The line is followed for at most twice `reach_px` from its samples' centre and held
+/// beyond. It is taken only where it fits its samples within [`EXTEND_MAX_RMS`] frame steps (a
+/// way across a depth edge or a noisy patch extrapolates garbage), and only where it lies,
+/// from the pixel's own cut-off peak, toward the frames that miss it: its own frames saw the
+/// focus rising that way. A pixel of confidence c takes the share 1/(1 + (c/c₀)⁴), as
 /// in [`surface_fill`]; the result stays within a frame step of the sweep.
 #[allow(clippy::too_many_arguments)]
 pub fn extend_unseen(
@@ -2101,6 +2104,7 @@ pub fn extend_unseen(
     // what it leaves unexplained.
     let fit = |x: usize, y: usize| -> Option<((f32, f32, f32), f32)> {
         let (ux, uy, dist) = way(x, y)?;
+        let t0 = (dist + margin).ceil();
         let mut line: Option<(f32, f32, f32)> = None;
         let mut rms = f32::INFINITY;
         for _ in 0..2 {
@@ -2108,7 +2112,7 @@ pub fn extend_unseen(
             for k in [-2.0f32, -1.0, 0.0, 1.0, 2.0] {
                 let off = k * EXTEND_SPREAD_PX;
                 let (px, py) = (x as f32 - uy * off, y as f32 + ux * off);
-                let mut t = (dist + margin).ceil();
+                let mut t = t0;
                 while t <= dist + margin + reach {
                     let (qx, qy) = ((px + ux * t).round(), (py + uy * t).round());
                     let at = t;
@@ -2118,7 +2122,9 @@ pub fn extend_unseen(
                     }
                     let j = qy as usize * w + qx as usize;
                     let (v, c) = (src[j], conf[j]);
-                    if !(v.is_finite() && c > 0.0) {
+                    // Only what every frame sees (a parallel way into a corner enters the
+                    // covered part later than the pixel's own way).
+                    if !(v.is_finite() && c > 0.0) || (covered[j] as usize) < frames {
                         continue;
                     }
                     let mut c = c * c;
@@ -2126,7 +2132,9 @@ pub fn extend_unseen(
                         let e = (v - (mv + b * (at - mt))) / step;
                         c /= 1.0 + e * e;
                     }
-                    for (a, term) in m.iter_mut().zip([1.0, at, at * at, v, at * v, v * v]) {
+                    // Distances from the first sample's, so that the moments stay small.
+                    let u = at - t0;
+                    for (a, term) in m.iter_mut().zip([1.0, u, u * u, v, u * v, v * v]) {
                         *a += c * term;
                     }
                 }
@@ -2135,9 +2143,10 @@ pub fn extend_unseen(
             if sw <= 1e-6 {
                 return None;
             }
-            let (mt, mv) = (st / sw, sv / sw);
-            let var = stt / sw - mt * mt;
-            let cov = stv / sw - mt * mv;
+            let (mu, mv) = (st / sw, sv / sw);
+            let var = stt / sw - mu * mu;
+            let cov = stv / sw - mu * mv;
+            let mt = t0 + mu;
             // A way along which the evidence spreads too little has no slope to give.
             let b = if var > 1.0 { cov / var } else { 0.0 };
             rms = (svv / sw - mv * mv - b * cov).max(0.0).sqrt();
@@ -2161,7 +2170,20 @@ pub fn extend_unseen(
                 if !any {
                     continue;
                 }
-                let (xc, yc) = ((x_lo + x_hi - 1) / 2, y_lo + (nrows - 1) / 2);
+                // The block's centre, or where that lies in the covered part (a block across
+                // its edge), the wanting pixel nearest to it.
+                let (xm, ym) = ((x_lo + x_hi - 1) / 2, y_lo + (nrows - 1) / 2);
+                let centre = if wants(ym * w + xm) {
+                    Some((xm, ym))
+                } else {
+                    (y_lo..y_lo + nrows)
+                        .flat_map(|y| (x_lo..x_hi).map(move |x| (x, y)))
+                        .filter(|&(x, y)| wants(y * w + x))
+                        .min_by_key(|&(x, y)| x.abs_diff(xm) + y.abs_diff(ym))
+                };
+                let Some((xc, yc)) = centre else {
+                    continue;
+                };
                 let (Some(((mv, mt, b), rms)), Some((_, _, dist_c))) = (fit(xc, yc), way(xc, yc))
                 else {
                     continue;
@@ -2246,7 +2268,7 @@ struct FillPlanes {
 
 impl FillPlanes {
     /// Weighted least-squares planes from the filtered moments (c, c·u, c·v, c·u², c·u·v,
-    /// c·v², c·d, c·d·u, c·d·v; cell centres at (j − ox, i − oy)), the slopes ridged by
+    /// c·v², c·d, c·d·u, c·d·v; in cells, cell (j, i)'s centre at (j − ox, i − oy)), the slopes ridged by
     /// `ridge`: first-order normalised convolution (Knutsson & Westin 1993), so that a
     /// surface seen from one side only (the image border, a depth edge the filter stops at)
     /// is continued along its slope rather than held at its mean.
@@ -3202,15 +3224,21 @@ mod tests {
         }
     }
 
-    /// A floor seen by every frame above row 80 and, below it, only by the farther frames
+    /// A floor seen by every frame above row `edge` and, below it, only by the farther frames
     /// (`covered` 12 of 17), whose curves are cut off at the nearer side there (`unbracketed`
     /// 1); `depth` holds the strip near the last value seen, as the edge-aware fills do.
-    fn floor_strip(base: f32, slope: f32) -> FloorStrip {
+    fn floor_strip(base: f32, slope: f32, edge: usize) -> FloorStrip {
         let (w, h) = (96usize, 112usize);
         let truth: Vec<f32> = (0..w * h).map(|i| base + slope * (i / w) as f32).collect();
-        let seen = |i: usize| i / w < 80;
+        let seen = |i: usize| i / w < edge;
         let depth: Vec<f32> = (0..w * h)
-            .map(|i| if seen(i) { truth[i] } else { truth[79 * w] })
+            .map(|i| {
+                if seen(i) {
+                    truth[i]
+                } else {
+                    truth[(edge - 1) * w]
+                }
+            })
             .collect();
         let conf: Vec<f32> = (0..w * h)
             .map(|i| if seen(i) { 0.7 } else { 0.0 })
@@ -3250,43 +3278,46 @@ mod tests {
     #[test]
     fn extend_unseen_continues_a_steep_floor_into_the_strip_the_near_frames_miss() {
         // 0.016 D per row: a frame step every 10 rows, as the tabletop's floor at the bottom.
-        let FloorStrip {
-            w,
-            h,
-            truth,
-            depth,
-            conf,
-            covered,
-            unbracketed,
-        } = floor_strip(1.5, 0.016);
-        let d: Vec<f32> = (0..17).map(|k| 3.2 - 0.156 * k as f32).collect();
-        // The raw peak: the last frame that sees the strip (the cut), nearer-side missing.
-        let raw = depth.clone();
-        let out = extend_unseen(
-            depth.clone(),
-            &raw,
-            &conf,
-            &covered,
-            &unbracketed,
-            17,
-            (w, h),
-            &d,
-            &extend_settings(),
-        );
-        for y in [80, 90, 100, 111] {
-            for x in [0, 48, 95] {
-                let i = y * w + x;
-                assert!(
-                    (out[i] - truth[i]).abs() < 0.01,
-                    "({x}, {y}): {} against {} (held: {})",
-                    out[i],
-                    truth[i],
-                    depth[i]
-                );
+        // The strip's edge on the fit's 4-px block grid and off it (a block across the edge).
+        for edge in [80, 81, 83] {
+            let FloorStrip {
+                w,
+                h,
+                truth,
+                depth,
+                conf,
+                covered,
+                unbracketed,
+            } = floor_strip(1.5, 0.016, edge);
+            let d: Vec<f32> = (0..17).map(|k| 3.2 - 0.156 * k as f32).collect();
+            // The raw peak: the last frame that sees the strip (the cut), nearer side missing.
+            let raw = depth.clone();
+            let out = extend_unseen(
+                depth.clone(),
+                &raw,
+                &conf,
+                &covered,
+                &unbracketed,
+                17,
+                (w, h),
+                &d,
+                &extend_settings(),
+            );
+            for y in [edge, edge + 1, 90, 100, 111] {
+                for x in [0, 48, 95] {
+                    let i = y * w + x;
+                    assert!(
+                        (out[i] - truth[i]).abs() < 0.01,
+                        "edge {edge}, ({x}, {y}): {} against {} (held: {})",
+                        out[i],
+                        truth[i],
+                        depth[i]
+                    );
+                }
             }
+            // What every frame sees is left as it is.
+            assert_eq!(out[..edge * w], depth[..edge * w]);
         }
-        // What every frame sees is left as it is.
-        assert_eq!(out[..80 * w], depth[..80 * w]);
     }
 
     #[test]
@@ -3302,7 +3333,7 @@ mod tests {
             covered,
             unbracketed,
             ..
-        } = floor_strip(2.8, -0.016);
+        } = floor_strip(2.8, -0.016, 80);
         let d: Vec<f32> = (0..17).map(|k| 3.2 - 0.156 * k as f32).collect();
         let raw = depth.clone();
         let args = |m: &[f32]| {
