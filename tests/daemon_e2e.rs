@@ -1095,7 +1095,16 @@ fn cancel_and_crash_while_reconstructing_leave_no_worker_and_one_daemon_per_data
     let v = wait_closely(&d, &live, Duration::from_secs(120), reconstructing);
     if reconstructing(&v) {
         let ldir = data.join("captures").join(&live);
-        assert!(!reconstructions_of(&ldir).is_empty() || is_final(&d.capture(&live)));
+        // The stage is published just before the worker is spawned: wait for the worker.
+        let until = Instant::now() + Duration::from_secs(10);
+        while reconstructions_of(&ldir).is_empty() && !is_final(&d.capture(&live)) {
+            assert!(
+                Instant::now() < until,
+                "reconstructing for 10 s without a worker\nlog:\n{}",
+                d.log_text()
+            );
+            std::thread::sleep(Duration::from_millis(20));
+        }
         d.stop("-KILL");
         let until = Instant::now() + Duration::from_secs(5);
         while !reconstructions_of(&ldir).is_empty() {
