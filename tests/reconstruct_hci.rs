@@ -177,6 +177,32 @@ fn hci_crop_lightfield_beats_fbp_and_centre_view() {
     );
 }
 
+/// Issue 11's bounds on `antinous` (the issue's 10 slices, the whole 512×512 view): the direct
+/// path's disparity MSE×100 ≤ 20 and BadPix(0.07) ≤ 25 % (32.4 and 27.2 % before the
+/// occlusion rims), all-in-focus above the per-pixel oracle.
+#[test]
+fn hci_full_direct_meets_the_issue_bounds() {
+    let Some(src) = hci_dir() else { return };
+    let tmp = tempfile::tempdir().unwrap();
+    let stack = tmp.path().join("stack");
+    let opts = HciStackOptions {
+        disparities: hci::linspace(-3.3, 2.8, 10),
+        crop: None,
+        truth_views_per_side: 0,
+    };
+    hci::build_stack(&src, &stack, &opts).unwrap();
+    let v = reconstruct_and_eval(&stack, &tmp.path().join("direct"), &[]);
+    let d = &v["disparity"];
+    eprintln!("direct: {d}");
+    assert!(d["mse_x100"].as_f64().unwrap() <= 20.0, "{d}");
+    assert!(d["badpix_0_07"].as_f64().unwrap() <= 25.0, "{d}");
+    let af = &v["allfocus"];
+    assert!(
+        af["psnr_db"].as_f64().unwrap() >= af["oracle_psnr_db"].as_f64().unwrap(),
+        "{af}"
+    );
+}
+
 #[test]
 #[ignore = "full-size measurement; run in release"]
 fn hci_full_measurement() {

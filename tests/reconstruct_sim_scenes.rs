@@ -167,16 +167,19 @@ fn outdoor_without_breathing_meets_the_papers_setup_bounds() {
 }
 
 /// The tabletop (0.35–1.5 m): a wallpapered wall at 1.5 m, a quarter step from the end of
-/// the sweep, behind photo cards, a box, a can and a ball. Measured: median 0.71 %, 12.6 %
-/// beyond 5 %, 5.4 % beyond 25 %, all-in-focus 37.54 dB against the oracle's 36.48 dB (0.74 %
+/// the sweep, behind photo cards, a box, a can and a ball. Measured: median 0.71 %, 10.5 %
+/// beyond 5 %, 3.3 % beyond 25 %, all-in-focus 37.55 dB against the oracle's 36.48 dB (without
+/// the shared photos, as in CI: 0.63 %, 9.4 %, 2.8 %, 38.85 / 37.66 dB). Before the occlusion
+/// rims (`direct::occlusion_rims`): 0.70 %, 11.8 %, 5.4 % (CI 0.62 %, 11.0 %, 5.5 %); before
+/// the border strip was continued: 0.71 %, 12.6 %, 5.4 % (0.74 %
 /// and 12.8 % with the end-of-sweep curve width from three frames next to the end, not one;
 /// without the shared photos, as in CI, then: 0.68 %, 11.8 %, 5.5 %). With confidence² weights in
 /// the smoothing: 0.69 %, 13.7 %, 6.5 % (CI 0.62 %, 12.9 %, 7.0 %). Before
 /// the surface fill: 1.10 %, 24.8 %, 6.8 % (the wall's peak noise kept in blobs the size of
 /// its texture, and the cards' depth spread into it); the downlink issue asks ≤ 1.5 % and
-/// ≤ 8 %. What is left beyond 5 % is mostly the wall's rims along the cards (their focus
-/// windows see the cards' edges) and the table's front edge, which the frames focused on it
-/// do not see (`depth_unseen_in_focus`).
+/// ≤ 8 %. What is left beyond 5 % is mostly the wall next to the cards' outlines, thinner than
+/// before the occlusion rims where the outline is a faint luma step, and the table's front
+/// edge, which the frames focused on it do not see (`depth_unseen_in_focus`).
 #[test]
 fn tabletop_median_and_outliers_and_allfocus_above_the_oracle() {
     let tmp = tempfile::tempdir().unwrap();
@@ -184,16 +187,16 @@ fn tabletop_median_and_outliers_and_allfocus_above_the_oracle() {
     let all = &r["depth"];
     eprintln!("tabletop: {all}");
     assert!(f(&all["abs_rel_median"]) <= 0.008, "{all}");
-    assert!(f(&all["bad_5pct"]) <= 0.14, "{all}");
-    assert!(f(&all["bad_25pct"]) <= 0.065, "{all}");
+    assert!(f(&all["bad_5pct"]) <= 0.12, "{all}");
+    assert!(f(&all["bad_25pct"]) <= 0.045, "{all}");
     // The table's front edge lies in the border strip that its in-focus (magnified) frames
-    // miss: 2.85 % of the pixels, measured; the rest are 10.4 % beyond 5 % (shared photos).
+    // miss: 2.85 % of the pixels, measured; the rest are 9.3 % beyond 5 % (shared photos).
     let unseen = f(&r["unseen_in_focus_fraction"]);
     assert!((0.02..0.04).contains(&unseen), "{unseen}");
     let (u, s) = (&r["depth_unseen_in_focus"], &r["depth_seen_in_focus"]);
     let bad = |m: &serde_json::Value| f(&m["bad_5pct"]) * f(&m["pixels"]);
     assert!((bad(u) + bad(s) - bad(all)).abs() < 1.0, "{u} {s}");
-    assert!(f(&s["bad_5pct"]) <= 0.12, "{s}");
+    assert!(f(&s["bad_5pct"]) <= 0.105, "{s}");
     let af = &r["allfocus"];
     assert!(f(&af["psnr_db"]) >= f(&af["oracle_psnr_db"]), "{af}");
 }

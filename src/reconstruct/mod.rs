@@ -638,7 +638,7 @@ fn finish_direct(
     progress("regularise", 0, 1);
     let (dio, af_dio) = if p.regularise {
         // pow(c, 1) is c: no call per pixel at the default power.
-        let depth_w: Vec<f32> = if p.confidence_power == 1.0 {
+        let mut depth_w: Vec<f32> = if p.confidence_power == 1.0 {
             conf.clone()
         } else {
             conf.par_iter()
@@ -649,6 +649,21 @@ fn finish_direct(
         let ramp = |c: f32| direct::smoothstep(lo, hi, c);
         let guide = direct::SmoothingGuide::new(state.guide(), win.width, win.height);
         let sigmas = (p.sigma_spatial_px, p.sigma_range);
+        let step = median_step(&dioptres);
+        // The farther surface's pixels that took a nearer object's outline lose their say in
+        // the depth smoothing; the all-in-focus map still reads their own peak (below).
+        let rims = direct::occlusion_rims(
+            &raw,
+            &depth_w,
+            state.guide(),
+            &guide,
+            sigmas,
+            step,
+            &direct::OcclusionRims::for_window(p.window_radius),
+        );
+        for &i in &rims {
+            depth_w[i] *= direct::RIM_WEIGHT;
+        }
         // The depth smoothing, and beside it the all-in-focus map's fill: the coarse level
         // alone, in which pixels below the ramp have no say.
         let (d, fill) = rayon::join(
@@ -658,7 +673,6 @@ fn finish_direct(
                 direct::coarse_smoothing(&raw, &weight, &guide, sigmas.0, sigmas.1)
             },
         );
-        let step = median_step(&dioptres);
         let dioptres_f32: Vec<f32> = dioptres.iter().map(|&v| v as f32).collect();
         let d = direct::robust_refine(d, &raw, &depth_w, &guide, sigmas, step, p.robust_passes);
         let d = direct::surface_fill(
@@ -698,8 +712,12 @@ fn finish_direct(
             ),
             None => d,
         };
-        // The all-in-focus map: the depth where confident, the coarse fill where not.
-        let af: Vec<f32> = d
+        // The all-in-focus map: the depth where confident, the coarse fill where not. At an
+        // occlusion rim, the pixel's own peak: the frame that focuses the occluder shows the
+        // occluded pixel without the occluder's blur spread over it, as the frame focused on
+        // the pixel's own depth does not (all-in-focus PSNR, HCI antinous: 36.5 dB reading
+        // the corrected depth there, 40.0 dB reading the peak; 40.2 dB before the rims).
+        let mut af: Vec<f32> = d
             .par_iter()
             .zip(&fill)
             .zip(&conf)
@@ -708,6 +726,10 @@ fn finish_direct(
                 r * d + (1.0 - r) * f
             })
             .collect();
+        for &i in &rims {
+            let r = ramp(conf[i]);
+            af[i] = r * raw[i] + (1.0 - r) * fill[i];
+        }
         (d, Some(af))
     } else {
         (raw, None)
