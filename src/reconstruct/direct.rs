@@ -1730,7 +1730,9 @@ pub struct OcclusionRims {
     pub edge_step: f32,
     /// How far from such a step a rim can reach (px): the focus window's radius plus the
     /// measure's own support, twice the window radius in practice (the coarse measure's
-    /// window reaches that far at full resolution).
+    /// window reaches that far at full resolution). Measured at one / two / three window
+    /// radii: tabletop beyond 5 % 13.26 / 10.46 / 10.23 %, HCI antinous MSE×100 11.5 / 14.8 /
+    /// 16.8 and BadPix(0.07) 25.4 / 24.7 / 24.7 %, outdoor 20.31 / 20.13 / 20.21 %.
     pub reach_px: usize,
     /// By how many focus steps a rim pixel's peak must lie nearer than its side's interior.
     pub steps: f32,
