@@ -178,8 +178,8 @@ fn hci_crop_lightfield_beats_fbp_and_centre_view() {
 }
 
 /// Issue 11's bounds on `antinous` (the issue's 10 slices, the whole 512×512 view): the direct
-/// path's disparity MSE×100 ≤ 20 and BadPix(0.07) ≤ 25 % (32.4 and 27.2 % before the
-/// occlusion rims), all-in-focus above the per-pixel oracle.
+/// path's disparity MSE×100 ≤ 20 and BadPix(0.07) ≤ 25 % (14.6 and 24.7 % measured; 32.4 and
+/// 27.2 % before the occlusion rims), all-in-focus above the per-pixel oracle.
 #[test]
 fn hci_full_direct_meets_the_issue_bounds() {
     let Some(src) = hci_dir() else { return };

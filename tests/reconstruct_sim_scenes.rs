@@ -167,9 +167,9 @@ fn outdoor_without_breathing_meets_the_papers_setup_bounds() {
 }
 
 /// The tabletop (0.35–1.5 m): a wallpapered wall at 1.5 m, a quarter step from the end of
-/// the sweep, behind photo cards, a box, a can and a ball. Measured: median 0.71 %, 10.5 %
-/// beyond 5 %, 3.3 % beyond 25 %, all-in-focus 37.55 dB against the oracle's 36.48 dB (without
-/// the shared photos, as in CI: 0.63 %, 9.4 %, 2.8 %, 38.85 / 37.66 dB). Before the occlusion
+/// the sweep, behind photo cards, a box, a can and a ball. Measured: median 0.71 %, 10.3 %
+/// beyond 5 %, 3.1 % beyond 25 %, all-in-focus 37.55 dB against the oracle's 36.48 dB (without
+/// the shared photos, as in CI: 0.63 %, 9.3 %, 2.8 %, 38.85 / 37.66 dB). Before the occlusion
 /// rims (`direct::occlusion_rims`): 0.70 %, 11.8 %, 5.4 % (CI 0.62 %, 11.0 %, 5.5 %); before
 /// the border strip was continued: 0.71 %, 12.6 %, 5.4 % (0.74 %
 /// and 12.8 % with the end-of-sweep curve width from three frames next to the end, not one;

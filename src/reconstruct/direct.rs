@@ -1731,7 +1731,7 @@ pub struct OcclusionRims {
     /// How far from such a step a rim can reach (px): the focus window's radius plus the
     /// measure's own support, twice the window radius in practice (the coarse measure's
     /// window reaches that far at full resolution). Measured at one / two / three window
-    /// radii: tabletop beyond 5 % 13.26 / 10.46 / 10.23 %, HCI antinous MSE×100 11.5 / 14.8 /
+    /// radii (before the interior's robust pass): tabletop beyond 5 % 13.26 / 10.46 / 10.23 %, HCI antinous MSE×100 11.5 / 14.8 /
     /// 16.8 and BadPix(0.07) 25.4 / 24.7 / 24.7 %, outdoor 20.31 / 20.13 / 20.21 %.
     pub reach_px: usize,
     /// By how many focus steps a rim pixel's peak must lie nearer than its side's interior.
@@ -1755,7 +1755,8 @@ impl OcclusionRims {
 }
 
 /// The guide step that marks an outline ([`OcclusionRims::edge_step`]), 0.06 by measurement
-/// (1024×768, 17 frames, default render; HCI antinous, 10 slices). Against 0.04 / 0.08 / 0.1 /
+/// (1024×768, 17 frames, default render; HCI antinous, 10 slices; before the interior's robust
+/// pass, which takes the tabletop's 10.46 to 10.29 % and HCI to 14.55 / 24.66 %). Against 0.04 / 0.08 / 0.1 /
 /// 0.15 / no rims: tabletop beyond 5 % 10.46 against 10.17 / 10.58 / 10.87 / 11.76 / 11.80 %;
 /// HCI MSE×100 14.8 against 19.5 / 13.2 / 12.1 / 24.8 / 32.4 and BadPix(0.07) 24.7 against
 /// 25.2 / 25.4 / 25.9 / 26.7 / 27.2 %; outdoor 20.13 against 20.47 / 19.96 / 19.96 / 19.92 /
@@ -1776,7 +1777,7 @@ pub const RIM_WEIGHT: f32 = 0.02;
 /// `edge_step` in the guide luma and its own peak (`raw`, dioptres) is more than `steps` focus
 /// steps (`step`, dioptres) nearer than the depth of its own side's interior: the guide-aware
 /// smoothing of `raw` under `weights` with every pixel within reach of such a step left out
-/// (the step, which the smoothing does not cross, keeps the two sides apart), at the
+/// (the step, which the smoothing does not cross, keeps the two sides apart; one robust pass), at the
 /// smoothing's coarse level (a sixty-fourth of the cost; at full resolution, tabletop 10.64
 /// against 10.46 % beyond 5 %, HCI MSE×100 13.2 against 14.8, BadPix equal). The occluder's
 /// own outline agrees with its interior and stays; so does a farther peak (not what an
@@ -1864,6 +1865,25 @@ pub fn occlusion_rims(
     let (interior, support) = rayon::join(
         || coarse_smoothing(raw, &|i| inner[i], guide, sigmas.0, sigmas.1),
         || coarse_smoothing(&inner, &|_| 1.0, guide, sigmas.0, sigmas.1),
+    );
+    // One robust pass: a peak far from its side's first estimate (a weak pixel at the far end
+    // of the sweep) weighs 1/(1 + (Δ/step)²), as in [`robust_refine`]. Measured (beyond 5 %):
+    // tabletop 10.46 → 10.29 %, outdoor 20.13 → 20.07 %, HCI MSE×100 14.80 → 14.55 and BadPix
+    // 24.69 → 24.66 %; a second pass changes nothing.
+    let first = interior;
+    let interior = coarse_smoothing(
+        raw,
+        &|i| {
+            let e = (raw[i] - first[i]) / step;
+            if e.is_finite() {
+                inner[i] / (1.0 + e * e)
+            } else {
+                inner[i]
+            }
+        },
+        guide,
+        sigmas.0,
+        sigmas.1,
     );
     let margin = p.steps * step;
     (0..n)
