@@ -24,7 +24,7 @@ use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
 use crate::acquire::{BreathingPoint, Calibration, CalibrationPoint};
-use crate::reconstruct::disparity::box_filter;
+use crate::reconstruct::direct::box_filter;
 use crate::reconstruct::register::{self, RegisterParams, Registration, Warp};
 
 /// Target distances a sweep accepts (m, inclusive), on the CLI and over REST.

@@ -857,7 +857,31 @@ pub fn upsample_half(
     (d_out, c_out)
 }
 
-/// Running box sum of radius `r` along a row, replicating the border samples.
+/// Box sums of radius `r` over a `w × h` plane (edges replicated).
+pub(crate) fn box_filter(src: &[f32], w: usize, h: usize, r: usize) -> Vec<f32> {
+    let mut t = vec![0f32; w * h];
+    t.par_chunks_mut(w)
+        .zip(src.par_chunks(w))
+        .for_each(|(o, s)| {
+            let at = |i: isize| s[i.clamp(0, w as isize - 1) as usize];
+            let mut acc: f32 = (-(r as isize)..=r as isize).map(at).sum();
+            for (x, d) in o.iter_mut().enumerate() {
+                *d = acc;
+                acc += at(x as isize + r as isize + 1) - at(x as isize - r as isize);
+            }
+        });
+    let mut out = vec![0f32; w * h];
+    out.par_chunks_mut(w).enumerate().for_each(|(y, o)| {
+        for dy in -(r as isize)..=r as isize {
+            let yy = (y as isize + dy).clamp(0, h as isize - 1) as usize;
+            o.iter_mut()
+                .zip(&t[yy * w..(yy + 1) * w])
+                .for_each(|(a, b)| *a += b);
+        }
+    });
+    out
+}
+
 fn box_row(src: &[f32], r: usize, dst: &mut [f32]) {
     let w = src.len();
     let at = |i: isize| src[i.clamp(0, w as isize - 1) as usize];
@@ -1728,11 +1752,11 @@ fn block_means<const K: usize>(
 pub struct OcclusionRims {
     /// A guide step |ΔI| (luma, 0–1) to the next pixel that counts as an object's outline.
     pub edge_step: f32,
-    /// How far from such a step a rim can reach (px): the focus window's radius plus the
-    /// measure's own support, twice the window radius in practice (the coarse measure's
-    /// window reaches that far at full resolution). Measured at one / two / three window
-    /// radii (before the interior's robust pass): tabletop beyond 5 % 13.26 / 10.46 / 10.23 %, HCI antinous MSE×100 11.5 / 14.8 /
-    /// 16.8 and BadPix(0.07) 25.4 / 24.7 / 24.7 %, outdoor 20.31 / 20.13 / 20.21 %.
+    /// How far from such a step a rim can reach (px): the focus window's radius plus the measure's
+    /// own support, twice the window radius in practice (the coarse measure's window reaches that
+    /// far at full resolution). Measured at one / two / three window radii (before the interior's
+    /// robust pass): tabletop beyond 5 % 13.26 / 10.46 / 10.23 %, HCI antinous MSE×100 11.5 / 14.8
+    /// / 16.8 and BadPix(0.07) 25.4 / 24.7 / 24.7 %, outdoor 20.31 / 20.13 / 20.21 %.
     pub reach_px: usize,
     /// By how many focus steps a rim pixel's peak must lie nearer than its side's interior.
     pub steps: f32,
@@ -1756,34 +1780,33 @@ impl OcclusionRims {
 
 /// The guide step that marks an outline ([`OcclusionRims::edge_step`]), 0.06 by measurement
 /// (1024×768, 17 frames, default render; HCI antinous, 10 slices; before the interior's robust
-/// pass, which takes the tabletop's 10.46 to 10.29 % and HCI to 14.55 / 24.66 %). Against 0.04 / 0.08 / 0.1 /
-/// 0.15 / no rims: tabletop beyond 5 % 10.46 against 10.17 / 10.58 / 10.87 / 11.76 / 11.80 %;
-/// HCI MSE×100 14.8 against 19.5 / 13.2 / 12.1 / 24.8 / 32.4 and BadPix(0.07) 24.7 against
-/// 25.2 / 25.4 / 25.9 / 26.7 / 27.2 %; outdoor 20.13 against 20.47 / 19.96 / 19.96 / 19.92 /
-/// 20.22 %; slanted plane 0.76 against 0.83 / 0.88 / 0.88 / 0.88 / 0.88 %. A lower step marks
-/// texture as outlines, a higher one misses the weaker outlines (a card against a wall of
-/// similar brightness).
+/// pass, which takes the tabletop's 10.46 to 10.29 % and HCI to 14.55 / 24.66 %). Against 0.04 /
+/// 0.08 / 0.1 / 0.15 / no rims: tabletop beyond 5 % 10.46 against 10.17 / 10.58 / 10.87 / 11.76 /
+/// 11.80 %; HCI MSE×100 14.8 against 19.5 / 13.2 / 12.1 / 24.8 / 32.4 and BadPix(0.07) 24.7 against
+/// 25.2 / 25.4 / 25.9 / 26.7 / 27.2 %; outdoor 20.13 against 20.47 / 19.96 / 19.96 / 19.92 / 20.22
+/// %; slanted plane 0.76 against 0.83 / 0.88 / 0.88 / 0.88 / 0.88 %. A lower step marks texture as
+/// outlines, a higher one misses the weaker outlines (a card against a wall of similar brightness).
 pub const RIM_EDGE_STEP: f32 = 0.06;
 
 /// The weight a rim pixel keeps in the depth smoothing (a fiftieth: it still fills a gap no
 /// other pixel reaches).
 pub const RIM_WEIGHT: f32 = 0.02;
 
-/// The pixels of a farther surface that took the depth of a nearer object's outline: a focus
-/// window that straddles an occluding edge sees that edge sharp in the occluder's frame, so
-/// the background's pixels within the window's reach peak there, with the confidence of the
-/// edge itself (the fattening of depth from focus; its evidence belongs to the occluder, the
-/// nearer surface). A pixel is such a rim when it lies within `reach_px` of a step of at least
-/// `edge_step` in the guide luma and its own peak (`raw`, dioptres) is more than `steps` focus
-/// steps (`step`, dioptres) nearer than the depth of its own side's interior: the guide-aware
-/// smoothing of `raw` under `weights` with every pixel within reach of such a step left out
-/// (the step, which the smoothing does not cross, keeps the two sides apart; one robust pass), at the
-/// smoothing's coarse level (a sixty-fourth of the cost; at full resolution, tabletop 10.64
-/// against 10.46 % beyond 5 %, HCI MSE×100 13.2 against 14.8, BadPix equal). The occluder's
-/// own outline agrees with its interior and stays; so does a farther peak (not what an
-/// occluder does) and a pixel whose interior has too little weight near it to judge (under
-/// `support`). The paper does not treat occlusion; this follows from how a thin lens images an
-/// occluding edge. Returns the rim pixels' indices, in order.
+/// The pixels of a farther surface that took the depth of a nearer object's outline: a focus window
+/// that straddles an occluding edge sees that edge sharp in the occluder's frame, so the
+/// background's pixels within the window's reach peak there, with the confidence of the edge itself
+/// (the fattening of depth from focus; its evidence belongs to the occluder, the nearer surface). A
+/// pixel is such a rim when it lies within `reach_px` of a step of at least `edge_step` in the
+/// guide luma and its own peak (`raw`, dioptres) is more than `steps` focus steps (`step`,
+/// dioptres) nearer than the depth of its own side's interior: the guide-aware smoothing of `raw`
+/// under `weights` with every pixel within reach of such a step left out (the step, which the
+/// smoothing does not cross, keeps the two sides apart; one robust pass), at the smoothing's coarse
+/// level (a sixty-fourth of the cost; at full resolution, tabletop 10.64 against 10.46 % beyond 5
+/// %, HCI MSE×100 13.2 against 14.8, BadPix equal). The occluder's own outline agrees with its
+/// interior and stays; so does a farther peak (not what an occluder does) and a pixel whose
+/// interior has too little weight near it to judge (under `support`). The paper does not treat
+/// occlusion; this follows from how a thin lens images an occluding edge. Returns the rim pixels'
+/// indices, in order.
 #[allow(clippy::too_many_arguments)]
 pub fn occlusion_rims(
     raw: &[f32],
@@ -1803,59 +1826,22 @@ pub fn occlusion_rims(
     {
         return Vec::new();
     }
-    // Rows of the outline map: a pixel is marked where the guide steps by `edge_step` or more
-    // to its right or lower neighbour, then widened by `reach_px` along the row.
-    let r = p.reach_px;
-    let rows: Vec<u8> = (0..h)
+    // The outline map: a pixel is marked where the guide steps by `edge_step` or more to its
+    // right or lower neighbour; a pixel is near an outline where a mark lies within
+    // `reach_px` (a box count above zero: exact, the counts are small integers).
+    let marks: Vec<f32> = (0..n)
         .into_par_iter()
-        .flat_map_iter(|y| {
-            let row = &luma[y * w..(y + 1) * w];
-            let below = (y + 1 < h).then(|| &luma[(y + 1) * w..(y + 2) * w]);
-            let marked: Vec<bool> = (0..w)
-                .map(|x| {
-                    let right = x + 1 < w && (row[x + 1] - row[x]).abs() >= p.edge_step;
-                    let down = below.is_some_and(|b| (b[x] - row[x]).abs() >= p.edge_step);
-                    right || down
-                })
-                .collect();
-            // Running count of marks within ±r along the row.
-            let mut out = vec![0u8; w];
-            let mut count = marked[..r.min(w)].iter().filter(|&&m| m).count();
-            for (x, o) in out.iter_mut().enumerate() {
-                if x + r < w && marked[x + r] {
-                    count += 1;
-                }
-                *o = u8::from(count > 0);
-                if x >= r && marked[x - r] {
-                    count -= 1;
-                }
-            }
-            out
+        .map(|i| {
+            let (x, y) = (i % w, i / w);
+            let right = x + 1 < w && (luma[i + 1] - luma[i]).abs() >= p.edge_step;
+            let down = y + 1 < h && (luma[i + w] - luma[i]).abs() >= p.edge_step;
+            f32::from(u8::from(right || down))
         })
         .collect();
-    // Widened by `reach_px` down the columns: a running count per column over ±r rows.
-    let mut near = vec![false; n];
-    let mut count = vec![0u16; w];
-    for y in 0..r.min(h) {
-        for (c, &m) in count.iter_mut().zip(&rows[y * w..(y + 1) * w]) {
-            *c += u16::from(m);
-        }
-    }
-    for y in 0..h {
-        if y + r < h {
-            for (c, &m) in count.iter_mut().zip(&rows[(y + r) * w..(y + r + 1) * w]) {
-                *c += u16::from(m);
-            }
-        }
-        for (o, &c) in near[y * w..(y + 1) * w].iter_mut().zip(&count) {
-            *o = c > 0;
-        }
-        if y >= r {
-            for (c, &m) in count.iter_mut().zip(&rows[(y - r) * w..(y - r + 1) * w]) {
-                *c -= u16::from(m);
-            }
-        }
-    }
+    let near: Vec<bool> = box_filter(&marks, w, h, p.reach_px)
+        .into_iter()
+        .map(|c| c > 0.5)
+        .collect();
     // Each side's interior: the smoothing of the pixels beyond every outline's reach.
     let inner: Vec<f32> = weights
         .par_iter()
@@ -1873,14 +1859,7 @@ pub fn occlusion_rims(
     let first = interior;
     let interior = coarse_smoothing(
         raw,
-        &|i| {
-            let e = (raw[i] - first[i]) / step;
-            if e.is_finite() {
-                inner[i] / (1.0 + e * e)
-            } else {
-                inner[i]
-            }
-        },
+        &|i| cauchy(inner[i], (raw[i] - first[i]) / step),
         guide,
         sigmas.0,
         sigmas.1,
@@ -1893,6 +1872,17 @@ pub fn occlusion_rims(
             near[i] && support[i] > p.support && raw[i] - interior[i] > margin
         })
         .collect()
+}
+
+/// Weight `c` of a value `e` scales from its estimate, Cauchy-scaled: c / (1 + e²); `c` itself
+/// where `e` is not finite (no estimate there).
+#[inline]
+fn cauchy(c: f32, e: f32) -> f32 {
+    if e.is_finite() {
+        c / (1.0 + e * e)
+    } else {
+        c
+    }
 }
 
 /// Robust re-weighting of a [`regularise`]d map (`smooth`, from `raw` under `weights`):
@@ -1922,8 +1912,7 @@ pub fn robust_refine(
             .zip(raw)
             .zip(&smooth)
             .map(|((&c, &r), &s)| {
-                let e = (r - s) / scale;
-                let c = if e.is_finite() { c / (1.0 + e * e) } else { c };
+                let c = cauchy(c, (r - s) / scale);
                 [r * c, c]
             })
             .collect();
@@ -2112,8 +2101,7 @@ pub fn surface_fill(
                     let dv = (y as f32 + 0.5) / f as f32 - 0.5 - cy as f32;
                     let (r, c) = (&raw[y * w..(y + 1) * w], &weights[y * w..(y + 1) * w]);
                     for (x, (((&r, &c), &m), &du)) in r.iter().zip(c).zip(&m).zip(&du).enumerate() {
-                        let e = (r - m) / s.robust_scale;
-                        let c = if e.is_finite() { c / (1.0 + e * e) } else { c };
+                        let c = cauchy(c, (r - m) / s.robust_scale);
                         let j = x / f;
                         let (cu, cv, cr) = (c * du, c * dv, c * r);
                         let a = &mut acc[j];
@@ -2439,11 +2427,11 @@ struct FillPlanes {
 }
 
 impl FillPlanes {
-    /// Weighted least-squares planes from the filtered moments (c, c·u, c·v, c·u², c·u·v,
-    /// c·v², c·d, c·d·u, c·d·v; in cells, cell (j, i)'s centre at (j − ox, i − oy)), the slopes ridged by
-    /// `ridge`: first-order normalised convolution (Knutsson & Westin 1993), so that a
-    /// surface seen from one side only (the image border, a depth edge the filter stops at)
-    /// is continued along its slope rather than held at its mean.
+    /// Weighted least-squares planes from the filtered moments (c, c·u, c·v, c·u², c·u·v, c·v²,
+    /// c·d, c·d·u, c·d·v; in cells, cell (j, i)'s centre at (j − ox, i − oy)), the slopes ridged by
+    /// `ridge`: first-order normalised convolution (Knutsson & Westin 1993), so that a surface seen
+    /// from one side only (the image border, a depth edge the filter stops at) is continued along
+    /// its slope rather than held at its mean.
     fn fit(m: &[[f32; FILL_MOMENTS]], cw: usize, (ox, oy): (f32, f32), ridge: f32) -> Self {
         let n = m.len();
         let mut p = FillPlanes {
@@ -3438,12 +3426,29 @@ mod tests {
         unbracketed: Vec<i8>,
     }
 
-    fn extend_settings() -> ExtendUnseen {
-        ExtendUnseen {
-            reach_px: 32.0,
-            margin_px: 8.0,
-            confidence: 0.4,
-            step: 0.156,
+    impl FloorStrip {
+        /// [`extend_unseen`] of `map` over this strip (17 frames 0.156 D apart; the raw peaks
+        /// are the strip's held depth: the last frame that sees it, nearer side missing).
+        fn extend(&self, map: Vec<f32>) -> Vec<f32> {
+            let d: Vec<f32> = (0..17).map(|k| 3.2 - 0.156 * k as f32).collect();
+            let settings = ExtendUnseen {
+                reach_px: 32.0,
+                margin_px: 8.0,
+                confidence: 0.4,
+                step: 0.156,
+            };
+            let (conf, covered, unbracketed) = (&self.conf, &self.covered, &self.unbracketed);
+            extend_unseen(
+                map,
+                &self.depth,
+                conf,
+                covered,
+                unbracketed,
+                17,
+                (self.w, self.h),
+                &d,
+                &settings,
+            )
         }
     }
 
@@ -3452,29 +3457,9 @@ mod tests {
         // 0.016 D per row: a frame step every 10 rows, as the tabletop's floor at the bottom.
         // The strip's edge on the fit's 4-px block grid and off it (a block across the edge).
         for edge in [80, 81, 83] {
-            let FloorStrip {
-                w,
-                h,
-                truth,
-                depth,
-                conf,
-                covered,
-                unbracketed,
-            } = floor_strip(1.5, 0.016, edge);
-            let d: Vec<f32> = (0..17).map(|k| 3.2 - 0.156 * k as f32).collect();
-            // The raw peak: the last frame that sees the strip (the cut), nearer side missing.
-            let raw = depth.clone();
-            let out = extend_unseen(
-                depth.clone(),
-                &raw,
-                &conf,
-                &covered,
-                &unbracketed,
-                17,
-                (w, h),
-                &d,
-                &extend_settings(),
-            );
+            let strip = floor_strip(1.5, 0.016, edge);
+            let out = strip.extend(strip.depth.clone());
+            let (w, truth, depth) = (strip.w, &strip.truth, &strip.depth);
             for y in [edge, edge + 1, 90, 100, 111] {
                 for x in [0, 48, 95] {
                     let i = y * w + x;
@@ -3497,31 +3482,9 @@ mod tests {
         // The floor falls away below row 80 in the truth, but these pixels' curves rose
         // toward the frames that miss them (nearer): a farther line contradicts their
         // evidence and is not taken. Nor is a line through noise (±2 frame steps).
-        let FloorStrip {
-            w,
-            h,
-            depth,
-            conf,
-            covered,
-            unbracketed,
-            ..
-        } = floor_strip(2.8, -0.016, 80);
-        let d: Vec<f32> = (0..17).map(|k| 3.2 - 0.156 * k as f32).collect();
-        let raw = depth.clone();
-        let args = |m: &[f32]| {
-            extend_unseen(
-                m.to_vec(),
-                &raw,
-                &conf,
-                &covered,
-                &unbracketed,
-                17,
-                (w, h),
-                &d,
-                &extend_settings(),
-            )
-        };
-        assert_eq!(args(&depth), depth);
+        let strip = floor_strip(2.8, -0.016, 80);
+        let (w, depth) = (strip.w, &strip.depth);
+        assert_eq!(strip.extend(depth.clone()), *depth);
         let noisy: Vec<f32> = depth
             .iter()
             .enumerate()
@@ -3534,7 +3497,7 @@ mod tests {
                 }
             })
             .collect();
-        let out = args(&noisy);
+        let out = strip.extend(noisy.clone());
         assert_eq!(out, noisy);
     }
 

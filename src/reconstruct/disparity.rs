@@ -16,6 +16,7 @@
 use rayon::prelude::*;
 use serde::Serialize;
 
+use super::direct::box_filter;
 use super::views::LightField;
 
 /// Parameters of the disparity stage.
@@ -67,31 +68,6 @@ pub struct Disparity {
     pub confidence: Vec<f32>,
     pub label: Vec<i8>,
     pub log: serde_json::Value,
-}
-
-/// Box sums of radius `r` (edges replicated).
-pub(crate) fn box_filter(src: &[f32], w: usize, h: usize, r: usize) -> Vec<f32> {
-    let mut t = vec![0f32; w * h];
-    t.par_chunks_mut(w)
-        .zip(src.par_chunks(w))
-        .for_each(|(o, s)| {
-            let at = |i: isize| s[i.clamp(0, w as isize - 1) as usize];
-            let mut acc: f32 = (-(r as isize)..=r as isize).map(at).sum();
-            for (x, d) in o.iter_mut().enumerate() {
-                *d = acc;
-                acc += at(x as isize + r as isize + 1) - at(x as isize - r as isize);
-            }
-        });
-    let mut out = vec![0f32; w * h];
-    out.par_chunks_mut(w).enumerate().for_each(|(y, o)| {
-        for dy in -(r as isize)..=r as isize {
-            let yy = (y as isize + dy).clamp(0, h as isize - 1) as usize;
-            o.iter_mut()
-                .zip(&t[yy * w..(yy + 1) * w])
-                .for_each(|(a, b)| *a += b);
-        }
-    });
-    out
 }
 
 /// Estimate the slope map of `lf` between `kmin` and `kmax`.
