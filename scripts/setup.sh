@@ -8,9 +8,11 @@ cd "$(dirname "$0")/.."
 as_root() { if [ "$(id -u)" -eq 0 ]; then "$@"; else sudo "$@"; fi; }
 
 # chromium, chromium-driver and a font: the web console's browser test (tests/console_browser.rs).
+# enfuse and hugin-tools (align_image_stack): the all-in-focus comparison against enfuse
+# (scripts/allfocus-versus-enfuse.sh, tests/reconstruct_sim_scenes.rs).
 APT_PACKAGES=(pkg-config build-essential ca-certificates python3 python3-venv iproute2 systemd
   libaravis-dev aravis-tools-cli libusb-1.0-0-dev libglib2.0-dev
-  chromium chromium-driver fonts-dejavu-core)
+  chromium chromium-driver fonts-dejavu-core enfuse hugin-tools)
 missing=()
 for p in "${APT_PACKAGES[@]}"; do
   dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")

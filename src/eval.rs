@@ -42,6 +42,51 @@ pub struct DepthMetrics {
     pub pixels: usize,
 }
 
+/// Another tool's all-in-focus image (enfuse's, say) scored against a stack's truth with the
+/// same PSNR and SSIM as focusd's own (`allfocus.compared` in `focusd eval`'s report).
+#[derive(Debug, Clone, Serialize, PartialEq)]
+pub struct AllfocusScore {
+    pub file: String,
+    /// `null` in JSON where the image equals the truth (infinite PSNR).
+    pub psnr_db: f64,
+    pub ssim: f64,
+}
+
+/// Scores the all-in-focus image at `path` (PNG, TIFF or JPEG; 8 or 16 bit; an alpha channel is
+/// dropped) against the truth all-in-focus image of `stack`. It must have the truth's size and
+/// channels: another tool's result of the same frames, in the reference frame's geometry.
+pub fn score_allfocus(stack: &Stack, path: &Path) -> Result<AllfocusScore, EvalError> {
+    let truth_path = stack
+        .truth
+        .as_ref()
+        .and_then(|t| t.allfocus.as_deref())
+        .ok_or_else(|| {
+            EvalError::Mismatch(
+                "the stack's [truth] has no all-in-focus image to score against".into(),
+            )
+        })?;
+    let truth = imageio::read_image(truth_path)?;
+    let img = imageio::read_image(path)?;
+    if (img.width, img.height, img.channels) != (truth.width, truth.height, truth.channels) {
+        return Err(EvalError::Mismatch(format!(
+            "{} is {}x{} with {} channel(s), the truth all-in-focus image {}x{} with {}",
+            path.display(),
+            img.width,
+            img.height,
+            img.channels,
+            truth.width,
+            truth.height,
+            truth.channels
+        )));
+    }
+    let (a, t) = (img.to_f32(), truth.to_f32());
+    Ok(AllfocusScore {
+        file: path.display().to_string(),
+        psnr_db: psnr(&a, &t),
+        ssim: ssim(&a, &t, truth.width, truth.height, truth.channels),
+    })
+}
+
 /// Default edges (m) of the distance bands `focusd eval` reports depth in: the bands the
 /// paper's outdoor setup is judged on (1.2–2, 2–3.5, 3.5–5.5 m), closed by 0 and infinity.
 pub const DEFAULT_BANDS_M: [f64; 6] = [0.0, 1.2, 2.0, 3.5, 5.5, f64::INFINITY];

@@ -85,6 +85,48 @@ fn render_reconstruct_eval_with(scene: &str, tmp: &Path, flags: &[&str]) -> serd
     serde_json::from_str(&json).expect("eval prints JSON")
 }
 
+/// Whether `tool` is on PATH.
+fn installed(tool: &str) -> bool {
+    std::env::var_os("PATH")
+        .is_some_and(|p| std::env::split_paths(&p).any(|d| d.join(tool).is_file()))
+}
+
+/// enfuse's all-in-focus images of the stack `render_reconstruct_eval` left in `tmp` (the raw
+/// frames, then after `align_image_stack -m`), scored against its truth beside focusd's by
+/// `scripts/allfocus-versus-enfuse.sh` (`focusd eval --compare-allfocus`): the report's
+/// `allfocus`. None, saying so, where enfuse or hugin-tools is not installed.
+fn versus_enfuse(tmp: &Path) -> Option<serde_json::Value> {
+    if !(installed("enfuse") && installed("align_image_stack")) {
+        eprintln!("skipped: enfuse and align_image_stack (apt-get install enfuse hugin-tools)");
+        return None;
+    }
+    let (stack, out) = (tmp.join("stack"), tmp.join("out"));
+    let status = Command::new(repo("scripts/allfocus-versus-enfuse.sh"))
+        .args([&stack, &out])
+        .env("FOCUSD", env!("CARGO_BIN_EXE_focusd"))
+        .status()
+        .expect("run scripts/allfocus-versus-enfuse.sh");
+    assert!(status.success(), "allfocus-versus-enfuse.sh: {status}");
+    let report: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("eval_allfocus.json")).unwrap()).unwrap();
+    eprintln!("versus enfuse: {}", report["allfocus"]);
+    Some(report["allfocus"].clone())
+}
+
+/// focusd's all-in-focus PSNR above every enfuse result in `af` (from [`versus_enfuse`]) by
+/// `margin_db`.
+fn above_enfuse(af: &serde_json::Value, margin_db: f64) {
+    let ours = f(&af["psnr_db"]);
+    let compared = af["compared"].as_array().expect("compared");
+    assert!(!compared.is_empty(), "{af}");
+    for c in compared {
+        assert!(
+            ours >= f(&c["psnr_db"]) + margin_db,
+            "{ours} dB against {c}"
+        );
+    }
+}
+
 fn f(v: &serde_json::Value) -> f64 {
     v.as_f64().unwrap_or_else(|| panic!("not a number: {v}"))
 }
@@ -164,6 +206,11 @@ fn outdoor_without_breathing_meets_the_papers_setup_bounds() {
     // At the oracle to within 0.01 dB (it sits 0.002 dB below it here).
     let af = &r["allfocus"];
     assert!(f(&af["psnr_db"]) >= f(&af["oracle_psnr_db"]) - 0.01, "{af}");
+    // Every frame at one scale: enfuse needs no alignment here, the best case for it
+    // (measured: 38.61 dB on the raw frames, 35.93 dB after align_image_stack, focusd 44.12).
+    if let Some(af) = versus_enfuse(tmp.path()) {
+        above_enfuse(&af, 3.0);
+    }
 }
 
 /// The tabletop (0.35–1.5 m): a wallpapered wall at 1.5 m, a quarter step from the end of
@@ -199,6 +246,11 @@ fn tabletop_median_and_outliers_and_allfocus_above_the_oracle() {
     assert!(f(&s["bad_5pct"]) <= 0.105, "{s}");
     let af = &r["allfocus"];
     assert!(f(&af["psnr_db"]) >= f(&af["oracle_psnr_db"]), "{af}");
+    // Measured: enfuse 20.62 dB on the raw frames (6.8 % of magnification between the ends of
+    // the sweep), 24.05 dB after align_image_stack (the reference frame alone: 24.95 dB).
+    if let Some(af) = versus_enfuse(tmp.path()) {
+        above_enfuse(&af, 3.0);
+    }
 }
 
 /// One textured plane slanted over 0.6–3 m. Measured: median 0.40 %, 1.3 % beyond 5 % (the

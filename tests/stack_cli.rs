@@ -204,6 +204,85 @@ fn eval_with_a_truth_of_the_wrong_size_is_a_clear_error() {
     assert!(err.contains("all-in-focus image is 4x3"), "{err}");
 }
 
+#[test]
+fn eval_scores_another_tools_allfocus_image_against_the_same_truth() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut m = write_stack(dir.path(), 3);
+    imageio::write_pfm(
+        &dir.path().join("truth_depth_m.pfm"),
+        &imageio::FloatMap {
+            width: 8,
+            height: 6,
+            channels: 1,
+            data: vec![1.5; 48],
+        },
+    )
+    .unwrap();
+    let truth = Image::from_u16(8, 6, 3, (0..144).map(|v| v * 400).collect()).unwrap();
+    imageio::write_png(&dir.path().join("truth_allfocus.png"), &truth).unwrap();
+    m.truth = Some(focusd::stack::TruthManifest {
+        depth_m: Some("truth_depth_m.pfm".into()),
+        allfocus: Some("truth_allfocus.png".into()),
+        disparity_px: None,
+    });
+    m.write(dir.path()).unwrap();
+    let out_dir = dir.path().join("out");
+    let out = focusd()
+        .arg("reconstruct")
+        .arg(dir.path())
+        .arg("--out")
+        .arg(&out_dir)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let eval = |extra: &[&Path]| {
+        let mut cmd = focusd();
+        cmd.arg("eval").arg(&out_dir).arg("--truth").arg(dir.path());
+        for p in extra {
+            cmd.arg("--compare-allfocus").arg(p);
+        }
+        cmd.output().unwrap()
+    };
+    // A frame scores what the report says the reference frame alone scores; the truth itself
+    // is exact (infinite PSNR, null in JSON).
+    let (f0, t) = (
+        dir.path().join("f0.png"),
+        dir.path().join("truth_allfocus.png"),
+    );
+    let out = eval(&[&f0, &t]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let af = &v["allfocus"];
+    let compared = af["compared"].as_array().unwrap();
+    assert_eq!(compared.len(), 2, "{af}");
+    assert_eq!(compared[0]["file"], f0.display().to_string());
+    let frame_db = compared[0]["psnr_db"].as_f64().unwrap();
+    let reference_db = af["reference_frame_psnr_db"].as_f64().unwrap();
+    assert!((frame_db - reference_db).abs() < 1e-9, "{af}");
+    assert!(compared[1]["psnr_db"].is_null(), "{af}");
+    assert!(
+        (compared[1]["ssim"].as_f64().unwrap() - 1.0).abs() < 1e-9,
+        "{af}"
+    );
+    // An image of another size, or no image at all: exit 2, naming the file.
+    let small = dir.path().join("small.png");
+    imageio::write_png(&small, &Image::from_u16(4, 3, 3, vec![0; 36]).unwrap()).unwrap();
+    for bad in [small, dir.path().join("absent.tif")] {
+        let out = eval(&[&bad]);
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(2), "{err}");
+        assert!(err.contains(&*bad.display().to_string()), "{err}");
+    }
+}
+
 /// Bare frames with no manifest, named the way a camera names them (`shot_0` … `shot_10`,
 /// farthest focus first, so name order sweeps far → near): a floor receding from the bottom of
 /// the view (0.6 m) to the top (2.2 m), lens breathing as the thin lens predicts.

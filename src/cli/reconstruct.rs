@@ -213,6 +213,10 @@ pub struct EvalArgs {
     /// (`depth_by_distance`); `inf` closes the last band.
     #[arg(long, value_delimiter = ',', default_values_t = focusd::eval::DEFAULT_BANDS_M)]
     pub bands: Vec<f64>,
+    /// Another tool's all-in-focus image of the same frames (PNG, TIFF, JPEG; e.g. enfuse's) to
+    /// score against the same truth, reported in `allfocus.compared`. Repeatable.
+    #[arg(long = "compare-allfocus", value_name = "IMAGE")]
+    pub compare_allfocus: Vec<PathBuf>,
 }
 
 /// A line on the registration, and a warning for each step that fell back to the optics.
@@ -551,7 +555,19 @@ pub fn run_eval(args: EvalArgs) -> anyhow::Result<ExitCode> {
         );
         return Ok(ExitCode::from(EXIT_INVALID_INPUT));
     }
-    match focusd::eval::evaluate(&args.out, &stack, &args.bands) {
+    let report = focusd::eval::evaluate(&args.out, &stack, &args.bands).and_then(|mut v| {
+        let compared = args
+            .compare_allfocus
+            .iter()
+            .map(|p| focusd::eval::score_allfocus(&stack, p))
+            .collect::<Result<Vec<_>, _>>()?;
+        if !compared.is_empty() {
+            v["allfocus"]["compared"] = serde_json::to_value(compared)
+                .map_err(|e| focusd::eval::EvalError::Mismatch(e.to_string()))?;
+        }
+        Ok(v)
+    });
+    match report {
         Ok(v) => {
             println!("{}", serde_json::to_string_pretty(&v)?);
             Ok(ExitCode::SUCCESS)
