@@ -213,6 +213,36 @@ fn outdoor_without_breathing_meets_the_papers_setup_bounds() {
     }
 }
 
+/// The low-texture scene through a lens that does not breathe, while the manifest keeps the
+/// thin lens's scales: registration by image must find every frame at scale 1. Three of its
+/// neighbour steps have too little texture to be told from the images (a wall of 2 % contrast
+/// fills 82 % of the view); they take the breathing the other steps measured, where the thin
+/// lens's step would have put those frames 0.17 % (1.1 px at the corner) off each time and
+/// ghosted the all-in-focus image. Measured: every scale within 2.4e-4 of 1 (0.15 px at the
+/// corner; the image steps' own error, chained), all-in-focus 43.11 dB
+/// against the oracle's 39.33 dB and enfuse's 39.38 dB (raw frames, which need no alignment
+/// here) and 37.19 dB (after align_image_stack); with the thin lens's steps there: scales up to
+/// 1.0052, 32.74 dB. Its depth is the fill from the two objects (README: the wall carries no
+/// focus signal), so only the image is held here.
+#[test]
+fn lowtexture_without_breathing_registers_every_frame_and_allfocus_above_enfuse() {
+    let tmp = tempfile::tempdir().unwrap();
+    let r = render_reconstruct_eval_with("lowtexture", tmp.path(), &["--breathing-factor", "0"]);
+    let report: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(tmp.path().join("out/report.json")).unwrap())
+            .unwrap();
+    let frames = report["registration"]["frames"].as_array().unwrap();
+    for (i, fr) in frames.iter().enumerate() {
+        assert!((f(&fr["scale"]) - 1.0).abs() < 5e-4, "frame {i}: {fr}");
+    }
+    let af = &r["allfocus"];
+    eprintln!("lowtexture, no breathing: {af}");
+    assert!(f(&af["psnr_db"]) >= f(&af["oracle_psnr_db"]), "{af}");
+    if let Some(af) = versus_enfuse(tmp.path()) {
+        above_enfuse(&af, 1.0);
+    }
+}
+
 /// The tabletop (0.35–1.5 m): a wallpapered wall at 1.5 m, a quarter step from the end of
 /// the sweep, behind photo cards, a box, a can and a ball. Measured: median 0.71 %, 10.3 %
 /// beyond 5 %, 3.1 % beyond 25 %, all-in-focus 37.55 dB against the oracle's 36.48 dB (without

@@ -233,10 +233,12 @@ fn print_registration(r: &reconstruct::register::StackRegistration) {
         .map(|f| f.shift_px[0].hypot(f.shift_px[1]))
         .fold(0f64, f64::max);
     eprintln!(
-        "registration: {} frames by image, {} agree with the optics (kept), {} fell back to \
-         the optics; scale off the optics' by up to {:+.3} %, shifts up to {max_shift:.2} px",
+        "registration: {} frames by image, {} agree with the optics (kept), {} took the \
+         breathing the other frames measured, {} fell back to the optics; scale off the \
+         optics' by up to {:+.3} %, shifts up to {max_shift:.2} px",
         count("image"),
         count("optics_agrees"),
+        count("breathing"),
         count("optics"),
         100.0 * worst,
     );

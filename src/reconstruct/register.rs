@@ -370,7 +370,8 @@ pub struct FrameRegistration {
     pub optics_scale: f64,
     /// Where this frame's warp came from: `image`, `optics` (the step to its neighbour toward
     /// the reference was not trusted: see `note`), `optics_agrees` (the image estimate agrees
-    /// with the optics, which are kept), or `reference`.
+    /// with the optics, which are kept), `breathing` (the step's own images did not tell it,
+    /// see `note`, and it is the breathing the stack's other pairs measured), or `reference`.
     pub source: &'static str,
     /// RMS intensity residual (0–1 luma, over the strongest-gradient pixels of the finest
     /// level used) of the neighbour step after alignment, and with the optics' warp (same
@@ -1460,6 +1461,49 @@ pub struct Chain {
     frames: Vec<Option<FrameRegistration>>,
     /// Buffers of the pyramids already read, for the next ones.
     spare: Spare,
+    /// The lens's breathing as the accepted image steps measured it, against the optics'.
+    breathing: Breathing,
+}
+
+/// Least-squares fit, through the origin, of the measured log magnification step of each
+/// accepted pair against the optics' prediction for it: y = β·x, x = ln(optics' step), y =
+/// ln(measured step). β = 1 is a lens that breathes as the optics say (the thin lens, or the
+/// manifest's scales), 0 one that keeps its magnification. A real lens breathes smoothly over
+/// its sweep, so the pairs measured so far predict the step of a pair whose own images do not
+/// tell it (too little texture), better than the optics do where the two disagree.
+#[derive(Debug, Clone, Copy, Default)]
+struct Breathing {
+    sxy: f64,
+    sxx: f64,
+    pairs: usize,
+}
+
+impl Breathing {
+    /// Pairs it takes before the fit replaces the optics' step: one accepted image step
+    /// already says more about this lens than the thin lens does.
+    const MIN_PAIRS: usize = 1;
+    /// A pair whose predicted step is below this (|ln|) says nothing of β.
+    const MIN_STEP: f64 = 1e-5;
+
+    fn add(&mut self, optics_step: f64, measured_step: f64) {
+        let (x, y) = (optics_step.ln(), measured_step.ln());
+        if x.abs() >= Self::MIN_STEP && y.is_finite() {
+            self.sxy += x * y;
+            self.sxx += x * x;
+            self.pairs += 1;
+        }
+    }
+
+    /// β, once enough pairs measured it.
+    fn factor(&self) -> Option<f64> {
+        (self.pairs >= Self::MIN_PAIRS && self.sxx > 0.0).then(|| self.sxy / self.sxx)
+    }
+
+    /// The step the measured breathing predicts where the optics predict `optics_step`.
+    fn step(&self, optics_step: f64) -> f64 {
+        self.factor()
+            .map_or(optics_step, |b| (b * optics_step.ln()).exp())
+    }
 }
 
 impl Chain {
@@ -1496,6 +1540,7 @@ impl Chain {
             warps: vec![None; optics.len()],
             frames: vec![None; optics.len()],
             spare: Spare::default(),
+            breathing: Breathing::default(),
         }
     }
 
@@ -1591,29 +1636,47 @@ impl Chain {
             return w;
         }
         let q = self.parent(i);
-        let optics_step = Warp::scaling(optics_scale / self.optics[q].scale, c);
+        let optics_ratio = optics_scale / self.optics[q].scale;
+        // Where a pair's own images do not tell its step, the breathing the other pairs
+        // measured does (the optics' until two pairs have).
+        let breathing = self.breathing;
+        let fallback = Warp::scaling(breathing.step(optics_ratio), c);
+        let measured = |what: String| match breathing.factor() {
+            Some(b) => format!(
+                "{what}; the step is the breathing the other pairs measured ({b:.2} of the \
+                 optics')"
+            ),
+            None => what,
+        };
+        let fell_back = |source: &'static str| match breathing.factor() {
+            Some(_) => "breathing",
+            None => source,
+        };
         let (step, source, fit_info, note) = match step {
-            None => (optics_step, "optics", None, None),
+            None => (fallback, "optics", None, None),
             Some(f) => {
-                let why = trust(f, &optics_step, width, params);
+                let why = trust(f, &fallback, width, params);
                 let better = f.residual <= params.min_improvement * f.residual_start;
                 match (params.mode, why) {
                     (Registration::Image, _) => (f.warp, "image", Some(f), None),
                     (_, None) if better => (f.warp, "image", Some(f), None),
                     (_, None) => (
-                        optics_step,
-                        "optics_agrees",
+                        fallback,
+                        fell_back("optics_agrees"),
                         Some(f),
-                        Some(format!(
+                        Some(measured(format!(
                             "the image warp explains the frames no better than the optics' \
                              (residual {:.4} against {:.4})",
                             f.residual, f.residual_start
-                        )),
+                        ))),
                     ),
-                    (_, Some(why)) => (optics_step, "optics", Some(f), Some(why)),
+                    (_, Some(why)) => (fallback, fell_back("optics"), Some(f), Some(measured(why))),
                 }
             }
         };
+        if source == "image" {
+            self.breathing.add(optics_ratio, step.scale);
+        }
         let parent = self.warps[q].unwrap_or(Warp::scaling(1.0, c));
         let chained = parent.then(&step);
         self.warps[i] = Some(chained);
@@ -2022,25 +2085,67 @@ mod tests {
             .all(|(f, o)| f.scale == o.scale && f.shift_px == [0.0, 0.0]));
     }
 
+    /// Flat grey with faint noise, independent from seed to seed: nothing to register on.
+    fn featureless_frame(w: usize, h: usize, seed: u64) -> Image {
+        let data: Vec<u8> = (0..w * h)
+            .map(|i| {
+                // splitmix64 of (pixel, frame).
+                let mut z = (i as u64) ^ (seed << 40);
+                z = z.wrapping_add(0x9e37_79b9_7f4a_7c15);
+                z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+                z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+                z ^= z >> 31;
+                127 + (z % 3) as u8
+            })
+            .collect();
+        Image::from_u8(w, h, 1, data).unwrap()
+    }
+
+    #[test]
+    fn a_step_the_images_do_not_tell_takes_the_breathing_the_other_steps_measured() {
+        let (w, h) = (320, 240);
+        let c = [(w as f64 - 1.0) / 2.0, (h as f64 - 1.0) / 2.0];
+        // A lens that keeps its magnification (every frame at scale 1), where the optics
+        // predict the thin lens's breathing; the nearest frame has no texture to register on.
+        let blur = [2.5, 1.0, 0.5, 1.5, 3.0];
+        let frames: Vec<Image> = blur
+            .iter()
+            .enumerate()
+            .map(|(i, &sigma)| match i {
+                0 => featureless_frame(w, h, 7),
+                _ => textured_frame(w, h, &Warp::scaling(1.0, c), sigma, 11),
+            })
+            .collect();
+        let thin_lens = [1.03, 1.02, 1.012, 1.005, 1.0];
+        let optics: Vec<Warp> = thin_lens.iter().map(|&s| Warp::scaling(s, c)).collect();
+        let reg = estimate(
+            frames.iter().map(luma).collect(),
+            w,
+            h,
+            &optics,
+            4,
+            &RegisterParams::default(),
+        );
+        for (i, f) in reg.frames.iter().enumerate().skip(1).take(3) {
+            assert_eq!(f.source, "image", "frame {i}: {f:?}");
+            assert!((f.scale - 1.0).abs() < 1e-4, "frame {i}: {f:?}");
+        }
+        // The optics' step would put the nearest frame at 1.03 / 1.02 of its neighbour's scale
+        // (+1 %: 2 px at this frame's corner); the measured breathing keeps it.
+        let f = &reg.frames[0];
+        assert_eq!(f.source, "breathing", "{f:?}");
+        assert!(
+            f.note.as_deref().is_some_and(|n| n.contains("breathing")),
+            "{f:?}"
+        );
+        assert!((f.scale - 1.0).abs() < 2e-4, "{f:?}");
+    }
+
     #[test]
     fn auto_registration_falls_back_to_the_optics_without_texture() {
         let (w, h) = (160, 120);
         let c = [(w as f64 - 1.0) / 2.0, (h as f64 - 1.0) / 2.0];
-        // Flat grey with faint noise: nothing to register on.
-        let frame = |seed: u64| {
-            let data: Vec<u8> = (0..w * h)
-                .map(|i| {
-                    // splitmix64 of (pixel, frame): independent from frame to frame.
-                    let mut z = (i as u64) ^ (seed << 40);
-                    z = z.wrapping_add(0x9e37_79b9_7f4a_7c15);
-                    z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-                    z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-                    z ^= z >> 31;
-                    127 + (z % 3) as u8
-                })
-                .collect();
-            Image::from_u8(w, h, 1, data).unwrap()
-        };
+        let frame = |seed: u64| featureless_frame(w, h, seed);
         let frames = [frame(1), frame(2), frame(3)];
         let optics = [
             Warp::scaling(1.01, c),
