@@ -1638,7 +1638,7 @@ impl Chain {
         let q = self.parent(i);
         let optics_ratio = optics_scale / self.optics[q].scale;
         // Where a pair's own images do not tell its step, the breathing the other pairs
-        // measured does (the optics' until two pairs have).
+        // measured does (the optics' until one pair has).
         let breathing = self.breathing;
         let fallback = Warp::scaling(breathing.step(optics_ratio), c);
         let measured = |what: String| match breathing.factor() {
@@ -1740,8 +1740,9 @@ pub fn max_displacement(a: &Warp, b: &Warp, width: usize, height: usize) -> f64 
         .fold(0.0, f64::max)
 }
 
-/// Why a pair's image estimate is not trustworthy (None: it is).
-fn trust(f: &PairFit, optics: &Warp, width: usize, p: &RegisterParams) -> Option<String> {
+/// Why a pair's image estimate is not trustworthy (None: it is); `predicted` is the step
+/// without it (the optics', or the breathing the other pairs measured).
+fn trust(f: &PairFit, predicted: &Warp, width: usize, p: &RegisterParams) -> Option<String> {
     let w = &f.warp;
     // NaN-safe: a step or error that is not a number is not trusted.
     if f.last_step_px.is_nan() || f.last_step_px > 0.05 {
@@ -1759,10 +1760,10 @@ fn trust(f: &PairFit, optics: &Warp, width: usize, p: &RegisterParams) -> Option
             f.uncertainty_px
         ));
     }
-    if (w.scale / optics.scale - 1.0).abs() > p.max_scale_step {
+    if (w.scale / predicted.scale - 1.0).abs() > p.max_scale_step {
         return Some(format!(
-            "scale step {:.5} far from the optics' {:.5}",
-            w.scale, optics.scale
+            "scale step {:.5} far from the predicted {:.5}",
+            w.scale, predicted.scale
         ));
     }
     let shift = w.shift_px[0].hypot(w.shift_px[1]);
