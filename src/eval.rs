@@ -2,7 +2,7 @@
 //! bumpiness), HCI disparity (MSE×100, BadPix) on the interior, all-in-focus PSNR / SSIM with
 //! the per-pixel oracle for comparison, and light-field PSNR per view.
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use serde::Serialize;
 use thiserror::Error;
@@ -53,19 +53,10 @@ pub struct AllfocusScore {
 }
 
 /// Scores the all-in-focus image at `path` (PNG, TIFF or JPEG; 8 or 16 bit; an alpha channel is
-/// dropped) against the truth all-in-focus image of `stack`. It must have the truth's size and
-/// channels: another tool's result of the same frames, in the reference frame's geometry.
-pub fn score_allfocus(stack: &Stack, path: &Path) -> Result<AllfocusScore, EvalError> {
-    let truth_path = stack
-        .truth
-        .as_ref()
-        .and_then(|t| t.allfocus.as_deref())
-        .ok_or_else(|| {
-            EvalError::Mismatch(
-                "the stack's [truth] has no all-in-focus image to score against".into(),
-            )
-        })?;
-    let truth = imageio::read_image(truth_path)?;
+/// dropped) against the truth all-in-focus image `truth` (`t`: its samples in [0, 1]). It must
+/// have the truth's size and channels: another tool's result of the same frames, in the
+/// reference frame's geometry.
+fn score_allfocus(truth: &Image, t: &[f32], path: &Path) -> Result<AllfocusScore, EvalError> {
     let img = imageio::read_image(path)?;
     if (img.width, img.height, img.channels) != (truth.width, truth.height, truth.channels) {
         return Err(EvalError::Mismatch(format!(
@@ -79,11 +70,11 @@ pub fn score_allfocus(stack: &Stack, path: &Path) -> Result<AllfocusScore, EvalE
             truth.channels
         )));
     }
-    let (a, t) = (img.to_f32(), truth.to_f32());
+    let a = img.to_f32();
     Ok(AllfocusScore {
         file: path.display().to_string(),
-        psnr_db: psnr(&a, &t),
-        ssim: ssim(&a, &t, truth.width, truth.height, truth.channels),
+        psnr_db: psnr(&a, t),
+        ssim: ssim(&a, t, truth.width, truth.height, truth.channels),
     })
 }
 
@@ -575,11 +566,14 @@ pub fn texture_mask(luma: &[f32], w: usize, h: usize, threshold: f32) -> Vec<boo
 }
 
 /// Evaluate the reconstruction in `out_dir` against the truth of `stack`, with depth also
-/// reported per band of true distance between `bands_m` (increasing edges). JSON-ready.
+/// reported per band of true distance between `bands_m` (increasing edges), and each of
+/// `compare_allfocus` (another tool's all-in-focus image) scored beside focusd's own
+/// (`allfocus.compared`). JSON-ready.
 pub fn evaluate(
     out_dir: &Path,
     stack: &Stack,
     bands_m: &[f64],
+    compare_allfocus: &[PathBuf],
 ) -> Result<serde_json::Value, EvalError> {
     use serde_json::json;
     let (w, h) = (stack.camera.width_px, stack.camera.height_px);
@@ -734,7 +728,18 @@ pub fn evaluate(
                 &t
             ));
         }
+        if !compare_allfocus.is_empty() {
+            let compared = compare_allfocus
+                .iter()
+                .map(|p| score_allfocus(af, &t, p))
+                .collect::<Result<Vec<_>, _>>()?;
+            afj["compared"] = json!(compared);
+        }
         report.insert("allfocus".into(), afj);
+    } else if !compare_allfocus.is_empty() {
+        return Err(EvalError::Mismatch(
+            "the stack's [truth] has no all-in-focus image to score against".into(),
+        ));
     }
     if let Some(lf) = LightfieldManifest::load(&stack.dir)? {
         if let Some(a) = lf.truth_views_per_side.filter(|&a| a > 0) {

@@ -156,13 +156,12 @@ fn corrupt_frame_is_reported_not_panicked() {
     );
 }
 
-#[test]
-fn eval_with_a_truth_of_the_wrong_size_is_a_clear_error() {
-    let dir = tempfile::tempdir().unwrap();
-    let mut m = write_stack(dir.path(), 3);
-    // Truth depth of the right size, all-in-focus truth of another size.
+/// A 3-frame stack in `dir` with a truth (depth 1.5 m everywhere, the all-in-focus image
+/// `allfocus`), reconstructed into `dir/out`, which it returns.
+fn reconstructed_with_truth(dir: &Path, allfocus: &Image) -> std::path::PathBuf {
+    let mut m = write_stack(dir, 3);
     imageio::write_pfm(
-        &dir.path().join("truth_depth_m.pfm"),
+        &dir.join("truth_depth_m.pfm"),
         &imageio::FloatMap {
             width: 8,
             height: 6,
@@ -171,18 +170,17 @@ fn eval_with_a_truth_of_the_wrong_size_is_a_clear_error() {
         },
     )
     .unwrap();
-    let small = Image::from_u16(4, 3, 3, vec![30000; 36]).unwrap();
-    imageio::write_png(&dir.path().join("truth_allfocus.png"), &small).unwrap();
+    imageio::write_png(&dir.join("truth_allfocus.png"), allfocus).unwrap();
     m.truth = Some(focusd::stack::TruthManifest {
         depth_m: Some("truth_depth_m.pfm".into()),
         allfocus: Some("truth_allfocus.png".into()),
         disparity_px: None,
     });
-    m.write(dir.path()).unwrap();
-    let out_dir = dir.path().join("out");
+    m.write(dir).unwrap();
+    let out_dir = dir.join("out");
     let out = focusd()
         .arg("reconstruct")
-        .arg(dir.path())
+        .arg(dir)
         .arg("--out")
         .arg(&out_dir)
         .output()
@@ -192,6 +190,15 @@ fn eval_with_a_truth_of_the_wrong_size_is_a_clear_error() {
         "{}",
         String::from_utf8_lossy(&out.stderr)
     );
+    out_dir
+}
+
+#[test]
+fn eval_with_a_truth_of_the_wrong_size_is_a_clear_error() {
+    let dir = tempfile::tempdir().unwrap();
+    // Truth depth of the right size, all-in-focus truth of another size.
+    let small = Image::from_u16(4, 3, 3, vec![30000; 36]).unwrap();
+    let out_dir = reconstructed_with_truth(dir.path(), &small);
     let out = focusd()
         .arg("eval")
         .arg(&out_dir)
@@ -207,38 +214,8 @@ fn eval_with_a_truth_of_the_wrong_size_is_a_clear_error() {
 #[test]
 fn eval_scores_another_tools_allfocus_image_against_the_same_truth() {
     let dir = tempfile::tempdir().unwrap();
-    let mut m = write_stack(dir.path(), 3);
-    imageio::write_pfm(
-        &dir.path().join("truth_depth_m.pfm"),
-        &imageio::FloatMap {
-            width: 8,
-            height: 6,
-            channels: 1,
-            data: vec![1.5; 48],
-        },
-    )
-    .unwrap();
     let truth = Image::from_u16(8, 6, 3, (0..144).map(|v| v * 400).collect()).unwrap();
-    imageio::write_png(&dir.path().join("truth_allfocus.png"), &truth).unwrap();
-    m.truth = Some(focusd::stack::TruthManifest {
-        depth_m: Some("truth_depth_m.pfm".into()),
-        allfocus: Some("truth_allfocus.png".into()),
-        disparity_px: None,
-    });
-    m.write(dir.path()).unwrap();
-    let out_dir = dir.path().join("out");
-    let out = focusd()
-        .arg("reconstruct")
-        .arg(dir.path())
-        .arg("--out")
-        .arg(&out_dir)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    let out_dir = reconstructed_with_truth(dir.path(), &truth);
     let eval = |extra: &[&Path]| {
         let mut cmd = focusd();
         cmd.arg("eval").arg(&out_dir).arg("--truth").arg(dir.path());

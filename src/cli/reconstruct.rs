@@ -557,19 +557,7 @@ pub fn run_eval(args: EvalArgs) -> anyhow::Result<ExitCode> {
         );
         return Ok(ExitCode::from(EXIT_INVALID_INPUT));
     }
-    let report = focusd::eval::evaluate(&args.out, &stack, &args.bands).and_then(|mut v| {
-        let compared = args
-            .compare_allfocus
-            .iter()
-            .map(|p| focusd::eval::score_allfocus(&stack, p))
-            .collect::<Result<Vec<_>, _>>()?;
-        if !compared.is_empty() {
-            v["allfocus"]["compared"] = serde_json::to_value(compared)
-                .map_err(|e| focusd::eval::EvalError::Mismatch(e.to_string()))?;
-        }
-        Ok(v)
-    });
-    match report {
+    match focusd::eval::evaluate(&args.out, &stack, &args.bands, &args.compare_allfocus) {
         Ok(v) => {
             println!("{}", serde_json::to_string_pretty(&v)?);
             Ok(ExitCode::SUCCESS)

@@ -1639,19 +1639,16 @@ impl Chain {
         let optics_ratio = optics_scale / self.optics[q].scale;
         // Where a pair's own images do not tell its step, the breathing the other pairs
         // measured does (the optics' until one pair has).
-        let breathing = self.breathing;
-        let fallback = Warp::scaling(breathing.step(optics_ratio), c);
-        let measured = |what: String| match breathing.factor() {
+        let beta = self.breathing.factor();
+        let fallback = Warp::scaling(self.breathing.step(optics_ratio), c);
+        let measured = |what: String| match beta {
             Some(b) => format!(
                 "{what}; the step is the breathing the other pairs measured ({b:.2} of the \
                  optics')"
             ),
             None => what,
         };
-        let fell_back = |source: &'static str| match breathing.factor() {
-            Some(_) => "breathing",
-            None => source,
-        };
+        let fell_back = |source: &'static str| if beta.is_some() { "breathing" } else { source };
         let (step, source, fit_info, note) = match step {
             None => (fallback, "optics", None, None),
             Some(f) => {
