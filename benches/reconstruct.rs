@@ -8,6 +8,7 @@
 //! `stream_last_frame_*` time what the daemon does after a capture's last frame when it
 //! reconstructs while acquiring (issue 13 §2): sixteen frames are folded beforehand (setup,
 //! not timed), then the last frame is pushed and the reconstruction finished.
+//! The allocator runs as `focusd reconstruct` and the daemon run it ([`focusd::memory`]).
 //! Run: `cargo bench --bench reconstruct` (`-- direct` etc. to filter).
 
 // Test code: a panic (unwrap, expect) is the failure report, and killing a child that may
@@ -81,6 +82,7 @@ fn bench_last_frame(g: &mut BenchmarkGroup<'_, WallTime>, name: &str, s: &synth:
 }
 
 fn benches(c: &mut Criterion) {
+    focusd::memory::reuse_freed_buffers();
     let mut g = c.benchmark_group("reconstruct");
     g.sample_size(10);
     let rgb = synth::timing_stack(1024, 768, 3);

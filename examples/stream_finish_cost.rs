@@ -2,7 +2,9 @@
 //! acquiring (issue 13 §2/§3): on a synthetic stack in memory, sixteen frames are folded
 //! (not timed), then the last frame is pushed and the reconstruction finished; the total and
 //! each stage's time (the `timings` the daemon reports) are printed as medians over the runs.
-//! The criterion bench `stream_last_frame_*` gives the total alone.
+//! The criterion bench `stream_last_frame_*` gives the total alone. The allocator runs as the
+//! daemon's streams run it ([`focusd::memory`]): freed buffers reused within a run, handed back
+//! after it.
 //!
 //! `cargo run --release --example stream_finish_cost -- [WIDTH HEIGHT CHANNELS [RUNS]]`
 //! (default 2736 2192 1 5: the 6 Mpx Mono8 sensor the issue bounds at 0.8 s).
@@ -30,6 +32,7 @@ fn main() -> Result<(), Box<dyn Error>> {
         [w, h, c, r] => (w, h, c, r),
         _ => return Err("usage: stream_finish_cost [WIDTH HEIGHT CHANNELS [RUNS]]".into()),
     };
+    focusd::memory::reuse_freed_buffers();
     let stack = synth::timing_stack(w, h, c);
     let g = stack.source.geometry();
     let params = Params::default();
@@ -53,6 +56,8 @@ fn main() -> Result<(), Box<dyn Error>> {
         for s in &out.timings {
             stages.entry(s.stage.clone()).or_default().push(s.wall_s);
         }
+        drop(out);
+        focusd::memory::return_freed_memory();
     }
     println!(
         "after the last frame, {} frames of {w}x{h}, {c} channel(s) (medians of {}): {:.3} s",

@@ -14,6 +14,7 @@ pub mod detect;
 pub mod eval;
 pub mod fuse;
 pub mod imageio;
+pub mod memory;
 pub mod optics;
 pub mod ply;
 pub mod preview;

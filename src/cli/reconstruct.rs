@@ -354,32 +354,6 @@ impl Reporter {
     }
 }
 
-/// A one-shot reconstruction frees its stage buffers (pyramids, luma planes, maps: megabytes
-/// each) and allocates the next stage's right after: kept in the heap instead of unmapped, they
-/// are reused without a page fault per 4 KiB (the daemon, which lives on, unmaps them instead:
-/// `service::streaming`). Set before the first large allocation.
-fn reuse_freed_memory() {
-    #[cfg(all(target_os = "linux", target_env = "gnu"))]
-    {
-        // glibc's largest mmap threshold on 64-bit targets (4 MiB × sizeof(long)): the frames
-        // and maps, a few MiB each, come from the heap.
-        const MMAP_THRESHOLD_BYTES: libc::c_int = 32 << 20;
-        for (param, value, name) in [
-            (
-                libc::M_MMAP_THRESHOLD,
-                MMAP_THRESHOLD_BYTES,
-                "M_MMAP_THRESHOLD",
-            ),
-            (libc::M_TRIM_THRESHOLD, libc::c_int::MAX, "M_TRIM_THRESHOLD"),
-        ] {
-            // SAFETY: mallopt only sets an allocator parameter; no memory is touched.
-            if unsafe { libc::mallopt(param, value) } != 1 {
-                tracing::debug!("mallopt({name}) refused; freed buffers go back to the system");
-            }
-        }
-    }
-}
-
 fn json_line(v: &serde_json::Value) {
     let mut out = std::io::stdout().lock();
     // A supervisor that stopped reading has gone; the products are still written.
@@ -390,7 +364,8 @@ fn json_line(v: &serde_json::Value) {
 
 pub fn run(args: ReconstructArgs) -> anyhow::Result<ExitCode> {
     let t0 = Instant::now();
-    reuse_freed_memory();
+    // A one-shot process: what it frees goes back to the system when it exits.
+    focusd::memory::reuse_freed_buffers();
     let mut reporter = match args.progress {
         ProgressFormat::Json => Reporter::Json,
         ProgressFormat::Text => Reporter::Text(ProgressBar::new(

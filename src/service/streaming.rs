@@ -62,9 +62,9 @@ impl Streaming {
         let (tx, rx) = mpsc::channel();
         let st = state.clone();
         let done = tokio::task::spawn_blocking(move || {
-            keep_large_buffers_out_of_the_heap();
+            crate::memory::reuse_freed_buffers();
             let ended = work(&st, plan, &rx);
-            return_freed_memory();
+            crate::memory::return_freed_memory();
             ended
         });
         Streaming {
@@ -201,33 +201,6 @@ fn work(state: &AppState, plan: Plan, rx: &mpsc::Receiver<Msg>) -> Ended {
         }
     }
     Ended::Broken("the capture ended before its last frame".into())
-}
-
-/// A reconstruction's buffers (frames, focus volumes, maps: megabytes each) are mapped and
-/// unmapped on their own, not carved from the heap: glibc otherwise raises its mmap threshold
-/// after the first large free, and the daemon keeps every stream's high-water mark (a 30-capture
-/// soak: +21 % RSS after warm-up). Set once, before the first stream allocates.
-fn keep_large_buffers_out_of_the_heap() {
-    #[cfg(all(target_os = "linux", target_env = "gnu"))]
-    {
-        static ONCE: std::sync::Once = std::sync::Once::new();
-        ONCE.call_once(|| {
-            const THRESHOLD_BYTES: libc::c_int = 256 * 1024;
-            // SAFETY: mallopt only sets an allocator parameter; no memory is touched.
-            if unsafe { libc::mallopt(libc::M_MMAP_THRESHOLD, THRESHOLD_BYTES) } != 1 {
-                tracing::debug!("mallopt(M_MMAP_THRESHOLD) refused; large buffers use the heap");
-            }
-        });
-    }
-}
-
-/// Give the heap's free pages back to the system once a stream is over (every arena).
-fn return_freed_memory() {
-    #[cfg(all(target_os = "linux", target_env = "gnu"))]
-    // SAFETY: malloc_trim only releases free memory the allocator holds; nothing in use moves.
-    unsafe {
-        libc::malloc_trim(0);
-    }
 }
 
 fn ended(e: products::ProductsError) -> Ended {
