@@ -3,8 +3,9 @@
 //! (not timed), then the last frame is pushed and the reconstruction finished; the total and
 //! each stage's time (the `timings` the daemon reports) are printed as medians over the runs.
 //! The criterion bench `stream_last_frame_*` gives the total alone. The allocator runs as the
-//! daemon's streams run it ([`focusd::memory`]): freed buffers reused within a run, handed back
-//! after it.
+//! daemon's streams run it ([`focusd::memory::return_at_once`]: large buffers mapped afresh,
+//! the free pages handed back after each run); `FOCUSD_REUSE=1` runs it as `focusd reconstruct`
+//! and the criterion bench do ([`focusd::memory::reuse_freed_buffers`]).
 //!
 //! `cargo run --release --example stream_finish_cost -- [WIDTH HEIGHT CHANNELS [RUNS]]`
 //! (default 2736 2192 1 5: the 6 Mpx Mono8 sensor the issue bounds at 0.8 s).
@@ -32,7 +33,11 @@ fn main() -> Result<(), Box<dyn Error>> {
         [w, h, c, r] => (w, h, c, r),
         _ => return Err("usage: stream_finish_cost [WIDTH HEIGHT CHANNELS [RUNS]]".into()),
     };
-    focusd::memory::reuse_freed_buffers();
+    if std::env::var_os("FOCUSD_REUSE").is_some_and(|v| v == "1") {
+        focusd::memory::reuse_freed_buffers();
+    } else {
+        focusd::memory::return_at_once();
+    }
     let stack = synth::timing_stack(w, h, c);
     let g = stack.source.geometry();
     let params = Params::default();

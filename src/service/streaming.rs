@@ -62,7 +62,7 @@ impl Streaming {
         let (tx, rx) = mpsc::channel();
         let st = state.clone();
         let done = tokio::task::spawn_blocking(move || {
-            crate::memory::reuse_freed_buffers();
+            crate::memory::return_at_once();
             let ended = work(&st, plan, &rx);
             crate::memory::return_freed_memory();
             ended
