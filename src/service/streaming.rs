@@ -62,7 +62,9 @@ impl Streaming {
         let (tx, rx) = mpsc::channel();
         let st = state.clone();
         let done = tokio::task::spawn_blocking(move || {
-            crate::memory::return_at_once();
+            // Process-wide: set once, before the first stream allocates.
+            static SETTINGS: std::sync::Once = std::sync::Once::new();
+            SETTINGS.call_once(crate::memory::return_at_once);
             let ended = work(&st, plan, &rx);
             crate::memory::return_freed_memory();
             ended
