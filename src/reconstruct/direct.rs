@@ -183,6 +183,19 @@ pub struct FocusState {
     /// Frames that cover each pixel, where some frame does not (a magnified or shifted frame
     /// sees less than the reference); None when every frame covers every pixel.
     covered: Option<Vec<u16>>,
+    /// Band work buffers, handed from band to band and from one [`FocusState::update`] to the
+    /// next (at most one per band measured at once): a stream folds one frame per call, and
+    /// fresh buffers for every band of every frame made its fold 2.9× slower at 17 × 2736×2192
+    /// under the daemon's allocator settings. Dropped with the state, at the end of a capture.
+    work: std::sync::Mutex<Vec<BandWork>>,
+}
+
+/// A band's work buffers: its measure, the uncorrected measure, the measure's own scratch.
+#[derive(Default)]
+struct BandWork {
+    fm: Vec<f32>,
+    aux: Vec<f32>,
+    scratch: MeasureScratch,
 }
 
 /// Mutable view of the accumulators of a band of rows.
@@ -924,6 +937,7 @@ impl FocusState {
             guide: vec![0.0; n],
             best_aux: vec![f32::NAN; n],
             covered: None,
+            work: std::sync::Mutex::new(Vec::new()),
         }
     }
 
@@ -1003,6 +1017,7 @@ impl FocusState {
             .zip(self.best_aux.par_chunks_mut(chunk))
             .enumerate();
         let with_aux = measure == FocusMeasure::SmlNoiseCorrected;
+        let work_pool = &self.work;
         let col_taps: Vec<Vec<Tap>> = frames
             .iter()
             .map(|&(_, f, wp)| {
@@ -1053,8 +1068,15 @@ impl FocusState {
                 )| {
                     let y0 = b * BAND_ROWS;
                     let y1 = y0 + best_v.len() / w;
-                    let mut fm = vec![0f32; (y1 - y0) * w];
-                    let mut aux = vec![0f32; if with_aux { (y1 - y0) * w } else { 0 }];
+                    // A poisoned lock only costs the reuse.
+                    let mut work = work_pool
+                        .lock()
+                        .ok()
+                        .and_then(|mut p| p.pop())
+                        .unwrap_or_default();
+                    let BandWork { fm, aux, scratch } = &mut work;
+                    let fm = zeroed(fm, (y1 - y0) * w);
+                    let aux = zeroed(aux, if with_aux { (y1 - y0) * w } else { 0 });
                     let mut band = Band {
                         best_v,
                         best_i,
@@ -1065,7 +1087,6 @@ impl FocusState {
                         min_v,
                     };
                     let mut grads = vec![0f64; 2 * nf];
-                    let mut scratch = MeasureScratch::default();
                     let mut last = last_before;
                     for (j, &(k, img, warp)) in frames.iter().enumerate() {
                         (grads[2 * j], grads[2 * j + 1]) = measure_on_frame_grid(
@@ -1077,21 +1098,25 @@ impl FocusState {
                             y0..y1,
                             &col_taps[j],
                             &cover_x[j],
-                            &mut scratch,
-                            &mut fm,
-                            with_aux.then_some(aux.as_mut_slice()),
+                            scratch,
+                            fm,
+                            with_aux.then_some(&mut *aux),
                         );
-                        band.fold(k, last, &fm);
+                        band.fold(k, last, fm);
                         last = Some(k);
                         // The uncorrected score where frame k just became the best.
                         if with_aux {
-                            let new_best = best_aux.iter_mut().zip(band.best_i.iter()).zip(&aux);
+                            let new_best =
+                                best_aux.iter_mut().zip(band.best_i.iter()).zip(aux.iter());
                             for ((ba, &bi), &a) in new_best {
                                 if bi as usize == k {
                                     *ba = a;
                                 }
                             }
                         }
+                    }
+                    if let Ok(mut p) = work_pool.lock() {
+                        p.push(work);
                     }
                     grads
                 },
