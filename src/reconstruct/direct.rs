@@ -761,20 +761,30 @@ pub fn half_resolution(
     Some((half, warps, hwin))
 }
 
-/// One frame at half resolution (see [`half_resolution`]).
+/// One frame at half resolution (see [`half_resolution`]): a half row at a time, in parallel,
+/// from the luma of its two full rows (no full-resolution luma image: a stream makes one per
+/// frame, and a 24 MB image of fresh pages per frame at 6 Mpx was a fifth of its fold's page
+/// faults).
 pub fn half_frame(img: &Image) -> Option<Image> {
     let (w, h) = (img.width, img.height);
+    if w == 0 || h == 0 {
+        return None;
+    }
     let (hw, hh) = half_size(w, h);
-    let mut luma = vec![0f32; w * h];
-    Warp::IDENTITY.luma_into(img, 0..h, 0..w, &mut luma);
-    let at = |x: usize, y: usize| luma[y.min(h - 1) * w + x.min(w - 1)];
-    let px: Vec<u16> = (0..hw * hh)
-        .map(|i| {
-            let (x, y) = (2 * (i % hw), 2 * (i / hw));
-            let v = 0.25 * (at(x, y) + at(x + 1, y) + at(x, y + 1) + at(x + 1, y + 1));
-            (v.clamp(0.0, 1.0) * 65535.0).round() as u16
-        })
-        .collect();
+    let mut px = vec![0u16; hw * hh];
+    px.par_chunks_mut(hw).enumerate().for_each_init(
+        || (vec![0f32; w], vec![0f32; w]),
+        |(top, bottom), (yh, out)| {
+            let (y0, y1) = ((2 * yh).min(h - 1), (2 * yh + 1).min(h - 1));
+            Warp::IDENTITY.luma_into(img, y0..y0 + 1, 0..w, top);
+            Warp::IDENTITY.luma_into(img, y1..y1 + 1, 0..w, bottom);
+            for (xh, o) in out.iter_mut().enumerate() {
+                let (x0, x1) = ((2 * xh).min(w - 1), (2 * xh + 1).min(w - 1));
+                let v = 0.25 * (top[x0] + top[x1] + bottom[x0] + bottom[x1]);
+                *o = (v.clamp(0.0, 1.0) * 65535.0).round() as u16;
+            }
+        },
+    );
     Image::from_u16(hw, hh, 1, px)
 }
 
@@ -2902,6 +2912,35 @@ mod tests {
     /// The half-resolution frames are 2×2 means of the luma, their warps send a reference point
     /// where the full warp sends it (in half-grid coordinates), and a map upsampled from the
     /// half grid reproduces a smooth full-resolution map.
+    #[test]
+    fn half_frame_is_the_2x2_mean_of_the_full_luma_at_any_size() {
+        for (w, h, c) in [(7usize, 5usize, 3usize), (6, 1, 1), (1, 4, 3), (64, 33, 1)] {
+            let data: Vec<u16> = (0..w * h * c)
+                .map(|i| ((i * 7919) % 65000) as u16)
+                .collect();
+            let img = Image::from_u16(w, h, c, data).unwrap();
+            let mut luma = vec![0f32; w * h];
+            Warp::IDENTITY.luma_into(&img, 0..h, 0..w, &mut luma);
+            let at = |x: usize, y: usize| luma[y.min(h - 1) * w + x.min(w - 1)];
+            let (hw, hh) = half_size(w, h);
+            let want: Vec<u16> = (0..hw * hh)
+                .map(|i| {
+                    let (x, y) = (2 * (i % hw), 2 * (i / hw));
+                    let v = 0.25 * (at(x, y) + at(x + 1, y) + at(x, y + 1) + at(x + 1, y + 1));
+                    (v.clamp(0.0, 1.0) * 65535.0).round() as u16
+                })
+                .collect();
+            let half = half_frame(&img).unwrap();
+            assert_eq!((half.width, half.height, half.channels), (hw, hh, 1));
+            let mut got = vec![0f32; hw * hh];
+            Warp::IDENTITY.luma_into(&half, 0..hh, 0..hw, &mut got);
+            let want_img = Image::from_u16(hw, hh, 1, want).unwrap();
+            let mut want = vec![0f32; hw * hh];
+            Warp::IDENTITY.luma_into(&want_img, 0..hh, 0..hw, &mut want);
+            assert_eq!(got, want, "{w}x{h}x{c}");
+        }
+    }
+
     #[test]
     fn half_resolution_keeps_geometry_and_upsampling_inverts_it() {
         let (w, h) = (40usize, 30usize);
