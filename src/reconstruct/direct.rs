@@ -184,7 +184,7 @@ pub struct FocusState {
     /// sees less than the reference); None when every frame covers every pixel.
     covered: Option<Vec<u16>>,
     /// Band work buffers, handed from band to band and from one [`FocusState::update`] to the
-    /// next (at most one per band measured at once): a stream folds one frame per call, and
+    /// next (at most one per band task running at once): a stream folds one frame per call, and
     /// fresh buffers for every band of every frame made its fold 2.9× slower at 17 × 2736×2192
     /// under the daemon's allocator settings. Dropped with the state, at the end of a capture.
     work: std::sync::Mutex<Vec<BandWork>>,
@@ -2909,9 +2909,8 @@ mod tests {
         }
     }
 
-    /// The half-resolution frames are 2×2 means of the luma, their warps send a reference point
-    /// where the full warp sends it (in half-grid coordinates), and a map upsampled from the
-    /// half grid reproduces a smooth full-resolution map.
+    /// Made a half row at a time, the half frame is what the 2×2 means of the whole frame's luma
+    /// give, clamped at odd and one-pixel edges.
     #[test]
     fn half_frame_is_the_2x2_mean_of_the_full_luma_at_any_size() {
         for (w, h, c) in [(7usize, 5usize, 3usize), (6, 1, 1), (1, 4, 3), (64, 33, 1)] {
@@ -2941,6 +2940,9 @@ mod tests {
         }
     }
 
+    /// The half-resolution frames are 2×2 means of the luma, their warps send a reference point
+    /// where the full warp sends it (in half-grid coordinates), and a map upsampled from the
+    /// half grid reproduces a smooth full-resolution map.
     #[test]
     fn half_resolution_keeps_geometry_and_upsampling_inverts_it() {
         let (w, h) = (40usize, 30usize);
