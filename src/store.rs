@@ -510,9 +510,7 @@ impl Store {
     /// Delete a capture's files and its index row.
     pub fn delete(&self, id: CaptureId) -> Result<(), StoreError> {
         let dir = self.capture_dir(id);
-        if dir.exists() {
-            std::fs::remove_dir_all(&dir).map_err(|source| StoreError::Io { path: dir, source })?;
-        }
+        remove_capture_dir(&dir).map_err(|source| StoreError::Io { path: dir, source })?;
         let n =
             self.with_db(|db| db.execute("DELETE FROM captures WHERE id = ?1", [id.to_string()]))?;
         if n == 0 {
@@ -708,6 +706,24 @@ fn dir_size(dir: &Path) -> u64 {
             Err(_) => 0,
         })
         .sum()
+}
+
+/// Remove a capture's folder, if it exists. A capture deleted while it is still acquiring has
+/// its frame store writing into the folder: a file that lands after `remove_dir_all` listed
+/// the folder leaves it "not empty" (a schemathesis run in CI hit it), so a few tries are made
+/// before that is an error.
+fn remove_capture_dir(dir: &Path) -> std::io::Result<()> {
+    const TRIES: u32 = 5;
+    for attempt in 1..=TRIES {
+        match std::fs::remove_dir_all(dir) {
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(()),
+            Err(e) if e.kind() == std::io::ErrorKind::DirectoryNotEmpty && attempt < TRIES => {
+                std::thread::sleep(std::time::Duration::from_millis(20));
+            }
+            r => return r,
+        }
+    }
+    Ok(())
 }
 
 #[cfg(test)]
