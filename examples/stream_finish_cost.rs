@@ -3,8 +3,8 @@
 //! (not timed), then the last frame is pushed and the reconstruction finished; the total and
 //! each stage's time (the `timings` the daemon reports) are printed as medians over the runs.
 //! The criterion bench `stream_last_frame_*` gives the total alone. The allocator runs as the
-//! daemon's streams run it ([`focusd::memory::return_at_once`]: large buffers mapped afresh,
-//! the free pages handed back after each run); `FOCUSD_REUSE=1` runs it as `focusd reconstruct`
+//! daemon's streams run it ([`focusd::memory::reuse_within_capture`]: large buffers from the
+//! heap, its top trimmed as it is freed, the free pages handed back after each run); `FOCUSD_REUSE=1` runs it as `focusd reconstruct`
 //! and the criterion bench do ([`focusd::memory::reuse_freed_buffers`]).
 //!
 //! `cargo run --release --example stream_finish_cost -- [WIDTH HEIGHT CHANNELS [RUNS]]`
@@ -36,7 +36,7 @@ fn main() -> Result<(), Box<dyn Error>> {
     if std::env::var_os("FOCUSD_REUSE").is_some_and(|v| v == "1") {
         focusd::memory::reuse_freed_buffers();
     } else {
-        focusd::memory::return_at_once();
+        focusd::memory::reuse_within_capture();
     }
     let stack = synth::timing_stack(w, h, c);
     let g = stack.source.geometry();

@@ -5,8 +5,10 @@
 //! 17 × 2736×2192 Mono8 that was a third of the time after a capture's last frame. Taken from
 //! the heap and kept there when freed, they are reused by the next stage: a one-shot process
 //! runs that way ([`reuse_freed_buffers`]). The daemon, which must stay flat over thousands of
-//! captures, maps its large buffers afresh and trims after each capture ([`return_at_once`],
-//! [`return_freed_memory`]): run the one-shot way, its 30-capture soak grew by 20.6 % in CI.
+//! captures, takes them from the heap too but lets glibc trim the heap's top as it frees, and
+//! trims every arena after each capture ([`reuse_within_capture`], [`return_freed_memory`]):
+//! without the automatic trimming its 30-capture soak grew by 15–21 % after warm-up, and with
+//! every large buffer a fresh mapping each stage faulted its buffers in anew.
 
 /// Large buffers from the heap, kept there when freed (no automatic trimming), for the next
 /// stage to reuse. Process-wide.
@@ -16,12 +18,17 @@ pub fn reuse_freed_buffers() {
     set(32 << 20, i32::MAX);
 }
 
-/// Buffers of 256 KiB or more mapped on their own and unmapped when freed, the heap trimmed at
-/// glibc's default (128 KiB): what is freed goes back at once. Without it glibc raises its mmap
-/// threshold after the first large free and a long-running daemon keeps every capture's
-/// high-water mark (a 30-capture soak: +21 % RSS after warm-up). Process-wide.
-pub fn return_at_once() {
-    set(256 << 10, 128 << 10);
+/// Large buffers from the heap (up to 32 MiB, as [`reuse_freed_buffers`]), so that the stages
+/// of one capture reuse each other's freed pages, and the heap's top trimmed as it is freed at
+/// glibc's default threshold (128 KiB); with [`return_freed_memory`] after each capture nothing
+/// of it is kept from one capture to the next. Measured against every buffer of 256 KiB or more
+/// mapped on its own (the daemon's setting before): after the last frame, in memory
+/// (`examples/stream_finish_cost`), 0.12–0.13 s against 0.17–0.24 s at 17 × 1024×768 RGB and
+/// 0.77–0.87 s against 0.95–0.99 s at 17 × 2736×2192 Mono8; the 30-capture soak +1.4–1.7 %
+/// after warm-up at a lower RSS (57 against 75 MB with no automatic trimming, which grew by
+/// 14.8 %). Process-wide.
+pub fn reuse_within_capture() {
+    set(32 << 20, 128 << 10);
 }
 
 /// Give the heap's free pages back to the system (every arena).

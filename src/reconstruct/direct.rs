@@ -186,7 +186,8 @@ pub struct FocusState {
     /// Band work buffers, handed from band to band and from one [`FocusState::update`] to the
     /// next (at most one per band task running at once): a stream folds one frame per call, and
     /// fresh buffers for every band of every frame made its fold 2.5× slower at 17 × 2736×2192
-    /// under the daemon's allocator settings (4.6–5.3 s against 1.9–2.0 s). Dropped with the state, at the end of a capture.
+    /// with every large buffer a fresh mapping, as the daemon then ran (4.6–5.3 s against
+    /// 1.9–2.0 s). Dropped with the state, at the end of a capture.
     work: std::sync::Mutex<Vec<BandWork>>,
 }
 

@@ -64,7 +64,7 @@ impl Streaming {
         let done = tokio::task::spawn_blocking(move || {
             // Process-wide: set once, before the first stream allocates.
             static SETTINGS: std::sync::Once = std::sync::Once::new();
-            SETTINGS.call_once(crate::memory::return_at_once);
+            SETTINGS.call_once(crate::memory::reuse_within_capture);
             let ended = work(&st, plan, &rx);
             crate::memory::return_freed_memory();
             ended
