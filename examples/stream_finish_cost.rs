@@ -4,8 +4,9 @@
 //! each stage's time (the `timings` the daemon reports) are printed as medians over the runs.
 //! The criterion bench `stream_last_frame_*` gives the total alone. The allocator runs as the
 //! daemon's streams run it ([`focusd::memory::reuse_within_capture`]: large buffers from the
-//! heap, its top trimmed as it is freed, the free pages handed back after each run); `FOCUSD_REUSE=1` runs it as `focusd reconstruct`
-//! and the criterion bench do ([`focusd::memory::reuse_freed_buffers`]).
+//! heap, its top trimmed as it is freed, the free pages handed back after each run);
+//! `FOCUSD_REUSE=1` runs it as `focusd reconstruct` and the criterion bench do
+//! ([`focusd::memory::reuse_freed_buffers`]).
 //!
 //! `cargo run --release --example stream_finish_cost -- [WIDTH HEIGHT CHANNELS [RUNS]]`
 //! (default 2736 2192 1 5: the 6 Mpx Mono8 sensor the issue bounds at 0.8 s).

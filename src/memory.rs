@@ -24,9 +24,9 @@ pub fn reuse_freed_buffers() {
 /// of it is kept from one capture to the next. Measured against every buffer of 256 KiB or more
 /// mapped on its own (the daemon's setting before): after the last frame, in memory
 /// (`examples/stream_finish_cost`), 0.12–0.13 s against 0.17–0.24 s at 17 × 1024×768 RGB and
-/// 0.77–0.87 s against 0.95–0.99 s at 17 × 2736×2192 Mono8; the 30-capture soak +1.4–1.7 %
-/// after warm-up at a lower RSS (57 against 75 MB with no automatic trimming, which grew by
-/// 14.8 %). Process-wide.
+/// 0.77–0.87 s against 0.95–0.99 s at 17 × 2736×2192 Mono8; the 30-capture soak +1.5–2.0 %
+/// after warm-up (+1.0 % over 120), at a lower RSS than with no automatic trimming (57 against
+/// 75 MB, which grew by 14.8 %). Process-wide.
 pub fn reuse_within_capture() {
     set(32 << 20, 128 << 10);
 }
