@@ -2235,8 +2235,14 @@ pub fn surface_fill(
 /// beyond. It is taken only where it fits its samples within [`EXTEND_MAX_RMS`] frame steps (a
 /// way across a depth edge or a noisy patch extrapolates garbage), and only where it lies,
 /// from the pixel's own cut-off peak, toward the frames that miss it: its own frames saw the
-/// focus rising that way. A pixel of confidence c takes the share 1/(1 + (c/c₀)⁴), as
-/// in [`surface_fill`]; the result stays within a frame step of the sweep.
+/// focus rising that way. A strip pixel without a peak of its own (confidence under c₀/2, its
+/// argmax noise anywhere in the sweep, so not cut off) takes the line too where it lies beyond
+/// the nearest frame that sees the pixel, toward the end of the sweep that the strip misses
+/// (the end most cut-off peaks are cut at): its frames could not see a focus there (measured:
+/// `tabletop` beyond 5 % 10.29 → 9.80 %, its strip's pixels 51.8 → 34.6 %; `slanted_plane`
+/// 0.76 → 0.45 %; `outdoor` 20.07 → 20.06 %; HCI unchanged). A pixel of confidence c takes the
+/// share 1/(1 + (c/c₀)⁴), as in [`surface_fill`]; the result stays within a frame step of the
+/// sweep.
 #[allow(clippy::too_many_arguments)]
 pub fn extend_unseen(
     mut depth: Vec<f32>,
@@ -2279,11 +2285,36 @@ pub fn extend_unseen(
     let reach = s.reach_px.max(2.0);
     let margin = s.margin_px.max(0.0);
     let max_lever = 2.0 * reach;
+    // Which end of the sweep the border strip misses: the side most cut-off peaks are cut at
+    // (1: the nearer frames, which a breathing lens magnifies), and the sign of a step toward
+    // the nearer frames in dioptres.
+    let cut: i64 = (0..n)
+        .filter(|&i| (covered[i] as usize) < frames)
+        .map(|i| i64::from(unbracketed[i]))
+        .sum();
+    let nearer = if dioptres[0] >= dioptres[dioptres.len() - 1] {
+        1.0
+    } else {
+        -1.0
+    };
+    // A pixel without a peak of its own takes the line only beyond the frames that see it.
+    let beyond = |i: usize, v: f32| {
+        let c = (covered[i] as usize).clamp(1, frames.min(dioptres.len()));
+        if cut > 0 {
+            nearer * (v - dioptres[frames.min(dioptres.len()) - c]) > 0.0
+        } else if cut < 0 {
+            nearer * (v - dioptres[c - 1]) < 0.0
+        } else {
+            false
+        }
+    };
     // The map before any pixel is extended: the samples.
     let src = depth.clone();
+    // A pixel the strip's frames cut off, or one with no peak to speak of (under half the
+    // fill's confidence scale: a noise peak anywhere in the sweep, left unbracketed).
     let wants = |i: usize| {
         (covered[i] as usize) < frames
-            && unbracketed[i] != 0
+            && (unbracketed[i] != 0 || conf[i] < 0.5 * c0)
             && src[i].is_finite()
             && 1.0 / (1.0 + (conf[i] / c0).powi(4)) >= 1e-3
     };
@@ -2396,7 +2427,12 @@ pub fn extend_unseen(
                         let lever = (mt + dist - dist_c).clamp(0.0, max_lever);
                         let v = (mv - b * lever).clamp(lo, hi);
                         // Only toward the frames that miss the pixel.
-                        if f32::from(unbracketed[i]) * (v - raw[i]) > 0.0 {
+                        let toward = if unbracketed[i] != 0 {
+                            f32::from(unbracketed[i]) * (v - raw[i]) > 0.0
+                        } else {
+                            beyond(i, v)
+                        };
+                        if toward {
                             let share = 1.0 / (1.0 + (conf[i] / c0).powi(4));
                             let o = &mut rows[(y - y_lo) * w + x];
                             *o += share * (v - *o);
@@ -3566,6 +3602,40 @@ mod tests {
             .collect();
         let out = strip.extend(noisy.clone());
         assert_eq!(out, noisy);
+    }
+
+    #[test]
+    fn extend_unseen_gives_a_strip_pixel_without_a_peak_the_line_only_beyond_its_frames() {
+        // The strip's right half has no peak of its own (confidence 0, its argmax noise, so not
+        // cut off); its left half is cut off at the nearer side, as the strip's frames miss it.
+        // Rising toward the camera, the line lies beyond the nearest frame that sees the strip
+        // (frame 5 of 17, 2.42 D) and is taken; falling away, it lies among the frames that saw
+        // those pixels and is not.
+        for (base, slope, taken) in [(1.5, 0.016, true), (2.8, -0.016, false)] {
+            let mut strip = floor_strip(base, slope, 80);
+            let w = strip.w;
+            for (i, u) in strip.unbracketed.iter_mut().enumerate() {
+                if i % w >= 48 {
+                    *u = 0;
+                }
+            }
+            let out = strip.extend(strip.depth.clone());
+            for y in [80, 90, 100, 111] {
+                for x in [48, 70, 95] {
+                    let i = y * w + x;
+                    let want = if taken {
+                        strip.truth[i]
+                    } else {
+                        strip.depth[i]
+                    };
+                    assert!(
+                        (out[i] - want).abs() < 0.01,
+                        "slope {slope}, ({x}, {y}): {} against {want}",
+                        out[i]
+                    );
+                }
+            }
+        }
     }
 
     #[test]
