@@ -2289,6 +2289,7 @@ pub fn extend_unseen(
     // (1: the nearer frames, which a breathing lens magnifies), and the sign of a step toward
     // the nearer frames in dioptres.
     let cut: i64 = (0..n)
+        .into_par_iter()
         .filter(|&i| (covered[i] as usize) < frames)
         .map(|i| i64::from(unbracketed[i]))
         .sum();
@@ -2298,14 +2299,13 @@ pub fn extend_unseen(
         -1.0
     };
     // A pixel without a peak of its own takes the line only beyond the frames that see it.
+    let nf = frames.min(dioptres.len());
     let beyond = |i: usize, v: f32| {
-        let c = (covered[i] as usize).clamp(1, frames.min(dioptres.len()));
-        if cut > 0 {
-            nearer * (v - dioptres[frames.min(dioptres.len()) - c]) > 0.0
-        } else if cut < 0 {
-            nearer * (v - dioptres[c - 1]) < 0.0
-        } else {
-            false
+        let c = (covered[i] as usize).clamp(1, nf);
+        match cut.signum() {
+            1 => nearer * (v - dioptres[nf - c]) > 0.0,
+            -1 => nearer * (v - dioptres[c - 1]) < 0.0,
+            _ => false,
         }
     };
     // The map before any pixel is extended: the samples.
