@@ -121,6 +121,9 @@ pub struct SimCameraStats {
     pub last_lens_position_steps: i64,
 }
 
+/// How often the fake camera looks for a software trigger (see [`SimCamera::new`]).
+const TRIGGER_POLL_HZ: f64 = 100.0;
+
 /// Bumped when the cached radiance's meaning or layout changes.
 const RENDER_CACHE_VERSION: u32 = 1;
 
@@ -719,8 +722,12 @@ impl SimCamera {
         fake.write_register(reg::HEIGHT, sh);
         fake.write_register(reg::X_OFFSET, 0);
         fake.write_register(reg::Y_OFFSET, 0);
-        // In trigger mode the fake camera polls for triggers at this rate (default 25 Hz).
-        fake.set_trigger_frequency(1000.0);
+        // In trigger mode the fake camera polls for triggers at this rate (default 25 Hz). Its
+        // thread sleeps in whole milliseconds and spins through the last one of each period,
+        // so the rate costs CPU: at 1 kHz it spun all the time (0.64 of a core, idle or not,
+        // taken from the daemon it feeds on a small machine), at 200 Hz 0.19 of one; at 100 Hz
+        // a trigger waits 5 ms on average, 10 at most.
+        fake.set_trigger_frequency(TRIGGER_POLL_HZ);
         gv.set_gvsp_lost_ratio(config.gvsp_lost_ratio);
         let state = Box::new(FillState {
             lens,
