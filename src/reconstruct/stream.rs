@@ -187,6 +187,9 @@ impl DirectStream {
             _ => (self.geometry, None),
         };
         self.state.set_guide(&frames, &self.warps);
+        // The batch path sets the guide inside its focus measure; here it is a step of its own
+        // (it was counted in the peak's time).
+        timer.lap("guide (each pixel's sharpest frame, registered)");
         // The coarse measure's guide is never read.
         let coarse = self.coarse.map(|(_, c)| c);
         timer.out.insert(
