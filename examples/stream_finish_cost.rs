@@ -3,8 +3,8 @@
 //! (not timed), then the last frame is pushed and the reconstruction finished; the total and
 //! each stage's time (the `timings` the daemon reports) are printed as medians over the runs.
 //! The criterion bench `stream_last_frame_*` gives the total alone. The allocator runs as the
-//! daemon's streams run it ([`focusd::memory::reuse_within_capture`], held for each run: large
-//! buffers from the heap, kept there while the run lasts, the free pages handed back after it);
+//! daemon's streams run it ([`focusd::memory::reuse_within_capture`]: large buffers from the
+//! heap, its top trimmed as it is freed, the free pages handed back after each run);
 //! `FOCUSD_REUSE=1` runs it as `focusd reconstruct` and the criterion bench do
 //! ([`focusd::memory::reuse_freed_buffers`]).
 //!
@@ -34,17 +34,16 @@ fn main() -> Result<(), Box<dyn Error>> {
         [w, h, c, r] => (w, h, c, r),
         _ => return Err("usage: stream_finish_cost [WIDTH HEIGHT CHANNELS [RUNS]]".into()),
     };
-    let reuse = std::env::var_os("FOCUSD_REUSE").is_some_and(|v| v == "1");
-    if reuse {
+    if std::env::var_os("FOCUSD_REUSE").is_some_and(|v| v == "1") {
         focusd::memory::reuse_freed_buffers();
+    } else {
+        focusd::memory::reuse_within_capture();
     }
     let stack = synth::timing_stack(w, h, c);
     let g = stack.source.geometry();
     let params = Params::default();
     let (mut totals, mut stages) = (Vec::new(), BTreeMap::<String, Vec<f64>>::new());
     for _ in 0..runs.max(1) {
-        // One capture's hold on the heap, as the daemon's stream takes it.
-        let heap = (!reuse).then(focusd::memory::reuse_within_capture);
         let mut st = DirectStream::new(g.clone(), &params)?;
         // Far to near, as the daemon acquires; the nearest frame is the last.
         for k in (1..g.frames.len()).rev() {
@@ -64,10 +63,7 @@ fn main() -> Result<(), Box<dyn Error>> {
             stages.entry(s.stage.clone()).or_default().push(s.wall_s);
         }
         drop(out);
-        match heap {
-            Some(h) => drop(h),
-            None => focusd::memory::return_freed_memory(),
-        }
+        focusd::memory::return_freed_memory();
     }
     println!(
         "after the last frame, {} frames of {w}x{h}, {c} channel(s) (medians of {}): {:.3} s",

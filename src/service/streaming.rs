@@ -62,10 +62,12 @@ impl Streaming {
         let (tx, rx) = mpsc::channel();
         let st = state.clone();
         let done = tokio::task::spawn_blocking(move || {
-            // Freed buffers stay in the heap for the stream's next stage; when it ends they go
-            // back to the system.
-            let _heap = crate::memory::reuse_within_capture();
-            work(&st, plan, &rx)
+            // Process-wide: set once, before the first stream allocates.
+            static SETTINGS: std::sync::Once = std::sync::Once::new();
+            SETTINGS.call_once(crate::memory::reuse_within_capture);
+            let ended = work(&st, plan, &rx);
+            crate::memory::return_freed_memory();
+            ended
         });
         Streaming {
             tx,
