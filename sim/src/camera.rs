@@ -121,7 +121,7 @@ pub struct SimCameraStats {
     pub last_lens_position_steps: i64,
 }
 
-/// How often the fake camera looks for a software trigger (see [`SimCamera::new`]).
+/// How often the fake camera looks for a software trigger (see [`SimCamera::start`]).
 const TRIGGER_POLL_HZ: f64 = 100.0;
 
 /// Bumped when the cached radiance's meaning or layout changes.
