@@ -177,6 +177,9 @@ pub struct FocusState {
     min_v: Vec<f32>,
     /// Registered luma of the sharpest frame so far: a cheap all-in-focus guide image.
     guide: Vec<f32>,
+    /// Its colour (normalised RGB), set with the guide from three-channel frames; empty
+    /// otherwise.
+    guide_colour: Vec<[f32; 3]>,
     /// At the best frame, the uncorrected smoothed SML (noise-corrected measure only; NaN
     /// otherwise): the corrected-to-uncorrected ratio tells texture (≈ 1) from noise (≈ ½).
     best_aux: Vec<f32>,
@@ -946,6 +949,7 @@ impl FocusState {
             sum_v: vec![0.0; n],
             min_v: vec![f32::INFINITY; n],
             guide: vec![0.0; n],
+            guide_colour: Vec::new(),
             best_aux: vec![f32::NAN; n],
             covered: None,
             work: std::sync::Mutex::new(Vec::new()),
@@ -1176,50 +1180,63 @@ impl FocusState {
             .collect();
         let best_i = &self.best_i;
         let [wr, wg, wb] = LUMA_WEIGHTS;
-        self.guide
-            .par_chunks_mut(w)
-            .zip(best_i.par_chunks(w))
-            .enumerate()
-            .for_each(|(j, (guide, best))| {
-                for ((g, &k), x) in guide.iter_mut().zip(best).zip(0..) {
-                    let mut px = [0f32; 3];
-                    let k = k as usize;
-                    let (Some(f), Some(Some((xs, ys)))) = (frames.get(k), frame_taps.get(k)) else {
-                        continue;
-                    };
-                    let (Some(tx), Some(ty)) = (xs.get(x), ys.get(j)) else {
-                        continue;
-                    };
-                    let (
-                        Tap {
-                            i0: x0,
-                            i1: x1,
-                            t: tx,
-                        },
-                        Tap {
-                            i0: y0,
-                            i1: y1,
-                            t: ty,
-                        },
-                    ) = (*tx, *ty);
-                    let c = f.channels;
-                    for (ch, o) in px.iter_mut().enumerate().take(c) {
-                        let at = |xx: usize, yy: usize| f.sample((yy * f.width + xx) * c + ch);
-                        let top = at(x0, y0) + tx * (at(x1, y0) - at(x0, y0));
-                        *o = if ty == 0.0 {
-                            top
-                        } else {
-                            let bot = at(x0, y1) + tx * (at(x1, y1) - at(x0, y1));
-                            top + ty * (bot - top)
-                        };
-                    }
-                    *g = if c == 1 {
-                        px[0]
+        let colour = frames.first().is_some_and(|f| f.channels == 3);
+        self.guide_colour.clear();
+        if colour {
+            self.guide_colour.resize(self.guide.len(), [0.0; 3]);
+        }
+        // Row j of the guide (and of its colour, for colour frames).
+        let row = |j: usize, guide: &mut [f32], best: &[u16], mut rgb: Option<&mut [[f32; 3]]>| {
+            for ((g, &k), x) in guide.iter_mut().zip(best).zip(0..) {
+                let mut px = [0f32; 3];
+                let k = k as usize;
+                let (Some(f), Some(Some((xs, ys)))) = (frames.get(k), frame_taps.get(k)) else {
+                    continue;
+                };
+                let (Some(tx), Some(ty)) = (xs.get(x), ys.get(j)) else {
+                    continue;
+                };
+                let (
+                    Tap {
+                        i0: x0,
+                        i1: x1,
+                        t: tx,
+                    },
+                    Tap {
+                        i0: y0,
+                        i1: y1,
+                        t: ty,
+                    },
+                ) = (*tx, *ty);
+                let c = f.channels;
+                for (ch, o) in px.iter_mut().enumerate().take(c) {
+                    let at = |xx: usize, yy: usize| f.sample((yy * f.width + xx) * c + ch);
+                    let top = at(x0, y0) + tx * (at(x1, y0) - at(x0, y0));
+                    *o = if ty == 0.0 {
+                        top
                     } else {
-                        wr * px[0] + wg * px[1] + wb * px[2]
+                        let bot = at(x0, y1) + tx * (at(x1, y1) - at(x0, y1));
+                        top + ty * (bot - top)
                     };
                 }
-            });
+                *g = if c == 1 {
+                    px[0]
+                } else {
+                    wr * px[0] + wg * px[1] + wb * px[2]
+                };
+                if let Some(o) = rgb.as_deref_mut().and_then(|r| r.get_mut(x)) {
+                    *o = px;
+                }
+            }
+        };
+        let rows = self.guide.par_chunks_mut(w).zip(best_i.par_chunks(w));
+        if colour {
+            rows.zip(self.guide_colour.par_chunks_mut(w))
+                .enumerate()
+                .for_each(|(j, ((g, b), c))| row(j, g, b, Some(c)));
+        } else {
+            rows.enumerate().for_each(|(j, (g, b))| row(j, g, b, None));
+        }
     }
 
     /// Fold already computed focus-measure values of frame `k` for the whole window.
@@ -1236,6 +1253,8 @@ impl FocusState {
             min_v: &mut self.min_v,
         }
         .fold(k, last, fm);
+        // A luma guide only: the colour of an earlier `set_guide` would no longer match it.
+        self.guide_colour.clear();
         for ((g, &b), &l) in self.guide.iter_mut().zip(&self.best_i).zip(luma) {
             if b as usize == k {
                 *g = l;
@@ -1281,6 +1300,11 @@ impl FocusState {
     /// The sharpest-frame luma (guide for the edge-aware regularisation).
     pub fn guide(&self) -> &[f32] {
         &self.guide
+    }
+
+    /// The sharpest-frame colour, where the frames have three channels.
+    pub fn guide_colour(&self) -> Option<&[[f32; 3]]> {
+        (!self.guide_colour.is_empty()).then_some(self.guide_colour.as_slice())
     }
 
     /// Sub-frame peak in dioptres (eq.: vertex of the model's parabola, e.g. log focus measure
@@ -1745,6 +1769,33 @@ impl SmoothingGuide {
         );
         SmoothingGuide { w, h, fine, coarse }
     }
+
+    /// The `w × h` colour `guide` (normalised RGB) prepared, its steps [`colour_step`]s: an
+    /// outline between surfaces of one brightness but different colour stops the smoothing
+    /// as a luma step of that size would. On grey it is the luma guide.
+    pub fn new_colour(guide: &[[f32; 3]], w: usize, h: usize) -> Self {
+        let (cw, ch) = (w.div_ceil(COARSE), h.div_ceil(COARSE));
+        let cg = block_means(w, h, |i| guide.get(i).copied().unwrap_or([0.0; 3]));
+        let (fine, coarse) = rayon::join(
+            || EdgeSteps::new_colour(guide, w, h),
+            || EdgeSteps::new_colour(&cg, cw, ch),
+        );
+        SmoothingGuide { w, h, fine, coarse }
+    }
+}
+
+/// The step between two colours (normalised RGB) of the colour guide: the mean of the
+/// channels' absolute differences. On grey (R = G = B) it is the luma step, the luma weights
+/// summing to one; across an outline of two colours of equal luma it is what the luma does not
+/// show. Measured against the luma guide (1024×768, 17 frames, default renders; HCI `antinous`,
+/// 10 slices; beyond 5 %, before the fill's surface-aware read): `tabletop` 9.80 → 9.76 %,
+/// `outdoor` 20.06 → 20.00 %, `slanted_plane` 0.45 → 0.47 %, HCI MSE×100 14.55 → 14.19 and
+/// BadPix(0.07) 24.66 → 24.60 %. The Euclidean norm (÷√3) and the largest channel step took
+/// the tabletop to 9.93 and 10.47 % (HCI 13.64 and 12.69): they mark the wallpaper's coloured
+/// texture as outlines.
+#[inline]
+pub fn colour_step(a: &[f32; 3], b: &[f32; 3]) -> f32 {
+    ((a[0] - b[0]).abs() + (a[1] - b[1]).abs() + (a[2] - b[2]).abs()) * (1.0 / 3.0)
 }
 
 /// Means over `COARSE × COARSE` blocks of a `w × h` image whose pixel `i` holds the `K`
@@ -2056,13 +2107,16 @@ pub fn surface_fill(
     let uy = |y: usize| (y as f32 + 0.5) / f as f32 - 0.5 - oy;
     // Row y of the surface given the last pass's planes: each of the four nearest cells'
     // plane evaluated at the pixel, blended bilinearly with the cells' supports as weights
-    // (for flat planes this is the bilinear ratio of the filtered sums, as
-    // [`regularise`] reads its coarse level); `smooth` before the first pass. The two
-    // cell rows are blended once per row (`rows`: support, weighted level at this row,
-    // weighted slope along x; 3·cw), then the two cell columns per pixel.
-    let surface_row = |y: usize, planes: Option<&FillPlanes>, rows: &mut [f32], out: &mut [f32]| {
+    // (for flat planes this is the bilinear ratio of the filtered sums, as [`regularise`]
+    // reads its coarse level), and each weighed by how well it agrees with the pixel's own
+    // `smooth` value ([`FILL_READ_SCALE`]): a pixel next to a depth edge takes the plane of
+    // the surface it lies on, not the mean of the two (joint bilateral upsampling, Kopf et
+    // al., SIGGRAPH 2007). `smooth` before the first pass.
+    let read_scale = FILL_READ_SCALE * s.robust_scale;
+    let surface_row = |y: usize, planes: Option<&FillPlanes>, out: &mut [f32]| {
+        let own = &smooth[y * w..(y + 1) * w];
         let Some(pl) = planes else {
-            out.copy_from_slice(&smooth[y * w..(y + 1) * w]);
+            out.copy_from_slice(own);
             return;
         };
         let Tap {
@@ -2071,42 +2125,35 @@ pub fn surface_fill(
             t: ty,
         } = y_taps[y];
         let v = uy(y);
-        let (rs, rest) = rows.split_at_mut(cw);
-        let (rl, ru) = rest.split_at_mut(cw);
-        for cx in 0..cw {
-            let (mut sw, mut lw, mut uw) = (0f32, 0f32, 0f32);
-            for (cy, wy) in [(y0, 1.0 - ty), (y1, ty)] {
-                let j = cy * cw + cx;
-                let k = wy * pl.support[j];
-                if k > 0.0 {
-                    sw += k;
-                    lw += k * (pl.level[j] + pl.slope_v[j] * (v - (cy as f32 - oy)));
-                    uw += k * pl.slope_u[j];
+        let cells_y = [(y0, 1.0 - ty), (y1, ty)];
+        for (x, (o, &d)) in out.iter_mut().zip(own).enumerate() {
+            let Tap {
+                i0: x0,
+                i1: x1,
+                t: tx,
+            } = x_taps[x];
+            let u = ux[x];
+            let (mut sw, mut sl) = (0f32, 0f32);
+            for &(cy, wy) in &cells_y {
+                for (cx, wx) in [(x0, 1.0 - tx), (x1, tx)] {
+                    let j = cy * cw + cx;
+                    let k = wy * wx * pl.support[j];
+                    if k > 0.0 {
+                        let l = pl.level[j]
+                            + pl.slope_v[j] * (v - (cy as f32 - oy))
+                            + pl.slope_u[j] * (u - (cx as f32 - ox));
+                        let e = (l - d) / read_scale;
+                        let k = if e.is_finite() {
+                            k / (1.0 + (e * e) * (e * e))
+                        } else {
+                            k
+                        };
+                        sw += k;
+                        sl += k * l;
+                    }
                 }
             }
-            (rs[cx], rl[cx], ru[cx]) = (sw, lw, uw);
-        }
-        for (
-            x,
-            (
-                o,
-                &Tap {
-                    i0: x0,
-                    i1: x1,
-                    t: tx,
-                },
-            ),
-        ) in out.iter_mut().zip(&x_taps).enumerate()
-        {
-            let u = ux[x];
-            let (d0, d1) = (u - (x0 as f32 - ox), u - (x1 as f32 - ox));
-            let (w0, w1) = (1.0 - tx, tx);
-            let den = w0 * rs[x0] + w1 * rs[x1];
-            *o = if den > 1e-12 {
-                (w0 * (rl[x0] + ru[x0] * d0) + w1 * (rl[x1] + ru[x1] * d1)) / den
-            } else {
-                raw[y * w + x]
-            };
+            *o = if sw > 1e-12 { sl / sw } else { raw[y * w + x] };
         }
     };
     // Ridge on the slopes (cells²): where the support spreads over less than about this
@@ -2127,13 +2174,12 @@ pub fn surface_fill(
                 let mut acc = vec![[0f32; FILL_MOMENTS]; cw];
                 let mut surf = vec![0f32; cw];
                 let mut cnt = vec![0f32; cw];
-                let mut rows = vec![0f32; 3 * cw];
                 let mut m = vec![0f32; w];
                 let du: Vec<f32> = (0..w)
                     .map(|x| (x as f32 + 0.5) / f as f32 - 0.5 - (x / f) as f32)
                     .collect();
                 for y in cy * f..((cy + 1) * f).min(h) {
-                    surface_row(y, prev, &mut rows, &mut m);
+                    surface_row(y, prev, &mut m);
                     let dv = (y as f32 + 0.5) / f as f32 - 0.5 - cy as f32;
                     let (r, c) = (&raw[y * w..(y + 1) * w], &weights[y * w..(y + 1) * w]);
                     for (x, (((&r, &c), &m), &du)) in r.iter().zip(c).zip(&m).zip(&du).enumerate() {
@@ -2203,8 +2249,7 @@ pub fn surface_fill(
     let last = planes.as_ref();
     let mut out = vec![0f32; smooth.len()];
     out.par_chunks_mut(w).enumerate().for_each(|(y, row)| {
-        let mut rows = vec![0f32; 3 * cw];
-        surface_row(y, last, &mut rows, row);
+        surface_row(y, last, row);
         let (d, c) = (&smooth[y * w..(y + 1) * w], &conf[y * w..(y + 1) * w]);
         for ((o, &d), &c) in row.iter_mut().zip(d).zip(c) {
             let share = 1.0 / (1.0 + (c / c0).powi(4));
@@ -2473,6 +2518,14 @@ const EXTEND_BLOCK: usize = 4;
 /// ≤ 0.05 points beyond 5 %.
 const EXTEND_MAX_RMS: f32 = 0.25;
 
+/// Scale (frame steps) of the surface fill's read: a cell's plane that lies Δ steps from the
+/// pixel's own smoothed depth weighs 1/(1 + (Δ/scale)²) in it. Measured (1024×768, 17 frames,
+/// default renders; HCI `antinous`, 10 slices; beyond 5 %, luma guide) against the plain
+/// bilinear read: `tabletop` 9.80 → 9.43 %, `outdoor` 20.06 → 19.91 %, `slanted_plane` 0.45 →
+/// 0.49 %, HCI MSE×100 14.55 → 14.66, BadPix(0.07) 24.66 → 24.45 %; at scales 0.5 / 2 / 4:
+/// tabletop 9.47 / 9.50 / 9.59 %, outdoor 20.01 / 19.94 / 20.00 %.
+const FILL_READ_SCALE: f32 = 1.5;
+
 /// Moments of the surface fill's plane fit per coarse cell.
 const FILL_MOMENTS: usize = 10;
 
@@ -2713,6 +2766,32 @@ impl EdgeSteps {
                     if y > 0 {
                         let above = &guide[(y - 1) * w..y * w];
                         for ((o, &g), &g0) in rv.iter_mut().zip(row).zip(above) {
+                            *o = quant(g, g0).min(Self::Q) as u16;
+                        }
+                    }
+                });
+        }
+        EdgeSteps { w, h, qh, qv }
+    }
+
+    /// The [`colour_step`]s of the `w × h` colour `guide`, as [`EdgeSteps::new`] takes a luma
+    /// guide's.
+    pub fn new_colour(guide: &[[f32; 3]], w: usize, h: usize) -> Self {
+        let quant = |a: &[f32; 3], b: &[f32; 3]| (colour_step(a, b) * Self::Q as f32) as usize;
+        let mut qh = vec![0u16; w * h];
+        let mut qv = vec![0u16; w * h];
+        if w > 0 && guide.len() >= w * h {
+            qh.par_chunks_mut(w)
+                .zip(qv.par_chunks_mut(w))
+                .enumerate()
+                .for_each(|(y, (rh, rv))| {
+                    let row = &guide[y * w..(y + 1) * w];
+                    for ((o, g), g0) in rh[1..].iter_mut().zip(&row[1..]).zip(row) {
+                        *o = quant(g, g0).min(Self::Q) as u16;
+                    }
+                    if y > 0 {
+                        let above = &guide[(y - 1) * w..y * w];
+                        for ((o, g), g0) in rv.iter_mut().zip(row).zip(above) {
                             *o = quant(g, g0).min(Self::Q) as u16;
                         }
                     }
@@ -3704,6 +3783,150 @@ mod tests {
         domain_transform(&mut smooth, &even, 4.0, 0.01, 3);
         let (a, b) = (smooth[7][0], smooth[8][0]);
         assert!(a > 0.2 && b < 0.8, "{a} {b}");
+    }
+
+    #[test]
+    fn surface_fill_reads_the_plane_of_the_side_a_pixel_lies_on() {
+        // A depth step of 1.3 D (8 frame steps) in the middle of a coarse cell (x = 36, cells of
+        // 8 px), every pixel weak (the fill's share ≈ 1): a pixel next to the step takes its
+        // own side's plane, within 0.11 D measured; a plain bilinear read of the cells blends
+        // the two surfaces, 0.42 D off on either side of the step and over 0.15 D for 6 px.
+        let (w, h) = (96, 48);
+        let d: Vec<f32> = (0..17).map(|k| 3.0 - 2.5 * k as f32 / 16.0).collect();
+        let near = |i: usize| i % w < 36;
+        let raw: Vec<f32> = (0..w * h)
+            .map(|i| if near(i) { 2.0 } else { 0.7 })
+            .collect();
+        let conf = vec![0.15f32; w * h];
+        let weights = conf.clone();
+        let out = surface_fill(
+            raw.clone(),
+            &raw,
+            &weights,
+            &conf,
+            &d,
+            w,
+            h,
+            &fill_settings(),
+        );
+        for y in [0, h / 2, h - 1] {
+            for x in 28..44 {
+                let i = y * w + x;
+                assert!(
+                    (out[i] - raw[i]).abs() < 0.15,
+                    "({x}, {y}): {} against {}",
+                    out[i],
+                    raw[i]
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn colour_steps_are_luma_steps_on_grey() {
+        for (a, b) in [(0.2f32, 0.5f32), (0.9, 0.1), (0.4, 0.4)] {
+            let (ga, gb) = ([a; 3], [b; 3]);
+            assert!((colour_step(&ga, &gb) - (a - b).abs()).abs() < 1e-6);
+        }
+        let guide: Vec<f32> = (0..12).map(|i| (i * 7 % 5) as f32 / 5.0).collect();
+        let grey: Vec<[f32; 3]> = guide.iter().map(|&g| [g; 3]).collect();
+        let (l, c) = (
+            EdgeSteps::new(&guide, 4, 3),
+            EdgeSteps::new_colour(&grey, 4, 3),
+        );
+        for (x, y) in l.qh.iter().zip(&c.qh).chain(l.qv.iter().zip(&c.qv)) {
+            assert!(x.abs_diff(*y) <= 1, "{x} against {y}");
+        }
+    }
+
+    #[test]
+    fn a_colour_guide_stops_the_smoothing_at_an_outline_of_equal_luma() {
+        // Left: a confident near surface (2.0 D); right: a weakly confident far one (0.7 D), of
+        // another colour but the same luma, so the luma guide shows no outline between them.
+        let (w, h) = (64, 16);
+        let [wr, wg, wb] = LUMA_WEIGHTS;
+        let a = [0.7f32, 0.3, 0.2];
+        let y = wr * a[0] + wg * a[1] + wb * a[2];
+        let b = [0.2f32, (y - wr * 0.2 - wb * 0.6) / wg, 0.6];
+        let left = |i: usize| i % w < 32;
+        let rgb: Vec<[f32; 3]> = (0..w * h).map(|i| if left(i) { a } else { b }).collect();
+        let luma: Vec<f32> = rgb
+            .iter()
+            .map(|p| wr * p[0] + wg * p[1] + wb * p[2])
+            .collect();
+        assert!(luma.iter().all(|&l| (l - y).abs() < 1e-6));
+        let raw: Vec<f32> = (0..w * h)
+            .map(|i| if left(i) { 2.0 } else { 0.7 })
+            .collect();
+        let conf: Vec<f32> = (0..w * h)
+            .map(|i| if left(i) { 0.8 } else { 0.1 })
+            .collect();
+        let by_luma = regularise_with(&raw, &conf, &SmoothingGuide::new(&luma, w, h), 8.0, 0.08);
+        let by_colour = regularise_with(
+            &raw,
+            &conf,
+            &SmoothingGuide::new_colour(&rgb, w, h),
+            8.0,
+            0.08,
+        );
+        let row = h / 2 * w;
+        // The luma-guided smoothing carries the near surface across the far one (measured:
+        // 1.84 D next to the outline, 0.94 D at the far border) ...
+        for x in 32..w {
+            assert!(by_luma[row + x] > 0.9, "x {x}: {}", by_luma[row + x]);
+        }
+        // ... the colour-guided one keeps each side's depth, but for the half cell of the
+        // coarse level's bilinear read next to the outline (measured 0.89 → 0.73 D at x 32–35).
+        for x in 0..w {
+            let i = row + x;
+            let tol = if (32..36).contains(&x) { 0.2 } else { 0.01 };
+            assert!(
+                (by_colour[i] - raw[i]).abs() < tol,
+                "x {x}: {}",
+                by_colour[i]
+            );
+        }
+    }
+
+    #[test]
+    fn the_guide_keeps_the_sharpest_frames_colour_for_colour_frames_only() {
+        let (w, h) = (24, 16);
+        // Frame 0 textured (sharp), frame 1 flat: every pixel's sharpest frame is frame 0.
+        let sharp: Vec<u8> = (0..w * h * 3).map(|i| ((i * 7919) % 251) as u8).collect();
+        let flat = vec![128u8; w * h * 3];
+        let frames = [
+            Image::from_u8(w, h, 3, sharp.clone()).unwrap(),
+            Image::from_u8(w, h, 3, flat).unwrap(),
+        ];
+        let win = Window {
+            x0: 0,
+            y0: 0,
+            width: w,
+            height: h,
+        };
+        let mut state = FocusState::new(win);
+        state.update_all(&frames, &[Warp::IDENTITY; 2], FocusMeasure::Sml, 2);
+        let rgb = state
+            .guide_colour()
+            .expect("colour frames give a colour guide");
+        let [wr, wg, wb] = LUMA_WEIGHTS;
+        for (i, (p, &g)) in rgb.iter().zip(state.guide()).enumerate() {
+            if state.best_i[i] == 0 {
+                let want = [0, 1, 2].map(|c| sharp[3 * i + c] as f32 / 255.0);
+                assert!(
+                    p.iter().zip(&want).all(|(a, b)| (a - b).abs() < 1e-6),
+                    "{i}"
+                );
+            }
+            assert!((wr * p[0] + wg * p[1] + wb * p[2] - g).abs() < 1e-5, "{i}");
+        }
+        let mono = [
+            Image::from_u8(w, h, 1, sharp[..w * h].to_vec()).unwrap(),
+            Image::from_u8(w, h, 1, vec![128u8; w * h]).unwrap(),
+        ];
+        let mut state = FocusState::new(win);
+        state.update_all(&mono, &[Warp::IDENTITY; 2], FocusMeasure::Sml, 2);
+        assert!(state.guide_colour().is_none());
     }
 
     #[test]

@@ -647,7 +647,12 @@ fn finish_direct(
         };
         let [lo, hi] = p.allfocus_confidence;
         let ramp = |c: f32| direct::smoothstep(lo, hi, c);
-        let guide = direct::SmoothingGuide::new(state.guide(), win.width, win.height);
+        // Guided by colour where the frames have it (an outline of two colours of one
+        // brightness stops the smoothing too), else by luma.
+        let guide = match state.guide_colour() {
+            Some(rgb) => direct::SmoothingGuide::new_colour(rgb, win.width, win.height),
+            None => direct::SmoothingGuide::new(state.guide(), win.width, win.height),
+        };
         let sigmas = (p.sigma_spatial_px, p.sigma_range);
         let step = median_step(&dioptres);
         // The farther surface's pixels that took a nearer object's outline lose their say in
