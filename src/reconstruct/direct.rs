@@ -2751,33 +2751,19 @@ impl EdgeSteps {
 
     /// The steps of the `w × h` luma `guide`, a row per task.
     pub fn new(guide: &[f32], w: usize, h: usize) -> Self {
-        let quant = |a: f32, b: f32| ((a - b).abs() * Self::Q as f32) as usize;
-        let mut qh = vec![0u16; w * h];
-        let mut qv = vec![0u16; w * h];
-        if w > 0 && guide.len() >= w * h {
-            qh.par_chunks_mut(w)
-                .zip(qv.par_chunks_mut(w))
-                .enumerate()
-                .for_each(|(y, (rh, rv))| {
-                    let row = &guide[y * w..(y + 1) * w];
-                    for ((o, &g), &g0) in rh[1..].iter_mut().zip(&row[1..]).zip(row) {
-                        *o = quant(g, g0).min(Self::Q) as u16;
-                    }
-                    if y > 0 {
-                        let above = &guide[(y - 1) * w..y * w];
-                        for ((o, &g), &g0) in rv.iter_mut().zip(row).zip(above) {
-                            *o = quant(g, g0).min(Self::Q) as u16;
-                        }
-                    }
-                });
-        }
-        EdgeSteps { w, h, qh, qv }
+        Self::of(guide, w, h, |a, b| (a - b).abs())
     }
 
     /// The [`colour_step`]s of the `w × h` colour `guide`, as [`EdgeSteps::new`] takes a luma
     /// guide's.
     pub fn new_colour(guide: &[[f32; 3]], w: usize, h: usize) -> Self {
-        let quant = |a: &[f32; 3], b: &[f32; 3]| (colour_step(a, b) * Self::Q as f32) as usize;
+        Self::of(guide, w, h, colour_step)
+    }
+
+    /// The steps `step(pixel, neighbour)` (guide units, 0–1) of the `w × h` `guide`, a row per
+    /// task.
+    fn of<T: Sync>(guide: &[T], w: usize, h: usize, step: impl Fn(&T, &T) -> f32 + Sync) -> Self {
+        let quant = |a: &T, b: &T| ((step(a, b) * Self::Q as f32) as usize).min(Self::Q) as u16;
         let mut qh = vec![0u16; w * h];
         let mut qv = vec![0u16; w * h];
         if w > 0 && guide.len() >= w * h {
@@ -2787,12 +2773,12 @@ impl EdgeSteps {
                 .for_each(|(y, (rh, rv))| {
                     let row = &guide[y * w..(y + 1) * w];
                     for ((o, g), g0) in rh[1..].iter_mut().zip(&row[1..]).zip(row) {
-                        *o = quant(g, g0).min(Self::Q) as u16;
+                        *o = quant(g, g0);
                     }
                     if y > 0 {
                         let above = &guide[(y - 1) * w..y * w];
                         for ((o, g), g0) in rv.iter_mut().zip(row).zip(above) {
-                            *o = quant(g, g0).min(Self::Q) as u16;
+                            *o = quant(g, g0);
                         }
                     }
                 });
