@@ -657,25 +657,29 @@ pub fn evaluate(
             .clone()
             .filter(|v| v.len() == g.frames.len())
             .unwrap_or_else(|| g.warps());
-        let unseen = unseen_in_focus(&td.data, &g.dioptres(), &warps, w, h);
-        let seen: Vec<bool> = unseen.iter().map(|&u| !u).collect();
-        report.insert(
-            "unseen_in_focus_fraction".into(),
-            json!(unseen.iter().filter(|&&u| u).count() as f64 / (w * h).max(1) as f64),
+        // A split of the pixels by `mask`: its share, and the depth metrics on either side.
+        let mut split = |mask: &[bool], share: &str, inside: &str, outside: &str| {
+            let rest: Vec<bool> = mask.iter().map(|&m| !m).collect();
+            let count = mask.iter().filter(|&&m| m).count();
+            let metrics =
+                |m: &[bool]| json!(depth_metrics(&pred_depth.data, &td.data, w, h, Some(m)));
+            report.insert(share.into(), json!(count as f64 / (w * h).max(1) as f64));
+            report.insert(inside.into(), metrics(mask));
+            report.insert(outside.into(), metrics(&rest));
+        };
+        split(
+            &unseen_in_focus(&td.data, &g.dioptres(), &warps, w, h),
+            "unseen_in_focus_fraction",
+            "depth_unseen_in_focus",
+            "depth_seen_in_focus",
         );
-        report.insert(
-            "depth_unseen_in_focus".into(),
-            json!(depth_metrics(
-                &pred_depth.data,
-                &td.data,
-                w,
-                h,
-                Some(&unseen)
-            )),
-        );
-        report.insert(
-            "depth_seen_in_focus".into(),
-            json!(depth_metrics(&pred_depth.data, &td.data, w, h, Some(&seen))),
+        // Split by whether every frame sees the pixel: the border strip outside the most
+        // magnified frame's field holds weaker evidence whatever its true depth.
+        split(
+            &seen_by_every_frame(&warps, w, h),
+            "common_field_fraction",
+            "depth_common_field",
+            "depth_outside_common_field",
         );
     }
     if let Some(p) = &truth.disparity_px {
@@ -799,6 +803,7 @@ pub fn evaluate(
             "mse_x100": "mean squared disparity error (px²) ×100",
             "badpix_*": "percent of pixels whose disparity error exceeds the threshold (px)",
             "unseen_in_focus_fraction, depth_unseen_in_focus, depth_seen_in_focus": "pixels that the frame focused nearest to their true depth does not cover (under the registered warps), their share, and depth metrics over them and over the rest",
+            "common_field_fraction, depth_common_field, depth_outside_common_field": "pixels that every frame covers (under the registered warps), their share, and depth metrics over them and over the border strip outside them",
             "depth_edges": "halo_width_px and blur_diameter_px in pixels; bad_rate_by_distance[k] is the bad-pixel rate at bad_rate_distance_px[k] px from the nearest depth edge",
             "psnr_db": "decibels (peak 1)",
         }),
@@ -892,6 +897,14 @@ pub fn unseen_in_focus(
         .collect()
 }
 
+/// Pixels that every frame sees (`warps` map reference pixels into the frames): the field
+/// common to the stack. Outside it, a pixel's focus curve lacks the frames that miss it.
+pub fn seen_by_every_frame(warps: &[Warp], w: usize, h: usize) -> Vec<bool> {
+    (0..w * h)
+        .map(|i| warps.iter().all(|wp| wp.covers(i % w, i / w, w, h)))
+        .collect()
+}
+
 /// The per-pixel oracle all-in-focus image: each pixel from the registered frame whose focus
 /// (in dioptres) is nearest to the true depth, registered as the reconstruction did (`warps`,
 /// else the manifest's optics).
@@ -951,6 +964,27 @@ mod tests {
         let mut far = vec![1.1f32; w * h];
         far[0] = f32::NAN;
         assert!(unseen_in_focus(&far, &d, &warps, w, h).iter().all(|&u| !u));
+    }
+
+    #[test]
+    fn the_common_field_is_what_the_most_magnified_frame_sees() {
+        // Frames magnified 1.2× and 1.1× about the centre of a 21×11 image, and the reference.
+        let (w, h) = (21, 11);
+        let warps = [
+            Warp::scaling(1.2, [10.0, 5.0]),
+            Warp::scaling(1.1, [10.0, 5.0]),
+            Warp::IDENTITY,
+        ];
+        let common = seen_by_every_frame(&warps, w, h);
+        let unseen = unseen_in_focus(&vec![0.5f32; w * h], &[2.0, 1.5, 1.0], &warps, w, h);
+        for i in 0..w * h {
+            // The 1.2× frame bounds the common field; the reference alone covers everything.
+            assert_eq!(common[i], !unseen[i], "pixel {i}");
+        }
+        assert!(common[5 * w + 10] && !common[0]);
+        assert!(seen_by_every_frame(&[Warp::IDENTITY], w, h)
+            .iter()
+            .all(|&c| c));
     }
 
     #[test]
