@@ -267,13 +267,21 @@ fn tabletop_median_and_outliers_and_allfocus_above_the_oracle() {
     assert!(f(&all["bad_5pct"]) <= 0.12, "{all}");
     assert!(f(&all["bad_25pct"]) <= 0.045, "{all}");
     // The table's front edge lies in the border strip that its in-focus (magnified) frames
-    // miss: 2.85 % of the pixels, measured; the rest are 9.3 % beyond 5 % (shared photos).
+    // miss: 2.85 % of the pixels, measured; the rest are 8.2 % beyond 5 % (shared photos).
     let unseen = f(&r["unseen_in_focus_fraction"]);
     assert!((0.02..0.04).contains(&unseen), "{unseen}");
     let (u, s) = (&r["depth_unseen_in_focus"], &r["depth_seen_in_focus"]);
     let bad = |m: &serde_json::Value| f(&m["bad_5pct"]) * f(&m["pixels"]);
     assert!((bad(u) + bad(s) - bad(all)).abs() < 1.0, "{u} {s}");
     assert!(f(&s["bad_5pct"]) <= 0.105, "{s}");
+    // The field every frame sees (87.5 %, inside the 1.068× nearest frame's): 7.53 % beyond 5 %
+    // (6.63 % without the shared photos), against 18.6 % (17.4 %) in the border strip around it.
+    let common = f(&r["common_field_fraction"]);
+    assert!((0.85..0.9).contains(&common), "{common}");
+    let (c, o) = (&r["depth_common_field"], &r["depth_outside_common_field"]);
+    assert!((bad(c) + bad(o) - bad(all)).abs() < 1.0, "{c} {o}");
+    assert!(f(&c["bad_5pct"]) <= 0.08, "{c}");
+    assert!(f(&o["bad_5pct"]) > f(&c["bad_5pct"]), "{c} {o}");
     let af = &r["allfocus"];
     assert!(f(&af["psnr_db"]) >= f(&af["oracle_psnr_db"]), "{af}");
     // Measured: enfuse 20.62 dB on the raw frames (6.8 % of magnification between the ends of

@@ -2489,6 +2489,226 @@ pub fn extend_unseen(
     depth
 }
 
+/// Where weak pixels agree among themselves against the depth they were given: a region whose
+/// own peaks are weak (the border strip that only the far frames see, where their curves are
+/// flat) takes the depth of a confident neighbour across an outline, because no single weak
+/// pixel outweighs it, however many of them agree. Here a weak pixel whose final depth lies
+/// more than `depart_steps` from the weak pixels' own consensus takes that consensus. The
+/// consensus is a guide-aware mean of the weak peaks at the smoothing's coarse level, with one
+/// Cauchy pass at a frame step. It must be tight: spread under `spread_steps`, with weak pixels
+/// making up `share` of the neighbourhood. And it must be confirmed: pixels that every frame
+/// sees, of the same colour and within `reach_px`, must agree with it within `agree_steps`. Weak
+/// peaks that agree alone are not enough. On the photographed PCB stack the board along the left
+/// border is seen only by the far frames too, and its peaks agree on the far end while the board
+/// is near; the board's colour, seen by every frame beside it, is near. Measured (1024×768, 17
+/// frames, beyond 5 %): `tabletop` 9.31 → 8.91 % (without the shared photos 8.32 → 7.97 %), the
+/// wall strip between its left border and the photo card 100 → 63 %. `outdoor`,
+/// `slanted_plane`, the breathing and jittered stack and HCI `antinous` are byte-identical,
+/// `lowtexture`'s metrics unchanged. Among the real stacks, only the PCB's barcode card
+/// changes: 167 px toward the card's far depth. The confirming colour is each 8 × 8 cell's
+/// candidates' mean, one scan per cell (per pixel: 8.98 %, and 0.2 s more). The paper does not treat this; it follows from what a weak peak is
+/// worth once many agree. `colour(i)` is pixel i's guide colour (grey frames: luma thrice, read
+/// where needed rather than copied). Returns the map and how many pixels took the consensus.
+#[allow(clippy::too_many_arguments)]
+pub fn weak_consensus(
+    mut depth: Vec<f32>,
+    raw: &[f32],
+    conf: &[f32],
+    colour: &(impl Fn(usize) -> [f32; 3] + Sync),
+    covered: Option<&[u16]>,
+    frames: usize,
+    guide: &SmoothingGuide,
+    sigmas: (f32, f32),
+    step: f32,
+    p: &WeakConsensus,
+) -> (Vec<f32>, usize) {
+    let (w, h) = (guide.w, guide.h);
+    let n = w * h;
+    let short = raw.len() < n || conf.len() < n || covered.is_some_and(|c| c.len() < n);
+    if n == 0 || depth.len() != n || short || step.is_nan() || step <= 0.0 {
+        return (depth, 0);
+    }
+    let weak: Vec<f32> = (0..n)
+        .into_par_iter()
+        .map(|i| f32::from(u8::from(conf[i] < p.weak && raw[i].is_finite())))
+        .collect();
+    let first = coarse_smoothing(raw, &|i| weak[i], guide, sigmas.0, sigmas.1);
+    // Nothing to do where no weak pixel's depth has left the weak pixels' first consensus by
+    // nearly the margin (most scenes): the rest is skipped.
+    let departs = (0..n)
+        .into_par_iter()
+        .any(|i| weak[i] > 0.0 && (depth[i] - first[i]).abs() > (p.depart_steps - 1.0) * step);
+    if !departs {
+        return (depth, 0);
+    }
+    // One robust pass: a weak peak far from the first consensus (a rim that took an outline's
+    // depth) weighs 1/(1 + (Δ/step)²); the share counts the weak pixels by that weight too.
+    let robust: Vec<f32> = (0..n)
+        .into_par_iter()
+        .map(|i| cauchy(weak[i], (raw[i] - first[i]) / step))
+        .collect();
+    let squares: Vec<f32> = raw.par_iter().map(|v| v * v).collect();
+    let ((mean, mean_sq), share) = rayon::join(
+        || {
+            rayon::join(
+                || coarse_smoothing(raw, &|i| robust[i], guide, sigmas.0, sigmas.1),
+                || coarse_smoothing(&squares, &|i| robust[i], guide, sigmas.0, sigmas.1),
+            )
+        },
+        || coarse_smoothing(&robust, &|_| 1.0, guide, sigmas.0, sigmas.1),
+    );
+    let candidate = |i: usize| {
+        let spread = (mean_sq[i] - mean[i] * mean[i]).max(0.0).sqrt();
+        weak[i] > 0.0
+            && share[i] > p.share
+            && spread < p.spread_steps * step
+            && (depth[i] - mean[i]).abs() > p.depart_steps * step
+    };
+    let candidates: Vec<usize> = (0..n).into_par_iter().filter(|&i| candidate(i)).collect();
+    if candidates.is_empty() {
+        return (depth, 0);
+    }
+    // Cells of confident pixels that every frame sees: confidence-weighted colour and depth.
+    const B: usize = 8;
+    let (cw, ch) = (w.div_ceil(B), h.div_ceil(B));
+    let cells: Vec<([f32; 3], f32, f32)> = (0..cw * ch)
+        .into_par_iter()
+        .map(|k| {
+            let (x0, y0) = ((k % cw) * B, (k / cw) * B);
+            let mut cell = ([0f32; 3], 0f32, 0f32);
+            for y in y0..(y0 + B).min(h) {
+                for x in x0..(x0 + B).min(w) {
+                    let i = y * w + x;
+                    let full = covered.is_none_or(|c| c[i] as usize >= frames);
+                    let c = conf[i];
+                    if full && c >= p.confirm_confidence && depth[i].is_finite() {
+                        for (a, v) in cell.0.iter_mut().zip(colour(i)) {
+                            *a += c * v;
+                        }
+                        cell.1 += c * depth[i];
+                        cell.2 += c;
+                    }
+                }
+            }
+            if cell.2 > 0.0 {
+                cell.0.iter_mut().for_each(|a| *a /= cell.2);
+                cell.1 /= cell.2;
+            }
+            cell
+        })
+        .collect();
+    // The confirming depth per cell of candidates, read at their mean colour: one scan of the
+    // cells within reach per such cell, not per pixel (the candidates gather in strips).
+    let mut by_cell: Vec<(usize, [f32; 3], f32)> = Vec::new();
+    for &i in &candidates {
+        let k = (i / w / B) * cw + (i % w) / B;
+        match by_cell.last_mut() {
+            Some(last) if last.0 == k => {
+                for (a, v) in last.1.iter_mut().zip(colour(i)) {
+                    *a += v;
+                }
+                last.2 += 1.0;
+            }
+            _ => by_cell.push((k, colour(i), 1.0)),
+        }
+    }
+    // Candidates come in row order: a cell's runs from its eight rows are merged here.
+    by_cell.sort_by_key(|c| c.0);
+    by_cell.dedup_by(|b, a| {
+        if a.0 == b.0 {
+            for (x, v) in a.1.iter_mut().zip(b.1) {
+                *x += v;
+            }
+            a.2 += b.2;
+            true
+        } else {
+            false
+        }
+    });
+    let reach = (p.reach_px / B as f32).ceil() as isize;
+    let scale = p.colour.max(1e-6).powi(2);
+    let confirming: Vec<(usize, Option<f32>)> = by_cell
+        .par_iter()
+        .map(|&(k, sum, count)| {
+            let c = sum.map(|v| v / count);
+            let (cx, cy) = ((k % cw) as isize, (k / cw) as isize);
+            let (mut sw, mut sv) = (0f32, 0f32);
+            for y in (cy - reach).max(0)..=(cy + reach).min(ch as isize - 1) {
+                for x in (cx - reach).max(0)..=(cx + reach).min(cw as isize - 1) {
+                    let cell = &cells[y as usize * cw + x as usize];
+                    if cell.2 <= 0.0 {
+                        continue;
+                    }
+                    let dc: f32 = cell.0.iter().zip(c).map(|(a, b)| (a - b).powi(2)).sum();
+                    let wgt = cell.2 * (-dc / scale).exp();
+                    sw += wgt;
+                    sv += wgt * cell.1;
+                }
+            }
+            (k, (sw > p.confirm_weight).then(|| sv / sw))
+        })
+        .collect();
+    let mut taken = 0;
+    for &i in &candidates {
+        let k = (i / w / B) * cw + (i % w) / B;
+        let Ok(at) = confirming.binary_search_by_key(&k, |c| c.0) else {
+            continue;
+        };
+        if let Some(v) = confirming[at].1 {
+            if (v - mean[i]).abs() < p.agree_steps * step {
+                depth[i] = mean[i];
+                taken += 1;
+            }
+        }
+    }
+    (depth, taken)
+}
+
+/// Settings of [`weak_consensus`].
+#[derive(Debug, Clone, Copy)]
+pub struct WeakConsensus {
+    /// Below this confidence a pixel is weak.
+    pub weak: f32,
+    /// The least guide-aware share of weak pixels around a pixel, each counted by its robust
+    /// weight (how well it agrees with the consensus).
+    pub share: f32,
+    /// The largest spread (rms, frame steps) of the weak peaks about their consensus.
+    pub spread_steps: f32,
+    /// How far (frame steps) a depth must lie from the consensus to take it.
+    pub depart_steps: f32,
+    /// How far the confirming pixels may lie (px).
+    pub reach_px: f32,
+    /// Colour distance (rms over the summed squared channel differences) at which a
+    /// confirming pixel weighs 1/e.
+    pub colour: f32,
+    /// The confidence a pixel needs to confirm.
+    pub confirm_confidence: f32,
+    /// The least confirming weight (sum of confidences, colour-weighted).
+    pub confirm_weight: f32,
+    /// The largest distance (frame steps) between the consensus and the confirming depth.
+    pub agree_steps: f32,
+}
+
+impl Default for WeakConsensus {
+    /// Measured on the sim scenes, HCI and the real stacks (see [`weak_consensus`]). Other
+    /// settings tried (tabletop beyond 5 %; the PCB stack's changed pixels): no confirmation
+    /// 8.63 % (3 175 border pixels of the board wrongly sent far); reach 160 px 9.25 %; colour
+    /// 0.05 at 320 px 9.31 %; agreement 1.5 steps at 320 px 8.94 % (217 PCB pixels).
+    fn default() -> Self {
+        WeakConsensus {
+            weak: 0.05,
+            share: 0.3,
+            spread_steps: 1.5,
+            depart_steps: 3.0,
+            reach_px: 480.0,
+            colour: 0.03,
+            confirm_confidence: 0.1,
+            confirm_weight: 0.2,
+            agree_steps: 1.0,
+        }
+    }
+}
+
 /// Settings of [`extend_unseen`].
 #[derive(Debug, Clone, Copy)]
 pub struct ExtendUnseen {
@@ -3980,6 +4200,96 @@ mod tests {
         let guide = SmoothingGuide::new(luma, w, h);
         let p = OcclusionRims::for_window(5);
         occlusion_rims(raw, conf, luma, &guide, (8.0, 0.08), 0.16, &p)
+    }
+
+    /// A weak strip (x < `strip`) of a far wall (0.7 D) beside a confident near card (1.7 D)
+    /// of another colour, which the smoothing carried over the strip; the wall's colour, well
+    /// seen, lies above the card (y < `top`) at `wall_d`.
+    struct Strip {
+        w: usize,
+        h: usize,
+        depth: Vec<f32>,
+        raw: Vec<f32>,
+        conf: Vec<f32>,
+        colour: Vec<[f32; 3]>,
+    }
+
+    fn weak_strip(wall_d: f32) -> Strip {
+        let (w, h, strip, top) = (96, 96, 12, 24);
+        let n = w * h;
+        let (mut depth, mut raw, mut conf) = (vec![0f32; n], vec![0f32; n], vec![0f32; n]);
+        let mut colour = vec![[0f32; 3]; n];
+        for i in 0..n {
+            let (x, y) = (i % w, i / w);
+            let wobble = 0.02 * ((x * 7 + y * 13) % 5) as f32;
+            if y < top {
+                (depth[i], raw[i], conf[i], colour[i]) =
+                    (wall_d, wall_d + wobble, 0.3, [0.5, 0.45, 0.4]);
+            } else if x < strip {
+                (depth[i], raw[i], conf[i], colour[i]) =
+                    (1.7, 0.7 + wobble, 0.01, [0.5, 0.45, 0.4]);
+            } else {
+                (depth[i], raw[i], conf[i], colour[i]) = (1.7, 1.7 + wobble, 0.6, [0.2, 0.6, 0.2]);
+            }
+        }
+        Strip {
+            w,
+            h,
+            depth,
+            raw,
+            conf,
+            colour,
+        }
+    }
+
+    impl Strip {
+        /// [`weak_consensus`] of the strip under confidences `conf`, every frame seeing it all.
+        fn consensus(&self, conf: &[f32]) -> (Vec<f32>, usize) {
+            let guide = SmoothingGuide::new_colour(&self.colour, self.w, self.h);
+            weak_consensus(
+                self.depth.clone(),
+                &self.raw,
+                conf,
+                &|i| self.colour[i],
+                None,
+                17,
+                &guide,
+                (8.0, 0.08),
+                0.16,
+                &WeakConsensus::default(),
+            )
+        }
+    }
+
+    #[test]
+    fn weak_consensus_gives_a_strip_its_own_depth_where_its_colour_confirms_it() {
+        let strip = weak_strip(0.7);
+        let (out, taken) = strip.consensus(&strip.conf);
+        let (w, h) = (strip.w, strip.h);
+        assert!(taken > 0);
+        // The strip's inner columns (clear of the card's coarse cells) take the wall's depth.
+        for y in 32..h - 8 {
+            for x in 0..6 {
+                let d = out[y * w + x];
+                assert!((d - 0.74).abs() < 0.1, "({x}, {y}): {d}");
+            }
+        }
+        // The card and the wall above keep theirs.
+        assert!(out[48 * w + 60] == 1.7 && out[8 * w + 40] == 0.7);
+    }
+
+    #[test]
+    fn weak_consensus_keeps_the_depth_where_the_strips_colour_is_seen_elsewhere() {
+        // The strip's colour, well seen above the card, lies at the card's depth: the strip's
+        // agreeing weak peaks are not confirmed (the board along the PCB stack's border).
+        let strip = weak_strip(1.7);
+        let (out, taken) = strip.consensus(&strip.conf);
+        assert_eq!(taken, 0);
+        assert_eq!(out, strip.depth);
+        // Nor without any weak pixel.
+        let strong = vec![0.6f32; strip.w * strip.h];
+        let (_, taken) = strip.consensus(&strong);
+        assert_eq!(taken, 0);
     }
 
     #[test]

@@ -717,6 +717,25 @@ fn finish_direct(
             ),
             None => d,
         };
+        // A weak region whose own peaks agree, against the depth it was given from across an
+        // outline, where well-seen pixels of its colour confirm them.
+        let (rgb, luma) = (state.guide_colour(), state.guide());
+        let colour = |i: usize| match rgb {
+            Some(c) => c.get(i).copied().unwrap_or_default(),
+            None => [luma.get(i).copied().unwrap_or_default(); 3],
+        };
+        let (d, _) = direct::weak_consensus(
+            d,
+            &raw,
+            &conf,
+            &colour,
+            state.coverage(),
+            state.frames_seen(),
+            &guide,
+            sigmas,
+            step,
+            &direct::WeakConsensus::default(),
+        );
         // The all-in-focus map: the depth where confident, the coarse fill where not. At an
         // occlusion rim, the pixel's own peak: the frame that focuses the occluder shows the
         // occluded pixel without the occluder's blur spread over it, as the frame focused on
