@@ -47,7 +47,7 @@ pub fn point_cloud(
                 if !(z.is_finite() && z > 0.0 && confidence[i] >= min_confidence) {
                     return None;
                 }
-                let q = |v: f32| (v.clamp(0.0, 1.0) * 255.0).round() as u8;
+                let q = |v: f32| crate::imageio::quantise(v, 255.0) as u8;
                 let rgb = if channels == 3 {
                     [
                         q(allfocus[3 * i]),

@@ -36,6 +36,22 @@ pub enum ImageIoError {
     Invalid { path: PathBuf, reason: String },
 }
 
+/// `(v.clamp(0, 1) · max).round()` for a sample `v` (NaN gives 0), computed without
+/// `f32::round`, which is a library call on this target's baseline x86-64 (no SSE4.1): a
+/// non-negative f32 plus ½ is exact in f64, and the cast truncates. Bit-identical results; one
+/// call per sample of every encoded product.
+#[inline]
+pub fn quantise(v: f32, max: f32) -> u32 {
+    round_non_negative(v.clamp(0.0, 1.0) * max)
+}
+
+/// `v.round()` for finite `v ≥ 0` (and 0 for NaN or negatives), without the library call: see
+/// [`quantise`].
+#[inline]
+pub fn round_non_negative(v: f32) -> u32 {
+    (f64::from(v) + 0.5) as u32
+}
+
 fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> ImageIoError + '_ {
     move |source| ImageIoError::Io {
         path: path.to_path_buf(),
@@ -91,12 +107,14 @@ impl Image {
         if samples.len() != width * height * channels {
             return None;
         }
-        let q = |v: f32, max: f32| (v.clamp(0.0, 1.0) * max).round();
         if bit_depth == 16 {
-            let data = samples.iter().map(|&v| q(v, 65535.0) as u16).collect();
+            let data = samples
+                .iter()
+                .map(|&v| quantise(v, 65535.0) as u16)
+                .collect();
             Self::from_u16(width, height, channels, data)
         } else {
-            let data = samples.iter().map(|&v| q(v, 255.0) as u8).collect();
+            let data = samples.iter().map(|&v| quantise(v, 255.0) as u8).collect();
             Self::from_u8(width, height, channels, data)
         }
     }
@@ -482,6 +500,42 @@ pub fn read_depth_m(path: &Path) -> Result<FloatMap, ImageIoError> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn quantising_rounds_as_f32_round_does() {
+        // Halves, the f32 just below ½ (where adding ½ in f32 would round up), the ends.
+        let below_half = f32::from_bits(0.5f32.to_bits() - 1);
+        let edge = [
+            0.0,
+            below_half,
+            0.5,
+            1.5,
+            2.5,
+            254.5,
+            65534.5,
+            1e-9,
+            0.999_999_9,
+        ];
+        let mut v: Vec<f32> = edge.to_vec();
+        v.extend((0..100_000).map(|i| i as f32 * 0.000_123_7));
+        for &x in &v {
+            assert_eq!(round_non_negative(x), x.round() as u32, "{x}");
+            for max in [255.0, 65535.0] {
+                let u = x / 300.0;
+                assert_eq!(
+                    quantise(u, max),
+                    (u.clamp(0.0, 1.0) * max).round() as u32,
+                    "{u}"
+                );
+            }
+        }
+        // Negatives and NaN give 0, as the saturating cast of their rounding does.
+        for x in [-0.4f32, -0.5, -3.0, f32::NAN] {
+            assert_eq!(round_non_negative(x), x.round() as u32, "{x}");
+            assert_eq!(quantise(x, 255.0), 0);
+        }
+        assert_eq!(quantise(7.0, 255.0), 255);
+    }
 
     #[test]
     fn a_thumbnail_averages_whole_blocks_and_fits_the_width() {

@@ -785,7 +785,7 @@ pub fn half_frame(img: &Image) -> Option<Image> {
             for (xh, o) in out.iter_mut().enumerate() {
                 let (x0, x1) = ((2 * xh).min(w - 1), (2 * xh + 1).min(w - 1));
                 let v = 0.25 * (top[x0] + top[x1] + bottom[x0] + bottom[x1]);
-                *o = (v.clamp(0.0, 1.0) * 65535.0).round() as u16;
+                *o = crate::imageio::quantise(v, 65535.0) as u16;
             }
         },
     );
@@ -2386,13 +2386,22 @@ pub fn extend_unseen(
                 let (px, py) = (x as f32 - uy * off, y as f32 + ux * off);
                 let mut t = t0;
                 while t <= dist + margin + reach {
-                    let (qx, qy) = ((px + ux * t).round(), (py + uy * t).round());
+                    let (fx, fy) = (px + ux * t, py + uy * t);
                     let at = t;
                     t += 1.0;
-                    if qx < 0.0 || qy < 0.0 || qx >= w as f32 || qy >= h as f32 {
+                    // Rounded to the nearest pixel (halves away from zero, as `f32::round`,
+                    // without its library call): at −½ or below it lies off the image.
+                    if fx <= -0.5 || fy <= -0.5 {
                         continue;
                     }
-                    let j = qy as usize * w + qx as usize;
+                    let (qx, qy) = (
+                        crate::imageio::round_non_negative(fx) as usize,
+                        crate::imageio::round_non_negative(fy) as usize,
+                    );
+                    if qx >= w || qy >= h {
+                        continue;
+                    }
+                    let j = qy * w + qx;
                     let (v, c) = (src[j], conf[j]);
                     // Only what every frame sees (a parallel way into a corner enters the
                     // covered part later than the pixel's own way).
