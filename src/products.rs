@@ -600,6 +600,9 @@ pub struct Products {
     pub report: serde_json::Value,
     started: Instant,
     cloud_s: f64,
+    /// The image products, encoded beside the fusion: (file name, bytes).
+    encoded: Vec<(&'static str, Vec<u8>)>,
+    encode_s: f64,
 }
 
 /// Reconstruct `stack` as `job` says, fuse the clouds and targets, and build the report.
@@ -710,6 +713,108 @@ impl Stream {
     }
 }
 
+/// The image products the job keeps (depth maps, preview, confidence, all-in-focus), encoded,
+/// each on its own task. [`assemble`] runs this beside the fusion, which needs none of them:
+/// the encoders are most of the time the products take, and most of them run on one thread.
+fn encode_images(
+    job: &ReconstructJob,
+    out: &reconstruct::Output,
+    index_map: Option<&[f32]>,
+) -> Result<Vec<(&'static str, Vec<u8>)>, ProductsError> {
+    let (w, h) = (out.width, out.height);
+    let enc = |what: &str| {
+        let what = what.to_string();
+        move |source| ProductsError::Encode { what, source }
+    };
+    let image = |what: &str, r: Option<Image>| {
+        r.ok_or_else(|| ProductsError::Unsuitable(format!("{what}: image buffer size")))
+    };
+    let png = |what: &str, r: Option<Image>| -> Result<Vec<u8>, ProductsError> {
+        let im = image(what, r)?;
+        imageio::encode_png(&im).map_err(|e| {
+            enc(what)(ImageIoError::Encode {
+                path: what.into(),
+                source: e,
+            })
+        })
+    };
+    type Encode<'a> = Box<dyn Fn() -> Result<Vec<u8>, ProductsError> + Send + Sync + 'a>;
+    let mut files: Vec<(&'static str, Encode)> = Vec::new();
+    let pfm = |data: &[f32]| {
+        imageio::encode_pfm(
+            &FloatMap {
+                width: w,
+                height: h,
+                channels: 1,
+                data: data.to_vec(),
+            },
+            imageio::Endian::Little,
+        )
+    };
+    if job.wants(Product::Depth) {
+        if let Some(k) = index_map {
+            files.push(("depth_index.pfm", Box::new(move || Ok(pfm(k)))));
+        } else {
+            files.push(("depth_m.pfm", Box::new(move || Ok(pfm(&out.depth_m)))));
+            files.push((
+                "depth_mm.png",
+                Box::new(move || {
+                    let mm: Vec<u16> = out
+                        .depth_m
+                        .iter()
+                        .map(|&d| {
+                            if d.is_finite() && d > 0.0 {
+                                imageio::round_non_negative(d * 1000.0).clamp(1, 65535) as u16
+                            } else {
+                                0
+                            }
+                        })
+                        .collect();
+                    png("depth_mm.png", Image::from_u16(w, h, 1, mm))
+                }),
+            ));
+        }
+        files.push((
+            "depth_preview.png",
+            Box::new(move || {
+                let (pw, ph, rgb) = match index_map {
+                    Some(k) => crate::preview::index_preview(k, w, h),
+                    None => crate::preview::depth_preview(&out.depth_m, w, h),
+                };
+                png("depth_preview.png", Image::from_u8(pw, ph, 3, rgb))
+            }),
+        ));
+    }
+    // Always: it says how far to trust every other product.
+    files.push((
+        "confidence.png",
+        Box::new(move || {
+            let conf: Vec<u8> = out
+                .confidence
+                .iter()
+                .map(|&c| imageio::quantise(c, 255.0) as u8)
+                .collect();
+            png("confidence.png", Image::from_u8(w, h, 1, conf))
+        }),
+    ));
+    if job.wants(Product::Allfocus) {
+        files.push((
+            "allfocus.png",
+            Box::new(move || {
+                let bits = if out.bit_depth == 16 { 16 } else { 8 };
+                png(
+                    "allfocus.png",
+                    Image::from_f32(w, h, out.channels, &out.allfocus, bits),
+                )
+            }),
+        ));
+    }
+    files
+        .par_iter()
+        .map(|(name, encode)| Ok((*name, encode()?)))
+        .collect()
+}
+
 /// The products of a reconstruction: clouds, targets and the report.
 fn assemble(
     stack: &Stack,
@@ -741,16 +846,27 @@ fn assemble(
         }),
         None => Some(out.depth_m.as_slice().into()),
     };
-    // Not asked for: not made (a daemon capture may keep depth alone).
-    let cloud = cloud_depth
-        .as_ref()
-        .filter(|_| job.wants(Product::Cloud))
-        .map(|depth| cloud_of(&out, depth, &cam, job.min_confidence, job.params.roi));
-    let targets = match (&job.targets, job.wants(Product::Targets)) {
-        (Some(source), true) => Some(fuse_targets(source, job, &out, &cam)?),
-        _ => None,
-    };
-    let cloud_s = t_cloud.elapsed().as_secs_f64();
+    // The clouds and targets, and beside them the images encoded for `Products::write`.
+    let (fused, encoded) = rayon::join(
+        || -> Result<_, ProductsError> {
+            // Not asked for: not made (a daemon capture may keep depth alone).
+            let cloud = cloud_depth
+                .as_ref()
+                .filter(|_| job.wants(Product::Cloud))
+                .map(|depth| cloud_of(&out, depth, &cam, job.min_confidence, job.params.roi));
+            let targets = match (&job.targets, job.wants(Product::Targets)) {
+                (Some(source), true) => Some(fuse_targets(source, job, &out, &cam)?),
+                _ => None,
+            };
+            Ok((cloud, targets, t_cloud.elapsed().as_secs_f64()))
+        },
+        || {
+            let t = Instant::now();
+            encode_images(job, &out, index_map.as_deref()).map(|e| (e, t.elapsed().as_secs_f64()))
+        },
+    );
+    let (cloud, targets, cloud_s) = fused?;
+    let (encoded, encode_s) = encoded?;
     let points = cloud.as_ref().map_or(0, Vec::len);
     let valid = out.depth_m.iter().filter(|d| d.is_finite()).count();
     let confident = out
@@ -811,6 +927,8 @@ fn assemble(
         report,
         started,
         cloud_s,
+        encoded,
+        encode_s,
     })
 }
 
@@ -918,8 +1036,6 @@ impl Products {
         let io = |what: String| move |source| ProductsError::Write { what, source };
         std::fs::create_dir_all(dir).map_err(io(format!("creating {}", dir.display())))?;
         let job = &self.job;
-        let out = &self.output;
-        let (w, h) = (out.width, out.height);
         let depth_files: &[&str] = &[
             "depth_m.pfm",
             "depth_mm.png",
@@ -963,104 +1079,34 @@ impl Products {
             let what = what.to_string();
             move |source| ProductsError::Encode { what, source }
         };
-        let image = |what: &str, r: Option<Image>| {
-            r.ok_or_else(|| ProductsError::Unsuitable(format!("{what}: image buffer size")))
-        };
-        let png = |what: &str, r: Option<Image>| -> Result<Vec<u8>, ProductsError> {
-            let im = image(what, r)?;
-            imageio::encode_png(&im).map_err(|e| {
-                enc(what)(ImageIoError::Encode {
-                    path: dir.join(what),
-                    source: e,
-                })
-            })
-        };
-        // Each file is encoded and written (fsync'd) on its own task: the encoders are most of
-        // the time, and they are independent.
-        type Encode<'a> = Box<dyn Fn() -> Result<Vec<u8>, ProductsError> + Send + Sync + 'a>;
-        let mut files: Vec<(&str, Encode)> = Vec::new();
-        let pfm = |data: &[f32]| {
-            imageio::encode_pfm(
-                &FloatMap {
-                    width: w,
-                    height: h,
-                    channels: 1,
-                    data: data.to_vec(),
-                },
-                imageio::Endian::Little,
-            )
-        };
-        if job.wants(Product::Depth) {
-            if let Some(k) = &self.index_map {
-                files.push(("depth_index.pfm", Box::new(move || Ok(pfm(k)))));
-            } else {
-                files.push(("depth_m.pfm", Box::new(move || Ok(pfm(&out.depth_m)))));
-                files.push((
-                    "depth_mm.png",
-                    Box::new(move || {
-                        let mm: Vec<u16> = out
-                            .depth_m
-                            .iter()
-                            .map(|&d| {
-                                if d.is_finite() && d > 0.0 {
-                                    (d * 1000.0).round().clamp(1.0, 65535.0) as u16
-                                } else {
-                                    0
-                                }
-                            })
-                            .collect();
-                        png("depth_mm.png", Image::from_u16(w, h, 1, mm))
-                    }),
-                ));
-            }
-            let index_map = &self.index_map;
-            files.push((
-                "depth_preview.png",
-                Box::new(move || {
-                    let (pw, ph, rgb) = match index_map {
-                        Some(k) => crate::preview::index_preview(k, w, h),
-                        None => crate::preview::depth_preview(&out.depth_m, w, h),
-                    };
-                    png("depth_preview.png", Image::from_u8(pw, ph, 3, rgb))
-                }),
-            ));
+        // The images were encoded beside the fusion ([`assemble`]); the cloud is encoded here.
+        // Each file is written (fsync'd) on its own task, the cloud encoded on its.
+        enum File<'a> {
+            Encoded(&'a [u8]),
+            Cloud(&'a [ply::Point]),
         }
-        // Always: it says how far to trust every other product.
-        files.push((
-            "confidence.png",
-            Box::new(move || {
-                let conf: Vec<u8> = out
-                    .confidence
-                    .iter()
-                    .map(|&c| (c.clamp(0.0, 1.0) * 255.0).round() as u8)
-                    .collect();
-                png("confidence.png", Image::from_u8(w, h, 1, conf))
-            }),
-        ));
-        if job.wants(Product::Allfocus) {
-            files.push((
-                "allfocus.png",
-                Box::new(move || {
-                    let bits = if out.bit_depth == 16 { 16 } else { 8 };
-                    png(
-                        "allfocus.png",
-                        Image::from_f32(w, h, out.channels, &out.allfocus, bits),
-                    )
-                }),
-            ));
-        }
+        let mut files: Vec<(&str, File)> = self
+            .encoded
+            .iter()
+            .map(|(name, bytes)| (*name, File::Encoded(bytes)))
+            .collect();
         if let Some(points) = &self.cloud {
-            files.push(("cloud.ply", Box::new(move || Ok(ply::encode(points)))));
+            files.push(("cloud.ply", File::Cloud(points)));
         }
-        {
-            files
-                .par_iter()
-                .map(|(name, encode)| {
-                    let bytes = encode()?;
-                    imageio::write_file_atomic(&dir.join(name), &bytes).map_err(enc(name))
-                })
-                .collect::<Result<Vec<()>, ProductsError>>()?;
-        }
+        files
+            .par_iter()
+            .map(|(name, file)| {
+                let encoded;
+                let bytes = match file {
+                    File::Encoded(b) => b,
+                    File::Cloud(points) => {
+                        encoded = ply::encode(points);
+                        encoded.as_slice()
+                    }
+                };
+                imageio::write_file_atomic(&dir.join(name), bytes).map_err(enc(name))
+            })
+            .collect::<Result<Vec<()>, ProductsError>>()?;
         if job.write_views {
             self.write_views(dir)?;
         }
@@ -1081,9 +1127,13 @@ impl Products {
                 .map_err(enc("targets.json"))?;
         }
         let write_s = t.elapsed().as_secs_f64();
-        let mut timings = serde_json::to_value(&out.timings).unwrap_or_default();
+        let mut timings = serde_json::to_value(&self.output.timings).unwrap_or_default();
         if let Some(a) = timings.as_array_mut() {
             a.push(serde_json::json!({"stage": "point_cloud", "wall_s": self.cloud_s}));
+            a.push(serde_json::json!({
+                "stage": "encode_images (beside point_cloud)",
+                "wall_s": self.encode_s,
+            }));
             a.push(serde_json::json!({"stage": "write_outputs", "wall_s": write_s}));
         }
         if let Some(r) = self.report.as_object_mut() {
