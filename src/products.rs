@@ -600,7 +600,8 @@ pub struct Products {
     pub report: serde_json::Value,
     started: Instant,
     cloud_s: f64,
-    /// The image products, encoded beside the fusion: (file name, bytes).
+    /// The image products of `output` and `index_map` as `assemble` made them, encoded beside
+    /// the fusion: (file name, bytes). `write` writes these bytes, not a fresh encoding.
     encoded: Vec<(&'static str, Vec<u8>)>,
     encode_s: f64,
 }

@@ -8,7 +8,7 @@
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use crate::imageio::{Image, LUMA_WEIGHTS};
+use crate::imageio::{quantise, round_non_negative, Image, LUMA_WEIGHTS};
 
 use super::register::{taps, AxisMap, Tap, Warp};
 
@@ -785,7 +785,7 @@ pub fn half_frame(img: &Image) -> Option<Image> {
             for (xh, o) in out.iter_mut().enumerate() {
                 let (x0, x1) = ((2 * xh).min(w - 1), (2 * xh + 1).min(w - 1));
                 let v = 0.25 * (top[x0] + top[x1] + bottom[x0] + bottom[x1]);
-                *o = crate::imageio::quantise(v, 65535.0) as u16;
+                *o = quantise(v, 65535.0) as u16;
             }
         },
     );
@@ -2395,8 +2395,8 @@ pub fn extend_unseen(
                         continue;
                     }
                     let (qx, qy) = (
-                        crate::imageio::round_non_negative(fx) as usize,
-                        crate::imageio::round_non_negative(fy) as usize,
+                        round_non_negative(fx) as usize,
+                        round_non_negative(fy) as usize,
                     );
                     if qx >= w || qy >= h {
                         continue;
@@ -2515,9 +2515,10 @@ pub fn extend_unseen(
 /// `slanted_plane`, the breathing and jittered stack and HCI `antinous` are byte-identical,
 /// `lowtexture`'s metrics unchanged. Among the real stacks, only the PCB's barcode card
 /// changes: 167 px toward the card's far depth. The confirming colour is each 8 × 8 cell's
-/// candidates' mean, one scan per cell (per pixel: 8.98 %, and 0.2 s more). The paper does not treat this; it follows from what a weak peak is
-/// worth once many agree. `colour(i)` is pixel i's guide colour (grey frames: luma thrice, read
-/// where needed rather than copied). Returns the map and how many pixels took the consensus.
+/// candidates' mean, one scan per cell (per pixel: 8.98 %, and 0.2 s more). The paper does not
+/// treat this; it follows from what a weak peak is worth once many agree. `colour(i)` is pixel
+/// i's guide colour (grey frames: luma thrice, read where needed rather than copied). Returns
+/// the map and how many pixels took the consensus.
 #[allow(clippy::too_many_arguments)]
 pub fn weak_consensus(
     mut depth: Vec<f32>,
