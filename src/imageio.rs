@@ -302,40 +302,106 @@ pub fn write_png(path: &Path, img: &Image) -> Result<(), ImageIoError> {
     write_file_atomic(path, &bytes)
 }
 
+/// Write several files atomically, each as [`write_file_atomic`] does, but together: every
+/// file written and fsync'd under its temporary name at once (a thread each: the fsyncs wait
+/// on the disk, not on the CPU), then renamed, then each directory fsync'd once. A crash
+/// leaves each file either old or new, never half. On an error the temporary files are
+/// removed; the files renamed before it stay.
+pub fn write_files_atomic(files: &[(PathBuf, &[u8])]) -> Result<(), ImageIoError> {
+    let written: Result<(), ImageIoError> = std::thread::scope(|scope| {
+        let tasks: Vec<_> = files
+            .iter()
+            .map(|(path, bytes)| scope.spawn(move || write_temporary(path, bytes)))
+            .collect();
+        // Every task joined before an error is returned: none is left writing.
+        let results: Vec<Result<(), ImageIoError>> = tasks
+            .into_iter()
+            .zip(files)
+            .map(|(task, (path, _))| {
+                task.join().unwrap_or_else(|_| {
+                    Err(ImageIoError::Invalid {
+                        path: path.clone(),
+                        reason: "its writer panicked".into(),
+                    })
+                })
+            })
+            .collect();
+        results.into_iter().collect()
+    });
+    let renamed = written.and_then(|()| {
+        files
+            .iter()
+            .try_for_each(|(path, _)| std::fs::rename(temporary(path), path).map_err(io_err(path)))
+    });
+    if let Err(e) = renamed {
+        files.iter().for_each(|(path, _)| remove_temporary(path));
+        return Err(e);
+    }
+    let mut dirs: Vec<&Path> = files.iter().map(|(path, _)| parent_dir(path)).collect();
+    dirs.sort();
+    dirs.dedup();
+    dirs.into_iter().for_each(sync_dir);
+    Ok(())
+}
+
 /// Write `bytes` to `path` atomically: temporary file in the same directory, fsync, rename,
 /// fsync of the directory. A crash leaves either the old file or the new one, never half.
 pub fn write_file_atomic(path: &Path, bytes: &[u8]) -> Result<(), ImageIoError> {
-    let dir = match path.parent() {
+    let result = write_temporary(path, bytes)
+        .and_then(|()| std::fs::rename(temporary(path), path).map_err(io_err(path)));
+    match result {
+        Ok(()) => sync_dir(parent_dir(path)),
+        Err(_) => remove_temporary(path),
+    }
+    result
+}
+
+/// The directory a path's file is in (`.` for a bare name).
+fn parent_dir(path: &Path) -> &Path {
+    match path.parent() {
         Some(d) if !d.as_os_str().is_empty() => d,
         _ => Path::new("."),
-    };
+    }
+}
+
+/// Where `path` is written before it is renamed into place: beside it, hidden, this process's.
+fn temporary(path: &Path) -> PathBuf {
     let name = path
         .file_name()
         .map(|n| n.to_string_lossy())
         .unwrap_or_default();
-    let tmp = dir.join(format!(".{name}.tmp-{}", std::process::id()));
-    let result = (|| {
-        let mut f = std::fs::File::create(&tmp)?;
+    parent_dir(path).join(format!(".{name}.tmp-{}", std::process::id()))
+}
+
+/// `bytes` written and fsync'd under `path`'s temporary name.
+fn write_temporary(path: &Path, bytes: &[u8]) -> Result<(), ImageIoError> {
+    let written = (|| {
+        let mut f = std::fs::File::create(temporary(path))?;
         f.write_all(bytes)?;
-        f.sync_all()?;
-        drop(f);
-        std::fs::rename(&tmp, path)?;
-        if let Ok(d) = std::fs::File::open(dir) {
-            // Directory fsync is best effort (not supported on every filesystem).
-            if let Err(e) = d.sync_all() {
-                tracing::debug!(error = %e, dir = %dir.display(), "directory fsync not supported");
-            }
-        }
-        Ok(())
+        f.sync_all()
     })();
-    if result.is_err() {
-        if let Err(e) = std::fs::remove_file(&tmp) {
-            if e.kind() != std::io::ErrorKind::NotFound {
-                tracing::warn!(error = %e, file = %tmp.display(), "a temporary file is left behind");
-            }
+    written.map_err(io_err(path))
+}
+
+/// Remove `path`'s temporary file after a failed write (absent is fine; else said once).
+fn remove_temporary(path: &Path) {
+    let tmp = temporary(path);
+    match std::fs::remove_file(&tmp) {
+        Err(e) if e.kind() != std::io::ErrorKind::NotFound => {
+            tracing::warn!(error = %e, file = %tmp.display(), "a temporary file is left behind");
+        }
+        _ => {}
+    }
+}
+
+/// Fsync a directory, so that the renames in it survive a power cut. Best effort: not every
+/// filesystem supports it.
+fn sync_dir(dir: &Path) {
+    if let Ok(d) = std::fs::File::open(dir) {
+        if let Err(e) = d.sync_all() {
+            tracing::debug!(error = %e, dir = %dir.display(), "directory fsync not supported");
         }
     }
-    result.map_err(io_err(path))
 }
 
 /// A float map: `channels` (1 or 3) interleaved samples per pixel, rows top to bottom.
@@ -667,6 +733,41 @@ mod tests {
         let d = read_depth_m(&path).unwrap();
         assert!(d.data[0].is_nan());
         assert!((d.data[1] - 1.5).abs() < 1e-6);
+    }
+
+    #[test]
+    fn files_written_together_replace_old_ones_and_leave_no_temporaries() {
+        let dir = tempfile::tempdir().unwrap();
+        let sub = dir.path().join("targets").join("0");
+        std::fs::create_dir_all(&sub).unwrap();
+        let (a, b) = (dir.path().join("a.bin"), sub.join("cloud.ply"));
+        std::fs::write(&a, b"old").unwrap();
+        let big: Vec<u8> = (0..200_000u32).map(|i| (i % 251) as u8).collect();
+        write_files_atomic(&[(a.clone(), b"new".as_slice()), (b.clone(), &big)]).unwrap();
+        assert_eq!(std::fs::read(&a).unwrap(), b"new");
+        assert_eq!(std::fs::read(&b).unwrap(), big);
+        let hidden = |d: &Path| {
+            std::fs::read_dir(d)
+                .unwrap()
+                .filter(|e| {
+                    e.as_ref()
+                        .unwrap()
+                        .file_name()
+                        .to_string_lossy()
+                        .starts_with('.')
+                })
+                .count()
+        };
+        assert_eq!(hidden(dir.path()) + hidden(&sub), 0);
+        // A file whose directory is missing: an error naming it, the other file untouched
+        // (nothing is renamed before every file is written), no temporary left.
+        let missing = dir.path().join("nowhere").join("x.bin");
+        let err = write_files_atomic(&[(a.clone(), b"newer".as_slice()), (missing, b"x")])
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("nowhere"), "{err}");
+        assert_eq!(std::fs::read(&a).unwrap(), b"new");
+        assert_eq!(hidden(dir.path()), 0);
     }
 
     #[test]

@@ -600,9 +600,10 @@ pub struct Products {
     pub report: serde_json::Value,
     started: Instant,
     cloud_s: f64,
-    /// The image products of `output` and `index_map` as `assemble` made them, encoded beside
-    /// the fusion: (file name, bytes). `write` writes these bytes, not a fresh encoding.
-    encoded: Vec<(&'static str, Vec<u8>)>,
+    /// The files of `output`, `index_map`, `cloud` and `targets` (targets.json aside) as
+    /// `assemble` made them, encoded beside the fusion or right after it: (path relative to
+    /// the output directory, bytes). `write` writes these bytes, not a fresh encoding.
+    encoded: Vec<(String, Vec<u8>)>,
     encode_s: f64,
 }
 
@@ -859,15 +860,36 @@ fn assemble(
                 (Some(source), true) => Some(fuse_targets(source, job, &out, &cam)?),
                 _ => None,
             };
-            Ok((cloud, targets, t_cloud.elapsed().as_secs_f64()))
+            // The clouds encoded here, while the images still are (they take longer).
+            let mut clouds: Vec<(String, &[ply::Point])> = Vec::new();
+            if let Some(points) = &cloud {
+                clouds.push(("cloud.ply".into(), points));
+            }
+            if let Some((doc, target_clouds)) = &targets {
+                for (t, c) in doc.targets.iter().zip(target_clouds) {
+                    if let Some(rel) = &t.cloud {
+                        clouds.push((rel.clone(), c));
+                    }
+                }
+            }
+            let clouds: Vec<(String, Vec<u8>)> = clouds
+                .into_par_iter()
+                .map(|(rel, points)| (rel, ply::encode(points)))
+                .collect();
+            Ok((cloud, targets, clouds, t_cloud.elapsed().as_secs_f64()))
         },
         || {
             let t = Instant::now();
             encode_images(job, &out, index_map.as_deref()).map(|e| (e, t.elapsed().as_secs_f64()))
         },
     );
-    let (cloud, targets, cloud_s) = fused?;
-    let (encoded, encode_s) = encoded?;
+    let (cloud, targets, clouds, cloud_s) = fused?;
+    let (images, encode_s) = encoded?;
+    let mut encoded: Vec<(String, Vec<u8>)> = images
+        .into_iter()
+        .map(|(name, bytes)| (name.to_string(), bytes))
+        .collect();
+    encoded.extend(clouds);
     let points = cloud.as_ref().map_or(0, Vec::len);
     let valid = out.depth_m.iter().filter(|d| d.is_finite()).count();
     let confident = out
@@ -1080,46 +1102,25 @@ impl Products {
             let what = what.to_string();
             move |source| ProductsError::Encode { what, source }
         };
-        // The images were encoded beside the fusion ([`assemble`]); the cloud is encoded here.
-        // Each file is written (fsync'd) on its own task, the cloud encoded on its.
-        enum File<'a> {
-            Encoded(&'a [u8]),
-            Cloud(&'a [ply::Point]),
+        // Every file but the two JSON documents, encoded by `assemble`, written at once;
+        // targets.json after the clouds it names, report.json last.
+        let mut files: Vec<(PathBuf, &[u8])> = Vec::with_capacity(self.encoded.len());
+        for (rel, bytes) in &self.encoded {
+            let path = dir.join(rel);
+            if let Some(parent) = path.parent() {
+                std::fs::create_dir_all(parent)
+                    .map_err(io(format!("creating {}", parent.display())))?;
+            }
+            files.push((path, bytes));
         }
-        let mut files: Vec<(&str, File)> = self
-            .encoded
-            .iter()
-            .map(|(name, bytes)| (*name, File::Encoded(bytes)))
-            .collect();
-        if let Some(points) = &self.cloud {
-            files.push(("cloud.ply", File::Cloud(points)));
-        }
-        files
-            .par_iter()
-            .map(|(name, file)| {
-                let encoded;
-                let bytes = match file {
-                    File::Encoded(b) => b,
-                    File::Cloud(points) => {
-                        encoded = ply::encode(points);
-                        encoded.as_slice()
-                    }
-                };
-                imageio::write_file_atomic(&dir.join(name), bytes).map_err(enc(name))
-            })
-            .collect::<Result<Vec<()>, ProductsError>>()?;
+        imageio::write_files_atomic(&files).map_err(|e| ProductsError::Encode {
+            what: "writing the products".into(),
+            source: e,
+        })?;
         if job.write_views {
             self.write_views(dir)?;
         }
-        if let Some((doc, clouds)) = &self.targets {
-            for (t, c) in doc.targets.iter().zip(clouds) {
-                let Some(rel) = &t.cloud else { continue };
-                let path = dir.join(rel);
-                let parent = path.parent().unwrap_or(dir);
-                std::fs::create_dir_all(parent)
-                    .map_err(io(format!("creating {}", parent.display())))?;
-                imageio::write_file_atomic(&path, &ply::encode(c)).map_err(enc(rel))?;
-            }
+        if let Some((doc, _)) = &self.targets {
             let text = serde_json::to_vec_pretty(doc).map_err(|e| ProductsError::Write {
                 what: "encoding targets.json".into(),
                 source: e.into(),
@@ -1130,7 +1131,10 @@ impl Products {
         let write_s = t.elapsed().as_secs_f64();
         let mut timings = serde_json::to_value(&self.output.timings).unwrap_or_default();
         if let Some(a) = timings.as_array_mut() {
-            a.push(serde_json::json!({"stage": "point_cloud", "wall_s": self.cloud_s}));
+            a.push(serde_json::json!({
+                "stage": "point_cloud (fused and encoded)",
+                "wall_s": self.cloud_s,
+            }));
             a.push(serde_json::json!({
                 "stage": "encode_images (beside point_cloud)",
                 "wall_s": self.encode_s,
