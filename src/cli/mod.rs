@@ -95,10 +95,26 @@ fn finish(result: anyhow::Result<ExitCode>) -> ExitCode {
     match result {
         Ok(code) => code,
         Err(err) => {
-            eprintln!("error: {err:#}");
+            eprintln!("error: {}", chain_message(&err));
             ExitCode::FAILURE
         }
     }
+}
+
+/// An error and its causes on one line, outermost first, each cause left out where the
+/// message before it already says it (the library's errors put their source into their own
+/// message, so `{:#}` would repeat it: "writing …: …/depth_m.pfm: No space left on device:
+/// …/depth_m.pfm: No space left on device: No space left on device").
+fn chain_message(err: &anyhow::Error) -> String {
+    let mut said: Vec<String> = Vec::new();
+    for cause in err.chain() {
+        let m = cause.to_string();
+        if said.last().is_some_and(|prev| prev.contains(&m)) {
+            continue;
+        }
+        said.push(m);
+    }
+    said.join(": ")
 }
 
 fn init_logging(filter: &str, json: bool) {
@@ -116,5 +132,34 @@ fn init_logging(filter: &str, json: bool) {
         builder.json().try_init().ok();
     } else {
         builder.try_init().ok();
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn an_error_chain_says_each_cause_once() {
+        #[derive(Debug, thiserror::Error)]
+        #[error("{what}: {source}")]
+        struct Wrapped {
+            what: String,
+            #[source]
+            source: std::io::Error,
+        }
+        let io = std::io::Error::other("No space left on device");
+        let err = anyhow::Error::new(Wrapped {
+            what: "depth_m.pfm".into(),
+            source: io,
+        })
+        .context("writing /out");
+        assert_eq!(
+            chain_message(&err),
+            "writing /out: depth_m.pfm: No space left on device"
+        );
+        // A cause that its wrapper does not repeat is kept.
+        let err = anyhow::Error::new(std::io::Error::other("disk gone")).context("storing frame 3");
+        assert_eq!(chain_message(&err), "storing frame 3: disk gone");
     }
 }

@@ -341,6 +341,15 @@ impl Reporter {
     }
 
     /// A refusal or failure: said once, on stderr (text) or as the last JSON line.
+    /// A failure that the caller returns as an error (printed once, by `cli::finish`): the
+    /// bar is closed; a JSON reader gets it as an `error` event too.
+    fn failed(&mut self, input: bool, message: &str) {
+        match self {
+            Reporter::Text(bar) => bar.finish(),
+            Reporter::Json => self.error(input, message),
+        }
+    }
+
     fn error(&mut self, input: bool, message: &str) {
         match self {
             Reporter::Text(bar) => {
@@ -413,7 +422,7 @@ pub fn run(args: ReconstructArgs) -> anyhow::Result<ExitCode> {
         Ok(p) => p,
         Err(e) if e.is_input() => return invalid(&mut reporter, &e.to_string()),
         Err(e) => {
-            reporter.error(false, &format!("reconstruction failed: {e}"));
+            reporter.failed(false, &format!("reconstruction failed: {e}"));
             return Err(e).context("reconstruction failed");
         }
     };
@@ -424,7 +433,7 @@ pub fn run(args: ReconstructArgs) -> anyhow::Result<ExitCode> {
         print_registration(r);
     }
     if let Err(e) = products.write(&args.out) {
-        reporter.error(e.is_input(), &e.to_string());
+        reporter.failed(e.is_input(), &e.to_string());
         return Err(e).context(format!("writing {}", args.out.display()));
     }
     let points = products.cloud.as_ref().map_or(0, Vec::len);
