@@ -308,26 +308,11 @@ pub fn write_png(path: &Path, img: &Image) -> Result<(), ImageIoError> {
 /// leaves each file either old or new, never half. On an error the temporary files are
 /// removed; the files renamed before it stay.
 pub fn write_files_atomic(files: &[(PathBuf, &[u8])]) -> Result<(), ImageIoError> {
-    let written: Result<(), ImageIoError> = std::thread::scope(|scope| {
-        let tasks: Vec<_> = files
-            .iter()
-            .map(|(path, bytes)| scope.spawn(move || write_temporary(path, bytes)))
-            .collect();
-        // Every task joined before an error is returned: none is left writing.
-        let results: Vec<Result<(), ImageIoError>> = tasks
-            .into_iter()
-            .zip(files)
-            .map(|(task, (path, _))| {
-                task.join().unwrap_or_else(|_| {
-                    Err(ImageIoError::Invalid {
-                        path: path.clone(),
-                        reason: "its writer panicked".into(),
-                    })
-                })
-            })
-            .collect();
-        results.into_iter().collect()
-    });
+    let written: Result<(), ImageIoError> = match files {
+        // One file: no thread to wait for.
+        [(path, bytes)] => write_temporary(path, bytes),
+        _ => write_temporaries(files),
+    };
     let renamed = written.and_then(|()| {
         files
             .iter()
@@ -347,13 +332,31 @@ pub fn write_files_atomic(files: &[(PathBuf, &[u8])]) -> Result<(), ImageIoError
 /// Write `bytes` to `path` atomically: temporary file in the same directory, fsync, rename,
 /// fsync of the directory. A crash leaves either the old file or the new one, never half.
 pub fn write_file_atomic(path: &Path, bytes: &[u8]) -> Result<(), ImageIoError> {
-    let result = write_temporary(path, bytes)
-        .and_then(|()| std::fs::rename(temporary(path), path).map_err(io_err(path)));
-    match result {
-        Ok(()) => sync_dir(parent_dir(path)),
-        Err(_) => remove_temporary(path),
-    }
-    result
+    write_files_atomic(&[(path.to_path_buf(), bytes)])
+}
+
+/// Every file written and fsync'd under its temporary name, a thread each; every thread
+/// joined before an error is returned, so none is left writing.
+fn write_temporaries(files: &[(PathBuf, &[u8])]) -> Result<(), ImageIoError> {
+    std::thread::scope(|scope| {
+        let tasks: Vec<_> = files
+            .iter()
+            .map(|(path, bytes)| scope.spawn(move || write_temporary(path, bytes)))
+            .collect();
+        let results: Vec<Result<(), ImageIoError>> = tasks
+            .into_iter()
+            .zip(files)
+            .map(|(task, (path, _))| {
+                task.join().unwrap_or_else(|_| {
+                    Err(ImageIoError::Invalid {
+                        path: path.clone(),
+                        reason: "its writer panicked".into(),
+                    })
+                })
+            })
+            .collect();
+        results.into_iter().collect()
+    })
 }
 
 /// The directory a path's file is in (`.` for a bare name).

@@ -1107,16 +1107,14 @@ impl Products {
         let mut files: Vec<(PathBuf, &[u8])> = Vec::with_capacity(self.encoded.len());
         for (rel, bytes) in &self.encoded {
             let path = dir.join(rel);
-            if let Some(parent) = path.parent() {
+            // `dir` itself exists by now; the targets' directories are made here.
+            if let Some(parent) = path.parent().filter(|p| *p != dir) {
                 std::fs::create_dir_all(parent)
                     .map_err(io(format!("creating {}", parent.display())))?;
             }
             files.push((path, bytes));
         }
-        imageio::write_files_atomic(&files).map_err(|e| ProductsError::Encode {
-            what: "writing the products".into(),
-            source: e,
-        })?;
+        imageio::write_files_atomic(&files).map_err(enc("writing the products"))?;
         if job.write_views {
             self.write_views(dir)?;
         }

@@ -340,7 +340,6 @@ impl Reporter {
         }
     }
 
-    /// A refusal or failure: said once, on stderr (text) or as the last JSON line.
     /// A failure that the caller returns as an error (printed once, by `cli::finish`): the
     /// bar is closed; a JSON reader gets it as an `error` event too.
     fn failed(&mut self, input: bool, message: &str) {
@@ -350,6 +349,7 @@ impl Reporter {
         }
     }
 
+    /// A refusal or failure: said once, on stderr (text) or as the last JSON line.
     fn error(&mut self, input: bool, message: &str) {
         match self {
             Reporter::Text(bar) => {
